@@ -1,0 +1,76 @@
+"""Topic names and QoS profiles of the ilc_qp_ros topic contract.
+
+| topic                | type                           | QoS                                   |
+|----------------------|--------------------------------|---------------------------------------|
+| ``/ilc/reference``   | std_msgs/Float64MultiArray     | reliable, transient local, depth 1    |
+| ``/ilc/desired``     | std_msgs/Float64MultiArray     | reliable, transient local, depth 1    |
+| ``/joint_states``    | sensor_msgs/JointState         | reliable, volatile, depth >= samples  |
+| ``/sim_plant/trial`` | std_msgs/Float64MultiArray     | reliable, volatile, depth 10          |
+| ``/diagnostics``     | diagnostic_msgs/DiagnosticArray| reliable, volatile, depth 10 (default)|
+
+The reference is latched (transient local, depth 1) so that a plant that starts
+late, or restarts, still receives the latest reference. Every reference carries
+the trial index it is meant for; the plant echoes it in its per-trial record, so
+the ILC pairs each trial with the reference that produced it.
+"""
+
+from __future__ import annotations
+
+from rclpy.qos import (
+    DurabilityPolicy,
+    HistoryPolicy,
+    QoSProfile,
+    ReliabilityPolicy,
+)
+
+REFERENCE_TOPIC = "/ilc/reference"
+DESIRED_TOPIC = "/ilc/desired"
+JOINT_STATES_TOPIC = "/joint_states"
+TRIAL_RECORD_TOPIC = "/sim_plant/trial"
+DIAGNOSTICS_TOPIC = "/diagnostics"
+
+#: Default ROS node names of the two nodes and the recorder.
+ILC_NODE_NAME = "ilc"
+PLANT_NODE_NAME = "sim_plant"
+RECORDER_NODE_NAME = "trial_recorder"
+
+
+def _reliable(depth: int, durability: DurabilityPolicy) -> QoSProfile:
+    if depth < 1:
+        raise ValueError(f"QoS depth must be >= 1, got {depth}")
+    return QoSProfile(
+        history=HistoryPolicy.KEEP_LAST,
+        depth=int(depth),
+        reliability=ReliabilityPolicy.RELIABLE,
+        durability=durability,
+    )
+
+
+def reference_qos() -> QoSProfile:
+    """QoS of ``/ilc/reference``: reliable, transient local, depth 1 (latched)."""
+    return _reliable(1, DurabilityPolicy.TRANSIENT_LOCAL)
+
+
+def desired_qos() -> QoSProfile:
+    """QoS of ``/ilc/desired``: reliable, transient local, depth 1 (latched)."""
+    return _reliable(1, DurabilityPolicy.TRANSIENT_LOCAL)
+
+
+def joint_states_qos(samples_per_trial: int) -> QoSProfile:
+    """QoS of ``/joint_states``: reliable, depth >= one trial's samples.
+
+    Args:
+        samples_per_trial: messages published per trial (p + 1 with the
+            initial sample).
+    """
+    return _reliable(max(int(samples_per_trial), 10), DurabilityPolicy.VOLATILE)
+
+
+def trial_record_qos() -> QoSProfile:
+    """QoS of ``/sim_plant/trial``: reliable, volatile, depth 10."""
+    return _reliable(10, DurabilityPolicy.VOLATILE)
+
+
+def diagnostics_qos() -> QoSProfile:
+    """QoS of ``/diagnostics``: the ROS default (reliable, volatile, depth 10)."""
+    return _reliable(10, DurabilityPolicy.VOLATILE)
