@@ -1,0 +1,49 @@
+# ilc_qp_ros: one command for the main job, one for the tests. Each sets itself up.
+#   make demo [SCENARIO=feasible|feasible-unconstrained|infeasible|contraction|isometry]
+#   make test
+#   make paper   (Figs. 2-4 of the paper through the ROS nodes)
+#   make bench   (solver benchmarks -> bench/results.json)
+#   make soak    (1,000 trials, memory and time per trial over time)
+# Every ROS process runs with ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST and a domain id
+# (see tools/rosenv.sh); set ROS_AUTOMATIC_DISCOVERY_RANGE=SUBNET yourself to span machines.
+
+PYTHON ?= python3
+VENV ?= .venv
+SCENARIO ?= feasible
+PKGS := ilc_qp_ros_msgs_py sim_plant ilc_qp_ros
+PKG_SOURCES := $(shell find $(PKGS) -type f \( -name '*.py' -o -name '*.xml' -o -name '*.yaml' -o -name '*.cfg' \) -not -path '*/__pycache__/*' 2>/dev/null) $(wildcard $(addsuffix /scripts/*,$(PKGS)) $(addsuffix /resource/*,$(PKGS)))
+RUN := tools/rosenv.sh $(VENV)
+
+.PHONY: all demo test paper bench soak venv clean
+all: demo
+
+$(VENV)/.deps: requirements.txt requirements-test.txt requirements-lock.txt
+	@$(PYTHON) -c 'import sys; sys.exit(0 if sys.version_info >= (3, 11) else "Python >= 3.11 is needed, found " + sys.version.split()[0])'
+	@test -x $(VENV)/bin/python || $(PYTHON) -m venv $(VENV) || { echo "python venv failed: on Debian/Ubuntu run 'apt-get install python3-venv'"; exit 1; }
+	$(VENV)/bin/python -m pip install --quiet --disable-pip-version-check -r requirements.txt -r requirements-test.txt -c requirements-lock.txt
+	@touch $@
+
+$(VENV)/.pkgs: $(VENV)/.deps $(PKG_SOURCES)
+	$(VENV)/bin/python -m pip install --quiet --disable-pip-version-check --no-deps --force-reinstall $(addprefix ./,$(PKGS))
+	@rm -rf $(addsuffix /build,$(PKGS)) $(addsuffix /*.egg-info,$(PKGS))
+	@touch $@
+
+venv: $(VENV)/.pkgs
+
+test: $(VENV)/.pkgs
+	$(RUN) $(VENV)/bin/python -m pytest tests
+
+demo: $(VENV)/.pkgs
+	$(RUN) $(VENV)/bin/python tools/demo.py --scenario $(SCENARIO)
+
+paper: $(VENV)/.pkgs
+	$(RUN) $(VENV)/bin/python tools/paper.py
+
+bench: $(VENV)/.pkgs
+	$(RUN) $(VENV)/bin/python bench/run.py
+
+soak: $(VENV)/.pkgs
+	$(RUN) $(VENV)/bin/python tools/soak.py
+
+clean:
+	rm -rf $(VENV) $(addsuffix /build,$(PKGS)) $(addsuffix /*.egg-info,$(PKGS))
