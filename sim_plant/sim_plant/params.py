@@ -43,7 +43,7 @@ __all__ = [
 ]
 
 #: Digital controller structures (see :mod:`sim_plant.physics` for the discrete forms).
-CONTROLLERS: tuple[str, ...] = ("p_rate", "pd", "pid")
+CONTROLLERS: tuple[str, ...] = ("p_rate", "pd", "pid", "open_loop")
 #: Integration methods: ``exact`` (matrix exponential, linear mechanics only),
 #: ``rk4`` (fixed-step RK4 with ``substeps`` per sample), ``auto`` (exact when the
 #: mechanics are linear, else rk4).
@@ -126,7 +126,8 @@ class PlantParams:
                       -_F64_MAX, _F64_MAX)
     # digital controller
     controller: str = _p("p_rate", "digital controller: p_rate (proportional + rate feedback), "
-                         "pd or pid", "", choices=CONTROLLERS)
+                         "pd, pid, or open_loop (w = r, the reference read as N m)", "",
+                         choices=CONTROLLERS)
     Kp: float = _p(1000.0, "proportional gain", "N m/rad", 0.0, _F64_MAX)
     Kv: float = _p(0.14, "rate-feedback gain of p_rate: f = q + Kv dq/dt", "s", 0.0, _F64_MAX)
     Kd: float = _p(0.0, "derivative gain of pd and pid (on the error)", "N m s/rad", 0.0, _F64_MAX)

@@ -32,6 +32,8 @@ Digital controller, period T, from the measured position y(k) = q(kT) + noise(k)
 * ``pid``: as ``pd`` plus Ki s(k) with s(k) = s(k-1) + T e(k), s(-1) = 0 (backward
   rectangle; the controller does not see the actuator limit, so s can wind up, as
   on hardware whose drive clamps internally).
+* ``open_loop``: w(k) = r(k), the reference read as a torque in N m (for
+  identification and tests; no feedback).
 
 Sample alignment: r(k), k = 0..p-1, is applied (through w(k)) over [kT, (k+1)T).
 Every sampled signal is returned at k = 0..p (k = 0 is the reset state, k = p the
@@ -108,7 +110,7 @@ class TrialResult:
 
     Attributes:
         t: ``(S,)`` s, t[k] = k T (trial time; k = 0 is the reset state).
-        reference: ``(p,)`` rad, r(k), applied over [kT, (k+1)T).
+        reference: ``(p,)`` rad (N m with ``open_loop``), r(k), applied over [kT, (k+1)T).
         position: ``(S,)`` rad, true q(kT).
         measured: ``(S,)`` rad, y(k) = q(kT) + noise(k), what the controller used
             and what a sensor reports (equal to ``position`` without noise).
@@ -224,6 +226,8 @@ class _Controller:
         self._sum = 0.0
 
     def output(self, r: float, y: float) -> float:
+        if self.kind == "open_loop":
+            return r
         if self.kind == "p_rate":
             prev = y if self._prev is None else self._prev
             self._prev = y
