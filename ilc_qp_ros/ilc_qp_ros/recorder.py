@@ -1,0 +1,261 @@
+"""``trial_recorder``: record the ILC topics of every trial to an MCAP bag.
+
+Run it as ``ros2 run ilc_qp_ros trial_recorder --ros-args -p output:=bags/demo`` (or the
+console script ``trial_recorder``). It subscribes, with the QoS of the topic contract,
+to the reference and the desired trajectory (both latched, so a late start still gets
+the latest), the joint states, the per-trial record of the plant and the diagnostics,
+and writes what arrives, byte for byte as received, with :class:`~.mcap_writer.BagWriter`
+(the layout rosbag2's MCAP storage plugin writes; see :mod:`ilc_qp_ros.mcap_writer`).
+
+- ``output`` naming a folder (``bags/demo``) writes ``bags/demo/demo.mcap`` and, on
+  exit, ``bags/demo/metadata.yaml`` (``ros2 bag info bags/demo`` then works);
+  ``output`` ending in ``.mcap`` writes just that file.
+- A topic's channel is created with its first message, so the channel records the QoS
+  that the topic's publishers offer (as ``ros2 bag record`` does).
+- Every message on a per-trial topic (trial record, diagnostics, reference, desired)
+  closes the open chunk and hands it to the operating system, and so does a pause of
+  0.2 s in the traffic. A recorder killed outright (SIGKILL) so leaves a file holding
+  every trial record that arrived (the record carries the whole trial: outputs,
+  applied and demanded torque, saturation), readable by a streaming reader
+  (:func:`~.mcap_writer.iter_records`, and ``ilc_report``);
+  :func:`~.mcap_writer.recover` turns it into a finished file. Joint-state samples
+  taken after a trial's record (the executor interleaves topics) go into the next chunk.
+- Ctrl-C (SIGINT) and SIGTERM end the recording cleanly: the summary section and
+  ``metadata.yaml`` are written and the process exits with status 0.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import sys
+import time
+from pathlib import Path
+from typing import Any, Callable
+
+import rclpy
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.signals import SignalHandlerOptions
+from rcl_interfaces.msg import IntegerRange, ParameterDescriptor
+
+from ilc_qp_ros_msgs_py import topics as contract
+
+from .mcap_writer import BagError, BagWriter, QosPolicy, compressions_available, type_name_of
+
+__all__ = ["TrialRecorder", "main", "resolve_output"]
+
+#: A chunk left open this long without new messages is closed (seconds).
+_IDLE_FLUSH_S = 0.2
+#: (parameter, default topic, message type, QoS factory, closes a trial step)
+_TOPICS = (
+    ("reference_topic", contract.REFERENCE_TOPIC, "std_msgs.msg:Float64MultiArray", "reference", True),
+    ("desired_topic", contract.DESIRED_TOPIC, "std_msgs.msg:Float64MultiArray", "desired", True),
+    ("joint_states_topic", contract.JOINT_STATES_TOPIC, "sensor_msgs.msg:JointState", "joint_states", False),
+    ("trial_record_topic", contract.TRIAL_RECORD_TOPIC, "std_msgs.msg:Float64MultiArray", "trial_record", True),
+    ("diagnostics_topic", contract.DIAGNOSTICS_TOPIC, "diagnostic_msgs.msg:DiagnosticArray", "diagnostics", True),
+)
+
+
+def _import_type(spec: str) -> type:
+    module, name = spec.split(":")
+    return getattr(__import__(module, fromlist=[name]), name)
+
+
+def resolve_output(output: str) -> tuple[Path, bool]:
+    """Map the ``output`` parameter to ``(mcap file, write metadata.yaml)``.
+
+    A path ending in ``.mcap`` is the file itself (no metadata.yaml); any other path is a
+    bag folder ``DIR`` holding ``DIR/<name of DIR>.mcap`` and ``DIR/metadata.yaml``.
+
+    Raises:
+        BagError: ``output`` is empty.
+    """
+    if not output.strip():
+        raise BagError("parameter 'output' must name a folder or a .mcap file, got ''")
+    path = Path(output).expanduser()
+    if path.suffix == ".mcap":
+        return path, False
+    return path / f"{path.name}.mcap", True
+
+
+class TrialRecorder(Node):
+    """Node ``trial_recorder``: writes the ILC topics to an MCAP bag until :meth:`close`.
+
+    Parameters (all read-only after start):
+        output (str): bag folder or ``.mcap`` file (default ``bags/recording_<date>_<time>``).
+        overwrite (bool): replace an existing ``.mcap`` file (default False: refuse).
+        compression (str): chunk compression, ``zstd`` | ``lz4`` | ``none``.
+        chunk_size (int): bytes after which a chunk is closed even inside a trial (1 MiB).
+        samples_per_trial (int): joint-state queue depth, at least one trial's samples.
+        reference_topic, desired_topic, joint_states_topic, trial_record_topic,
+        diagnostics_topic (str): topic names (defaults from the topic contract).
+
+    Attributes:
+        trials_recorded: per-trial records written so far.
+        bag: the :class:`BagWriter` (None after :meth:`close`).
+    """
+
+    def __init__(self, **kwargs: Any) -> None:
+        super().__init__(contract.RECORDER_NODE_NAME, **kwargs)
+        stamp = time.strftime("%Y%m%d_%H%M%S")
+        self.declare_parameter(
+            "output", f"bags/recording_{stamp}",
+            ParameterDescriptor(description="Bag folder (DIR/DIR.mcap + metadata.yaml) or a .mcap file path.", read_only=True),
+        )
+        self.declare_parameter(
+            "overwrite", False,
+            ParameterDescriptor(description="Replace an existing .mcap file instead of refusing to start.", read_only=True),
+        )
+        self.declare_parameter(
+            "compression", compressions_available()[0],
+            ParameterDescriptor(
+                description=f"Chunk compression: one of {compressions_available()}.", read_only=True
+            ),
+        )
+        self.declare_parameter(
+            "chunk_size", 1024 * 1024,
+            ParameterDescriptor(
+                description="Uncompressed bytes after which a chunk is closed (chunks also close at every trial).",
+                read_only=True, integer_range=[IntegerRange(from_value=1024, to_value=1 << 30, step=1)],
+            ),
+        )
+        self.declare_parameter(
+            "samples_per_trial", 1000,
+            ParameterDescriptor(
+                description="Joint-state subscription depth: at least the samples of one trial.",
+                read_only=True, integer_range=[IntegerRange(from_value=1, to_value=1_000_000, step=1)],
+            ),
+        )
+        for param, default, *_ in _TOPICS:
+            self.declare_parameter(
+                param, default, ParameterDescriptor(description=f"Topic recorded ({default} by default).", read_only=True)
+            )
+
+        output = self.get_parameter("output").value
+        self.path, write_yaml = resolve_output(str(output))
+        self.bag: BagWriter | None = BagWriter(
+            self.path,
+            chunk_size=int(self.get_parameter("chunk_size").value),
+            compression=str(self.get_parameter("compression").value),
+            write_metadata_yaml=write_yaml,
+            overwrite=bool(self.get_parameter("overwrite").value),
+        )
+        self.trials_recorded = 0
+        depth = int(self.get_parameter("samples_per_trial").value)
+        qos_of: dict[str, Callable[[], Any]] = {
+            "reference": contract.reference_qos,
+            "desired": contract.desired_qos,
+            "joint_states": lambda: contract.joint_states_qos(depth),
+            "trial_record": contract.trial_record_qos,
+            "diagnostics": contract.diagnostics_qos,
+        }
+        self._subscriptions_by_topic = {}
+        names = []
+        for param, _, type_spec, qos_key, per_trial in _TOPICS:
+            topic = self.resolve_topic_name(str(self.get_parameter(param).value))
+            msg_type = _import_type(type_spec)
+            qos = qos_of[qos_key]()
+            callback = self._make_callback(topic, type_name_of(msg_type), qos, per_trial, qos_key == "trial_record")
+            self._subscriptions_by_topic[topic] = self.create_subscription(msg_type, topic, callback, qos, raw=True)
+            names.append(topic)
+        self._last_message = time.monotonic()
+        self._idle_flush_timer = self.create_timer(_IDLE_FLUSH_S / 2, self._flush_if_idle)
+        self.get_logger().info(f"recording {', '.join(names)} to {self.path}")
+
+    def _flush_if_idle(self) -> None:
+        """Close the open chunk once the topics have been quiet for a moment."""
+        bag = self.bag
+        if bag is not None and bag.pending_messages and time.monotonic() - self._last_message > _IDLE_FLUSH_S:
+            bag.flush()
+
+    def _make_callback(self, topic: str, type_name: str, own_qos: Any, per_trial: bool, is_trial: bool):
+        def on_message(data: bytes, info: dict[str, Any]) -> None:
+            bag = self.bag
+            if bag is None:
+                return
+            received = int(info.get("received_timestamp") or 0) or time.time_ns()
+            source = int(info.get("source_timestamp") or 0) or received
+            if not bag.has_topic(topic):
+                bag.add_topic(topic, type_name, self._offered_qos(topic, type_name, own_qos))
+            bag.write(topic, data, received, source)
+            self._last_message = time.monotonic()
+            if per_trial:
+                bag.flush()
+            if is_trial:
+                self.trials_recorded += 1
+                self.get_logger().info(
+                    f"trial record {self.trials_recorded} written ({bag.message_count} messages in the bag)"
+                )
+
+        return on_message
+
+    def _offered_qos(self, topic: str, type_name: str, own_qos: Any) -> list[QosPolicy]:
+        """QoS profiles the topic's publishers offer (as rosbag2 records), else our own request."""
+        infos = [i for i in self.get_publishers_info_by_topic(topic) if i.topic_type == type_name]
+        if infos:
+            return [QosPolicy.from_profile(i.qos_profile) for i in infos]
+        return [QosPolicy.from_profile(own_qos)]
+
+    def close(self) -> None:
+        """Finish the bag: summary, footer and (bag folder) metadata.yaml. Idempotent."""
+        bag, self.bag = self.bag, None
+        if bag is None:
+            return
+        bag.close()
+        counts = ", ".join(f"{k}: {v}" for k, v in bag.message_counts.items()) or "no messages"
+        self.get_logger().info(f"closed {self.path} ({counts}; {self.trials_recorded} trials)")
+
+    def destroy_node(self) -> None:
+        self.close()
+        super().destroy_node()
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of ``trial_recorder``: record until SIGINT or SIGTERM, then finish the bag."""
+    args = list(sys.argv if argv is None else argv)
+    if not os.environ.get("AMENT_PREFIX_PATH"):
+        os.environ["AMENT_PREFIX_PATH"] = sys.prefix  # message definitions of this environment
+    stop = {"signal": None}
+
+    def on_signal(signum: int, _frame: Any) -> None:
+        stop["signal"] = signum
+
+    context = rclpy.Context()
+    rclpy.init(args=args, context=context, signal_handler_options=SignalHandlerOptions.NO)
+    previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    node = None
+    executor = SingleThreadedExecutor(context=context)
+    status = 0
+    try:
+        try:
+            node = TrialRecorder(context=context)
+        except (BagError, FileExistsError, OSError) as exc:
+            rclpy.logging.get_logger(contract.RECORDER_NODE_NAME).error(str(exc))
+            return 2
+        executor.add_node(node)
+        while stop["signal"] is None and context.ok():
+            executor.spin_once(timeout_sec=0.1)
+    except ExternalShutdownException:
+        pass
+    finally:
+        if node is not None:
+            if stop["signal"] is not None:
+                node.get_logger().info(f"{signal.Signals(stop['signal']).name}: finishing the bag")
+            try:
+                node.close()
+            except Exception as exc:  # the file stays readable up to the last flushed chunk
+                node.get_logger().error(f"could not finish the bag: {exc}")
+                status = 1
+            executor.remove_node(node)
+            node.destroy_node()
+        executor.shutdown()
+        if context.ok():
+            rclpy.shutdown(context=context)
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+    return status
+
+
+if __name__ == "__main__":
+    sys.exit(main())
