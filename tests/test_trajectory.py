@@ -428,3 +428,29 @@ def test_scaled_rejects_non_finite(ref):
 def test_link_model_validates():
     with pytest.raises(ValueError, match="tau"):
         LinkModel(10.0, 1.0, 0.0, 0.01)
+
+
+SCENARIOS_YAML = """
+# Desired trajectories of the reference scenario (DESIGN.md section 4).
+# Plant keys I, b, tau, T, p come from the plant parameters (or may be given here).
+feasible:
+  kind: optimal_rotation
+  u_max: 115.0          # N m, the limit the optimal torque rides
+  smoothing: 1.3e-4     # rad/(N m)^2, penalty on torque changes
+infeasible:
+  kind: optimal_rotation
+  u_max: 115.0
+  smoothing: 1.3e-4
+  peak_torque: 140.0    # N m: the same shape scaled to this torque peak
+"""
+
+
+def test_yaml_scenarios(ref, infeasible):
+    yaml = pytest.importorskip("yaml")
+    cfg = yaml.safe_load(SCENARIOS_YAML)
+    feas = from_config(cfg["feasible"], plant=PLANT)
+    inf = from_config(cfg["infeasible"], plant=PLANT)
+    np.testing.assert_allclose(feas.q, ref.q, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(inf.q, infeasible.q, rtol=1e-10)
+    with pytest.raises(ValueError, match="smoothing.*1.0e-4"):
+        from_config(yaml.safe_load("{kind: optimal_rotation, u_max: 115.0, smoothing: 1e-4}"), plant=PLANT)

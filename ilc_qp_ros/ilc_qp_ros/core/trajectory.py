@@ -66,28 +66,35 @@ class TrajectorySolveError(RuntimeError):
     """The QP solver did not report an optimal solution."""
 
 
-def _positive(name: str, value: Any) -> float:
+def _number(name: str, value: Any) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
-        raise TrajectoryConfigError(f"{name} must be a number, got {value!r}")
-    v = float(value)
+        hint = ""
+        if isinstance(value, str):
+            try:
+                float(value)
+                hint = " (YAML 1.1 reads 1e-4 as a string: write 1.0e-4)"
+            except ValueError:
+                pass
+        raise TrajectoryConfigError(f"{name} must be a number, got {value!r}{hint}")
+    return float(value)
+
+
+def _positive(name: str, value: Any) -> float:
+    v = _number(name, value)
     if not math.isfinite(v) or v <= 0.0:
         raise TrajectoryConfigError(f"{name} must be finite and > 0, got {value!r}")
     return v
 
 
 def _nonneg(name: str, value: Any) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
-        raise TrajectoryConfigError(f"{name} must be a number, got {value!r}")
-    v = float(value)
+    v = _number(name, value)
     if not math.isfinite(v) or v < 0.0:
         raise TrajectoryConfigError(f"{name} must be finite and >= 0, got {value!r}")
     return v
 
 
 def _finite(name: str, value: Any) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
-        raise TrajectoryConfigError(f"{name} must be a number, got {value!r}")
-    v = float(value)
+    v = _number(name, value)
     if not math.isfinite(v):
         raise TrajectoryConfigError(f"{name} must be finite, got {value!r}")
     return v
