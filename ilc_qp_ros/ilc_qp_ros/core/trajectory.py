@@ -52,7 +52,8 @@ DEFAULT_SMOOTHING: float = 1.3e-4
 
 With the reference scenario (I = 10, b = 1, tau = 0.02, T = 0.01, p = 100,
 u_max = 115 N m) it gives a rotation of 2.353 rad with the sample torque within 0.5 %
-of the limit at 38 of the 100 samples."""
+of the limit at 38 of the 100 samples (36 of them exactly at the limit, in two plateaus:
++115 N m over samples 12-30, -115 N m over samples 72-88)."""
 
 AT_LIMIT_REL_TOL: float = 0.005
 """A sample torque counts as "at the limit" when ``|u(k)| >= (1 - AT_LIMIT_REL_TOL) u_max``."""
