@@ -1,0 +1,338 @@
+"""``sim_plant_node``: the simulated one-link robot as a ROS 2 node.
+
+Run::
+
+    ros2 run sim_plant sim_plant_node --ros-args --params-file sim_plant/config/default.yaml
+
+Behaviour (topic contract: :mod:`ilc_qp_ros_msgs_py`):
+
+* subscribes to ``/ilc/reference`` (reliable, transient local: a late-starting plant
+  still gets the latest reference); every *new* valid reference runs one trial;
+* a reference is rejected, with a rate-limited warning naming the problem, when its
+  layout is wrong, it has the wrong number of samples (not ``p``) or channels (not 1),
+  holds non-finite values, or its trial index is not above the last accepted one
+  (stale or duplicate); the plant keeps the last valid reference;
+* for every trial it publishes ``/joint_states`` at every sample k = 0..p (position =
+  measured angle, velocity, effort = applied torque), stamped on the plant's clock
+  ``t_start + k T`` where ``t_start`` is the node clock at the trial start, moved later
+  if needed so stamps never go back across trials; then one per-trial record on
+  ``/sim_plant/trial`` (``TrialRecord``: the reference index used, the plant's trial
+  sequence number, position, velocity, applied and demanded torque, saturated flags);
+* ``real_time_factor`` 0 runs a trial as fast as possible; r > 0 publishes sample k at
+  ``k T / r`` wall-clock seconds after the trial start (the record after the last one);
+* ``repeat_period`` > 0 reruns the last valid reference (same reference index, next
+  sequence number) that many seconds after the previous trial started, while no new
+  reference arrives — as the paper allows while the next reference is computed.
+
+Every plant parameter (:mod:`sim_plant.params`) is a ROS parameter with description
+and range; changes at run time are validated as a whole (the change is refused with
+the reason otherwise) and take effect at once, or at the next trial if a paced trial
+is being published. ``p`` is read-only (it sizes the joint-state QoS depth).
+"""
+
+from __future__ import annotations
+
+import sys
+import threading
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import rclpy
+from rcl_interfaces.msg import (
+    FloatingPointRange,
+    IntegerRange,
+    ParameterDescriptor,
+    ParameterType,
+    SetParametersResult,
+)
+from rclpy.exceptions import (
+    InvalidParameterTypeException,
+    InvalidParameterValueException,
+    ParameterException,
+)
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray
+
+from ilc_qp_ros_msgs_py import (
+    JOINT_STATES_TOPIC,
+    PLANT_NODE_NAME,
+    REFERENCE_TOPIC,
+    TRIAL_RECORD_TOPIC,
+    ContractError,
+    TrialRecord,
+    decode_reference,
+    encode_joint_state,
+    encode_trial_record,
+    joint_states_qos,
+    reference_qos,
+    trial_record_qos,
+)
+
+from .params import ParameterError, ParamSpec, PlantParams, param_specs
+from .physics import Plant, TrialResult
+
+__all__ = ["SimPlantNode", "descriptor_for", "main"]
+
+#: Minimum seconds between two warnings of the same kind of rejected reference.
+REJECT_LOG_PERIOD_S = 2.0
+#: Service-timer period for paced trials and repeats, s.
+TICK_S = 0.005
+
+_ROS_TYPES = {float: ParameterType.PARAMETER_DOUBLE, int: ParameterType.PARAMETER_INTEGER,
+              str: ParameterType.PARAMETER_STRING, bool: ParameterType.PARAMETER_BOOL}
+
+
+def descriptor_for(spec: ParamSpec) -> ParameterDescriptor:
+    """The ROS ParameterDescriptor of one plant parameter (description, type, range)."""
+    d = ParameterDescriptor(name=spec.name, type=_ROS_TYPES[spec.type], description=spec.description,
+                            read_only=spec.read_only)
+    if spec.type is float:
+        d.floating_point_range = [FloatingPointRange(
+            from_value=float(spec.low), to_value=float(spec.high), step=0.0)]
+    elif spec.type is int:
+        d.integer_range = [IntegerRange(from_value=int(spec.low), to_value=int(spec.high), step=1)]
+    if spec.choices:
+        d.additional_constraints = "one of: " + ", ".join(spec.choices)
+    return d
+
+
+@dataclass
+class _Active:
+    """A paced trial being published."""
+
+    result: TrialResult
+    reference_index: int
+    seq: int
+    stamp0_ns: int
+    wall0: float
+    next_k: int = 0
+
+
+class SimPlantNode(Node):
+    """The plant node; see the module docstring. Keyword arguments go to ``rclpy.node.Node``."""
+
+    def __init__(self, node_name: str = PLANT_NODE_NAME, **kwargs: Any) -> None:
+        super().__init__(node_name, **kwargs)
+        self._lock = threading.RLock()
+        self._specs = param_specs()
+        try:
+            self._plant = Plant(self._declare_all())
+        except ParameterError:
+            self.destroy_node()
+            raise
+        p = self._plant.params.p
+        self._pending: tuple[int, np.ndarray] | None = None
+        self._last_valid: tuple[int, np.ndarray] | None = None
+        self._last_index: int | None = None
+        self._staged: PlantParams | None = None
+        self._active: _Active | None = None
+        self._seq = 0
+        self._last_start_wall: float | None = None
+        self._stamp_floor_ns = 0
+        self._timer = None
+        self._reject_log: dict[str, tuple[float, int]] = {}
+        #: rejected references by kind ("layout", "stale", "duplicate", ...), for monitoring
+        self.rejections: dict[str, int] = {}
+        #: the last rejection message
+        self.last_rejection: str = ""
+
+        self._pub_js = self.create_publisher(JointState, JOINT_STATES_TOPIC, joint_states_qos(p + 1))
+        self._pub_rec = self.create_publisher(Float64MultiArray, TRIAL_RECORD_TOPIC, trial_record_qos())
+        self._sub = self.create_subscription(Float64MultiArray, REFERENCE_TOPIC, self._on_reference,
+                                             reference_qos())
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+        self._update_timer()
+        P = self._plant.params
+        self.get_logger().info(
+            f"ready: p={P.p}, T={P.T} s, limits [{P.u_min}, {P.u_max}] N m, controller {P.controller}, "
+            f"integrator {P.method}, real_time_factor {P.real_time_factor}, "
+            f"repeat_period {P.repeat_period} s; waiting for {REFERENCE_TOPIC}")
+
+    # ------------------------------------------------------------------ parameters
+
+    def _declare_all(self) -> PlantParams:
+        values: dict[str, Any] = {}
+        for name, spec in self._specs.items():
+            try:
+                self.declare_parameter(name, spec.default, descriptor_for(spec))
+            except InvalidParameterTypeException as exc:
+                raise ParameterError(name, f"wrong type ({exc}); write floats with a decimal point") from None
+            except (InvalidParameterValueException, ParameterException) as exc:
+                raise ParameterError(name, str(exc)) from None
+            values[name] = self.get_parameter(name).value
+        return PlantParams.from_dict(values)
+
+    def _on_set_parameters(self, params: list[Parameter]) -> SetParametersResult:
+        with self._lock:
+            base = self._staged or self._plant.params
+            try:
+                candidate = base.replace(**{p.name: p.value for p in params if p.name in self._specs})
+            except ParameterError as exc:
+                return SetParametersResult(successful=False, reason=str(exc))
+            if candidate == self._plant.params and self._staged is None:
+                return SetParametersResult(successful=True)
+            text = ", ".join(f"{p.name}={p.value!r}" for p in params)
+            if self._active is None:  # idle: apply now (a trial in progress keeps its values)
+                self._plant.params = candidate
+                self._staged = None
+                self._update_timer()
+                self.get_logger().info(f"parameters changed: {text}")
+            else:
+                self._staged = candidate
+                self.get_logger().info(f"parameters changed: {text} (effective from the next trial)")
+            return SetParametersResult(successful=True)
+
+    @property
+    def trials_run(self) -> int:
+        """Trials started since the node started (repeats included)."""
+        return self._seq
+
+    @property
+    def params(self) -> PlantParams:
+        """The parameters in force (changes made during a paced trial apply at the next one)."""
+        return self._plant.params
+
+    # ------------------------------------------------------------------ references
+
+    def _reject(self, kind: str, message: str) -> None:
+        self.rejections[kind] = self.rejections.get(kind, 0) + 1
+        self.last_rejection = message
+        now = time.monotonic()
+        last, suppressed = self._reject_log.get(kind, (-1e18, 0))
+        if now - last >= REJECT_LOG_PERIOD_S:
+            extra = f" ({suppressed} similar rejection(s) not logged)" if suppressed else ""
+            self.get_logger().warning(f"rejected reference: {message}; keeping the last valid one{extra}")
+            self._reject_log[kind] = (now, 0)
+        else:
+            self._reject_log[kind] = (last, suppressed + 1)
+
+    def _on_reference(self, msg: Float64MultiArray) -> None:
+        with self._lock:
+            p = self._plant.params.p
+            try:
+                ref = decode_reference(msg, samples=p, channels=1)
+            except ContractError as exc:
+                text = str(exc)
+                kind = "non-finite" if "non-finite" in text else (
+                    "length" if "samples" in text or "channel" in text else "layout")
+                self._reject(kind, text)
+                return
+            idx = ref.trial_index
+            if self._last_index is not None and idx <= self._last_index:
+                kind = "duplicate" if idx == self._last_index else "stale"
+                self._reject(kind, f"{kind} trial index {idx} (last accepted {self._last_index})")
+                return
+            self._last_index = idx
+            if self._pending is not None:
+                self.get_logger().info(
+                    f"reference for trial {self._pending[0]} superseded by trial {idx} before it ran")
+            self._pending = (idx, ref.values.copy())
+            self.get_logger().debug(f"accepted reference for trial {idx}")
+            self._service()
+
+    # ------------------------------------------------------------------ trials
+
+    def _update_timer(self) -> None:
+        P = self._plant.params
+        want = self._active is not None or P.repeat_period > 0.0
+        if want and self._timer is None:
+            self._timer = self.create_timer(TICK_S, self._service)
+        elif not want and self._timer is not None:
+            self.destroy_timer(self._timer)
+            self._timer = None
+
+    def _service(self) -> None:
+        """Advance a paced trial, then start the pending trial or a due repeat."""
+        with self._lock:
+            if self._active is not None:
+                self._publish_due(time.monotonic())
+                if self._active is not None:
+                    return
+            if self._pending is not None:
+                idx, r = self._pending
+                self._pending = None
+                self._start_trial(idx, r)
+            elif self._last_valid is not None and self._plant.params.repeat_period > 0.0:
+                if time.monotonic() - self._last_start_wall >= self._plant.params.repeat_period:
+                    self._start_trial(*self._last_valid, repeat=True)
+            self._update_timer()
+
+    def _start_trial(self, idx: int, r: np.ndarray, repeat: bool = False) -> None:
+        if self._staged is not None:
+            self._plant.params = self._staged
+            self._staged = None
+        P = self._plant.params
+        wall0 = time.monotonic()
+        self._last_start_wall = wall0
+        result = self._plant.run_trial(r)
+        self._last_valid = (idx, r)
+        stamp0 = max(self.get_clock().now().nanoseconds, self._stamp_floor_ns)
+        T_ns = round(P.T * 1e9)
+        self._stamp_floor_ns = stamp0 + (P.p + 1) * T_ns
+        active = _Active(result, idx, self._seq, stamp0, wall0)
+        self._seq += 1
+        log = self.get_logger().debug if repeat else self.get_logger().info
+        log(f"trial {active.seq} (reference {idx}{', repeat' if repeat else ''}): "
+            f"peak applied {result.peak_applied:.2f} N m, peak demanded {result.peak_demanded:.2f} N m, "
+            f"{result.saturated_samples} saturated sample(s), simulated in "
+            f"{1e3 * (time.monotonic() - wall0):.1f} ms")
+        self._active = active
+        if P.real_time_factor > 0.0:
+            self._update_timer()
+            self._publish_due(time.monotonic())
+        else:
+            self._publish_due(float("inf"))
+
+    def _publish_due(self, now: float) -> None:
+        a = self._active
+        assert a is not None
+        P = self._plant.params
+        res = a.result
+        T_ns = round(P.T * 1e9)
+        if P.real_time_factor > 0.0 and np.isfinite(now):
+            last_k = min(res.p, int((now - a.wall0) * P.real_time_factor / P.T + 1e-9))
+        else:
+            last_k = res.p
+        names = [P.joint_name]
+        for k in range(a.next_k, last_k + 1):
+            self._pub_js.publish(encode_joint_state(
+                a.stamp0_ns + k * T_ns, names, res.measured[k:k + 1], res.velocity[k:k + 1],
+                res.applied_torque[k:k + 1]))
+        a.next_k = last_k + 1
+        if a.next_k > res.p:
+            self._pub_rec.publish(encode_trial_record(TrialRecord(
+                reference_index=a.reference_index, trial_seq=a.seq, position=res.measured,
+                velocity=res.velocity, applied_torque=res.applied_torque,
+                demanded_torque=res.demanded_torque, saturated=res.saturated.astype(np.float64))))
+            self._active = None
+
+
+def main(args: list[str] | None = None) -> int:
+    """Entry point of ``sim_plant_node``; returns the process exit code (0 on Ctrl-C)."""
+    rclpy.init(args=args)
+    node = None
+    code = 0
+    try:
+        node = SimPlantNode()
+        rclpy.spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except ParameterError as exc:
+        rclpy.logging.get_logger(PLANT_NODE_NAME).error(f"invalid parameters: {exc}")
+        code = 2
+    finally:
+        if node is not None:
+            name = node.get_name()
+            node.destroy_node()  # first, so the log line below does not go to a dead /rosout
+            rclpy.logging.get_logger(name).info(f"shut down after {node.trials_run} trial(s)")
+        rclpy.try_shutdown()
+    return code
+
+
+if __name__ == "__main__":
+    sys.exit(main())
