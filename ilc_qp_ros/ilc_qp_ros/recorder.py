@@ -47,6 +47,8 @@ __all__ = ["TrialRecorder", "main", "resolve_output"]
 
 #: A chunk left open this long without new messages is closed (seconds).
 _IDLE_FLUSH_S = 0.2
+#: Queue depth for the latched per-trial topics (the publishers keep depth 1).
+_PER_TRIAL_DEPTH = 10
 #: (parameter, default topic, message type, QoS factory, closes a trial step)
 _TOPICS = (
     ("reference_topic", contract.REFERENCE_TOPIC, "std_msgs.msg:Float64MultiArray", "reference", True),
@@ -55,6 +57,12 @@ _TOPICS = (
     ("trial_record_topic", contract.TRIAL_RECORD_TOPIC, "std_msgs.msg:Float64MultiArray", "trial_record", True),
     ("diagnostics_topic", contract.DIAGNOSTICS_TOPIC, "diagnostic_msgs.msg:DiagnosticArray", "diagnostics", True),
 )
+
+
+def _deeper(qos: Any, depth: int) -> Any:
+    """The same QoS with a longer queue: depth does not affect matching with the publisher."""
+    qos.depth = max(int(qos.depth), depth)
+    return qos
 
 
 def _import_type(spec: str) -> type:
@@ -144,8 +152,8 @@ class TrialRecorder(Node):
         self.trials_recorded = 0
         depth = int(self.get_parameter("samples_per_trial").value)
         qos_of: dict[str, Callable[[], Any]] = {
-            "reference": contract.reference_qos,
-            "desired": contract.desired_qos,
+            "reference": lambda: _deeper(contract.reference_qos(), _PER_TRIAL_DEPTH),
+            "desired": lambda: _deeper(contract.desired_qos(), _PER_TRIAL_DEPTH),
             "joint_states": lambda: contract.joint_states_qos(depth),
             "trial_record": contract.trial_record_qos,
             "diagnostics": contract.diagnostics_qos,
