@@ -140,6 +140,8 @@ class SimPlantNode(Node):
         self.rejections: dict[str, int] = {}
         #: the last rejection message
         self.last_rejection: str = ""
+        #: rejection warnings actually logged (at most one per kind per REJECT_LOG_PERIOD_S)
+        self.rejection_warnings = 0
 
         self._pub_js = self.create_publisher(JointState, JOINT_STATES_TOPIC, joint_states_qos(p + 1))
         self._pub_rec = self.create_publisher(Float64MultiArray, TRIAL_RECORD_TOPIC, trial_record_qos())
@@ -207,6 +209,7 @@ class SimPlantNode(Node):
         if now - last >= REJECT_LOG_PERIOD_S:
             extra = f" ({suppressed} similar rejection(s) not logged)" if suppressed else ""
             self.get_logger().warning(f"rejected reference: {message}; keeping the last valid one{extra}")
+            self.rejection_warnings += 1
             self._reject_log[kind] = (now, 0)
         else:
             self._reject_log[kind] = (last, suppressed + 1)
