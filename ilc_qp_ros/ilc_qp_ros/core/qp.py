@@ -207,7 +207,7 @@ class OSQPSolver:
 
     name = "osqp"
 
-    def __init__(self, residual_factor: float = 10.0, **settings: Any) -> None:
+    def __init__(self, residual_factor: float = 10.0, normalise: bool = True, **settings: Any) -> None:
         import osqp  # noqa: F401  (imported here so the module imports without osqp)
 
         unknown = set(settings) - set(OSQP_SETTINGS) - {
@@ -218,6 +218,7 @@ class OSQPSolver:
             raise QPSetupError(f"OSQPSolver: unknown settings {sorted(unknown)}")
         self.settings: dict[str, Any] = {**OSQP_SETTINGS, **settings}
         self.residual_factor = float(residual_factor)
+        self.normalise = bool(normalise)
         self._solver: Any = None
         self._H: sp.csc_matrix | None = None
         self._A: sp.csc_matrix | None = None
@@ -233,6 +234,13 @@ class OSQPSolver:
     @property
     def m(self) -> int:
         return 0 if self._A is None else self._A.shape[0]
+
+    @staticmethod
+    def _normaliser(g: np.ndarray, l: np.ndarray, u: np.ndarray) -> float:
+        """1 / (size of this problem's answer): max |g| and the step the bounds force (l > 0 or u < 0)."""
+        forced = max(float(np.max(l, initial=0.0)), float(-np.min(u, initial=0.0)), 0.0)
+        size = max(float(np.max(np.abs(g), initial=0.0)), forced)
+        return 1.0 / size if size > 0 and np.isfinite(size) else 1.0
 
     def setup(self, H: Any, A: Any, l: np.ndarray, u: np.ndarray) -> None:
         """Fix H (n, n) and A (m, n) for the design; l, u (m,) are initial bounds."""
@@ -272,8 +280,14 @@ class OSQPSolver:
             return QPResult(None, None, "invalid bounds", False,
                             message=f"l > u at row {bad} ({lv[bad]:.6g} > {uv[bad]:.6g}): infeasible by construction")
         t0 = time.perf_counter()
-        # bounds are updated together so that l <= u holds at every moment of the update
-        self._solver.update(q=gv, l=_clip_inf(lv), u=_clip_inf(uv))
+        # Scale invariance: x(c g, c l, c u) = c x(g, l, u) and y scales alike. As learning
+        # converges g -> 0 while the bounds stay O(limit), so OSQP's absolute tolerance would
+        # swamp the answer; solving the problem normalised to max(|g|, step forced by the
+        # bounds) = 1 makes every tolerance relative to the size of this trial's step.
+        c = self._normaliser(gv, lv, uv) if self.normalise else 1.0
+        # OSQP warm-starts from its previous (normalised) iterate: trial to trial the
+        # normalised problems are alike, so that is a good guess; after a failure start cold.
+        self._solver.update(q=gv * c, l=_clip_inf(lv * c), u=_clip_inf(uv * c))
         if self._cold:
             self._solver.warm_start(x=np.zeros(n), y=np.zeros(m))
         res = self._solver.solve(raise_error=False)
@@ -281,8 +295,8 @@ class OSQPSolver:
         self._l, self._u = lv, uv
         info = res.info
         status = str(info.status)
-        x = np.array(res.x, dtype=float, copy=True)
-        y = np.array(res.y, dtype=float, copy=True)
+        x = np.array(res.x, dtype=float, copy=True) / c
+        y = np.array(res.y, dtype=float, copy=True) / c
         meta = {"status_val": int(info.status_val), "status_polish": int(info.status_polish),
                 "osqp_prim_res": float(info.prim_res), "osqp_dual_res": float(info.dual_res),
                 "rho_updates": int(info.rho_updates), "obj_val": float(info.obj_val)}
