@@ -213,28 +213,37 @@ def toeplitz(markov: np.ndarray) -> np.ndarray:
     return out.reshape(p * q, p * m)
 
 
-def _scale(h: np.ndarray) -> float:
-    s = float(np.max(np.abs(h))) if h.size else 0.0
-    return s
+def _zero_mask(sys: StateSpace, h: np.ndarray, rtol: float) -> np.ndarray:
+    """(count,) bool: h_j counts as zero, i.e. max |h_j| <= rtol ||C|| ||A^(j-1) B|| (j >= 1).
+
+    The bound is the size the product could have, so roundoff in a structurally zero
+    C A^(j-1) B is recognised whatever the growth of A^j; for h_0 = D the bound is ||C|| ||B||.
+    """
+    count = h.shape[0]
+    cn = np.linalg.norm(sys.C)
+    bounds = np.empty(count)
+    bounds[0] = cn * np.linalg.norm(sys.B)
+    X = sys.B
+    for j in range(1, count):
+        bounds[j] = cn * np.linalg.norm(X)
+        X = sys.A @ X
+    return np.max(np.abs(h.reshape(count, -1)), axis=1) <= rtol * bounds
 
 
-def relative_degree(sys: StateSpace, *, rtol: float = ZERO_RTOL, horizon: int | None = None) -> int:
-    """Smallest d with h_d != 0 (h_0 = D, h_i = C A^(i-1) B); 1 means CB != 0.
+def relative_degree(sys: StateSpace, *, rtol: float = ZERO_RTOL) -> int:
+    """Smallest d with h_d != 0 (h_0 = D, h_i = C A^(i-1) B); 1 means D = 0 and CB != 0.
 
-    Entries below ``rtol`` times the largest Markov parameter over ``horizon`` (default
-    n + 1 + 50) count as zero; structurally zero blocks (e.g. Dc = 0) are exactly zero.
-    Raises LiftingError if the input has no effect on the output.
+    h_j counts as zero when max |h_j| <= rtol ||C|| ||A^(j-1) B|| (roundoff level); structurally
+    zero blocks (e.g. a controller with Dc = 0) are exactly zero.  Raises LiftingError if the
+    input has no effect on the output (h_0 .. h_{n} all zero, hence all).
     """
     n = sys.n_states
-    count = (n + 51) if horizon is None else max(int(horizon), n + 1)
-    h = markov_parameters(sys, count + 1)
-    scale = _scale(h)
-    if scale == 0.0:
-        raise LiftingError("relative_degree: the input has no effect on the output (all Markov parameters are 0)")
-    for d in range(n + 2):
-        if np.max(np.abs(h[d])) > rtol * scale:
-            return d
-    raise LiftingError("relative_degree: the input has no effect on the output")  # pragma: no cover
+    h = markov_parameters(sys, n + 2)
+    nonzero = np.flatnonzero(~_zero_mask(sys, h, rtol))
+    if nonzero.size == 0:
+        raise LiftingError("relative_degree: the input has no effect on the output "
+                           "(all Markov parameters are zero)")
+    return int(nonzero[0])
 
 
 # ----------------------------------------------------------------------------- lift
@@ -286,12 +295,12 @@ def lift(cl: ClosedLoop, p: int, x0: np.ndarray | None = None, *,
 
     # Markov parameters of r -> [y; z], h_0 .. h_{p + o_max - 1}
     h = markov_parameters(s.select(inputs=list(range(m))), p + o_max)
-    scale = _scale(h)
     hy, hz = h[:, :ny, :], h[:, ny:, :]
-    if d > 0 and np.max(np.abs(hy[:d])) > ZERO_RTOL * max(scale, 1e-300):
-        j = int(np.argmax(np.max(np.abs(hy[:d]), axis=(1, 2)) > ZERO_RTOL * scale))
-        raise LiftingError(f"lift: relative_degree={d} but the Markov parameter h_{j} of r -> y is "
-                           "not zero; the shifted lifting would drop its effect")
+    if d > 0:
+        nz_mask = ~_zero_mask(sr, hy[:d], ZERO_RTOL)
+        if nz_mask.any():
+            raise LiftingError(f"lift: relative_degree={d} but the Markov parameter h_{int(np.argmax(nz_mask))} "
+                               "of r -> y is not zero; the shifted lifting would drop its effect")
     P = toeplitz(hy[d:d + p])
     Pz = np.zeros((p * nz, p * m))
     if nz:
