@@ -200,9 +200,20 @@ def toeplitz(markov: np.ndarray) -> np.ndarray:
     if H.ndim != 3:
         raise LiftingError(f"toeplitz: markov must have shape (p, q, m), got {H.shape}")
     p, q, m = H.shape
-    out = np.zeros((p, q, p, m))
+    out = np.empty((p, q, p, m))
+    _toeplitz_into(out, H)
+    return out.reshape(p * q, p * m)
+
+
+def _toeplitz_into(out: np.ndarray, H: np.ndarray) -> None:
+    """Write the block Toeplitz matrix of H (p, q, m) into ``out`` viewed as (p, q, p, m).
+
+    Per channel pair, a strided (p, p) window view of [0 ... 0, h] is copied once: no index
+    arrays and no temporary of the matrix's size.
+    """
+    p, q, m = H.shape
     if p == 0:
-        return out.reshape(0, 0)
+        return
     zeros = np.zeros(p - 1)
     for i in range(q):
         for l in range(m):
@@ -210,7 +221,6 @@ def toeplitz(markov: np.ndarray) -> np.ndarray:
             # W[k, t] = v[k + t]; block (k, j) needs v[p-1 + k - j] = W[k, p-1-j]
             W = np.lib.stride_tricks.sliding_window_view(v, p)
             out[:, i, :, l] = W[:, ::-1]
-    return out.reshape(p * q, p * m)
 
 
 def _zero_mask(sys: StateSpace, h: np.ndarray, rtol: float) -> np.ndarray:
@@ -301,14 +311,15 @@ def lift(cl: ClosedLoop, p: int, x0: np.ndarray | None = None, *,
         if nz_mask.any():
             raise LiftingError(f"lift: relative_degree={d} but the Markov parameter h_{int(np.argmax(nz_mask))} "
                                "of r -> y is not zero; the shifted lifting would drop its effect")
-    P = toeplitz(hy[d:d + p])
-    Pz = np.zeros((p * nz, p * m))
+    P = np.empty((p * ny, p * m))
+    _toeplitz_into(P.reshape(p, ny, p, m), hy[d:d + p])
+    Pz = np.empty((p * nz, p * m))
     if nz:
         Pz4 = Pz.reshape(p, nz, p, m)
         for i, o in enumerate(z_offs):
             if o == 1 and np.any(hz[0, i] != 0.0):
                 raise LiftingError(f"lift: z channel {cl.z_names[i]!r} has feedthrough but offset 1")
-            Pz4[:, i, :, :] = toeplitz(hz[o:o + p, i:i + 1, :]).reshape(p, 1, p, m)[:, 0]
+            _toeplitz_into(Pz4[:, i:i + 1, :, :], hz[o:o + p, i:i + 1, :])
 
     # free responses: step the loop with r = 0 and the disturbance
     N = p + o_max
