@@ -30,14 +30,13 @@ that of writing P itself; p = 10,000 SISO is one 800 MB float64 matrix.
 
 from __future__ import annotations
 
-import math
 import warnings
 from dataclasses import dataclass, field
 
 import numpy as np
 import scipy.linalg
 
-from .models import ClosedLoop, ModelError, StateSpace
+from .models import ClosedLoop, StateSpace
 
 __all__ = [
     "LiftingError",
