@@ -579,20 +579,32 @@ class _SequentialLaw(_LawBase):
 
     For m = 1 this QP has one variable, and each constraint row i with a nonzero entry
     c_i = A[i, k] bounds it to an interval; the exact solution is t_k clipped to the
-    intersection of the intervals. Which rows:
+    intersection of the intervals (``_interval``). Which rows take part:
 
-      * the rows whose last nonzero entry is in column k (for the lower-triangular Pz, the
-        rows of sample k+1 -- where column k has its first nonzero entry -- plus the step
-        bound of delta_k): no later entry can change them, so they are enforced exactly;
-      * the later rows (sample > k+1) in which column k appears: "no worse than now" -- a
-        row that the current partial update satisfies must stay satisfied, one it violates
-        may not get worse. If these make the interval empty, only the first kind is kept
-        (the later rows are then enforced when they become final).
+      * always: the rows whose last nonzero entry is in column k. For the lower-triangular
+        Pz these are the rows of sample k+1 -- the rows where column k has its first
+        nonzero entry -- plus the rate row of sample k+1 and the step bound of delta_k. No
+        later entry of delta changes them, so enforcing them exactly here makes every row
+        hold at the end, whether or not the current trial was feasible.
+      * with ``path_feasible=True`` (the default, and the literal reading of Section VI: the
+        one-variable QP carries every constraint its variable appears in, the other
+        entries at their current values) also the later rows in which column k appears, as
+        "no worse than now": a row the current partial update satisfies must stay
+        satisfied, one it violates may not get worse (if that empties the interval, only
+        the first kind is used). Then, from a feasible trial, every partial update is
+        feasible and each delta_k lies between 0 and t_k, so delta = D t with D diagonal in
+        [0, 1]: a descent direction for |e_D|^2, which decreases whenever
+        phi < 2 / sigma_max(P_D)^2 (Eq. 43; for Eq. 44 with phi < 1 / sigma_max(P_D) the
+        same argument bounds |P D t|). The price: slow learning while the trajectory rides
+        a limit (reference loop: 0.94 of the initial error after 30 trials).
+      * ``path_feasible=False`` enforces only the final rows. On the reference loop it
+        learns as fast as the one-QP form (1e-3 after 30 trials), but it is unsafe in
+        general: keeping sample k+1 at a limit makes delta_{k+1} undo delta_k's effect on
+        the later samples, i.e. it inverts the r -> z dynamics along an active stretch, and
+        when those have a zero outside the unit circle the step grows exponentially along
+        the trial (seen on random systems). If its final rows conflict (e.g. a step bound
+        against a limit that earlier entries pushed out) the pass is redone path-feasibly.
 
-    Consequences: every row holds at the end (each is enforced exactly at its last column),
-    and when the current trial is feasible (delta = 0 satisfies every row) each partial update
-    is feasible too and each delta_k lies between 0 and t_k, so delta = D t with D diagonal in
-    [0, 1]: a descent direction for |e_D|^2, which decreases if phi < 2 / sigma_max(P_D)^2.
     For m > 1 the same rows define an m-variable QP per time step, solved by the QP backend.
 
     ``form="one_qp"`` instead projects t onto the whole feasible set in one QP
@@ -603,7 +615,8 @@ class _SequentialLaw(_LawBase):
 
     def __init__(self, model: Any, L: np.ndarray, phi: float, *, deletion: Deletion, limits: Limits | None,
                  dt: float | None, z_initial: np.ndarray | None, form: str, solver: str | QPSolver,
-                 violation_rtol: float, shrink_max_violation: float, row_rtol: float = 1e-12) -> None:
+                 violation_rtol: float, shrink_max_violation: float, path_feasible: bool = True,
+                 row_rtol: float = 1e-12) -> None:
         super().__init__(model, deletion=deletion, limits=limits, dt=dt, z_initial=z_initial,
                          violation_rtol=violation_rtol, shrink_max_violation=shrink_max_violation)
         phi = float(phi)
@@ -614,6 +627,7 @@ class _SequentialLaw(_LawBase):
         self.phi = phi
         self.L = L
         self.form = form
+        self.path_feasible = bool(path_feasible)
         self._solver_spec = solver
         self._one: QPSolver | None = None
         self._block_solvers: dict[int, tuple[QPSolver, np.ndarray, np.ndarray]] = {}
@@ -634,6 +648,9 @@ class _SequentialLaw(_LawBase):
         last_col = np.where(has, A.shape[1] - 1 - np.argmax(big[:, ::-1], axis=1), -1)
         self._final_block = np.where(has, last_col // self.m, -1)
         self._empty_rows = np.flatnonzero(~has)
+        order = np.argsort(self._final_block, kind="stable")
+        bounds = np.searchsorted(self._final_block[order], np.arange(self.p + 1))
+        self._final_rows = [order[bounds[k]:bounds[k + 1]] for k in range(self.p)]
 
     def target(self, error: np.ndarray) -> np.ndarray:
         """The unconstrained step phi * L e_D, (p*m,) (Eq. 43 / 44)."""
@@ -658,10 +675,18 @@ class _SequentialLaw(_LawBase):
             return self._finalise(res.x, z, t0, iterations=res.iterations, qp=res, bounds=(l, u),
                                   message=f"one QP {res.status}",
                                   resolve=lambda l2, u2: self._one.solve(-t, l2, u2))
-        return self._sequential(t, z, l, u, t0)
+        res = self._sequential(t, z, l, u, t0, self.path_feasible)
+        if not res.ok and res.status == UpdateStatus.INFEASIBLE and not self.path_feasible:
+            # The final rows of one time step can conflict (e.g. a step bound against a limit
+            # that earlier entries pushed out); the path-feasible pass never gets stuck from
+            # a feasible trial, so try it before giving up.
+            retry = self._sequential(t, z, l, u, t0, True)
+            retry.message = f"{retry.message}; path-feasible pass after: {res.message}"
+            return retry
+        return res
 
     def _sequential(self, t: np.ndarray, z: np.ndarray | None, l: np.ndarray, u: np.ndarray,
-                    t0: float) -> UpdateResult:
+                    t0: float, path_feasible: bool) -> UpdateResult:
         cons = self.constraints
         A = cons.A_dense
         scale = cons.scale
@@ -682,12 +707,14 @@ class _SequentialLaw(_LawBase):
             cols = slice(k * m, (k + 1) * m)
             if m == 1:
                 c = A[:, k]
-                final = np.flatnonzero(fb == k)
-                later = np.flatnonzero((fb > k) & (c != 0))
+                final = self._final_rows[k]
                 lo_f, hi_f = self._interval(c[final], Ax[final], l[final], u[final])
-                lo_l, hi_l = self._interval(c[later], Ax[later],
-                                            np.minimum(l[later], Ax[later]), np.maximum(u[later], Ax[later]))
-                lo, hi = max(lo_f, lo_l), min(hi_f, hi_l)
+                lo, hi = lo_f, hi_f
+                if path_feasible:
+                    later = np.flatnonzero((fb > k) & (c != 0))
+                    lo_l, hi_l = self._interval(c[later], Ax[later], np.minimum(l[later], Ax[later]),
+                                                np.maximum(u[later], Ax[later]))
+                    lo, hi = max(lo_f, lo_l), min(hi_f, hi_l)
                 if lo > hi:
                     relaxed += 1
                     lo, hi = lo_f, hi_f
@@ -704,13 +731,13 @@ class _SequentialLaw(_LawBase):
                 if d != 0.0:
                     Ax += c * d
             else:
-                d, ok, why = self._block_qp(k, t[cols], Ax, l, u)
+                d, ok, why = self._block_qp(k, t[cols], Ax, l, u, path_feasible)
                 if not ok:
                     return self._fail(UpdateStatus.INFEASIBLE if "infeasible" in why else UpdateStatus.SOLVER_FAILED,
                                       f"time step {k}: {why}", t0, iterations=k + 1)
                 delta[cols] = d
                 Ax += A[:, cols] @ d
-        msg = f"{self.p} sequential sub-problems"
+        msg = f"{self.p} sequential sub-problems" + (" (path-feasible)" if path_feasible else "")
         if relaxed:
             msg += f"; {relaxed} relied on final rows only (current trial infeasible there)"
         return self._finalise(delta, z, t0, iterations=self.p, bounds=(l, u), message=msg)
@@ -730,7 +757,7 @@ class _SequentialLaw(_LawBase):
         return float(np.max(lo)), float(np.min(hi))
 
     def _block_qp(self, k: int, t_k: np.ndarray, Ax: np.ndarray, l: np.ndarray,
-                  u: np.ndarray) -> tuple[np.ndarray, bool, str]:
+                  u: np.ndarray, path_feasible: bool) -> tuple[np.ndarray, bool, str]:
         """m-variable sub-problem of time step k (MIMO), via the QP backend, set up on first use."""
         m = self.m
         A = self.constraints.A_dense
@@ -750,10 +777,11 @@ class _SequentialLaw(_LawBase):
         a = Ax[rows]
         lk = l[rows] - a
         uk = u[rows] - a
-        lk_rel = np.where(is_final, lk, np.minimum(lk, 0.0))
-        uk_rel = np.where(is_final, uk, np.maximum(uk, 0.0))
-        res = solver.solve(-t_k, lk_rel, uk_rel)
-        if not res.ok:
+        res = None
+        if path_feasible and not is_final.all():
+            res = solver.solve(-t_k, np.where(is_final, lk, np.minimum(lk, 0.0)),
+                               np.where(is_final, uk, np.maximum(uk, 0.0)))
+        if res is None or not res.ok:
             res = solver.solve(-t_k, np.where(is_final, lk, -np.inf), np.where(is_final, uk, np.inf))
         if not res.ok or res.x is None:
             return t_k, False, f"sub-QP {res.status}"
@@ -771,7 +799,7 @@ class ContractionMappingILC(_SequentialLaw):
 
     def __init__(self, model: Any, *, phi: float, deletion: Deletion | str | None = None,
                  limits: Limits | None = None, dt: float | None = None, z_initial: np.ndarray | None = None,
-                 form: str = "sequential", solver: str | QPSolver = "osqp",
+                 form: str = "sequential", solver: str | QPSolver = "osqp", path_feasible: bool = True,
                  violation_rtol: float = DEFAULT_VIOLATION_RTOL,
                  shrink_max_violation: float = DEFAULT_SHRINK_MAX) -> None:
         _check_model(model)
@@ -779,7 +807,7 @@ class ContractionMappingILC(_SequentialLaw):
         P_D = dele.rows(np.asarray(model.P, dtype=float))
         super().__init__(model, P_D.T.copy(), phi, deletion=dele, limits=limits, dt=dt, z_initial=z_initial,
                          form=form, solver=solver, violation_rtol=violation_rtol,
-                         shrink_max_violation=shrink_max_violation)
+                         shrink_max_violation=shrink_max_violation, path_feasible=path_feasible)
         self.sigma_max = float(np.linalg.norm(P_D, 2))
         if phi >= 2.0 / self.sigma_max ** 2:
             warnings.warn(f"ContractionMappingILC: phi={phi:.3g} >= 2/sigma_max^2 = {2 / self.sigma_max ** 2:.3g}; "
@@ -800,7 +828,8 @@ class PartialIsometryILC(_SequentialLaw):
 
     def __init__(self, model: Any, *, phi: float, deletion: Deletion | str | None = None,
                  limits: Limits | None = None, dt: float | None = None, z_initial: np.ndarray | None = None,
-                 form: str = "sequential", solver: str | QPSolver = "osqp", rank_rtol: float | None = None,
+                 form: str = "sequential", solver: str | QPSolver = "osqp", path_feasible: bool = True,
+                 rank_rtol: float | None = None,
                  violation_rtol: float = DEFAULT_VIOLATION_RTOL,
                  shrink_max_violation: float = DEFAULT_SHRINK_MAX) -> None:
         _check_model(model)
@@ -814,7 +843,7 @@ class PartialIsometryILC(_SequentialLaw):
         L = Vt[keep].T @ U[:, keep].T
         super().__init__(model, L, phi, deletion=dele, limits=limits, dt=dt, z_initial=z_initial,
                          form=form, solver=solver, violation_rtol=violation_rtol,
-                         shrink_max_violation=shrink_max_violation)
+                         shrink_max_violation=shrink_max_violation, path_feasible=path_feasible)
         self.sigma_max = float(S[0])
         if phi >= 2.0 / self.sigma_max:
             warnings.warn(f"PartialIsometryILC: phi={phi:.3g} >= 2/sigma_max = {2 / self.sigma_max:.3g}; "

@@ -207,7 +207,8 @@ class OSQPSolver:
 
     name = "osqp"
 
-    def __init__(self, residual_factor: float = 10.0, normalise: bool = True, **settings: Any) -> None:
+    def __init__(self, residual_factor: float = 10.0, normalise: bool = True, refine: bool = True,
+                 refine_max: int = 3000, **settings: Any) -> None:
         import osqp  # noqa: F401  (imported here so the module imports without osqp)
 
         unknown = set(settings) - set(OSQP_SETTINGS) - {
@@ -219,6 +220,9 @@ class OSQPSolver:
         self.settings: dict[str, Any] = {**OSQP_SETTINGS, **settings}
         self.residual_factor = float(residual_factor)
         self.normalise = bool(normalise)
+        self.refine = bool(refine)
+        self.refine_max = int(refine_max)
+        self._H_dense: np.ndarray | None = None
         self._solver: Any = None
         self._H: sp.csc_matrix | None = None
         self._A: sp.csc_matrix | None = None
@@ -241,6 +245,56 @@ class OSQPSolver:
         forced = max(float(np.max(l, initial=0.0)), float(-np.min(u, initial=0.0)), 0.0)
         size = max(float(np.max(np.abs(g), initial=0.0)), forced)
         return 1.0 / size if size > 0 and np.isfinite(size) else 1.0
+
+    def _refine(self, x: np.ndarray, y: np.ndarray, g: np.ndarray, l: np.ndarray,
+                u: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+        """Exact KKT solve on OSQP's active set; returned only if it verifies, else None.
+
+        ADMM's stationarity error e turns into a step error of about e / lambda_min(H), and
+        lambda_min(H) is only s here. With the active set W read off OSQP's answer (OSQP's
+        own polishing rule: upper active if u - Ax < y, lower if Ax - l < -y), solve
+        [H A_W'; A_W 0] [x; y_W] = [-g; b_W] densely. Accept it only if every row is then
+        feasible (to 1e-12 relative) and every active dual has the right sign: then all KKT
+        conditions hold to rounding error. Dense, so only for n + |W| <= ``refine_max``.
+        """
+        if self._H_dense is None:
+            return None
+        Ax = self._A @ x
+        up = (u - Ax) < y
+        lo = ((Ax - l) < -y) & ~up
+        W = np.flatnonzero(up | lo)
+        n, k = x.size, W.size
+        if n + k > self.refine_max:
+            return None
+        AW = self._A[W].toarray() if k else np.zeros((0, n))
+        K = np.zeros((n + k, n + k))
+        K[:n, :n] = self._H_dense
+        K[:n, n:] = AW.T
+        K[n:, :n] = AW
+        rhs = np.concatenate([-g, np.where(up[W], u[W], l[W])])
+        try:
+            with np.errstate(all="ignore"):
+                sol = np.linalg.solve(K, rhs)
+        except np.linalg.LinAlgError:
+            return None
+        if not np.all(np.isfinite(sol)):
+            return None
+        x_new, yW = sol[:n], sol[n:]
+        Ax_new = self._A @ x_new
+        mag = max(float(np.max(np.abs(Ax_new), initial=0.0)), 1e-300)
+        if np.max(np.maximum(l - Ax_new, Ax_new - u), initial=0.0) > 1e-12 * mag:
+            return None
+        ytol = 1e-12 * max(float(np.max(np.abs(yW), initial=0.0)), 1e-300)
+        if np.any(yW[up[W]] < -ytol) or np.any(yW[lo[W]] > ytol):
+            return None
+        Hx_new, Aty = self._H_dense @ x_new, AW.T @ yW
+        scale = max(float(np.max(np.abs(g), initial=0.0)), float(np.max(np.abs(Hx_new), initial=0.0)),
+                    float(np.max(np.abs(Aty), initial=0.0)), 1e-300)
+        if np.max(np.abs(Hx_new + g + Aty), initial=0.0) > 1e-9 * scale:
+            return None
+        y_new = np.zeros_like(y)
+        y_new[W] = yW
+        return x_new, y_new
 
     def setup(self, H: Any, A: Any, l: np.ndarray, u: np.ndarray) -> None:
         """Fix H (n, n) and A (m, n) for the design; l, u (m,) are initial bounds."""
@@ -265,6 +319,7 @@ class OSQPSolver:
         solver.setup(sp.triu(Hm, format="csc"), np.zeros(n), Am, _clip_inf(lv), _clip_inf(uv), **self.settings)
         self.setup_time_s = time.perf_counter() - t0
         self._solver, self._H, self._A, self._l, self._u = solver, Hm, Am, lv, uv
+        self._H_dense = Hm.toarray() if (self.refine and n <= self.refine_max) else None
         self._cold = True
 
     def solve(self, g: np.ndarray, l: np.ndarray | None = None, u: np.ndarray | None = None) -> QPResult:
@@ -291,7 +346,6 @@ class OSQPSolver:
         if self._cold:
             self._solver.warm_start(x=np.zeros(n), y=np.zeros(m))
         res = self._solver.solve(raise_error=False)
-        dt = time.perf_counter() - t0
         self._l, self._u = lv, uv
         info = res.info
         status = str(info.status)
@@ -303,8 +357,14 @@ class OSQPSolver:
         polish = {1: "polished", 0: "not polished", -1: "polish failed"}.get(int(info.status_polish), "polish ?")
         if status != "solved" or not (np.all(np.isfinite(x)) and np.all(np.isfinite(y))):
             self._cold = True
-            return QPResult(None, None, status, False, iterations=int(info.iter), solve_time_s=dt,
+            return QPResult(None, None, status, False, iterations=int(info.iter),
+                            solve_time_s=time.perf_counter() - t0,
                             message=f"OSQP status '{status}' after {info.iter} iterations ({polish})", info=meta)
+        refined = self._refine(x, y, gv, lv, uv) if self.refine else None
+        if refined is not None:
+            x, y = refined
+        dt = time.perf_counter() - t0
+        meta["refined"] = refined is not None
         Hx = self._H @ x
         Ax = self._A @ x
         Aty = self._A.T @ y
@@ -316,7 +376,7 @@ class OSQPSolver:
         dual_tol = eps_a + eps_r * max(np.max(np.abs(Hx), initial=0.0), np.max(np.abs(Aty), initial=0.0),
                                        np.max(np.abs(gv), initial=0.0))
         ok = prim <= self.residual_factor * prim_tol and dual <= self.residual_factor * dual_tol
-        msg = f"{polish}; {info.iter} iterations"
+        msg = f"{polish}{', active-set refined' if refined is not None else ''}; {info.iter} iterations"
         if not ok:
             msg = (f"OSQP said solved but recomputed residuals exceed tolerance: primal {prim:.2e} "
                    f"(tol {prim_tol:.1e}), dual {dual:.2e} (tol {dual_tol:.1e}); {polish}")
