@@ -385,6 +385,7 @@ class _LawBase:
         if limits is not None:
             if self.nz == 0 and limits.step_bound is None:
                 raise LawInputError("limits given but the model has no constrained signal (nz = 0)")
+            dt = dt if dt is not None else getattr(model, "dt", None)
             self.constraints = ConstraintSet(self.Pz, self.p, self.nz, self.m, limits, dt=dt, z_initial=z_initial)
         self._needs_z = self.nz > 0 and limits is not None
 
@@ -493,7 +494,7 @@ class QuadraticCostILC(_LawBase):
         R: weight on the step: scalar, (p*m,) diagonal or (p*m, p*m).
         deletion: Deletion, "every_other", "none" or None (= none; warns if P is near-singular).
         limits: Limits or None (None: unconstrained closed form).
-        dt: sample time, s (needed for rate limits).
+        dt: sample time, s (needed for rate limits; default ``model.dt`` if the model has one).
         z_initial: z(0), (nz,), for the first rate row (default zeros).
         solver: a QPSolver or a ``make_solver`` name.
     """
@@ -895,6 +896,7 @@ def project_feasible(model: Any, limits: Limits, r_desired: np.ndarray, *, dt: f
     r_d = _check_vector(r_desired, p * m, "r_desired")
     z_free = _check_vector(model.z_free, p * nz, "model.z_free")
     Pz = np.asarray(model.Pz, dtype=float)
+    dt = dt if dt is not None else getattr(model, "dt", None)
     cons = ConstraintSet(Pz, p, nz, m, limits, dt=dt, z_initial=z_initial, include_step=False)
     l, u = cons.bounds(z_free)
     Ax_d = cons.A @ r_d

@@ -183,7 +183,7 @@ OSQP_SETTINGS: dict[str, Any] = {
     "eps_rel": 1e-9,
     "eps_prim_inf": 1e-10,
     "eps_dual_inf": 1e-10,
-    "max_iter": 50_000,
+    "max_iter": 20_000,
     "polishing": True,
     "polish_refine_iter": 10,
     "delta": 1e-10,
@@ -355,12 +355,21 @@ class OSQPSolver:
                 "osqp_prim_res": float(info.prim_res), "osqp_dual_res": float(info.dual_res),
                 "rho_updates": int(info.rho_updates), "obj_val": float(info.obj_val)}
         polish = {1: "polished", 0: "not polished", -1: "polish failed"}.get(int(info.status_polish), "polish ?")
-        if status != "solved" or not (np.all(np.isfinite(x)) and np.all(np.isfinite(y))):
+        finite = bool(np.all(np.isfinite(x)) and np.all(np.isfinite(y)))
+        refined = None
+        if self.refine and finite and status in ("solved", "solved inaccurate", "maximum iterations reached"):
+            refined = self._refine(x, y, gv, lv, uv)
+        if status != "solved" and refined is not None:
+            # A KKT point verified to rounding error is the optimum of a convex QP, however
+            # ADMM got there; say where it came from.
+            meta["osqp_status"] = status
+            polish = f"recovered from OSQP '{status}' by the verified active-set solve"
+            status = "solved"
+        if status != "solved" or not finite:
             self._cold = True
             return QPResult(None, None, status, False, iterations=int(info.iter),
                             solve_time_s=time.perf_counter() - t0,
                             message=f"OSQP status '{status}' after {info.iter} iterations ({polish})", info=meta)
-        refined = self._refine(x, y, gv, lv, uv) if self.refine else None
         if refined is not None:
             x, y = refined
         dt = time.perf_counter() - t0
