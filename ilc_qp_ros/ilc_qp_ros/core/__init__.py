@@ -9,3 +9,9 @@ from .models import (ClosedLoop, ModelError, Plant, StateSpace, actuated_plant, 
 from .lifting import (LiftedModel, LiftingError, UnstableSampledZeroWarning, has_unstable_sampled_zero, lift,
                       markov_parameters, relative_degree, sampled_zeros, smallest_singular_value, toeplitz,
                       warn_if_deletion_needed)
+from .deletion import Deletion, SampledZeroWarning, check_sampled_zero, reciprocal_condition
+from .qp import (OSQP_SETTINGS, SOLVERS, KKTResidual, OSQPSolver, QPResult, QPSetupError, QPSolver, kkt_residual,
+                 make_solver, register_solver)
+from .laws import (ConstraintSet, ContractionMappingILC, FeasibleReference, LawInputError, LearningLaw, Limits,
+                   PartialIsometryILC, QuadraticCostILC, UpdateResult, UpdateStatus, project_feasible)
+from .learner import IterativeLearner
