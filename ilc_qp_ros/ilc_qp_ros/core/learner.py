@@ -91,6 +91,11 @@ class IterativeLearner:
         """RMS of the error at the samples the deletion keeps."""
         return float(np.sqrt(np.mean(self.deletion.apply(e) ** 2)))
 
+    def restore(self, reference: np.ndarray, j: int) -> None:
+        """Resume from a saved state: set r_j (p*m,) and the update count j."""
+        self._r = _vector(reference, self.p * self.m, "reference").copy()
+        self.j = int(j)
+
     # ---- the trial update ---------------------------------------------------------
     def update(self, y_measured: np.ndarray, z_measured: np.ndarray | None = None
                ) -> tuple[np.ndarray | None, UpdateResult]:

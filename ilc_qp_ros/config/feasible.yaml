@@ -1,0 +1,19 @@
+# Reference scenario, feasible trajectory, constrained quadratic-cost ILC (Eqs. 28-29 with
+# the lagged actuator torque as the constrained signal): the paper's Fig. 2, bottom row.
+#   ros2 run ilc_qp_ros ilc_node --ros-args --params-file feasible.yaml
+# Write floats with a decimal point and an exponent with a mantissa (1.0e-4, not 1e-4):
+# YAML 1.1 reads 1e-4 as a string.
+ilc:
+  ros__parameters:
+    model_file: ""            # plant-format YAML; "" = the reference scenario (DESIGN.md section 4)
+    law: quadratic_cost
+    constrained: true
+    s: 1.0e-4                 # R = s I (Eq. 14)
+    deletion: every_other     # keep y(2), y(4), ..., y(p) (Sec. II.D: sampled zero near -3.31)
+    solver: auto
+    max_trials: 0             # 0 = learn until stopped
+    record_timeout: 0.0
+    trajectory:
+      kind: optimal_rotation  # Sec. VII: rotate as far as possible in 1 s, torque within +/-115 N m
+      smoothing: 1.3e-4
+      peak_torque: 0.0        # 0 = as designed (rides the limit)

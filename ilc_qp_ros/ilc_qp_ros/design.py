@@ -1,0 +1,252 @@
+"""From the ILC node's settings to a ready learning design, and its supervision (ROS-free).
+
+``build_design`` runs once at start-up: it reads the model of the loop (a plant-format
+YAML), builds the closed loop and lifts it (``core.models``, ``core.lifting``), makes the
+desired trajectory (``core.trajectory``), the law (``core.laws``) and the learner
+(``core.learner``), projecting an infeasible first command onto the limits (Fig. 3).
+``Supervisor`` then watches the trials: it stops learning at the trial count or error
+tolerance, detects divergence (the error growing several trials in a row, as happens
+when the model is badly wrong) and keeps the best reference so far.
+``save_state`` / ``load_state`` persist the learning state so a restarted node resumes.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+import tempfile
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .core.laws import ContractionMappingILC, Limits, PartialIsometryILC, QuadraticCostILC
+from .core.learner import IterativeLearner
+from .core.lifting import LiftedModel, lift
+from .core.models import REFERENCE_PARAMS, ClosedLoop, reference_loop
+from .core.qp import SOLVERS as QP_SOLVERS
+from .core.trajectory import DesiredTrajectory, from_config
+from .settings import IlcSettings, SettingsError, load_model_params
+
+#: The reference scenario (DESIGN.md section 4) where the model file says nothing.
+MODEL_DEFAULTS: dict[str, Any] = {**REFERENCE_PARAMS, "p": 100, "u_max": 115.0, "u_min": -115.0}
+
+
+@dataclass
+class Design:
+    """Everything the ILC node needs, built once.
+
+    Attributes:
+        settings: the validated parameters. model_params: the model's plant keys.
+        loop: the closed loop. model: its lifting over one trial (p samples).
+        trajectory: the desired trajectory; y_desired = trajectory q(1..p), (p,) rad.
+        limits: actuator limits (None when unconstrained). learner: the stateful learner.
+        fingerprint: a hash of what the learning state depends on (for resuming).
+    """
+
+    settings: IlcSettings
+    model_params: dict[str, Any]
+    loop: ClosedLoop
+    model: LiftedModel
+    trajectory: DesiredTrajectory
+    limits: Limits | None
+    learner: IterativeLearner
+    fingerprint: str
+    notes: list[str] = field(default_factory=list)
+
+    @property
+    def p(self) -> int:
+        return self.model.p
+
+    @property
+    def u_limits(self) -> tuple[float, float]:
+        return float(self.model_params["u_min"]), float(self.model_params["u_max"])
+
+
+def _solver_name(name: str) -> str:
+    if name in QP_SOLVERS:
+        return name
+    if name == "auto":
+        return "daqp" if "daqp" in QP_SOLVERS else "osqp"
+    raise SettingsError("solver", f"backend {name!r} is not available here; have {', '.join(sorted(QP_SOLVERS))}")
+
+
+def build_design(settings: IlcSettings, search: tuple[Path, ...] = ()) -> Design:
+    """Build the design; raises ``SettingsError`` / ``ValueError`` naming what is wrong."""
+    settings.validate()
+    notes: list[str] = []
+    params = dict(MODEL_DEFAULTS)
+    params.update(load_model_params(settings.model_file, search))
+    if not math.isnan(settings.u_max):
+        params["u_max"] = settings.u_max
+    if not math.isnan(settings.u_min):
+        params["u_min"] = settings.u_min
+    u_min, u_max = float(params["u_min"]), float(params["u_max"])
+    if not u_min < u_max:
+        raise SettingsError("u_min", f"lower limit {u_min} is not below the upper limit {u_max}")
+    p = params["p"]
+    if isinstance(p, bool) or not isinstance(p, int) or p < 2:
+        raise SettingsError("model_file", f"p must be an integer >= 2, got {p!r}")
+    loop = reference_loop(params)
+    poles = np.abs(np.linalg.eigvals(loop.system.A))
+    if poles.size and poles.max() >= 1.0 + 1e-9:
+        raise SettingsError("model_file", f"the model's closed loop is unstable (largest pole magnitude {poles.max():.4f})")
+    x0 = np.zeros(loop.n_states)
+    for i, name in enumerate(loop.state_names):
+        if name in ("q", "qd", "u", "q_prev"):
+            x0[i] = float(params.get({"q_prev": "q0"}.get(name, name + "0"), 0.0))
+    model = lift(loop, p, x0=x0)
+    if model.y_offset != 1:
+        raise SettingsError("model_file", f"the loop's relative degree is {model.y_offset}; the trial record carries y(1..p)")
+
+    tcfg: dict[str, Any] = {"kind": settings.trajectory__kind}
+    if settings.trajectory__kind == "optimal_rotation":
+        tcfg.update(u_max=u_max if u_max <= -u_min else -u_min, smoothing=settings.trajectory__smoothing)
+    elif settings.trajectory__kind == "min_jerk":
+        tcfg.update(amplitude=settings.trajectory__amplitude)
+    else:
+        tcfg.update(path=settings.trajectory__file)
+    if settings.trajectory__peak_torque > 0:
+        tcfg["peak_torque"] = settings.trajectory__peak_torque
+    plant_keys = {k: params[k] for k in ("I", "b", "tau", "T", "p") if k in params}
+    traj = from_config(tcfg, plant=plant_keys)
+    y_desired = np.asarray(traj.y_desired(), dtype=float)
+    if y_desired.shape != (p,):
+        raise SettingsError("trajectory.kind", f"the desired trajectory has {y_desired.size} samples, the model p = {p}")
+
+    limits = Limits(lower=u_min, upper=u_max,
+                    rate_lower=-settings.rate_limit if settings.rate_limit > 0 else None,
+                    rate_upper=settings.rate_limit if settings.rate_limit > 0 else None,
+                    step_bound=settings.step_bound if settings.step_bound > 0 else None)
+    if not settings.constrained:
+        limits = None
+    deletion = "every_other" if settings.deletion == "every_other" else "none"
+    solver = _solver_name(settings.solver)
+    common = dict(deletion=deletion, limits=limits, dt=float(params["T"]))
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        if settings.law == "quadratic_cost":
+            Q = None if settings.q_weight == 1.0 else settings.q_weight * np.eye(_kept(p, deletion))
+            law = QuadraticCostILC(model, s=settings.s, Q=Q, solver=solver, **common)
+        else:
+            cls = ContractionMappingILC if settings.law == "contraction" else PartialIsometryILC
+            phi = settings.gain
+            if phi == 0.0:
+                P_D = model.P[1::2] if deletion == "every_other" else model.P
+                smax = float(np.linalg.norm(P_D, 2))
+                phi = 1.0 / smax**2 if settings.law == "contraction" else 1.0 / smax
+            law = cls(model, phi=phi, form=settings.form, solver=solver, **common)
+        learner = IterativeLearner(law, y_desired, dt=float(params["T"]))
+    notes += [str(w.message) for w in caught]
+    h = hashlib.sha256()
+    for part in (model.P, model.Pz, y_desired):
+        h.update(np.ascontiguousarray(part).tobytes())
+    h.update(json.dumps([settings.law, settings.constrained, settings.s, settings.deletion, u_min, u_max]).encode())
+    return Design(settings, params, loop, model, traj, limits, learner, h.hexdigest()[:16], notes)
+
+
+def _kept(p: int, deletion: str) -> int:
+    return p // 2 if deletion == "every_other" else p
+
+
+# ------------------------------------------------------------------------------ supervision
+
+
+@dataclass
+class Supervisor:
+    """Decides when learning stops and remembers the best reference so far.
+
+    Args:
+        max_trials: stop after this many trials (0 = never).
+        error_tolerance: stop when the kept-sample RMS error is below this (0 = never), rad.
+        divergence_trials: stop when the error grew this many trials in a row (0 = never).
+    """
+
+    max_trials: int = 0
+    error_tolerance: float = 0.0
+    divergence_trials: int = 3
+    history: list[float] = field(default_factory=list)
+    best_rms: float = math.inf
+    best_reference: np.ndarray | None = None
+    best_trial: int = -1
+    stopped: str = ""
+    _growth: int = 0
+
+    def observe(self, trial: int, rms: float, reference: np.ndarray) -> str:
+        """Record trial ``trial``'s RMS error (its reference produced it); return a stop reason or ''."""
+        if self.history and rms > self.history[-1] * (1.0 + 1e-9):
+            self._growth += 1
+        else:
+            self._growth = 0
+        self.history.append(rms)
+        if rms < self.best_rms:
+            self.best_rms, self.best_reference, self.best_trial = rms, np.array(reference, copy=True), trial
+        if self.stopped:
+            return self.stopped
+        if self.divergence_trials and self._growth >= self.divergence_trials:
+            self.stopped = (f"diverging: the RMS error grew {self._growth} trials in a row "
+                            f"(to {rms:.3e} rad); keeping the best reference, from trial {self.best_trial} "
+                            f"(RMS {self.best_rms:.3e} rad)")
+        elif self.error_tolerance and rms < self.error_tolerance:
+            self.stopped = f"converged: RMS error {rms:.3e} rad below the tolerance {self.error_tolerance:.3e} rad"
+        elif self.max_trials and trial + 1 >= self.max_trials:
+            self.stopped = f"trial limit reached ({self.max_trials} trials)"
+        return self.stopped
+
+    @property
+    def diverged(self) -> bool:
+        return self.stopped.startswith("diverging")
+
+
+# ------------------------------------------------------------------------------ persistence
+
+
+def save_state(path: str | Path, design: Design, next_index: int, reference: np.ndarray,
+               supervisor: Supervisor) -> None:
+    """Write the learning state atomically (temp file + rename), as .npz."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
+    os.close(fd)
+    best = supervisor.best_reference if supervisor.best_reference is not None else reference
+    with open(tmp, "wb") as f:
+        np.savez(f, fingerprint=np.array(design.fingerprint), next_index=np.array(next_index),
+                 reference=np.asarray(reference, float), best_reference=np.asarray(best, float),
+                 history=np.asarray(supervisor.history, float), best_trial=np.array(supervisor.best_trial),
+                 stopped=np.array(supervisor.stopped))
+    os.replace(tmp, path)
+
+
+@dataclass
+class SavedState:
+    next_index: int
+    reference: np.ndarray
+    best_reference: np.ndarray
+    history: list[float]
+    best_trial: int
+    stopped: str
+
+
+def load_state(path: str | Path, design: Design) -> SavedState | None:
+    """Read a saved state; None if there is none. Raises ValueError if it belongs to another design."""
+    path = Path(path)
+    if not path.is_file():
+        return None
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            fp = str(z["fingerprint"])
+            st = SavedState(int(z["next_index"]), z["reference"].copy(), z["best_reference"].copy(),
+                            [float(x) for x in z["history"]], int(z["best_trial"]), str(z["stopped"]))
+    except (OSError, KeyError, ValueError) as exc:
+        raise ValueError(f"state file {path} is unreadable: {exc}") from None
+    if fp != design.fingerprint:
+        raise ValueError(f"state file {path} was written by another design (fingerprint {fp}, "
+                         f"this design {design.fingerprint}); delete it or set state_file to another path")
+    n = design.p * design.model.m
+    if st.reference.shape != (n,) or not np.all(np.isfinite(st.reference)):
+        raise ValueError(f"state file {path}: reference has shape {st.reference.shape}, expected ({n},)")
+    return st

@@ -1,0 +1,318 @@
+"""``ilc_node``: the learning loop over ROS 2. A thin adapter around :mod:`ilc_qp_ros.design`.
+
+    ros2 run ilc_qp_ros ilc_node --ros-args --params-file ilc_qp_ros/config/feasible.yaml
+
+On start it builds the design once (model, lifting, desired trajectory, law) and
+publishes the desired trajectory and the first reference (trial 0; the desired
+trajectory adjusted to be feasible where it is not, Fig. 3). Then, for each complete
+trial record whose reference index is the one it is waiting for, it computes the error,
+solves the update in a worker callback group (so the node stays responsive while it
+solves), and publishes the next reference and one diagnostics message; it logs one
+line per trial. Records that are malformed, stale, duplicate or for another reference
+are refused with a rate-limited log line and never used for learning. With limits on
+(the default) no reference is published whose model-predicted actuator torque breaks
+them: on a failed update it logs why and republishes the last safe reference.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult
+from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
+from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+from rclpy.node import Node
+from std_msgs.msg import Float64MultiArray
+
+from ilc_qp_ros_msgs_py import (
+    DESIRED_TOPIC,
+    DIAGNOSTICS_TOPIC,
+    ILC_NODE_NAME,
+    REFERENCE_TOPIC,
+    TRIAL_RECORD_TOPIC,
+    ContractError,
+    TrialDiagnostics,
+    decode_trial_record,
+    desired_qos,
+    diagnostics_qos,
+    encode_desired,
+    encode_diagnostics,
+    encode_reference,
+    reference_qos,
+    trial_record_qos,
+)
+
+from .design import Design, Supervisor, build_design, load_state, save_state
+from .settings import IlcSettings, SettingsError
+
+#: Seconds between two log lines of the same kind of refused input.
+LOG_PERIOD_S = 2.0
+
+
+def _descriptor(f) -> ParameterDescriptor:
+    md = f.metadata
+    d = ParameterDescriptor(description=md["desc"], read_only=False)
+    if isinstance(f.default, bool):
+        pass
+    elif isinstance(f.default, float):
+        if not math.isnan(f.default):
+            d.floating_point_range = [FloatingPointRange(from_value=float(md["low"]), to_value=float(md["high"]))]
+    elif isinstance(f.default, int):
+        d.integer_range = [IntegerRange(from_value=int(md["low"]), to_value=int(md["high"]), step=1)]
+    elif md.get("choices"):
+        d.additional_constraints = "one of: " + ", ".join(md["choices"])
+    return d
+
+
+class IlcNode(Node):
+    """The ILC node. Raises ``SettingsError`` / ``ValueError`` at start-up on bad parameters."""
+
+    def __init__(self, **kwargs: Any) -> None:
+        super().__init__(ILC_NODE_NAME, **kwargs)
+        values = {}
+        for f in IlcSettings.specs():
+            name = IlcSettings.ros_name(f.name)
+            values[name] = self.declare_parameter(name, f.default, _descriptor(f)).value
+        self.settings = IlcSettings.from_mapping(values)
+        self._share = self._share_config_dir()
+        self.design: Design = build_design(self.settings, search=self._share)
+        for note in self.design.notes:
+            self.get_logger().warning(note)
+        s = self.settings
+        self.supervisor = Supervisor(s.max_trials, s.error_tolerance, s.divergence_trials)
+        self._lock = threading.Lock()
+        self._last_log: dict[str, float] = {}
+        self.refused: dict[str, int] = {}
+        self.learner = self.design.learner
+        self.p = self.design.p
+        self.index = 0                      # trial index of the reference in force
+        self.reference = self.learner.initial_reference()
+        self._resume()
+
+        self.pub_ref = self.create_publisher(Float64MultiArray, REFERENCE_TOPIC, reference_qos())
+        self.pub_des = self.create_publisher(Float64MultiArray, DESIRED_TOPIC, desired_qos())
+        self.pub_diag = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, diagnostics_qos())
+        self._worker = MutuallyExclusiveCallbackGroup()
+        self.create_subscription(Float64MultiArray, TRIAL_RECORD_TOPIC, self._on_record, trial_record_qos(),
+                                 callback_group=self._worker)
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+        self._published_at = time.monotonic()
+        self.create_timer(0.5, self._check_timeout)
+        self._announce()
+        self.pub_des.publish(encode_desired(self.learner.y_desired, first_sample=1))
+        self._publish_reference()
+
+    # ------------------------------------------------------------------ start-up
+    @staticmethod
+    def _share_config_dir() -> tuple[Path, ...]:
+        try:
+            from ament_index_python.packages import get_package_share_directory
+
+            return (Path(get_package_share_directory("ilc_qp_ros")) / "config",)
+        except Exception:  # noqa: BLE001 - not installed through ament: search nothing
+            return ()
+
+    def _resume(self) -> None:
+        if not self.settings.state_file:
+            return
+        state = load_state(self.settings.state_file, self.design)
+        if state is None:
+            self.get_logger().info(f"no saved state at {self.settings.state_file}: starting from trial 0")
+            return
+        self.index = state.next_index
+        self.reference = state.reference
+        self.learner.restore(state.reference, state.next_index)
+        sup = self.supervisor
+        sup.history = list(state.history)
+        sup.best_reference, sup.best_trial = state.best_reference, state.best_trial
+        sup.best_rms = min(state.history) if state.history else math.inf
+        sup.stopped = state.stopped
+        self.get_logger().info(f"resumed from {self.settings.state_file}: reference for trial {self.index}, "
+                               f"{len(state.history)} trials learned so far")
+
+    def _announce(self) -> None:
+        s, d = self.settings, self.design
+        lo, hi = d.u_limits
+        self.get_logger().info(
+            f"ILC ready: law {s.law}{'' if s.constrained else ' (UNCONSTRAINED)'}, p = {self.p}, "
+            f"T = {d.model_params['T']} s, deletion {s.deletion}, s = {s.s:g}, limits [{lo:g}, {hi:g}] N m, "
+            f"solver {s.solver}, trajectory {s.trajectory__kind} (peak torque {d.trajectory.peak_torque():.1f} N m)")
+        if not s.constrained:
+            self.get_logger().warning(
+                "constrained:=false: learning ignores the actuator limits and may command the actuator past them")
+        proj = self.learner.projection
+        if proj is not None and proj.adjusted:
+            self.get_logger().info(
+                f"initial command adjusted to be feasible (Fig. 3): the desired trajectory as command would "
+                f"break the limits by {100 * proj.desired_violation:.2f} %")
+
+    # ------------------------------------------------------------------ helpers
+    def _throttled(self, kind: str, text: str, level: str = "warning") -> None:
+        self.refused[kind] = self.refused.get(kind, 0) + 1
+        now = time.monotonic()
+        if now - self._last_log.get(kind, -math.inf) >= LOG_PERIOD_S:
+            self._last_log[kind] = now
+            n = self.refused[kind]
+            getattr(self.get_logger(), level)(f"{text}" + (f" ({n} so far)" if n > 1 else ""))
+
+    def _publish_reference(self) -> None:
+        self.pub_ref.publish(encode_reference(self.index, self.reference))
+        self._published_at = time.monotonic()
+
+    def _publish_diag(self, diag: TrialDiagnostics) -> None:
+        self.pub_diag.publish(encode_diagnostics(diag, self.get_clock().now().nanoseconds, hardware_id="ilc"))
+
+    def _refuse_diag(self, message: str) -> None:
+        self._publish_diag(TrialDiagnostics(self.index, math.nan, math.nan, math.nan, math.nan, 0, "refused",
+                                            0, 0.0, level=1, message=message, extra={"refused": "input"}))
+
+    # ------------------------------------------------------------------ trial records
+    def _on_record(self, msg: Float64MultiArray) -> None:
+        try:
+            rec = decode_trial_record(msg, samples=self.p + 1, joints=self.design.model.ny)
+        except ContractError as exc:
+            self._throttled("malformed", f"refused trial record: {exc}")
+            self._refuse_diag(f"malformed trial record: {exc}")
+            return
+        with self._lock:
+            if rec.reference_index != self.index:
+                kind = "stale" if rec.reference_index < self.index else "future"
+                self._throttled(kind, f"refused trial record for reference {rec.reference_index}: "
+                                      f"waiting for the trial of reference {self.index} ({kind})", "info")
+                return
+            if self.supervisor.stopped:
+                self._throttled("stopped", f"learning has stopped ({self.supervisor.stopped}); "
+                                           f"trial of reference {rec.reference_index} not used", "info")
+                return
+            self._learn(rec)
+
+    def _learn(self, rec) -> None:
+        d = self.design
+        y = rec.position[1:].reshape(-1)
+        z = rec.demanded_torque[1:].reshape(-1)
+        e = self.learner.error(y)
+        rms_kept = self.learner.rms_kept(e)
+        rms_all = float(np.sqrt(np.mean(e**2)))
+        trial = self.index
+        applied = float(np.max(np.abs(rec.applied_torque)))
+        demanded = float(np.max(np.abs(rec.demanded_torque)))
+        saturated = int(np.count_nonzero(rec.saturated))
+        stop = self.supervisor.observe(trial, rms_kept, self.reference)
+        status, iters, ms, level, message = "not_solved", 0, 0.0, 0, ""
+        if stop:
+            if self.supervisor.diverged and self.supervisor.best_reference is not None:
+                self.reference = self.supervisor.best_reference
+                self.learner.restore(self.reference, self.learner.j)
+                level = 2
+            message = f"learning stopped: {stop}"
+        else:
+            r_next, res = self.learner.update(y, z)
+            status, iters, ms = str(res.status), int(res.iterations), 1e3 * res.solve_time_s
+            if r_next is None:
+                level = 1
+                message = f"update failed ({status}: {res.message}); repeating the last safe reference"
+            else:
+                self.reference = r_next
+                message = f"max predicted |u| {float(np.max(np.abs(res.z_predicted))) if res.z_predicted is not None else math.nan:.2f} N m"
+        self.index = trial + 1
+        extra = {"learning": "stopped" if stop else "on", "law": self.settings.law,
+                 "constrained": str(self.settings.constrained).lower(), "reference_index": str(trial)}
+        self._publish_diag(TrialDiagnostics(trial, rms_kept, rms_all, applied, demanded, saturated, status, iters,
+                                            ms, level, message, extra))
+        self.get_logger().info(
+            f"trial {trial}: rms error {rms_kept:.3e} rad (kept), {rms_all:.3e} rad (all); max |u| {applied:.2f} N m "
+            f"(demanded {demanded:.2f}), {saturated} saturated samples; QP {status}, {iters} it, {ms:.2f} ms")
+        if stop:
+            self.get_logger().warning(message) if level else self.get_logger().info(message)
+        elif level:
+            self.get_logger().error(message)
+        if self.settings.state_file:
+            save_state(self.settings.state_file, d, self.index, self.reference, self.supervisor)
+        if not stop or self.supervisor.diverged:
+            self._publish_reference()
+
+    def _check_timeout(self) -> None:
+        timeout = self.settings.record_timeout
+        if not timeout or self.supervisor.stopped:
+            return
+        with self._lock:
+            if time.monotonic() - self._published_at < timeout:
+                return
+            skipped = self.index
+            self.index += 1
+            self._throttled("timeout", f"no trial record for reference {skipped} within {timeout:g} s: "
+                                       f"skipping it, republishing the reference as trial {self.index}")
+            self._publish_reference()
+
+    # ------------------------------------------------------------------ parameters
+    def _on_set_parameters(self, params) -> SetParametersResult:
+        specs = {IlcSettings.ros_name(f.name): f for f in IlcSettings.specs()}
+        changes = {}
+        for prm in params:
+            f = specs.get(prm.name)
+            if f is None:
+                return SetParametersResult(successful=False, reason=f"unknown parameter {prm.name}")
+            if not f.metadata.get("runtime"):
+                return SetParametersResult(
+                    successful=False, reason=f"{prm.name} is fixed once the design is built; restart the node to change it")
+            changes[f.name] = prm.value
+        try:
+            new = IlcSettings(**{**{f.name: getattr(self.settings, f.name) for f in IlcSettings.specs()}, **changes})
+            new.validate()
+        except (SettingsError, TypeError) as exc:
+            return SetParametersResult(successful=False, reason=str(exc))
+        self.settings = new
+        self.supervisor.max_trials = new.max_trials
+        self.supervisor.error_tolerance = new.error_tolerance
+        self.supervisor.divergence_trials = new.divergence_trials
+        return SetParametersResult(successful=True)
+
+
+def _usage(argv: list[str]) -> bool:
+    from rclpy.utilities import remove_ros_args
+
+    if any(a in ("-h", "--help") for a in remove_ros_args(argv)[1:]):
+        print(__doc__.strip().splitlines()[0])
+        print("\nusage: ilc_node [-h] [--ros-args --params-file FILE] [-p NAME:=VALUE ...]\n\nparameters:")
+        for f in IlcSettings.specs():
+            print(f"  {IlcSettings.ros_name(f.name):<26} {f.default!r:<20} {f.metadata['desc']}")
+        return True
+    return False
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv if argv is None else argv)
+    if _usage(argv):
+        return 0
+    context = rclpy.Context()
+    rclpy.init(args=argv, context=context)
+    node = None
+    try:
+        try:
+            node = IlcNode(context=context)
+        except (SettingsError, ValueError) as exc:
+            rclpy.logging.get_logger(ILC_NODE_NAME).fatal(f"cannot start: {exc}")
+            return 2
+        executor = MultiThreadedExecutor(num_threads=2, context=context)
+        executor.add_node(node)
+        executor.spin()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            node.destroy_node()
+        if context.ok():
+            rclpy.shutdown(context=context)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,183 @@
+"""Every parameter of ``ilc_node``, with description, unit and range (ROS-free).
+
+:class:`IlcSettings` is one frozen dataclass; each field's metadata (description,
+range or choices, whether it may change at run time) becomes a ROS parameter
+descriptor in the node, and :meth:`IlcSettings.validate` checks the same things,
+raising :class:`SettingsError` that names the parameter. Nested YAML keys use dots,
+as ROS does: ``trajectory.kind`` is ``trajectory: {kind: ...}`` in a params file.
+
+The model of the feedback system is read from ``model_file``: a parameter file in
+the plant's own format (``sim_plant/config/default.yaml``: flat keys ``I``, ``b``,
+``tau``, ``Kp``, ``Kv``, ``T``, ``p``, ``u_max``, ``u_min``, ``controller``...),
+loaded separately from the plant so that the model may differ from it, as it does on
+hardware.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Mapping
+
+import yaml
+
+LAWS = ("quadratic_cost", "contraction", "isometry")
+DELETIONS = ("every_other", "none")
+SOLVERS = ("auto", "osqp", "daqp", "clarabel")
+TRAJECTORY_KINDS = ("optimal_rotation", "min_jerk", "file")
+_BIG = 1e12
+
+
+class SettingsError(ValueError):
+    """An ILC parameter is missing, of the wrong type, out of range or inconsistent."""
+
+    def __init__(self, name: str, message: str) -> None:
+        super().__init__(f"parameter '{name}': {message}")
+        self.name = name
+
+
+def _f(default: float, desc: str, lo: float = -_BIG, hi: float = _BIG, runtime: bool = False) -> Any:
+    return field(default=default, metadata=dict(desc=desc, low=lo, high=hi, runtime=runtime))
+
+
+def _i(default: int, desc: str, lo: int = 0, hi: int = 2**31 - 1, runtime: bool = False) -> Any:
+    return field(default=default, metadata=dict(desc=desc, low=lo, high=hi, runtime=runtime))
+
+
+def _s(default: str, desc: str, choices: tuple[str, ...] = (), runtime: bool = False) -> Any:
+    return field(default=default, metadata=dict(desc=desc, choices=choices, runtime=runtime))
+
+
+def _b(default: bool, desc: str, runtime: bool = False) -> Any:
+    return field(default=default, metadata=dict(desc=desc, runtime=runtime))
+
+
+@dataclass(frozen=True)
+class IlcSettings:
+    """The ILC node's parameters (ROS names: the field names with ``__`` as ``.``)."""
+
+    model_file: str = _s("", "plant-format YAML with the ILC's model of the loop; '' = the reference scenario")
+    law: str = _s("quadratic_cost", "learning law: quadratic_cost (Eqs. 11, 28-29), contraction (Eq. 43), isometry (Eq. 44)", LAWS)
+    constrained: bool = _b(True, "respect the actuator limits (QP); false reproduces the paper's unconstrained baseline and may overdrive the actuator")
+    s: float = _f(1e-4, "quadratic-cost weight on the step, R = s I (Eq. 14), rad^2 per rad^2", 0.0, 1e6)
+    q_weight: float = _f(1.0, "weight on the kept errors, Q = q_weight I (Eq. 10)", 1e-12, 1e12)
+    deletion: str = _s("every_other", "error deletion (Sec. II.D): every_other keeps y(2), y(4), ..., y(p); none keeps all", DELETIONS)
+    form: str = _s("one_qp", "contraction/isometry with limits: one_qp (the unconstrained step projected onto the limits) or sequential (Sec. VI: p one-variable QPs in time order)", ("one_qp", "sequential"))
+    gain: float = _f(0.0, "learning gain phi of contraction/isometry (Eqs. 43-44); 0 = automatic (1/sigma_max^2, or 1)", 0.0, 1e6)
+    u_max: float = _f(math.nan, "upper actuator limit, N m; NaN = u_max of the model file")
+    u_min: float = _f(math.nan, "lower actuator limit, N m; NaN = u_min of the model file")
+    step_bound: float = _f(0.0, "bound on |change of the reference| per trial, rad; 0 = none ('for technical reasons', Sec. VII)", 0.0, 1e6)
+    rate_limit: float = _f(0.0, "limit on |rate of change of the actuator torque|, N m/s; 0 = none", 0.0, 1e9)
+    max_trials: int = _i(0, "stop learning after this many trials; 0 = never", 0, runtime=True)
+    error_tolerance: float = _f(0.0, "stop learning when the RMS error at the kept samples falls below this, rad; 0 = never", 0.0, 1e3, runtime=True)
+    solver: str = _s("auto", "QP solver backend; auto chooses by problem size", SOLVERS)
+    record_timeout: float = _f(0.0, "seconds to wait for a trial's record before skipping it and republishing; 0 = wait forever", 0.0, 1e6, runtime=True)
+    divergence_trials: int = _i(3, "stop learning when the error grew this many trials in a row (keeps the best reference); 0 = never", 0, 1000, runtime=True)
+    state_file: str = _s("", "file to persist the learning state to after each trial and resume from at start; '' = off")
+    trajectory__kind: str = _s("optimal_rotation", "desired trajectory: optimal_rotation (Sec. VII), min_jerk, or file", TRAJECTORY_KINDS)
+    trajectory__smoothing: float = _f(1.3e-4, "optimal_rotation: penalty on torque changes, rad/(N m)^2", 0.0, 1.0)
+    trajectory__peak_torque: float = _f(0.0, "scale the trajectory so its torque peaks here, N m (140 = the infeasible case); 0 = as designed", 0.0, 1e6)
+    trajectory__amplitude: float = _f(2.35, "min_jerk: rotation, rad", -1e3, 1e3)
+    trajectory__file: str = _s("", "file: CSV or .npy of q(0..p), rad")
+
+    @staticmethod
+    def ros_name(field_name: str) -> str:
+        return field_name.replace("__", ".")
+
+    @classmethod
+    def specs(cls) -> list[dataclasses.Field]:
+        return list(dataclasses.fields(cls))
+
+    @classmethod
+    def from_mapping(cls, values: Mapping[str, Any]) -> "IlcSettings":
+        """Build from ROS-style names (``trajectory.kind``) or nested dicts; unknown keys are errors."""
+        flat: dict[str, Any] = {}
+
+        def walk(prefix: str, m: Mapping[str, Any]) -> None:
+            for k, v in m.items():
+                key = f"{prefix}{k}"
+                if isinstance(v, Mapping):
+                    walk(key + ".", v)
+                else:
+                    flat[key] = v
+
+        walk("", values)
+        names = {cls.ros_name(f.name): f for f in cls.specs()}
+        kwargs = {}
+        for key, v in flat.items():
+            if key not in names:
+                raise SettingsError(key, f"unknown parameter; known: {', '.join(sorted(names))}")
+            kwargs[names[key].name] = v
+        out = cls(**kwargs)
+        out.validate()
+        return out
+
+    def validate(self) -> None:
+        """Check types, ranges, choices and cross-parameter conditions."""
+        for f in self.specs():
+            name, v, md = self.ros_name(f.name), getattr(self, f.name), f.metadata
+            if isinstance(f.default, bool):
+                if not isinstance(v, bool):
+                    raise SettingsError(name, f"must be true or false, got {v!r}")
+            elif isinstance(f.default, float):
+                if isinstance(v, bool) or not isinstance(v, (int, float)):
+                    raise SettingsError(name, f"must be a number, got {v!r}")
+                if not math.isnan(f.default) and not math.isfinite(v):
+                    raise SettingsError(name, f"must be finite, got {v!r}")
+                if math.isfinite(v) and not md["low"] <= v <= md["high"]:
+                    raise SettingsError(name, f"must be in [{md['low']:g}, {md['high']:g}], got {v!r}")
+                if math.isinf(v):
+                    raise SettingsError(name, f"must be finite or NaN, got {v!r}")
+            elif isinstance(f.default, int):
+                if isinstance(v, bool) or not isinstance(v, int):
+                    raise SettingsError(name, f"must be an integer, got {v!r}")
+                if not md["low"] <= v <= md["high"]:
+                    raise SettingsError(name, f"must be in [{md['low']}, {md['high']}], got {v!r}")
+            else:
+                if not isinstance(v, str):
+                    raise SettingsError(name, f"must be a string, got {v!r}")
+                if md.get("choices") and v not in md["choices"]:
+                    raise SettingsError(name, f"must be one of {', '.join(md['choices'])}; got {v!r}")
+        if not math.isnan(self.u_max) and not math.isnan(self.u_min) and not self.u_min < self.u_max:
+            raise SettingsError("u_min", f"must be below u_max ({self.u_max}), got {self.u_min}")
+        if self.trajectory__kind == "file" and not self.trajectory__file:
+            raise SettingsError("trajectory.file", "is required when trajectory.kind is 'file'")
+        if self.law == "quadratic_cost" and self.s == 0.0 and self.deletion == "none":
+            raise SettingsError("s", "must be > 0 without deletion: P is singular to machine precision (Sec. II.D)")
+
+
+#: Keys of a plant-format YAML that the ILC's model uses.
+MODEL_KEYS = ("I", "b", "tau", "Kp", "Kv", "Kd", "Ki", "T", "p", "u_max", "u_min", "controller", "q0", "qd0", "u0")
+
+
+def load_model_params(path: str | Path | None, search: tuple[Path, ...] = ()) -> dict[str, Any]:
+    """Read a plant-format parameter file: one node's ``ros__parameters`` or a flat mapping.
+
+    Relative paths are tried against the working directory, then each folder in
+    ``search``. ``None`` or ``""`` gives ``{}`` (the reference scenario).
+    """
+    if not path:
+        return {}
+    p = Path(path)
+    candidates = [p] if p.is_absolute() else [Path.cwd() / p] + [d / p for d in search]
+    for c in candidates:
+        if c.is_file():
+            break
+    else:
+        raise SettingsError("model_file", f"no such file: {path} (looked in {', '.join(map(str, candidates))})")
+    try:
+        doc = yaml.safe_load(c.read_text())
+    except yaml.YAMLError as exc:
+        raise SettingsError("model_file", f"{c} is not valid YAML: {exc}") from None
+    if not isinstance(doc, Mapping):
+        raise SettingsError("model_file", f"{c} must hold a mapping")
+    if len(doc) == 1:
+        (only,) = doc.values()
+        if isinstance(only, Mapping) and "ros__parameters" in only:
+            doc = only["ros__parameters"]
+    params = {k: v for k, v in doc.items() if k in MODEL_KEYS}
+    if "p" not in params and "T" not in params and "I" not in params:
+        raise SettingsError("model_file", f"{c} has none of the plant keys {', '.join(MODEL_KEYS)}")
+    return params
