@@ -50,6 +50,8 @@ from ilc_qp_ros_msgs_py import (
     trial_record_qos,
 )
 
+from ilc_qp_ros_msgs_py.cli import print_usage, wants_help
+
 from .design import Design, Supervisor, build_design, load_state, save_state
 from .settings import IlcSettings, SettingsError
 
@@ -276,21 +278,11 @@ class IlcNode(Node):
         return SetParametersResult(successful=True)
 
 
-def _usage(argv: list[str]) -> bool:
-    from rclpy.utilities import remove_ros_args
-
-    if any(a in ("-h", "--help") for a in remove_ros_args(argv)[1:]):
-        print(__doc__.strip().splitlines()[0])
-        print("\nusage: ilc_node [-h] [--ros-args --params-file FILE] [-p NAME:=VALUE ...]\n\nparameters:")
-        for f in IlcSettings.specs():
-            print(f"  {IlcSettings.ros_name(f.name):<26} {f.default!r:<20} {f.metadata['desc']}")
-        return True
-    return False
-
-
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv if argv is None else argv)
-    if _usage(argv):
+    if wants_help(argv):
+        print_usage("ilc_node", "Iterative learning control: one QP per trial, next reference published.",
+                    ((IlcSettings.ros_name(f.name), f.default, f.metadata["desc"]) for f in IlcSettings.specs()))
         return 0
     context = rclpy.Context()
     rclpy.init(args=argv, context=context)

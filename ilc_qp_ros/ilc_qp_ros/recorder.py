@@ -40,6 +40,7 @@ from rclpy.signals import SignalHandlerOptions
 from rcl_interfaces.msg import IntegerRange, ParameterDescriptor
 
 from ilc_qp_ros_msgs_py import topics as contract
+from ilc_qp_ros_msgs_py.cli import print_usage, wants_help
 
 from .mcap_writer import BagError, BagWriter, QosPolicy, compressions_available, type_name_of
 
@@ -222,6 +223,11 @@ class TrialRecorder(Node):
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``trial_recorder``: record until SIGINT or SIGTERM, then finish the bag."""
     args = list(sys.argv if argv is None else argv)
+    if wants_help(args):
+        print_usage("trial_recorder", "Record the ILC topics of every trial to an MCAP bag (rosbag2 layout); "
+                    "Ctrl-C or SIGTERM finishes the file.",
+                    [("output", "bags/<time>", "folder (writes <folder>/<name>.mcap + metadata.yaml) or a .mcap path")])
+        return 0
     if not os.environ.get("AMENT_PREFIX_PATH"):
         os.environ["AMENT_PREFIX_PATH"] = sys.prefix  # message definitions of this environment
     stop = {"signal": None}

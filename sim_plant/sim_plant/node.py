@@ -58,6 +58,7 @@ from rclpy.parameter import Parameter
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
+from ilc_qp_ros_msgs_py.cli import print_usage, wants_help
 from ilc_qp_ros_msgs_py import (
     JOINT_STATES_TOPIC,
     PLANT_NODE_NAME,
@@ -317,6 +318,10 @@ class SimPlantNode(Node):
 
 def main(args: list[str] | None = None) -> int:
     """Entry point of ``sim_plant_node``; returns the process exit code (0 on Ctrl-C)."""
+    if wants_help(args):
+        print_usage("sim_plant_node", "The simulated one-link robot under feedback control, one trial per reference.",
+                    ((s.name, s.default, s.description) for s in param_specs().values()))
+        return 0
     rclpy.init(args=args)
     node = None
     code = 0
