@@ -186,7 +186,8 @@ class TrialRecorder(Node):
             received = int(info.get("received_timestamp") or 0) or time.time_ns()
             source = int(info.get("source_timestamp") or 0) or received
             if not bag.has_topic(topic):
-                bag.add_topic(topic, type_name, self._offered_qos(topic, type_name, own_qos))
+                qos, type_hash = self._offered_qos(topic, type_name, own_qos)
+                bag.add_topic(topic, type_name, qos, type_hash=type_hash)
             bag.write(topic, data, received, source)
             self._last_message = time.monotonic()
             if per_trial:
@@ -199,12 +200,17 @@ class TrialRecorder(Node):
 
         return on_message
 
-    def _offered_qos(self, topic: str, type_name: str, own_qos: Any) -> list[QosPolicy]:
-        """QoS profiles the topic's publishers offer (as rosbag2 records), else our own request."""
+    def _offered_qos(self, topic: str, type_name: str, own_qos: Any) -> tuple[list[QosPolicy], str | None]:
+        """QoS profiles the topic's publishers offer and their type hash (as rosbag2 records).
+
+        Without publisher information (not yet discovered) the subscription's own QoS,
+        and the type hash of the installed type description.
+        """
         infos = [i for i in self.get_publishers_info_by_topic(topic) if i.topic_type == type_name]
-        if infos:
-            return [QosPolicy.from_profile(i.qos_profile) for i in infos]
-        return [QosPolicy.from_profile(own_qos)]
+        if not infos:
+            return [QosPolicy.from_profile(own_qos)], None
+        hashes = {str(i.topic_type_hash) for i in infos if i.topic_type_hash.version >= 1}
+        return [QosPolicy.from_profile(i.qos_profile) for i in infos], (hashes.pop() if len(hashes) == 1 else None)
 
     def close(self) -> None:
         """Finish the bag: summary, footer and (bag folder) metadata.yaml. Idempotent."""
