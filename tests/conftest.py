@@ -9,11 +9,24 @@ import ros_helpers  # noqa: F401  (sets the ROS networking environment first)
 
 @pytest.fixture
 def ros_context():
-    """A fresh, initialised ``rclpy.Context``, shut down after the test."""
+    """A fresh, initialised ``rclpy.Context``, shut down after the test.
+
+    rclpy does not destroy a context's nodes at shutdown, and a node that lives on keeps
+    its DDS endpoints (latched references included) visible to later tests: nodes made
+    with ``ros_helpers.track(ctx, node)`` (or by ``ros_nodes``) are destroyed first.
+    """
     import rclpy
 
     with rclpy.Context() as ctx:
-        yield ctx
+        ctx.test_nodes = []
+        try:
+            yield ctx
+        finally:
+            for node in reversed(ctx.test_nodes):
+                try:
+                    node.destroy_node()
+                except Exception:  # noqa: BLE001 - already destroyed
+                    pass
 
 
 @pytest.fixture

@@ -83,6 +83,12 @@ def spin_until(
         executor.spin_once(timeout_sec=step_s)
 
 
+def track(context, node):
+    """Register ``node`` for destruction when the test's context ends (see conftest)."""
+    context.test_nodes.append(node)
+    return node
+
+
 def make_executor(context, nodes: Iterable = (), multi_threaded: bool = False):
     """An executor bound to ``context`` with ``nodes`` added."""
     from rclpy.executors import MultiThreadedExecutor, SingleThreadedExecutor

@@ -1,0 +1,210 @@
+"""The learning loop over ROS 2, end to end (issue: the ILC node).
+
+Outcomes are measured from the messages on the wire (trial records, references, the
+desired trajectory), not from the nodes' internals: the kept-sample RMS error falls
+>= 1000-fold within 12 trials, and every published reference keeps the torque that an
+independent lifting of the model predicts within the limits.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import rclpy
+import yaml
+from rclpy.executors import MultiThreadedExecutor
+from rclpy.parameter import Parameter
+from std_msgs.msg import Float64MultiArray
+
+import ros_helpers
+from ilc_qp_ros.core.lifting import lift
+from ilc_qp_ros.core.models import reference_loop
+from ilc_qp_ros.node import IlcNode
+from ilc_qp_ros_msgs_py import (
+    DESIRED_TOPIC,
+    REFERENCE_TOPIC,
+    TRIAL_RECORD_TOPIC,
+    decode_desired,
+    decode_reference,
+    decode_trial_record,
+    desired_qos,
+    encode_trial_record,
+    reference_qos,
+    trial_record_qos,
+)
+from sim_plant.node import SimPlantNode
+
+LIMIT = 115.0
+
+
+class Wire:
+    """Listens to the contract topics like an outside observer."""
+
+    def __init__(self, context, name="wire"):
+        self.node = ros_helpers.track(context, rclpy.create_node(name, context=context))
+        self.references: dict[int, np.ndarray] = {}
+        self.reference_msgs = 0
+        self.records = []
+        self.desired = None
+        self.node.create_subscription(Float64MultiArray, REFERENCE_TOPIC, self._ref, reference_qos())
+        self.node.create_subscription(Float64MultiArray, DESIRED_TOPIC, self._des, desired_qos())
+        self.node.create_subscription(Float64MultiArray, TRIAL_RECORD_TOPIC, self._rec, trial_record_qos())
+
+    def _ref(self, m):
+        r = decode_reference(m)
+        self.reference_msgs += 1
+        self.references[r.trial_index] = r.values
+
+    def _des(self, m):
+        self.desired = decode_desired(m).values
+
+    def _rec(self, m):
+        self.records.append(decode_trial_record(m))
+
+    def rms_kept(self):
+        """Kept-sample (y(2), y(4), ...) RMS error of each distinct trial, in trial order."""
+        seen, out = set(), []
+        for rec in self.records:
+            if rec.reference_index in seen:
+                continue
+            seen.add(rec.reference_index)
+            e = self.desired - rec.position[1:, 0]
+            out.append(float(np.sqrt(np.mean(e[1::2] ** 2))))
+        return out
+
+
+def predicted_peak(references: dict[int, np.ndarray], params: dict | None = None) -> float:
+    """Largest |u| an independent lifting of the model predicts for any published reference."""
+    params = params or {}
+    model = lift(reference_loop(params), len(next(iter(references.values()))))
+    return max(float(np.max(np.abs(model.Pz @ r + model.z_free))) for r in references.values())
+
+
+def run_loop(ctx, trials, ilc_params=(), plant_params=(), extra_nodes=(), timeout_s=60.0):
+    ilc = ros_helpers.track(ctx, IlcNode(context=ctx, parameter_overrides=[Parameter("max_trials", value=trials),
+                                                                             *ilc_params]))
+    plant = ros_helpers.track(ctx, SimPlantNode(context=ctx, parameter_overrides=list(plant_params)))
+    wire = Wire(ctx)
+    ex = MultiThreadedExecutor(num_threads=4, context=ctx)
+    for n in (ilc, plant, wire.node, *extra_nodes):
+        ex.add_node(n)
+    result = ros_helpers.spin_until(
+        ex, lambda: len({r.reference_index for r in wire.records}) >= trials and wire.desired is not None,
+        timeout_s, f"{trials} trials on the wire")
+    ex.shutdown()
+    return ilc, plant, wire, result
+
+
+def test_in_process_loop_converges_within_limits(ros_context):
+    ilc, plant, wire, result = run_loop(ros_context, 12)
+    assert result, str(result)
+    rms = wire.rms_kept()
+    assert rms[11] <= 1e-3 * rms[0], f"kept-sample RMS per trial: {rms}"
+    assert predicted_peak(wire.references) <= LIMIT * (1 + 1e-9)
+    for rec in wire.records:
+        assert np.max(np.abs(rec.applied_torque)) <= LIMIT * (1 + 1e-9)
+        assert np.max(np.abs(rec.demanded_torque)) <= LIMIT * (1 + 1e-9)
+    # pairing: one reference per trial index, every record answers a published reference
+    assert sorted({r.reference_index for r in wire.records}) == list(range(len(rms)))
+    assert ilc.supervisor.stopped.startswith("trial limit")
+
+
+def test_pairing_survives_repeated_references_and_duplicate_records(ros_context):
+    """The plant repeats the last reference on a period, and an injector re-sends old records."""
+    injector = ros_helpers.track(ros_context, rclpy.create_node("injector", context=ros_context))
+    pub = injector.create_publisher(Float64MultiArray, TRIAL_RECORD_TOPIC, trial_record_qos())
+    sent = []
+
+    def reinject():
+        if wire_ref[0] is not None and wire_ref[0].records:
+            pub.publish(encode_trial_record(wire_ref[0].records[0]))  # trial 0's record, again and again
+            sent.append(1)
+
+    wire_ref = [None]
+    injector.create_timer(0.02, reinject)
+    ilc = ros_helpers.track(ros_context, IlcNode(context=ros_context,
+                                                 parameter_overrides=[Parameter("max_trials", value=8)]))
+    plant = ros_helpers.track(ros_context, SimPlantNode(context=ros_context, parameter_overrides=[
+        Parameter("repeat_period", value=0.01), Parameter("real_time_factor", value=20.0)]))
+    wire = Wire(ros_context)
+    wire_ref[0] = wire
+    ex = MultiThreadedExecutor(num_threads=4, context=ros_context)
+    for n in (ilc, plant, wire.node, injector):
+        ex.add_node(n)
+    res = ros_helpers.spin_until(ex, lambda: ilc.supervisor.stopped != "", 60.0, "8 trials learned")
+    ex.shutdown()
+    assert res, str(res)
+    repeats = len(wire.records) - len({r.reference_index for r in wire.records})
+    assert sent and ilc.refused.get("stale", 0) >= 1, f"duplicates injected {len(sent)}, refused {ilc.refused}"
+    rms = ilc.supervisor.history
+    assert len(rms) == 8, f"one learning step per reference, got {len(rms)} ({repeats} repeats on the wire)"
+    assert rms[-1] <= 1e-3 * rms[0], rms
+    assert predicted_peak(wire.references) <= LIMIT * (1 + 1e-9)
+
+
+def test_a_user_changes_only_yaml(ros_context, tmp_path):
+    """Another inertia, other gains, another sample time and trial length: no code change."""
+    plant_yaml = tmp_path / "robot.yaml"
+    params = {"I": 4.0, "b": 0.5, "tau": 0.015, "Kp": 500.0, "Kv": 0.1, "T": 0.005, "p": 200,
+              "u_max": 60.0, "u_min": -60.0}
+    plant_yaml.write_text(yaml.safe_dump({"sim_plant": {"ros__parameters": params}}))
+    plant_overrides = [Parameter(k, value=v) for k, v in params.items()]
+    ilc, plant, wire, result = run_loop(
+        ros_context, 10, ilc_params=[Parameter("model_file", value=str(plant_yaml))], plant_params=plant_overrides)
+    assert result, str(result)
+    assert ilc.p == 200 and wire.desired.size == 200
+    rms = wire.rms_kept()
+    assert rms[9] <= 1e-3 * rms[0], rms
+    assert predicted_peak(wire.references, params) <= 60.0 * (1 + 1e-9)
+
+
+def test_two_real_processes_learn(processes, ros_context):
+    """sim_plant_node and ilc_node as separate processes, started as `ros2 run` would."""
+    from ament_index_python.packages import get_package_prefix
+
+    def exe(pkg, name):
+        return [sys.executable, str(Path(get_package_prefix(pkg)) / "lib" / pkg / name)]
+
+    wire = Wire(ros_context)
+    ex = ros_helpers.make_executor(ros_context, [wire.node])
+    processes.start("plant", exe("sim_plant", "sim_plant_node"))
+    processes.start("ilc", exe("ilc_qp_ros", "ilc_node") + ["--ros-args", "-p", "max_trials:=12"])
+    res = ros_helpers.spin_until(ex, lambda: len({r.reference_index for r in wire.records}) >= 12
+                                 and wire.desired is not None, 90.0, "12 trials from two processes")
+    ex.shutdown()
+    assert res, f"{res}\nplant log:\n{processes.log('plant')[-2000:]}\nilc log:\n{processes.log('ilc')[-2000:]}"
+    rms = wire.rms_kept()
+    assert rms[11] <= 1e-3 * rms[0], rms
+    assert predicted_peak(wire.references) <= LIMIT * (1 + 1e-9)
+    assert "trial 11:" in processes.log("ilc")
+
+
+def test_unconstrained_mode_warns_once_at_start(processes):
+    from ament_index_python.packages import get_package_prefix
+
+    exe = [sys.executable, str(Path(get_package_prefix("ilc_qp_ros")) / "lib" / "ilc_qp_ros" / "ilc_node")]
+    proc = processes.start("ilc", exe + ["--ros-args", "-p", "constrained:=false"])
+    deadline = time.monotonic() + 30
+    while "ILC ready" not in processes.log("ilc") and time.monotonic() < deadline and proc.poll() is None:
+        time.sleep(0.1)
+    ros_helpers.stop_process(proc)
+    log = processes.log("ilc")
+    assert log.count("may command the actuator past") == 1, log
+    assert "UNCONSTRAINED" in log
+
+
+@pytest.mark.parametrize("bad, needle", [
+    ({"u_min": 100.0, "u_max": 50.0}, "u_min"),
+    ({"s": -1.0}, "s"),
+    ({"law": "newton"}, "law"),
+])
+def test_invalid_parameters_fail_fast_naming_the_parameter(ros_context, bad, needle):
+    from ilc_qp_ros.settings import SettingsError
+
+    with pytest.raises((SettingsError, Exception)) as info:
+        IlcNode(context=ros_context, parameter_overrides=[Parameter(k, value=v) for k, v in bad.items()])
+    assert needle in str(info.value)
