@@ -79,6 +79,11 @@ __all__ = [
 ]
 
 
+#: A sample counts as saturated when the clamp removes more than this fraction of the
+#: limit magnitude from the torque (the clamp itself always acts, however small the excess).
+SATURATION_RTOL = 1e-9
+
+
 class InvalidReferenceError(ValueError):
     """A reference trajectory has the wrong shape or non-finite values."""
 
@@ -120,7 +125,9 @@ class TrialResult:
         command: ``(p,)`` N m, controller output w(k), held over [kT, (k+1)T).
         saturated: ``(S,)`` bool; saturated[k] (k >= 1) is True when the clamp was
             engaged at some instant of the interval ((k-1)T, kT] that ends at
-            sample k; saturated[0] is False (no interval precedes the reset).
+            sample k and took off more than SATURATION_RTOL of the limit (roundoff
+            at a limit the torque rides exactly is not saturation); saturated[0] is
+            False (no interval precedes the reset).
         intersample: the substep-grid solution, if requested.
     """
 
@@ -249,11 +256,13 @@ class _Controller:
 class _Interval:
     """The closed-form actuator on one sample interval: u(s), s in [0, T], and its clamp."""
 
-    __slots__ = ("w", "u0", "tau", "lo", "hi", "t_clamp", "limit", "u_end")
+    __slots__ = ("w", "u0", "tau", "lo", "hi", "t_clamp", "limit", "u_end", "excess")
 
     def __init__(self, w: float, u0: float, T: float, tau: float, lo: float, hi: float) -> None:
         self.w, self.u0, self.tau, self.lo, self.hi = w, u0, tau, lo, hi
         free_end = w + (u0 - w) * math.exp(-T / tau)
+        #: how far the unclamped lag would end beyond the limit, N m (0 when it does not)
+        self.excess = max(free_end - hi, lo - free_end, 0.0)
         if free_end > hi:
             self.limit = hi
         elif free_end < lo:
@@ -371,6 +380,7 @@ def simulate_trial(params: PlantParams, reference: ArrayLike, *,
     ud_out = np.empty(p + 1)
     w_out = np.empty(p)
     sat = np.zeros(p + 1, dtype=bool)
+    sat_scale = max(abs(P.u_max), abs(P.u_min), 1.0)
     fine = None
     if record_intersample:
         fine = {k: np.empty(p * S + 1) for k in ("q", "v", "u", "ud")}
@@ -394,7 +404,9 @@ def simulate_trial(params: PlantParams, reference: ArrayLike, *,
         w = ctrl.output(r[k], q + n[k])
         w_out[k] = w
         iv = _Interval(w, u, T, P.tau, P.u_min, P.u_max)
-        sat[k + 1] = iv.limit is not None and iv.t_clamp < T
+        # Flag the sample only when the clamp takes off more than roundoff: a trajectory that
+        # rides the limit exactly (as the constrained ILC's does) ends on it to ~1e-13 N m.
+        sat[k + 1] = iv.limit is not None and iv.t_clamp < T and iv.excess > SATURATION_RTOL * sat_scale
         if exact is not None:
             x0 = np.array([q, v, u])
             x_clamp = exact.at(x0, iv, iv.t_clamp, None) if iv.limit is not None else None
