@@ -35,7 +35,8 @@ def learn(trials: int, **settings):
         y, z = res.measured[1:], res.demanded_torque[1:]
         e = learner.error(y)
         log.append(dict(rms=learner.rms_kept(e), rms_all=float(np.sqrt(np.mean(e**2))),
-                        applied=res.peak_applied, demanded=res.peak_demanded, r=r.copy()))
+                        applied=res.peak_applied, demanded=res.peak_demanded, r=r.copy(),
+                        saturated=res.saturated_samples))
         r_next, result = learner.update(y, z)
         if r_next is not None:
             _, z_pred = learner.predict(r_next)
@@ -48,6 +49,7 @@ def test_unconstrained_law_drives_the_demanded_torque_past_the_limit():
     _, log = learn(6, constrained=False)
     demanded = [t["demanded"] for t in log]
     assert max(demanded) > LIMIT + 1.0, f"peak demanded torques {demanded}"
+    assert max(t["saturated"] for t in log) > 0, "the overdriven actuator must clamp"
     assert all(t["applied"] <= LIMIT + TOL for t in log), "the physical actuator never exceeds its limit"
 
 
@@ -58,6 +60,7 @@ def test_constrained_quadratic_cost_stays_within_limits_and_cuts_error_1000_fold
         assert t["applied"] <= LIMIT + TOL, f"trial {j}: applied {t['applied']}"
         assert t["demanded"] <= LIMIT + TOL, f"trial {j}: demanded {t['demanded']}"
         assert t.get("predicted_next", 0.0) <= LIMIT + TOL
+        assert t["saturated"] == 0, f"trial {j}: the actuator clamped in {t['saturated']} samples"
     ratio = log[-1]["rms"] / log[0]["rms"]
     assert ratio <= 1e-3, f"RMS at kept samples fell only {1 / ratio:.0f}-fold: {[t['rms'] for t in log]}"
 
