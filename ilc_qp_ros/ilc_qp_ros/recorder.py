@@ -42,7 +42,7 @@ from rcl_interfaces.msg import IntegerRange, ParameterDescriptor
 from ilc_qp_ros_msgs_py import topics as contract
 from ilc_qp_ros_msgs_py.cli import print_usage, wants_help
 
-from .mcap_writer import BagError, BagWriter, QosPolicy, compressions_available, type_name_of
+from .mcap_writer import BagError, BagWriter, DefinitionNotFoundError, QosPolicy, compressions_available, type_name_of
 
 __all__ = ["TrialRecorder", "main", "resolve_output"]
 
@@ -187,7 +187,11 @@ class TrialRecorder(Node):
             source = int(info.get("source_timestamp") or 0) or received
             if not bag.has_topic(topic):
                 qos, type_hash = self._offered_qos(topic, type_name, own_qos)
-                bag.add_topic(topic, type_name, qos, type_hash=type_hash)
+                try:
+                    bag.add_topic(topic, type_name, qos, type_hash=type_hash)
+                except DefinitionNotFoundError as exc:  # record anyway, as rosbag2 does
+                    self.get_logger().warning(f"{exc}; {topic} is recorded with an empty schema")
+                    bag.add_topic(topic, type_name, qos, type_hash=type_hash, message_definition="")
             bag.write(topic, data, received, source)
             self._last_message = time.monotonic()
             if per_trial:
