@@ -458,6 +458,7 @@ class BagWriter:
         self._stream: IO[bytes] = open(self.path, "wb" if overwrite else "xb")
         self._writer = Writer(self._stream, chunk_size=int(chunk_size), compression=_COMPRESSION[compression])
         self._writer.start(profile="ros2", library=library)
+        self._stream.flush()  # a process killed before its first chunk still leaves an MCAP header
         self._schemas: dict[str, int] = {}
         self._topics: dict[str, _Topic] = {}
         self._stats = _Stats()
