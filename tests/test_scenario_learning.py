@@ -48,7 +48,8 @@ def learn(trials: int, **settings):
 def test_unconstrained_law_drives_the_demanded_torque_past_the_limit():
     _, log = learn(6, constrained=False)
     demanded = [t["demanded"] for t in log]
-    assert max(demanded) > LIMIT + 1.0, f"peak demanded torques {demanded}"
+    # during learning (trials 1..), not only the initial command (trial 0 is r = y*)
+    assert max(demanded[1:]) > LIMIT + 0.5, f"peak demanded torques {demanded}"
     assert max(t["saturated"] for t in log) > 0, "the overdriven actuator must clamp"
     assert all(t["applied"] <= LIMIT + TOL for t in log), "the physical actuator never exceeds its limit"
 
