@@ -396,8 +396,10 @@ def _wait_for_log(processes, name, text, executor, timeout_s=20.0):
 
 
 def _start_recorder(processes, out: Path):
+    # Default joint-state depth (1000): headroom, so a recorder slowed by a loaded machine
+    # does not lose samples of a trial published in one burst.
     return processes.start("recorder", [sys.executable, "-m", "ilc_qp_ros.recorder", "--ros-args",
-                                        "-p", f"output:={out}", "-p", f"samples_per_trial:={P + 1}"])
+                                        "-p", f"output:={out}"])
 
 
 def test_recorder_process_stopped_by_sigterm_mid_trial_keeps_every_trial(ros_context, executor, processes, tmp_path):
