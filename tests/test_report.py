@@ -179,6 +179,12 @@ def test_limits_inferred_from_saturated_samples_or_given(tmp_path):
     write_bag(folder, diagnostics_limits=False)
     contents = read_bag(folder)
     assert contents.torque_limits == (-LIMIT, LIMIT) and contents.limits_source == "saturated samples"
+    from matplotlib.figure import Figure
+
+    contents.torque_limits = None  # a constrained run never clamps: nothing to infer from
+    ax = Figure().add_subplot()
+    draw_torque(ax, contents)
+    assert any("not in the bag" in t.get_text() for t in ax.texts)
     given = read_bag(folder, torque_limits=(-12.0, 11.0), sample_time_s=0.02)
     assert given.torque_limits == (-12.0, 11.0) and given.sample_time_s == 0.02
     with pytest.raises(BagError, match="lower < upper"):

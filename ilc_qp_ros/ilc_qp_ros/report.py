@@ -432,6 +432,9 @@ def draw_torque(ax, contents: BagContents, joint: int = 0) -> None:
             ax.axhline(v, color="black", lw=1.4, ls=(0, (6, 3)), zorder=6)
         handles.append(Line2D([], [], color="black", lw=1.4, ls=(0, (6, 3)),
                               label=f"limits {lo:g} / {hi:g} N m"))
+    else:
+        ax.text(0.99, 0.01, "torque limits not in the bag (ilc_report --torque-limits LO HI)",
+                transform=ax.transAxes, ha="right", va="bottom", fontsize=7, color="0.35")
     ax.set_xlabel(_time_label(contents))
     ax.set_ylabel("actuator torque (N m)")
     ax.set_title(f"Torque per trial ({_shown_note(contents, shown)})")
