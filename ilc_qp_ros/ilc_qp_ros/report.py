@@ -61,7 +61,7 @@ __all__ = [
 
 #: Colours of the paper's figures: desired blue, commands green, outputs red.
 DESIRED_COLOUR = "tab:blue"
-MAX_TRIALS_DRAWN = 12
+MAX_TRIALS_DRAWN = 16
 
 
 @dataclass
