@@ -225,8 +225,10 @@ class IlcNode(Node):
                 self.reference = r_next
                 message = f"max predicted |u| {float(np.max(np.abs(res.z_predicted))) if res.z_predicted is not None else math.nan:.2f} N m"
         self.index = trial + 1
+        lo, hi = d.u_limits
         extra = {"learning": "stopped" if stop else "on", "law": self.settings.law,
-                 "constrained": str(self.settings.constrained).lower(), "reference_index": str(trial)}
+                 "constrained": str(self.settings.constrained).lower(), "reference_index": str(trial),
+                 "torque_lower": repr(lo), "torque_upper": repr(hi)}
         self._publish_diag(TrialDiagnostics(trial, rms_kept, rms_all, applied, demanded, saturated, status, iters,
                                             ms, level, message, extra))
         self.get_logger().info(
