@@ -276,3 +276,19 @@ def test_process_loads_params_file_logs_rejections_and_stops_cleanly(ros_context
     assert f"expected {P_TEST} samples, got {P_TEST - 2}" in log
     assert "shut down after 1 trial(s)" in log
     assert "Traceback" not in log, log
+
+
+def test_long_trial_is_published_in_order_in_chunks(ros_context, executor):
+    """p = 3000: a first burst then timer-paced chunks; every sample arrives, in order,
+    to a subscriber in the same executor, and the record follows the last one."""
+    p = 3000
+    plant = plant_node(ros_context, p=p)
+    peer = Peer(ros_context, p)
+    executor.add_node(plant)
+    executor.add_node(peer.node)
+    connected(peer, executor)
+    peer.send(1, rise(p))
+    spin(executor, lambda: bool(peer.records), "long trial", timeout=30.0)
+    assert len(peer.joints) == p + 1
+    np.testing.assert_array_equal(np.diff([j.stamp_ns for j in peer.joints]), 10_000_000)
+    np.testing.assert_array_equal([j.position[0] for j in peer.joints], peer.records[0].position[:, 0])

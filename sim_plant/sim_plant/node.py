@@ -81,8 +81,16 @@ __all__ = ["SimPlantNode", "descriptor_for", "main"]
 
 #: Minimum seconds between two warnings of the same kind of rejected reference.
 REJECT_LOG_PERIOD_S = 2.0
-#: Service-timer period for paced trials and repeats, s.
+#: Service-timer period for paced trials, repeats and chunked publishing, s.
 TICK_S = 0.005
+#: Joint-state messages published in the callback that starts a trial (at most), and in
+#: each later service-timer callback. Long trials thus go out at <= PUBLISH_CHUNK/TICK_S
+#: (4,000 samples/s) after a first burst, so that a subscriber in the same executor keeps
+#: up: rclpy takes one message per subscription per wait cycle, and Fast DDS holds at most
+#: 5000 unread samples per reader by default whatever the QoS depth (an in-process reader
+#: that falls further behind loses samples and stalls).
+PUBLISH_BURST = 1000
+PUBLISH_CHUNK = 20
 
 _ROS_TYPES = {float: ParameterType.PARAMETER_DOUBLE, int: ParameterType.PARAMETER_INTEGER,
               str: ParameterType.PARAMETER_STRING, bool: ParameterType.PARAMETER_BOOL}
@@ -286,11 +294,8 @@ class SimPlantNode(Node):
             f"{result.saturated_samples} saturated sample(s), simulated in "
             f"{1e3 * (time.monotonic() - wall0):.1f} ms")
         self._active = active
-        if P.real_time_factor > 0.0:
-            self._update_timer()
-            self._publish_due(time.monotonic())
-        else:
-            self._publish_due(float("inf"))
+        self._publish_due(time.monotonic())
+        self._update_timer()
 
     def _publish_due(self, now: float) -> None:
         a = self._active
@@ -298,10 +303,10 @@ class SimPlantNode(Node):
         P = self._plant.params
         res = a.result
         T_ns = round(P.T * 1e9)
-        if P.real_time_factor > 0.0 and np.isfinite(now):
-            last_k = min(res.p, int((now - a.wall0) * P.real_time_factor / P.T + 1e-9))
-        else:
-            last_k = res.p
+        last_k = res.p
+        if P.real_time_factor > 0.0:
+            last_k = min(last_k, int((now - a.wall0) * P.real_time_factor / P.T + 1e-9))
+        last_k = min(last_k, a.next_k + (PUBLISH_CHUNK if a.next_k else PUBLISH_BURST) - 1)
         names = [P.joint_name]
         for k in range(a.next_k, last_k + 1):
             self._pub_js.publish(encode_joint_state(
