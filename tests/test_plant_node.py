@@ -280,7 +280,8 @@ def test_process_loads_params_file_logs_rejections_and_stops_cleanly(ros_context
 
 def test_long_trial_is_published_in_order_in_chunks(ros_context, executor):
     """p = 3000: a first burst then timer-paced chunks; every sample arrives, in order,
-    to a subscriber in the same executor, and the record follows the last one."""
+    to a subscriber in the same executor (topics are not ordered among themselves, so
+    the record may be taken before the last joint states)."""
     p = 3000
     plant = plant_node(ros_context, p=p)
     peer = Peer(ros_context, p)
@@ -288,7 +289,7 @@ def test_long_trial_is_published_in_order_in_chunks(ros_context, executor):
     executor.add_node(peer.node)
     connected(peer, executor)
     peer.send(1, rise(p))
-    spin(executor, lambda: bool(peer.records), "long trial", timeout=30.0)
+    spin(executor, lambda: peer.records and len(peer.joints) >= p + 1, "long trial", timeout=30.0)
     assert len(peer.joints) == p + 1
     np.testing.assert_array_equal(np.diff([j.stamp_ns for j in peer.joints]), 10_000_000)
     np.testing.assert_array_equal([j.position[0] for j in peer.joints], peer.records[0].position[:, 0])
