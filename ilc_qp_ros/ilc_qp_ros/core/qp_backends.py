@@ -432,9 +432,11 @@ class AutoSolver:
     """Chooses a backend by problem size at ``setup`` and falls back when it fails.
 
     n <= ``dense_max_n`` (default :data:`AUTO_DENSE_MAX_N`, from the benchmark): DAQP, falling
-    back to Clarabel; larger: Clarabel, falling back to OSQP. The fallback is set up on the
-    first failure (the same H, A) and the trial is solved again with it; the result's
-    ``info["backend"]`` says which backend produced it. ``chosen`` names the primary.
+    back to the active-set backend PDAS; larger: PDAS (exact, warm-started, sparse LU),
+    falling back to Clarabel. The fallback is set up on the first failure (the same H, A)
+    and the trial is solved again with it; ``info["backend"]`` says which backend produced
+    the result, ``chosen`` names the primary. ``primary`` / ``fallback`` (names or QPSolver
+    instances) override the choice.
 
     For long trials (p in the thousands) the condensed problem itself is the bottleneck
     (dense p x p H and A); use the non-condensed formulation of ``core/sparse.py``.
@@ -442,39 +444,44 @@ class AutoSolver:
 
     name = "auto"
 
-    def __init__(self, dense_max_n: int = AUTO_DENSE_MAX_N, primary: str | None = None,
-                 fallback: str | None = None) -> None:
+    def __init__(self, dense_max_n: int = AUTO_DENSE_MAX_N, primary: str | QPSolver | None = None,
+                 fallback: str | QPSolver | None = None) -> None:
         self.dense_max_n = int(dense_max_n)
-        self._primary_name = primary
-        self._fallback_name = fallback
+        self._primary_spec = primary
+        self._fallback_spec = fallback
         self.chosen = ""
+        self._fallback_name = ""
         self._primary: QPSolver | None = None
         self._fallback: QPSolver | None = None
         self._data: tuple[Any, Any, np.ndarray, np.ndarray] | None = None
         self.fallbacks_used = 0
 
     @staticmethod
-    def _make(name: str) -> QPSolver:
+    def _make(spec: str | QPSolver) -> QPSolver:
+        if not isinstance(spec, str):
+            return spec
         from .qp import OSQPSolver
 
-        return {"daqp": DAQPSolver, "clarabel": ClarabelSolver, "osqp": OSQPSolver}[name]()
+        table = {"daqp": DAQPSolver, "clarabel": ClarabelSolver, "osqp": OSQPSolver, "pdas": PDASSolver}
+        if spec not in table:
+            raise QPSetupError(f"AutoSolver: unknown backend {spec!r}; known: {sorted(table)}")
+        return table[spec]()
 
     def choose(self, n: int) -> tuple[str, str]:
         """(primary, fallback) backend names for n variables."""
-        if self._primary_name:
-            prim = self._primary_name
-        else:
-            prim = "daqp" if n <= self.dense_max_n else "clarabel"
-        fb = self._fallback_name or ("clarabel" if prim != "clarabel" else "osqp")
+        prim = "daqp" if n <= self.dense_max_n else "pdas"
+        fb = "pdas" if prim == "daqp" else "clarabel"
         return prim, fb
 
     def setup(self, H: Any, A: Any, l: np.ndarray, u: np.ndarray) -> None:
-        n = H.shape[0]
-        prim, fb = self.choose(n)
-        self.chosen = prim
-        self._fallback_name_used = fb
-        self._primary = self._make(prim)
-        self._primary.setup(H, A, l, u)
+        prim, fb = self.choose(H.shape[0])
+        primary = self._make(self._primary_spec if self._primary_spec is not None else prim)
+        self._fallback_spec_now = self._fallback_spec if self._fallback_spec is not None else fb
+        self.chosen = primary.name
+        self._fallback_name = (self._fallback_spec_now if isinstance(self._fallback_spec_now, str)
+                               else self._fallback_spec_now.name)
+        primary.setup(H, A, l, u)
+        self._primary = primary
         self._fallback = None
         self._data = (H, A, l, u)
 
@@ -487,12 +494,12 @@ class AutoSolver:
             return res
         if self._fallback is None:
             H, A, l0, u0 = self._data
-            self._fallback = self._make(self._fallback_name_used)
+            self._fallback = self._make(self._fallback_spec_now)
             self._fallback.setup(H, A, l0 if l is None else l, u0 if u is None else u)
         res2 = self._fallback.solve(g, l, u)
         self.fallbacks_used += 1
-        res2.info["backend"] = self._fallback_name_used
-        res2.message = f"{self.chosen} failed ({res.status}: {res.message}); {self._fallback_name_used}: {res2.message}"
+        res2.info["backend"] = self._fallback_name
+        res2.message = f"{self.chosen} failed ({res.status}: {res.message}); {self._fallback_name}: {res2.message}"
         res2.solve_time_s += res.solve_time_s
         res2.iterations += res.iterations
         return res2

@@ -1,0 +1,236 @@
+"""QP backends (core/qp_backends.py): DAQP, Clarabel, the active-set (PDAS) backend, auto.
+
+Every backend is checked against the KKT conditions (qp.kkt_residual) and against the
+others. Tolerances, and why:
+* DAQP and PDAS end on an exact solve of the KKT system of the final active set, so their
+  answers satisfy the KKT conditions to rounding error and agree with each other to
+  ~eps * cond(KKT): we ask 1e-8 relative on well-conditioned random QPs and 1e-7 on the
+  reference-loop QP (s = 1e-6, condition number of H ~ 5e5).
+* Clarabel stops at its tolerance (1e-10): its step is accurate to about tol / lambda_min(H),
+  so it is compared on well-conditioned QPs only (1e-6 relative), and on the reference QP
+  through its own KKT residual and feasibility.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+
+from ilc_qp_ros.core.qp import QPSetupError, QPSolver, kkt_residual
+from ilc_qp_ros.core.qp_backends import (
+    AutoSolver,
+    ClarabelSolver,
+    DAQPSolver,
+    PDASSolver,
+    pdas,
+    refine_active_set,
+)
+
+pytest.importorskip("daqp")
+pytest.importorskip("clarabel")
+
+
+def random_qp(rng: np.random.Generator, n: int = 12, m: int = 20, n_eq: int = 2, n_bounds: int = 4):
+    """A strictly convex QP with active inequalities, equalities, simple bounds and an infinite side."""
+    M = rng.standard_normal((n, n))
+    H = M @ M.T + 0.5 * np.eye(n)
+    g = 3.0 * rng.standard_normal(n)
+    A = rng.standard_normal((m, n))
+    l = -rng.uniform(0.2, 1.0, m)
+    u = rng.uniform(0.2, 1.0, m)
+    l[0] = -np.inf                       # one-sided row
+    u[1] = np.inf
+    eq = rng.choice(np.arange(2, m), n_eq, replace=False)
+    x_feas = np.linalg.lstsq(A[eq], np.zeros(n_eq), rcond=None)[0]
+    l[eq] = u[eq] = A[eq] @ x_feas       # feasible equalities (x = 0 solves them)
+    # simple bound rows (one nonzero each), DAQP's bounds
+    cols = rng.choice(n, n_bounds, replace=False)
+    B = np.zeros((n_bounds, n))
+    B[np.arange(n_bounds), cols] = rng.choice([-2.0, 1.5], n_bounds)
+    A = np.vstack([A, B])
+    l = np.concatenate([l, -np.full(n_bounds, 0.3)])
+    u = np.concatenate([u, np.full(n_bounds, 0.3)])
+    return H, g, A, l, u
+
+
+def check_kkt(H, g, A, l, u, res, *, rel=1e-8):
+    assert res.ok, res.message
+    k = kkt_residual(H, g, A, l, u, res.x, res.y)
+    assert k.stationarity <= rel * k.scale
+    assert k.primal <= rel * max(1.0, np.max(np.abs(A @ res.x)))
+    assert k.complementarity <= rel * k.scale
+    assert k.dual_sign <= rel * k.scale
+    return k
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_backends_agree_with_kkt_and_each_other_on_random_qps(seed):
+    rng = np.random.default_rng(seed)
+    H, g, A, l, u = random_qp(rng)
+    answers = {}
+    for solver in (DAQPSolver(), ClarabelSolver(), PDASSolver(), AutoSolver()):
+        solver.setup(H, A, l, u)
+        res = solver.solve(g, l, u)
+        check_kkt(H, g, A, l, u, res, rel=1e-7 if solver.name == "clarabel" else 1e-9)
+        answers[solver.name] = res.x
+    x_ref = answers["daqp"]
+    active = np.isclose(A @ x_ref, u, atol=1e-9) | np.isclose(A @ x_ref, l, atol=1e-9)
+    assert active.sum() >= 3, "the test QP must have active rows"
+    scale = max(1.0, np.max(np.abs(x_ref)))
+    assert np.max(np.abs(answers["pdas"] - x_ref)) <= 1e-8 * scale
+    assert np.max(np.abs(answers["auto"] - x_ref)) <= 1e-8 * scale
+    assert np.max(np.abs(answers["clarabel"] - x_ref)) <= 1e-6 * scale
+
+
+def test_sparse_and_dense_inputs_give_the_same_answer():
+    rng = np.random.default_rng(11)
+    H, g, A, l, u = random_qp(rng)
+    for cls in (DAQPSolver, ClarabelSolver, PDASSolver):
+        a, b = cls(), cls()
+        a.setup(H, A, l, u)
+        b.setup(sp.csc_matrix(H), sp.csr_matrix(A), l, u)
+        xa, xb = a.solve(g).x, b.solve(g).x
+        assert np.max(np.abs(xa - xb)) <= 1e-7 * max(1.0, np.max(np.abs(xa)))
+
+
+def test_per_trial_updates_match_fresh_solves_and_warm_start_helps():
+    rng = np.random.default_rng(3)
+    H, g, A, l, u = random_qp(rng, n=20, m=40, n_eq=0, n_bounds=0)
+    daqp_, pd = DAQPSolver(), PDASSolver()
+    daqp_.setup(H, A, l, u)
+    pd.setup(H, A, l, u)
+    first = pd.solve(g, l, u)
+    daqp_.solve(g, l, u)
+    for trial in range(4):
+        g2 = g * (1.0 + 0.01 * rng.standard_normal(g.size))
+        l2, u2 = l * (1 + 0.005 * trial), u * (1 + 0.005 * trial)
+        fresh = DAQPSolver()
+        fresh.setup(H, A, l2, u2)
+        x_ref = fresh.solve(g2).x
+        for s in (daqp_, pd):
+            res = s.solve(g2, l2, u2)
+            check_kkt(H, g2, A, l2, u2, res, rel=1e-9)
+            assert np.max(np.abs(res.x - x_ref)) <= 1e-8 * max(1.0, np.max(np.abs(x_ref)))
+    # the same data again: the warm-started active set is already optimal
+    again = pd.solve(g2, l2, u2)
+    assert again.iterations == 1 and first.iterations >= 1
+    assert daqp_.solve(g2, l2, u2).iterations <= 1
+
+
+def reference_qp(p: int = 100, s: float = 1e-6, trial: int = 1):
+    """The condensed QP of the reference loop (Eqs. 28-29 with Eq. 31) at a learning trial."""
+    from ilc_qp_ros.core.deletion import Deletion
+    from ilc_qp_ros.core.lifting import lift
+    from ilc_qp_ros.core.models import reference_loop
+    from ilc_qp_ros.core.trajectory import optimal_rotation
+
+    lm = lift(reference_loop(), p)
+    ystar = optimal_rotation(10.0, 1.0, 0.02, 0.01, p, 115.0).q[1:]
+    dl = Deletion.every_other(p)
+    PD = dl.rows(lm.P)
+    H = PD.T @ PD + s * np.eye(p)
+    A = np.vstack([lm.Pz, np.eye(p)])
+    r = ystar.copy()
+    solver = DAQPSolver()
+    solver.setup(H, A, -np.ones(2 * p), np.ones(2 * p))
+    for _ in range(trial + 1):
+        e = ystar - (lm.P @ r + lm.y_free)
+        z = lm.Pz @ r + lm.z_free
+        g = -PD.T @ dl.apply(e)
+        l = np.concatenate([-115.0 - z, -np.ones(p)])
+        u = np.concatenate([115.0 - z, np.ones(p)])
+        res = solver.solve(g, l, u)
+        assert res.ok, res.message
+        r = r + res.x
+    return H, g, A, l, u, res
+
+
+@pytest.mark.parametrize("trial", [0, 2])
+def test_reference_loop_qp_all_backends(trial):
+    H, g, A, l, u, ref = reference_qp(trial=trial)
+    check_kkt(H, g, A, l, u, ref, rel=1e-10)
+    x_ref = ref.x
+    n_active = int(np.sum(np.abs(ref.y) > 0))
+    assert n_active >= 20  # the torque limit is active on about a third of the trial
+    pd = PDASSolver()
+    pd.setup(H, A, l, u)
+    res = pd.solve(g, l, u)
+    check_kkt(H, g, A, l, u, res, rel=1e-10)
+    assert np.max(np.abs(res.x - x_ref)) <= 1e-7 * np.max(np.abs(x_ref))
+    # Clarabel: an answer within its tolerances, feasible to 1e-9 of the 115 N m limit, but
+    # its step is only as accurate as tol / s, so refine it on its active set for the step
+    cl = ClarabelSolver(residual_tol=1e-5)
+    cl.setup(H, A, l, u)
+    raw = cl.solve(g, l, u)
+    if raw.ok:
+        Ax = A @ raw.x
+        assert np.max(np.maximum(l - Ax, Ax - u)[:100]) <= 1e-9 * 115.0
+        out = refine_active_set(H, g, A, l, u, raw.x, raw.y)
+        if out.converged:
+            assert np.max(np.abs(out.x - x_ref)) <= 1e-7 * np.max(np.abs(x_ref))
+    else:
+        assert raw.status in ("solved inaccurate", "insufficient progress", "residual check failed")
+
+
+def test_pdas_from_empty_set_reaches_the_exact_optimum():
+    H, g, A, l, u, ref = reference_qp(trial=0)
+    m = A.shape[0]
+    out = pdas(H, g, A, l, u, np.zeros(m, bool), np.zeros(m, bool))
+    assert out.converged and out.iterations >= 2
+    assert np.max(np.abs(out.x - ref.x)) <= 1e-7 * np.max(np.abs(ref.x))
+
+
+def test_infeasible_problems_are_reported_not_raised():
+    H = np.eye(2)
+    A = np.array([[1.0, 0.0], [1.0, 0.0], [0.0, 1.0]])
+    l0, u0 = -np.ones(3), np.ones(3)
+    bad_l = np.array([1.0, -np.inf, 0.0])
+    bad_u = np.array([2.0, 0.0, 2.0])          # x0 >= 1 and x0 <= 0
+    for s in (DAQPSolver(), ClarabelSolver(), PDASSolver(), AutoSolver()):
+        s.setup(H, A, l0, u0)
+        res = s.solve(np.array([1.0, 1.0]), bad_l, bad_u)
+        assert not res.ok and res.x is None, s.name
+        assert "infeasible" in res.status or res.status in ("cycling", "solver failed"), (s.name, res.status)
+        good = s.solve(np.array([2.0, 1.0]), np.array([-1.0, -np.inf, 0.0]), bad_u)  # non-degenerate
+        assert good.ok, (s.name, good.message)
+        np.testing.assert_allclose(good.x, [-1.0, 0.0], atol=1e-7)
+        inv = s.solve(np.zeros(2), np.array([2.0, -1.0, -1.0]), np.ones(3))
+        assert not inv.ok and inv.status == "invalid bounds"
+
+
+def test_auto_chooses_by_size_and_falls_back():
+    auto = AutoSolver(dense_max_n=10)
+    rng = np.random.default_rng(0)
+    H, g, A, l, u = random_qp(rng, n=8)
+    auto.setup(H, A, l, u)
+    assert auto.chosen == "daqp"
+    H2, g2, A2, l2, u2 = random_qp(rng, n=14)
+    auto.setup(H2, A2, l2, u2)
+    assert auto.chosen == "pdas"
+    # a primary that cannot finish (one iteration allowed) hands the trial to the fallback
+    forced = AutoSolver(primary=DAQPSolver(iter_limit=1), fallback="pdas")
+    forced.setup(H, A, l, u)
+    res = forced.solve(g, l, u)
+    check_kkt(H, g, A, l, u, res, rel=1e-9)
+    assert res.info["backend"] == "pdas" and forced.fallbacks_used == 1
+
+
+def test_protocol_and_bad_input():
+    for cls in (DAQPSolver, ClarabelSolver, PDASSolver, AutoSolver):
+        s = cls()
+        assert isinstance(s, QPSolver)
+        with pytest.raises(QPSetupError, match="before setup"):
+            s.solve(np.zeros(2))
+    with pytest.raises(QPSetupError, match="unknown settings"):
+        DAQPSolver(primal_tolerance=1.0)
+    with pytest.raises(QPSetupError, match="unknown settings"):
+        ClarabelSolver(tolerance=1.0)
+    with pytest.raises(QPSetupError, match="symmetric"):
+        DAQPSolver().setup(np.array([[1.0, 1.0], [0.0, 1.0]]), np.eye(2), -np.ones(2), np.ones(2))
+    with pytest.raises(QPSetupError, match="columns"):
+        ClarabelSolver().setup(np.eye(2), np.eye(3), -np.ones(3), np.ones(3))
+    with pytest.raises(QPSetupError, match="shape"):
+        PDASSolver().setup(np.eye(2), np.eye(2), -np.ones(3), np.ones(2))
+    with pytest.raises(QPSetupError, match="l > u"):
+        DAQPSolver().setup(np.eye(2), np.eye(2), np.ones(2), -np.ones(2))
