@@ -59,6 +59,10 @@ def desired_qos() -> QoSProfile:
 def joint_states_qos(samples_per_trial: int) -> QoSProfile:
     """QoS of ``/joint_states``: reliable, depth >= one trial's samples.
 
+    Fast DDS keeps at most 5000 unread samples per reader whatever the depth, so a
+    subscriber of a trial longer than that must keep up (sim_plant paces its bursts);
+    the per-trial record is the authoritative copy of a trial either way.
+
     Args:
         samples_per_trial: messages published per trial (p + 1 with the
             initial sample).
