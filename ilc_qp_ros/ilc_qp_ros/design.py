@@ -153,6 +153,51 @@ def _kept(p: int, deletion: str) -> int:
     return p // 2 if deletion == "every_other" else p
 
 
+# ------------------------------------------------------------------------------ plausibility
+
+
+#: The demanded torque may exceed the applied-torque bound this many times: a mismatched or
+#: saturating loop legitimately demands far more than the actuator can deliver.
+DEMANDED_FACTOR = 100.0
+
+
+@dataclass(frozen=True)
+class Plausibility:
+    """Bounds beyond which a trial record cannot come from the physical loop; such records are refused.
+
+    Attributes:
+        position: largest plausible |q(k)|, rad.
+        torque: largest plausible |applied torque|, N m (the demanded torque may reach
+            ``DEMANDED_FACTOR`` times it).
+    """
+
+    position: float
+    torque: float
+
+    def check(self, position: np.ndarray, applied: np.ndarray, demanded: np.ndarray) -> str:
+        """'' if plausible, else the reason naming the signal, its largest magnitude and sample."""
+        for name, values, bound in (("position", position, self.position), ("applied torque", applied, self.torque),
+                                    ("demanded torque", demanded, DEMANDED_FACTOR * self.torque)):
+            a = np.abs(np.asarray(values, dtype=float)).ravel()
+            if a.size and a.max() > bound:
+                k = int(np.argmax(a))
+                return f"implausible {name}: |{name}| = {a[k]:.4g} at sample {k} exceeds {bound:.4g}"
+        return ""
+
+
+def plausibility(design: Design, settings: IlcSettings | None = None) -> Plausibility:
+    """The bounds from ``plausible_position`` / ``plausible_torque`` (0 = automatic).
+
+    Automatic: 10 max(1 rad, max|y*|, |q0|) for the position, 10 max(|u_min|, |u_max|) for
+    the applied torque (generous: the ILC's limits may sit well inside the actuator's).
+    """
+    s = settings or design.settings
+    lo, hi = design.u_limits
+    q_scale = max(1.0, float(np.max(np.abs(design.learner.y_desired))), abs(float(design.model_params.get("q0", 0.0))))
+    return Plausibility(position=s.plausible_position or 10.0 * q_scale,
+                        torque=s.plausible_torque or 10.0 * max(abs(lo), abs(hi)))
+
+
 # ------------------------------------------------------------------------------ supervision
 
 

@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 import rclpy
-from diagnostic_msgs.msg import DiagnosticArray
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
@@ -52,11 +52,13 @@ from ilc_qp_ros_msgs_py import (
 
 from ilc_qp_ros_msgs_py.cli import print_usage, wants_help
 
-from .design import Design, Supervisor, build_design, load_state, save_state
+from .design import Design, Supervisor, build_design, load_state, plausibility, save_state
 from .settings import IlcSettings, SettingsError
 
-#: Seconds between two log lines of the same kind of refused input.
+#: Seconds between two log lines (and input diagnostics) of the same kind of refused input.
 LOG_PERIOD_S = 2.0
+#: Name of the DiagnosticStatus that reports refused input (the per-trial status is DIAGNOSTIC_NAME).
+INPUT_STATUS_NAME = "ilc_qp_ros: input"
 
 
 def _descriptor(f) -> ParameterDescriptor:
@@ -92,7 +94,11 @@ class IlcNode(Node):
         self.supervisor = Supervisor(s.max_trials, s.error_tolerance, s.divergence_trials)
         self._lock = threading.Lock()
         self._last_log: dict[str, float] = {}
+        #: refused trial records by kind (malformed kinds, "implausible", "stale", "duplicate", "future", ...)
         self.refused: dict[str, int] = {}
+        self._suppressed: dict[str, int] = {}
+        self._last_used: tuple[int, int] | None = None   # (reference index, plant trial_seq) last learned from
+        self.plausible = plausibility(self.design)
         self.learner = self.design.learner
         self.p = self.design.p
         self.index = 0                      # trial index of the reference in force
@@ -157,13 +163,27 @@ class IlcNode(Node):
                 f"break the limits by {100 * proj.desired_violation:.2f} %")
 
     # ------------------------------------------------------------------ helpers
-    def _throttled(self, kind: str, text: str, level: str = "warning") -> None:
+    def _throttled(self, kind: str, text: str, level: str = "warning") -> bool:
+        """Count one refusal of ``kind``; log it at most once per LOG_PERIOD_S. True if logged."""
         self.refused[kind] = self.refused.get(kind, 0) + 1
         now = time.monotonic()
-        if now - self._last_log.get(kind, -math.inf) >= LOG_PERIOD_S:
-            self._last_log[kind] = now
-            n = self.refused[kind]
-            getattr(self.get_logger(), level)(f"{text}" + (f" ({n} so far)" if n > 1 else ""))
+        if now - self._last_log.get(kind, -math.inf) < LOG_PERIOD_S:
+            self._suppressed[kind] = self._suppressed.get(kind, 0) + 1
+            return False
+        self._last_log[kind] = now
+        n = self.refused[kind]
+        line = text + (f" ({n} so far)" if n > 1 else "")
+        # One call site per severity: rclpy refuses a logging call site whose severity changes.
+        if level == "info":
+            self.get_logger().info(line)
+        else:
+            self.get_logger().warning(line)
+        return True
+
+    def _refuse(self, kind: str, text: str, level: str = "warning") -> None:
+        """Refuse one trial record: a rate-limited log line and input DiagnosticStatus (never learned from)."""
+        if self._throttled(kind, text, level):
+            self._refuse_diag(kind, text)
 
     def _publish_reference(self) -> None:
         self.pub_ref.publish(encode_reference(self.index, self.reference))
@@ -172,28 +192,49 @@ class IlcNode(Node):
     def _publish_diag(self, diag: TrialDiagnostics) -> None:
         self.pub_diag.publish(encode_diagnostics(diag, self.get_clock().now().nanoseconds, hardware_id="ilc"))
 
-    def _refuse_diag(self, message: str) -> None:
-        self._publish_diag(TrialDiagnostics(self.index, math.nan, math.nan, math.nan, math.nan, 0, "refused",
-                                            0, 0.0, level=1, message=message, extra={"refused": "input"}))
+    def _refuse_diag(self, kind: str, message: str) -> None:
+        """One WARN status named INPUT_STATUS_NAME (rate-limited with the log line by the caller)."""
+        suppressed = self._suppressed.pop(kind, 0)
+        values = {"topic": TRIAL_RECORD_TOPIC, "kind": kind, "count": str(self.refused.get(kind, 0)),
+                  "not_reported": str(suppressed), "waiting_for_reference": str(self.index)}
+        status = DiagnosticStatus(level=DiagnosticStatus.WARN, name=INPUT_STATUS_NAME, hardware_id="ilc",
+                                  message=f"refused trial record: {message}",
+                                  values=[KeyValue(key=k, value=v) for k, v in values.items()])
+        msg = DiagnosticArray(status=[status])
+        msg.header.stamp = self.get_clock().now().to_msg()
+        self.pub_diag.publish(msg)
 
     # ------------------------------------------------------------------ trial records
     def _on_record(self, msg: Float64MultiArray) -> None:
         try:
             rec = decode_trial_record(msg, samples=self.p + 1, joints=self.design.model.ny)
         except ContractError as exc:
-            self._throttled("malformed", f"refused trial record: {exc}")
-            self._refuse_diag(f"malformed trial record: {exc}")
+            kind = _malformed_kind(msg, str(exc))
+            self._refuse(kind, f"refused trial record ({kind}): {exc}")
             return
         with self._lock:
-            if rec.reference_index != self.index:
-                kind = "stale" if rec.reference_index < self.index else "future"
-                self._throttled(kind, f"refused trial record for reference {rec.reference_index}: "
-                                      f"waiting for the trial of reference {self.index} ({kind})", "info")
+            idx, seq = rec.reference_index, rec.trial_seq
+            if idx != self.index:
+                if idx > self.index:
+                    kind, why = "future", "this node has not published that reference yet"
+                elif (idx, seq) == self._last_used:
+                    kind, why = "duplicate", "this very record was learned from already"
+                else:
+                    kind, why = "stale", "an older reference (a repeat, or its trial was skipped)"
+                self._refuse(kind, f"refused trial record for reference {idx} (plant trial {seq}): "
+                                   f"waiting for the trial of reference {self.index}; {kind}: {why}",
+                             "warning" if kind == "future" else "info")
+                return
+            reason = self.plausible.check(rec.position, rec.applied_torque, rec.demanded_torque)
+            if reason:
+                self._refuse("implausible", f"refused trial record for reference {idx} (implausible): {reason} "
+                                            f"(parameters plausible_position, plausible_torque)")
                 return
             if self.supervisor.stopped:
                 self._throttled("stopped", f"learning has stopped ({self.supervisor.stopped}); "
-                                           f"trial of reference {rec.reference_index} not used", "info")
+                                           f"trial of reference {idx} not used", "info")
                 return
+            self._last_used = (idx, seq)
             self._learn(rec)
 
     def _learn(self, rec) -> None:
@@ -274,10 +315,26 @@ class IlcNode(Node):
         except (SettingsError, TypeError) as exc:
             return SetParametersResult(successful=False, reason=str(exc))
         self.settings = new
+        self.plausible = plausibility(self.design, new)
         self.supervisor.max_trials = new.max_trials
         self.supervisor.error_tolerance = new.error_tolerance
         self.supervisor.divergence_trials = new.divergence_trials
         return SetParametersResult(successful=True)
+
+
+def _malformed_kind(msg: Float64MultiArray, text: str) -> str:
+    """Classify a ContractError of a trial record: empty, non-finite, header, flags, length or layout."""
+    if not msg.data and not msg.layout.dim:
+        return "empty"
+    if "non-finite" in text:
+        return "non-finite"
+    if "reference index" in text or "trial_seq" in text:
+        return "header"
+    if "saturated flags" in text:
+        return "flags"
+    if "expected" in text and ("samples" in text or "joint" in text or "signals" in text) or "data length" in text:
+        return "length"
+    return "layout"
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -76,6 +76,8 @@ class IlcSettings:
     record_timeout: float = _f(0.0, "seconds to wait for a trial's record before skipping it and republishing; 0 = wait forever", 0.0, 1e6, runtime=True)
     divergence_trials: int = _i(3, "stop learning when the error grew this many trials in a row (keeps the best reference); 0 = never", 0, 1000, runtime=True)
     state_file: str = _s("", "file to persist the learning state to after each trial and resume from at start; '' = off")
+    plausible_position: float = _f(0.0, "trial records with any |position| above this are refused as implausible, rad; 0 = 10 max(1 rad, max|y*|)", 0.0, 1e9, runtime=True)
+    plausible_torque: float = _f(0.0, "trial records with any |applied torque| above this, or |demanded torque| above 100 times this, are refused as implausible, N m; 0 = 10 times the larger limit magnitude", 0.0, 1e12, runtime=True)
     trajectory__kind: str = _s("optimal_rotation", "desired trajectory: optimal_rotation (Sec. VII), min_jerk, or file", TRAJECTORY_KINDS)
     trajectory__smoothing: float = _f(1.3e-4, "optimal_rotation: penalty on torque changes, rad/(N m)^2", 0.0, 1.0)
     trajectory__peak_torque: float = _f(0.0, "scale the trajectory so its torque peaks here, N m (140 = the infeasible case); 0 = as designed", 0.0, 1e6)
