@@ -27,9 +27,9 @@ import numpy as np
 from .core.laws import ContractionMappingILC, Limits, PartialIsometryILC, QuadraticCostILC
 from .core.learner import IterativeLearner
 from .core.lifting import LiftedModel, lift
-from .core.models import REFERENCE_PARAMS, ClosedLoop, reference_loop
+from .core.models import REFERENCE_PARAMS, ClosedLoop, ModelError, reference_loop
 from .core.qp import SOLVERS as QP_SOLVERS
-from .core.trajectory import DesiredTrajectory, from_config
+from .core.trajectory import DesiredTrajectory, TrajectoryConfigError, from_config
 from .settings import IlcSettings, SettingsError, load_model_params
 
 #: The reference scenario (DESIGN.md section 4) where the model file says nothing.
@@ -88,10 +88,18 @@ def build_design(settings: IlcSettings, search: tuple[Path, ...] = ()) -> Design
     u_min, u_max = float(params["u_min"]), float(params["u_max"])
     if not u_min < u_max:
         raise SettingsError("u_min", f"lower limit {u_min} is not below the upper limit {u_max}")
+    u0 = float(params.get("u0", 0.0))
+    if not u_min <= u0 <= u_max or (settings.trajectory__kind == "optimal_rotation" and not u_min < 0.0 < u_max):
+        which = "u_min" if u_min >= min(u0, 0.0) else "u_max"
+        raise SettingsError(which, f"the limits [{u_min:g}, {u_max:g}] N m must contain the model's initial torque "
+                                   f"u0 = {u0:g} N m (and 0 N m for trajectory.kind optimal_rotation)")
     p = params["p"]
     if isinstance(p, bool) or not isinstance(p, int) or p < 2:
         raise SettingsError("model_file", f"p must be an integer >= 2, got {p!r}")
-    loop = reference_loop(params)
+    try:
+        loop = reference_loop(params)
+    except ModelError as exc:
+        raise SettingsError("model_file", str(exc)) from None
     poles = np.abs(np.linalg.eigvals(loop.system.A))
     if poles.size and poles.max() >= 1.0 + 1e-9:
         raise SettingsError("model_file", f"the model's closed loop is unstable (largest pole magnitude {poles.max():.4f})")
@@ -113,7 +121,11 @@ def build_design(settings: IlcSettings, search: tuple[Path, ...] = ()) -> Design
     if settings.trajectory__peak_torque > 0:
         tcfg["peak_torque"] = settings.trajectory__peak_torque
     plant_keys = {k: params[k] for k in ("I", "b", "tau", "T", "p") if k in params}
-    traj = from_config(tcfg, plant=plant_keys)
+    try:
+        traj = from_config(tcfg, plant=plant_keys)
+    except TrajectoryConfigError as exc:
+        key = "trajectory.file" if settings.trajectory__kind == "file" else "trajectory.kind"
+        raise SettingsError(key, f"{exc} (the model has p = {p} samples per trial)") from None
     y_desired = np.asarray(traj.y_desired(), dtype=float)
     if y_desired.shape != (p,):
         raise SettingsError("trajectory.kind", f"the desired trajectory has {y_desired.size} samples, the model p = {p}")

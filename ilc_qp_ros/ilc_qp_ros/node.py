@@ -28,6 +28,7 @@ import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
+from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
 from rclpy.node import Node
 from std_msgs.msg import Float64MultiArray
@@ -81,10 +82,20 @@ class IlcNode(Node):
 
     def __init__(self, **kwargs: Any) -> None:
         super().__init__(ILC_NODE_NAME, **kwargs)
+        try:
+            self._setup()
+        except BaseException:
+            self.destroy_node()  # no half-built node keeps DDS endpoints alive
+            raise
+
+    def _setup(self) -> None:
         values = {}
         for f in IlcSettings.specs():
             name = IlcSettings.ros_name(f.name)
-            values[name] = self.declare_parameter(name, f.default, _descriptor(f)).value
+            try:
+                values[name] = self.declare_parameter(name, f.default, _descriptor(f)).value
+            except ParameterException as exc:  # out of range or wrong type in an override / params file
+                raise SettingsError(name, str(exc)) from None
         self.settings = IlcSettings.from_mapping(values)
         self._share = self._share_config_dir()
         self.design: Design = build_design(self.settings, search=self._share)
