@@ -8,10 +8,12 @@ Behaviour (topic contract: :mod:`ilc_qp_ros_msgs_py`):
 
 * subscribes to ``/ilc/reference`` (reliable, transient local: a late-starting plant
   still gets the latest reference); every *new* valid reference runs one trial;
-* a reference is rejected, with a rate-limited warning naming the problem, when its
-  layout is wrong, it has the wrong number of samples (not ``p``) or channels (not 1),
-  holds non-finite values, or its trial index is not above the last accepted one
-  (stale or duplicate); the plant keeps the last valid reference;
+* a reference is rejected, with a rate-limited warning naming the problem and a
+  rate-limited WARN status ``sim_plant: input`` on ``/diagnostics``, when it is empty,
+  its layout is wrong, it has the wrong number of samples (not ``p``) or channels (not 1),
+  holds non-finite values or implausible ones (|r| > ``MAX_ABS_REFERENCE``), or its
+  trial index is not above the last accepted one (stale or duplicate); the plant keeps
+  the last valid reference;
 * for every trial it publishes ``/joint_states`` at every sample k = 0..p (position =
   measured angle, velocity, effort = applied torque), stamped on the plant's clock
   ``t_start + k T`` where ``t_start`` is the node clock at the trial start, moved later
@@ -52,6 +54,7 @@ from rclpy.exceptions import (
     InvalidParameterValueException,
     ParameterException,
 )
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
@@ -60,6 +63,7 @@ from std_msgs.msg import Float64MultiArray
 
 from ilc_qp_ros_msgs_py.cli import print_usage, wants_help
 from ilc_qp_ros_msgs_py import (
+    DIAGNOSTICS_TOPIC,
     JOINT_STATES_TOPIC,
     PLANT_NODE_NAME,
     REFERENCE_TOPIC,
@@ -67,6 +71,7 @@ from ilc_qp_ros_msgs_py import (
     ContractError,
     TrialRecord,
     decode_reference,
+    diagnostics_qos,
     encode_joint_state,
     encode_trial_record,
     joint_states_qos,
@@ -79,8 +84,12 @@ from .physics import Plant, TrialResult
 
 __all__ = ["SimPlantNode", "descriptor_for", "main"]
 
-#: Minimum seconds between two warnings of the same kind of rejected reference.
+#: Minimum seconds between two warnings (and input statuses) of the same kind of rejected reference.
 REJECT_LOG_PERIOD_S = 2.0
+#: References with any |r(k)| above this (rad; N m for the open_loop controller) are implausible.
+MAX_ABS_REFERENCE = 1e3
+#: Name of the DiagnosticStatus reporting rejected references.
+INPUT_STATUS_NAME = "sim_plant: input"
 #: Service-timer period for paced trials, repeats and chunked publishing, s.
 TICK_S = 0.005
 #: Joint-state messages published in the callback that starts a trial (at most), and in
@@ -154,6 +163,7 @@ class SimPlantNode(Node):
 
         self._pub_js = self.create_publisher(JointState, JOINT_STATES_TOPIC, joint_states_qos(p + 1))
         self._pub_rec = self.create_publisher(Float64MultiArray, TRIAL_RECORD_TOPIC, trial_record_qos())
+        self._pub_diag = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, diagnostics_qos())
         self._sub = self.create_subscription(Float64MultiArray, REFERENCE_TOPIC, self._on_reference,
                                              reference_qos())
         self.add_on_set_parameters_callback(self._on_set_parameters)
@@ -220,6 +230,14 @@ class SimPlantNode(Node):
             self.get_logger().warning(f"rejected reference: {message}; keeping the last valid one{extra}")
             self.rejection_warnings += 1
             self._reject_log[kind] = (now, 0)
+            values = {"topic": REFERENCE_TOPIC, "kind": kind, "count": str(self.rejections[kind]),
+                      "not_reported": str(suppressed), "last_accepted_index": str(self._last_index)}
+            status = DiagnosticStatus(level=DiagnosticStatus.WARN, name=INPUT_STATUS_NAME, hardware_id="sim_plant",
+                                      message=f"rejected reference: {message}",
+                                      values=[KeyValue(key=k, value=v) for k, v in values.items()])
+            diag = DiagnosticArray(status=[status])
+            diag.header.stamp = self.get_clock().now().to_msg()
+            self._pub_diag.publish(diag)
         else:
             self._reject_log[kind] = (last, suppressed + 1)
 
@@ -232,7 +250,15 @@ class SimPlantNode(Node):
                 text = str(exc)
                 kind = "non-finite" if "non-finite" in text else (
                     "length" if "samples" in text or "channel" in text else "layout")
+                if not msg.data and not msg.layout.dim:
+                    kind, text = "empty", f"empty message ({text})"
                 self._reject(kind, text)
+                return
+            big = np.abs(ref.values)
+            if big.max() > MAX_ABS_REFERENCE:
+                k = int(np.argmax(big))
+                self._reject("implausible", f"implausible value r({k}) = {ref.values[k]:.4g} for trial "
+                                            f"{ref.trial_index} (|r| <= {MAX_ABS_REFERENCE:g})")
                 return
             idx = ref.trial_index
             if self._last_index is not None and idx <= self._last_index:
