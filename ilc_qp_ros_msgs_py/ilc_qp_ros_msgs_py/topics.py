@@ -12,6 +12,13 @@ The reference is latched (transient local, depth 1) so that a plant that starts
 late, or restarts, still receives the latest reference. Every reference carries
 the trial index it is meant for; the plant echoes it in its per-trial record, so
 the ILC pairs each trial with the reference that produced it.
+
+Trial indices: the plant runs a reference only if its index is above the last one it
+accepted (a stale or duplicate index is refused), except trial index 0, which always
+starts a new learning run (an ILC that restarted without saved state): the plant accepts
+it and resets its index history. An ILC that resumes from saved state publishes its
+saved reference under a new index (one above the last it may have published), never
+an index the plant may already have run.
 """
 
 from __future__ import annotations

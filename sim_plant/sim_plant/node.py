@@ -13,7 +13,8 @@ Behaviour (topic contract: :mod:`ilc_qp_ros_msgs_py`):
   its layout is wrong, it has the wrong number of samples (not ``p``) or channels (not 1),
   holds non-finite values or implausible ones (|r| > ``MAX_ABS_REFERENCE``), or its
   trial index is not above the last accepted one (stale or duplicate); the plant keeps
-  the last valid reference;
+  the last valid reference. Trial index 0 always starts a new learning run (an ILC that
+  restarted from scratch): it is accepted and resets the index history;
 * for every trial it publishes ``/joint_states`` at every sample k = 0..p (position =
   measured angle, velocity, effort = applied torque), stamped on the plant's clock
   ``t_start + k T`` where ``t_start`` is the node clock at the trial start, moved later
@@ -261,6 +262,10 @@ class SimPlantNode(Node):
                                             f"{ref.trial_index} (|r| <= {MAX_ABS_REFERENCE:g})")
                 return
             idx = ref.trial_index
+            if idx == 0 and self._last_index is not None:
+                self.get_logger().info(f"reference for trial 0: a new learning run starts; index history "
+                                       f"reset (last accepted {self._last_index})")
+                self._last_index = None
             if self._last_index is not None and idx <= self._last_index:
                 kind = "duplicate" if idx == self._last_index else "stale"
                 self._reject(kind, f"{kind} trial index {idx} (last accepted {self._last_index})")
