@@ -146,7 +146,10 @@ class IlcNode(Node):
         if state is None:
             self.get_logger().info(f"no saved state at {self.settings.state_file}: starting from trial 0")
             return
-        self.index = state.next_index
+        # The state is saved before each reference is published, so the reference of trial
+        # next_index may have run before the restart (its record is lost, and the plant would
+        # refuse that index again as a duplicate): publish it afresh as trial next_index + 1.
+        self.index = state.next_index + 1
         self.reference = state.reference
         self.learner.restore(state.reference, state.next_index)
         sup = self.supervisor
@@ -154,8 +157,9 @@ class IlcNode(Node):
         sup.best_reference, sup.best_trial = state.best_reference, state.best_trial
         sup.best_rms = min(state.history) if state.history else math.inf
         sup.stopped = state.stopped
-        self.get_logger().info(f"resumed from {self.settings.state_file}: reference for trial {self.index}, "
-                               f"{len(state.history)} trials learned so far")
+        self.get_logger().info(f"resumed from {self.settings.state_file}: {len(state.history)} trials learned so far; "
+                               f"the reference of trial {state.next_index} may have run before the restart, "
+                               f"publishing it as trial {self.index}")
 
     def _announce(self) -> None:
         s, d = self.settings, self.design
@@ -306,6 +310,8 @@ class IlcNode(Node):
             self.index += 1
             self._throttled("timeout", f"no trial record for reference {skipped} within {timeout:g} s: "
                                        f"skipping it, republishing the reference as trial {self.index}")
+            if self.settings.state_file:  # saved before publishing, as after a trial (see _resume)
+                save_state(self.settings.state_file, self.design, self.index, self.reference, self.supervisor)
             self._publish_reference()
 
     # ------------------------------------------------------------------ parameters
