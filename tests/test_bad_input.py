@@ -153,30 +153,35 @@ class Observer:
     def statuses(self, name: str, kind: str | None = None) -> list[tuple[dict[str, str], str]]:
         return [(v, msg) for n, v, msg in self.inputs if n == name and (kind is None or v.get("kind") == kind)]
 
-    def genuine_records(self) -> list[TrialRecord]:
+    def genuine_records(self, since: int = 0) -> list[TrialRecord]:
         """Records from the plant: answering a reference on the wire, the first per (reference, plant trial).
 
         (A flood from another process cannot be marked with ``ignore``; its decodable records
         either name a reference never published or arrive after the plant's own.)
         """
         seen, out = set(), []
-        for rec in self.records:
+        for rec in self.records[since:]:
             key = (rec.reference_index, rec.trial_seq)
             if key not in seen and rec.reference_index in self.references:
                 seen.add(key)
                 out.append(rec)
         return out
 
-    def rms_kept(self) -> list[float]:
-        """Kept-sample (y(2), y(4), ...) RMS error of each distinct reference index, in index order."""
+    def rms_by_index(self, since: int = 0) -> dict[int, float]:
+        """Kept-sample (y(2), y(4), ...) RMS error of the first plant record of each reference
+        index, in index order (records from ``records[since]`` on)."""
         first: dict[int, TrialRecord] = {}
-        for rec in self.genuine_records():
+        for rec in self.genuine_records(since):
             first.setdefault(rec.reference_index, rec)
-        out = []
+        out = {}
         for idx in sorted(first):
             e = self.desired - first[idx].position[1:, 0]
-            out.append(float(np.sqrt(np.mean(e[1::2] ** 2))))
+            out[idx] = float(np.sqrt(np.mean(e[1::2] ** 2)))
         return out
+
+    def rms_kept(self, since: int = 0) -> list[float]:
+        """``rms_by_index`` as a list, in index order."""
+        return list(self.rms_by_index(since).values())
 
 
 def plant_result(reference: np.ndarray, params: PlantParams | None = None):
@@ -275,7 +280,9 @@ class Loop:
         return self.plant
 
     def stop_node(self, node) -> None:
+        """Take a node out of the loop as a crash would (its callbacks in flight finish first)."""
         self.ex.remove_node(node)
+        self.pause(0.2)
         node.destroy_node()
 
     def spin(self, cond: Callable[[], bool], what: str, timeout: float = 30.0) -> None:
@@ -299,13 +306,14 @@ class Loop:
 
 
 def assert_healthy(loop: Loop, since: int = 0, more: int = 3, params: dict | None = None,
-                   limit: float = LIMIT) -> None:
+                   limit: float = LIMIT, from_record: int = 0) -> None:
     """The common outcome of every robustness test, measured on the wire.
 
     The nodes still run (the ILC learns ``more`` further trials from the plant), learning
     has converged (the last trial's kept-sample RMS error is below CONVERGED times the
-    first's), no reference on the wire lets the independently predicted torque leave the
-    limits, and no plant record shows an applied torque beyond them.
+    first's; records from ``obs.records[from_record]`` on, e.g. since a new learning run), no
+    reference on the wire lets the independently predicted torque leave the limits, and no
+    plant record shows an applied torque beyond them.
     """
     loop.learn(more, f"{more} more trials learned (nodes still running)")
     assert loop.learned() > since
@@ -313,7 +321,7 @@ def assert_healthy(loop: Loop, since: int = 0, more: int = 3, params: dict | Non
         assert loop.plant.trials_run > 0 and loop.plant.context.ok()
     assert loop.ilc.context.ok() and loop.ilc.handle is not None
     loop.spin(lambda: loop.obs.desired is not None and loop.obs.references, "desired and references seen")
-    rms = loop.obs.rms_kept()
+    rms = loop.obs.rms_kept(from_record)
     assert len(rms) >= 2 and rms[-1] <= CONVERGED * rms[0], f"kept-sample RMS per trial on the wire: {rms}"
     peak = predicted_peak(loop.obs.references, params)
     assert peak <= limit * (1 + 1e-9), f"a reference on the wire predicts |u| = {peak} N m"
