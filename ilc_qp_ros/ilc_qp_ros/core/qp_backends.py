@@ -66,15 +66,16 @@ DAQP_SETTINGS: dict[str, Any] = {
     "iter_limit": 20_000,
 }
 
-#: Clarabel settings: tolerances tightened from the defaults (1e-8) because the ILC QP is
-#: badly conditioned; 1e-10 still converges in ~20-30 iterations on the reference loop.
+#: Clarabel settings: its default tolerances (1e-8). Measured on the reference QP (p = 100,
+#: s = 1e-6): at 1e-9 most trials and at 1e-10 all trials end "AlmostSolved" on the condensed
+#: problem. Either way the step is only accurate to about tol / s (lambda_min(H) = s): for
+#: an exact step use PDASSolver, which refines an interior-point answer on its active set.
 CLARABEL_SETTINGS: dict[str, Any] = {
     "verbose": False,
     "max_iter": 200,
-    "tol_gap_abs": 1e-10,
-    "tol_gap_rel": 1e-10,
-    "tol_feas": 1e-10,
-    "tol_ktratio": 1e-8,
+    "tol_gap_abs": 1e-8,
+    "tol_gap_rel": 1e-8,
+    "tol_feas": 1e-8,
     "presolve_enable": False,
     "chordal_decomposition_enable": False,
 }
@@ -519,15 +520,37 @@ class PDASOutcome:
 
 
 def _kkt_solve(Hs: sp.csc_matrix, AW: sp.csr_matrix, rhs: np.ndarray) -> np.ndarray | None:
-    """Solve [H A_W'; A_W 0] s = rhs by sparse LU (COLAMD order, partial pivoting) + one refinement."""
+    """Solve [H A_W'; A_W 0] s = rhs by sparse LU (COLAMD order, partial pivoting) + refinement.
+
+    Dependent active rows (e.g. a torque row, its neighbour and the rate row between them,
+    all at their limits) make the matrix singular; then the -delta I regularised matrix is
+    factorised instead and the solution refined against the exact one (it converges to a
+    solution whenever the active rows are consistent, with least-norm-like multipliers).
+    """
     K = sp.bmat([[Hs, AW.T], [AW, None]], format="csc") if AW.shape[0] else Hs
-    try:
-        lu = spla.splu(K, permc_spec="COLAMD", diag_pivot_thresh=1.0)
-        sol = lu.solve(rhs)
-        sol += lu.solve(rhs - K @ sol)
-    except RuntimeError:  # singular: the active rows are linearly dependent
+    k, n = AW.shape
+    rnorm = float(np.max(np.abs(rhs), initial=0.0)) + 1e-300
+    if k <= n:  # more active rows than variables: certainly singular, do not ask SuperLU
+        try:
+            lu = spla.splu(K, permc_spec="COLAMD", diag_pivot_thresh=1.0)
+            sol = lu.solve(rhs)
+            sol += lu.solve(rhs - K @ sol)
+            if np.all(np.isfinite(sol)) and np.max(np.abs(K @ sol - rhs)) <= 1e-8 * rnorm * (1 + abs(K).max()):
+                return sol
+        except RuntimeError:  # exactly singular
+            pass
+    if k == 0:
         return None
-    return sol if np.all(np.isfinite(sol)) else None
+    delta = 1e-10 * max(1.0, float(abs(AW).max())) ** 2
+    Kd = (K - sp.block_diag([sp.csc_matrix(Hs.shape), delta * sp.identity(k)], format="csc")).tocsc()
+    try:
+        lu = spla.splu(Kd, permc_spec="COLAMD", diag_pivot_thresh=1.0)
+        sol = lu.solve(rhs)
+        for _ in range(10):
+            sol += lu.solve(rhs - K @ sol)
+    except RuntimeError:
+        return None
+    return sol if np.all(np.isfinite(sol)) else None  # pdas checks the KKT conditions itself
 
 
 def pdas(H: Any, g: np.ndarray, A: Any, l: np.ndarray, u: np.ndarray, up: np.ndarray, lo: np.ndarray, *,
@@ -563,9 +586,12 @@ def pdas(H: Any, g: np.ndarray, A: Any, l: np.ndarray, u: np.ndarray, up: np.nda
     lo = np.asarray(lo, dtype=bool) & ~up & fin_l
     seen: set[bytes] = set()
     tf = 0.0
+    best, stall = m + 1, 0
     for it in range(1, max_iter + 1):
         key = np.packbits(up).tobytes() + np.packbits(lo).tobytes()
-        if key in seen:
+        if key in seen and stall < 3:
+            stall = 3  # a repeated set: switch to single changes (below)
+        elif key in seen:
             return PDASOutcome(None, None, up, lo, it - 1, False, "cycling (active set repeated)", tf)
         seen.add(key)
         W = np.flatnonzero(up | lo)
@@ -591,6 +617,20 @@ def pdas(H: Any, g: np.ndarray, A: Any, l: np.ndarray, u: np.ndarray, up: np.nda
             if float(np.max(np.abs(Hx + g + Aty), initial=0.0)) > 1e-9 * scale:
                 return PDASOutcome(None, None, up, lo, it, False, "KKT solve inaccurate", tf)
             return PDASOutcome(x, y, up, lo, it, True, "converged", tf)
+        bad = over | under | wrong_up | wrong_lo
+        count = int(np.count_nonzero(bad))
+        if count < best:
+            best, stall = count, 0
+        else:
+            stall += 1
+        if stall >= 3:
+            # Judice-Pires safeguard: block changes stopped reducing the number of wrong rows,
+            # so change one row only (the last wrong one, Murty's fixed-order rule, which is
+            # finite when H is positive definite on the rows' span)
+            i = int(np.flatnonzero(bad)[-1])
+            keep = np.zeros(m, dtype=bool)
+            keep[i] = True
+            over, under, wrong_up, wrong_lo = over & keep, under & keep, wrong_up & keep, wrong_lo & keep
         up = (up & ~wrong_up) | over
         lo = ((lo & ~wrong_lo) | under) & ~up
     return PDASOutcome(None, None, up, lo, max_iter, False, f"no convergence in {max_iter} iterations", tf)

@@ -330,8 +330,10 @@ class SparseQuadraticCostQP:
             ``laws.Limits``; None for no limits (then only the dynamics rows remain).
         dt: sample time, s (rate limits; default the loop's).
         z_initial: z(0), (nz,), for the first rate row (default 0).
-        solver: "clarabel" (default; interior point, measured the better of the two on this
-            problem), "osqp", or a QPSolver instance. Solver options via ``solver_options``.
+        solver: "pdas" (default: exact warm-started active-set iteration on the sparse KKT
+            system, seeded by Clarabel when it fails; see qp_backends.PDASSolver), "clarabel"
+            (interior point: feasible, but its step is only accurate to ~tol / s), "osqp", or a
+            QPSolver instance. Options via ``solver_options``.
         violation_rtol, shrink_max_violation: the safety invariant of ``laws`` (a step
             breaking a limit by more than violation_rtol of its magnitude is scaled down by a
             ratio test if the excess is at most shrink_max_violation, else rejected).
@@ -340,7 +342,7 @@ class SparseQuadraticCostQP:
     def __init__(self, model: Any, p: int | None = None, *, s: float | None = None, Q: Any = None,
                  R: Any = None, deletion: Deletion | str | None = None, limits: Any = None,
                  dt: float | None = None, z_initial: np.ndarray | None = None,
-                 solver: str | QPSolver = "clarabel", solver_options: dict[str, Any] | None = None,
+                 solver: str | QPSolver = "pdas", solver_options: dict[str, Any] | None = None,
                  violation_rtol: float = DEFAULT_VIOLATION_RTOL,
                  shrink_max_violation: float = DEFAULT_SHRINK_MAX) -> None:
         t0 = time.perf_counter()

@@ -1,0 +1,466 @@
+#!/usr/bin/env python3
+"""Benchmark of the constrained-ILC update at p = 100 ... 100,000 (`make bench`).
+
+Scenario (DESIGN.md section 4, the paper's Section VII): the reference loop at the same
+sample time T = 0.01 s over a longer time (p samples = p/100 s). Desired trajectory: the
+Section VII optimal rotation (1 s, 100 samples, rides the 115 N m limit for ~38 % of the
+time) played forward and back alternately, p/100 times -- at p = 100 it is the paper's.
+Law: quadratic cost with s = 1e-6, every-other-sample deletion, |u| <= 115 N m at every
+sample and |delta r| <= 1 rad (the paper's step bounds): 2p two-sided rows on p variables.
+
+Learning on the model: r_0 = y*, y_j = P r_j + y_free, z_j = Pz r_j + z_free (by the banded
+forward solve of core/sparse.py, identical to the lifted matrices). The sequence of trials
+(e_j, z_j) is produced once per p by the exact reference backend (DAQP on the condensed QP
+for p <= 1000, the active-set backend on the sparse QP above) and every case replays the
+same trials, so steps can be compared with the reference step.
+
+Each case runs in its own process (clean peak memory, and a hard time cap):
+  time      -- per trial, the law update: g, l, u, the solve, the safety check
+               (QuadraticCostILC.update / SparseQuadraticCostQP.update; for the baselines
+               the parameter update + solve); median and p90 over the trials.
+  memory    -- peak resident set size of the case's process (resource.getrusage
+               ru_maxrss, includes the solvers' C allocations) and the same after imports.
+  accuracy  -- kkt_residual: the largest relative KKT residual (stationarity, complementarity,
+               dual sign; qp.kkt_residual) over the trials; max_violation: largest violation
+               of a limit by the returned step, relative to the limit, from an independent
+               forward solve; step_err: max |step - reference step| / max |reference step|.
+
+Writes bench/results.json (a list of objects) and prints a table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+HERE = Path(__file__).resolve().parent
+ROOT = HERE.parent
+for pkg in ("ilc_qp_ros", "sim_plant", "ilc_qp_ros_msgs_py"):
+    sys.path.insert(0, str(ROOT / pkg))
+
+S_GAIN = 1e-6
+U_MAX = 115.0
+STEP_BOUND = 1.0
+P_VALUES = (100, 1000, 10_000, 100_000)
+TRIALS = {100: 15, 1000: 15, 10_000: 15, 100_000: 5}
+CASE_TIMEOUT_S = {100: 300.0, 1000: 300.0, 10_000: 400.0, 100_000: 600.0}  # hard cap per case (killed)
+CASE_BUDGET_S = {100: 60.0, 1000: 60.0, 10_000: 90.0, 100_000: 240.0}     # no new trial after this
+
+# (backend, formulation, largest p it is run at, reason when skipped above)
+CASES = [
+    ("daqp", "condensed", 1000, "condensed: dense p x p H and Pz (O(p^2) memory, O(p^3) set-up; 2.4 GB at p = 10,000)"),
+    ("osqp", "condensed", 1000, "condensed: dense p x p H and Pz (O(p^2) memory, O(p^3) set-up)"),
+    ("clarabel", "condensed", 1000, "condensed: dense p x p H and Pz (O(p^2) memory, O(p^3) set-up)"),
+    ("auto", "condensed", 1000, "condensed: dense p x p H and Pz (O(p^2) memory, O(p^3) set-up)"),
+    ("osqp-default", "condensed", 1000, "baseline: condensed, dense p x p matrices"),
+    ("cvxpy-default", "condensed", 1000, "baseline: condensed, dense p x p matrices; cvxpy's canonicalisation of a dense "
+                                         "p x p quadratic form is itself O(p^2) memory and slow"),
+    ("pdas", "sparse", 100_000, ""),
+    ("clarabel", "sparse", 100_000, ""),
+    ("osqp", "sparse", 10_000, "OSQP on the sparse QP stops at its iteration limit at every p measured (no accurate "
+                               "answer), and an iteration is O(p): skipped at p = 100,000"),
+]
+
+
+# --------------------------------------------------------------------------- machine
+def machine() -> dict:
+    cpu = "unknown"
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    blas = "unknown"
+    try:
+        cfg = np.show_config(mode="dicts")
+        b = cfg["Build Dependencies"]["blas"]
+        blas = f"{b.get('name')} {b.get('version', '')}".strip()
+    except Exception:  # noqa: BLE001
+        pass
+    versions = {}
+    for mod in ("numpy", "scipy", "osqp", "daqp", "clarabel", "cvxpy"):
+        try:
+            versions[mod] = __import__(mod).__version__
+        except Exception:  # noqa: BLE001
+            versions[mod] = None
+    try:
+        from importlib.metadata import version
+
+        versions["daqp"] = versions["daqp"] or version("daqp")
+    except Exception:  # noqa: BLE001
+        pass
+    return {"cpu": cpu, "cores": os.cpu_count(), "python": platform.python_version(),
+            "numpy_blas": blas, "platform": platform.platform(), "versions": versions}
+
+
+# --------------------------------------------------------------------------- scenario
+def desired(p: int) -> np.ndarray:
+    from ilc_qp_ros.core.trajectory import optimal_rotation
+
+    q = optimal_rotation(10.0, 1.0, 0.02, 0.01, 100, U_MAX).q
+    return np.concatenate([q[1:] if j % 2 == 0 else q[-1] - q[1:] for j in range(p // 100)])
+
+
+def limits():
+    from ilc_qp_ros.core.laws import Limits
+
+    return Limits.symmetric(U_MAX, step_bound=STEP_BOUND)
+
+
+def rss_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+# --------------------------------------------------------------------------- cases
+class Condensed:
+    """QuadraticCostILC (core/laws.py) with a QP backend from make_solver or qp_backends."""
+
+    def __init__(self, backend: str, p: int):
+        from ilc_qp_ros.core import qp_backends as qb
+        from ilc_qp_ros.core.laws import QuadraticCostILC
+        from ilc_qp_ros.core.lifting import lift
+        from ilc_qp_ros.core.models import reference_loop
+        from ilc_qp_ros.core.qp import OSQPSolver
+
+        solver = {"daqp": qb.DAQPSolver, "clarabel": qb.ClarabelSolver, "osqp": OSQPSolver,
+                  "auto": qb.AutoSolver}[backend]()
+        self.lm = lift(reference_loop(), p)
+        self.law = QuadraticCostILC(self.lm, s=S_GAIN, deletion="every_other", limits=limits(),
+                                    solver=solver, warn_sampled_zero=False)
+        self.chosen = getattr(solver, "chosen", "")
+
+    def update(self, e, z):
+        res = self.law.update(e, z)
+        x = res.qp.x if res.qp is not None else None
+        y = res.qp.y if res.qp is not None else None
+        return res.ok, res.status if res.ok else f"{res.status}: {res.message}", res.step, x, y
+
+    def kkt(self, e, z, x, y):
+        from ilc_qp_ros.core.qp import kkt_residual
+
+        g = -self.law.G @ self.law.deletion.apply(e)
+        l, u = self.law.constraints.bounds(z)
+        return kkt_residual(self.law.H, g, self.law.constraints.A, l, u, x, y)
+
+
+class OSQPDefault:
+    """Baseline: the condensed QP handed to OSQP with its default settings (warm start on)."""
+
+    def __init__(self, backend: str, p: int):
+        import osqp
+        import scipy.sparse as sp
+        from ilc_qp_ros.core.deletion import Deletion
+        from ilc_qp_ros.core.lifting import lift
+        from ilc_qp_ros.core.models import reference_loop
+
+        lm = lift(reference_loop(), p)
+        self.dl = Deletion.every_other(p)
+        PD = self.dl.rows(lm.P)
+        self.H = PD.T @ PD + S_GAIN * np.eye(p)
+        self.G = PD.T
+        self.A = np.vstack([lm.Pz, np.eye(p)])
+        self.Pz = lm.Pz
+        self.p = p
+        self.solver = osqp.OSQP()
+        self.solver.setup(sp.triu(sp.csc_matrix(self.H), format="csc"), np.zeros(p), sp.csc_matrix(self.A),
+                          -np.full(2 * p, 1e3), np.full(2 * p, 1e3), verbose=False)
+
+    def data(self, e, z):
+        g = -self.G @ self.dl.apply(e)
+        l = np.concatenate([-U_MAX - z, -np.full(self.p, STEP_BOUND)])
+        u = np.concatenate([U_MAX - z, np.full(self.p, STEP_BOUND)])
+        return g, l, u
+
+    def update(self, e, z):
+        g, l, u = self.data(e, z)
+        self.solver.update(q=g, l=l, u=u)
+        res = self.solver.solve(raise_error=False)
+        st = str(res.info.status)
+        ok = st == "solved"
+        x = None if res.x is None else np.array(res.x)
+        y = None if res.y is None else np.array(res.y)
+        return ok, st, x if ok else None, x, y
+
+    def kkt(self, e, z, x, y):
+        from ilc_qp_ros.core.qp import kkt_residual
+
+        g, l, u = self.data(e, z)
+        return kkt_residual(self.H, g, self.A, l, u, x, y)
+
+
+class CvxpyDefault:
+    """Baseline: the condensed QP written in cvxpy, parameters for e_D and z, default solver."""
+
+    def __init__(self, backend: str, p: int):
+        import cvxpy as cp
+        from ilc_qp_ros.core.deletion import Deletion
+        from ilc_qp_ros.core.lifting import lift
+        from ilc_qp_ros.core.models import reference_loop
+
+        lm = lift(reference_loop(), p)
+        self.dl = Deletion.every_other(p)
+        PD = self.dl.rows(lm.P)
+        self.PD, self.Pz, self.p = PD, np.array(lm.Pz), p
+        self.x = cp.Variable(p)
+        self.eD = cp.Parameter(PD.shape[0])
+        self.z = cp.Parameter(p)
+        cost = 0.5 * cp.sum_squares(self.eD - PD @ self.x) + 0.5 * S_GAIN * cp.sum_squares(self.x)
+        self.cons = [self.Pz @ self.x <= U_MAX - self.z, self.Pz @ self.x >= -U_MAX - self.z,
+                     self.x <= STEP_BOUND, self.x >= -STEP_BOUND]
+        self.prob = cp.Problem(cp.Minimize(cost), self.cons)
+        self.chosen = ""
+
+    def update(self, e, z):
+        import cvxpy as cp
+
+        self.eD.value = self.dl.apply(e)
+        self.z.value = z
+        try:
+            self.prob.solve()
+        except cp.error.SolverError as exc:
+            return False, f"solver error: {exc}", None, None, None
+        self.chosen = self.prob.solver_stats.solver_name
+        st = self.prob.status
+        if self.x.value is None:
+            return False, st, None, None, None
+        x = np.array(self.x.value)
+        d = [np.asarray(c.dual_value) if c.dual_value is not None else np.zeros(self.p) for c in self.cons]
+        y = np.concatenate([d[0] - d[1], d[2] - d[3]])
+        return st == "optimal", st, x if st == "optimal" else None, x, y
+
+    def kkt(self, e, z, x, y):
+        from ilc_qp_ros.core.qp import kkt_residual
+
+        H = self.PD.T @ self.PD + S_GAIN * np.eye(self.p)
+        g = -self.PD.T @ self.dl.apply(e)
+        A = np.vstack([self.Pz, np.eye(self.p)])
+        l = np.concatenate([-U_MAX - z, -np.full(self.p, STEP_BOUND)])
+        u = np.concatenate([U_MAX - z, np.full(self.p, STEP_BOUND)])
+        return kkt_residual(H, g, A, l, u, x, y)
+
+
+class Sparse:
+    """SparseQuadraticCostQP (core/sparse.py) with a backend."""
+
+    def __init__(self, backend: str, p: int):
+        from ilc_qp_ros.core.models import reference_loop
+        from ilc_qp_ros.core.sparse import SparseQuadraticCostQP
+
+        self.q = SparseQuadraticCostQP(reference_loop(), p, s=S_GAIN, deletion="every_other", limits=limits(),
+                                       solver=backend)
+        self.chosen = ""
+
+    def update(self, e, z):
+        res = self.q.update(e, z)
+        x = res.qp.x if res.qp is not None else None
+        y = res.qp.y if res.qp is not None else None
+        return res.ok, res.status if res.ok else f"{res.status}: {res.message}", res.step, x, y
+
+    def kkt(self, e, z, x, y):
+        return self.q.kkt(e, z, x, y)
+
+
+def make_case(backend: str, formulation: str, p: int):
+    if formulation == "sparse":
+        return Sparse(backend, p)
+    if backend == "osqp-default":
+        return OSQPDefault(backend, p)
+    if backend == "cvxpy-default":
+        return CvxpyDefault(backend, p)
+    return Condensed(backend, p)
+
+
+def violation(step: np.ndarray, z: np.ndarray, model) -> float:
+    """Largest limit violation of z + Pz step and of the step bound, relative to the limit."""
+    _, dz = model.response(step)
+    zn = z + dz
+    v = max(float(np.max(np.abs(zn))) - U_MAX, 0.0) / U_MAX
+    return max(v, max(float(np.max(np.abs(step))) - STEP_BOUND, 0.0) / STEP_BOUND)
+
+
+def run_case(backend: str, formulation: str, p: int, data_path: Path, write_data: bool) -> dict:
+    """One (backend, formulation, p): set up, then the trials; returns the result record."""
+    from ilc_qp_ros.core.models import reference_loop
+    from ilc_qp_ros.core.sparse import SparseTrialModel
+
+    rss0 = rss_mb()
+    model = SparseTrialModel(reference_loop(), p)
+    y_free, z_free = model.free_response()
+    ystar = desired(p)
+    n_trials = TRIALS[p]
+    rec: dict = {"backend": backend, "formulation": formulation, "p": p, "trial_seconds": p * 0.01,
+                 "sample_time_s": 0.01}
+    t0 = time.perf_counter()
+    case = make_case(backend, formulation, p)
+    rec["setup_ms"] = (time.perf_counter() - t0) * 1e3
+    if write_data:
+        E, Z, STEPS = [], [], []
+        r = ystar.copy()
+    else:
+        d = np.load(data_path)
+        E, Z, STEPS = list(d["E"]), list(d["Z"]), list(d["STEPS"])
+        n_trials = min(n_trials, len(E))
+    times, kkts, viols, errs, statuses, iters = [], [], [], [], [], []
+    start = time.perf_counter()
+    for j in range(n_trials):
+        if time.perf_counter() - start > CASE_BUDGET_S[p]:
+            statuses.append("budget")
+            break
+        if write_data:
+            dy, dz = model.response(r)
+            e, z = ystar - (dy + y_free), dz + z_free
+        else:
+            e, z = E[j], Z[j]
+        t = time.perf_counter()
+        ok, status, step, x, y = case.update(e, z)
+        times.append(time.perf_counter() - t)
+        statuses.append("ok" if ok else status)
+        if x is not None and y is not None:
+            k = case.kkt(e, z, x, y)
+            kkts.append(max(k.stationarity, k.complementarity, k.dual_sign) / k.scale)
+        cand = step if step is not None else (x[:p] if x is not None else None)
+        if cand is not None:
+            viols.append(violation(cand, z, model))
+        if write_data:
+            if not ok:
+                raise RuntimeError(f"the reference backend failed at trial {j}: {status}")
+            E.append(e)
+            Z.append(z)
+            STEPS.append(step)
+            r = r + step
+        elif cand is not None:
+            ref = STEPS[j]
+            errs.append(float(np.max(np.abs(cand - ref)) / max(np.max(np.abs(ref)), 1e-300)))
+    if write_data:
+        np.savez(data_path, E=np.array(E), Z=np.array(Z), STEPS=np.array(STEPS))
+        rec["rms_error_kept_first_last"] = [float(np.sqrt(np.mean(E[0][1::2] ** 2))),
+                                            float(np.sqrt(np.mean(E[-1][1::2] ** 2)))]
+    ms = np.array(times) * 1e3
+    n_ok = sum(s == "ok" for s in statuses)
+    fails = [s for s in statuses if s not in ("ok", "budget")]
+    rec.update({
+        "trials": len(times), "trials_ok": n_ok,
+        "median_ms": float(np.median(ms)) if ms.size else None,
+        "p90_ms": float(np.percentile(ms, 90)) if ms.size else None,
+        "first_ms": float(ms[0]) if ms.size else None,
+        "max_ms": float(np.max(ms)) if ms.size else None,
+        "peak_mb": rss_mb(), "baseline_mb": rss0, "memory_method": "ru_maxrss of the case's own process",
+        "kkt_residual": float(np.max(kkts)) if kkts else None,
+        "max_violation": float(np.max(viols)) if viols else None,
+        "step_err": float(np.max(errs)) if errs else (0.0 if write_data else None),
+        "status": "ok" if not fails else f"{len(fails)}/{len(times)} failed, first: {fails[0]}"[:200],
+        "reference": write_data,
+    })
+    if "budget" in statuses:
+        rec["status"] += f"; stopped after {len(times)} trials (time budget {CASE_BUDGET_S[p]:.0f} s)"
+    chosen = getattr(case, "chosen", "")
+    if chosen:
+        rec["chosen"] = chosen
+    return rec
+
+
+# --------------------------------------------------------------------------- driver
+def spawn(backend: str, formulation: str, p: int, data: Path, write: bool) -> dict:
+    cmd = [sys.executable, str(Path(__file__).resolve()), "--case", backend, formulation, str(p), str(data)]
+    if write:
+        cmd.append("--write-data")
+    env = dict(os.environ, OMP_NUM_THREADS=os.environ.get("OMP_NUM_THREADS", "1"))
+    t0 = time.perf_counter()
+    try:
+        out = subprocess.run(cmd, capture_output=True, text=True, timeout=CASE_TIMEOUT_S[p], env=env)
+    except subprocess.TimeoutExpired:
+        return {"backend": backend, "formulation": formulation, "p": p, "status": "timeout",
+                "skipped_reason": f"killed after {CASE_TIMEOUT_S[p]:.0f} s"}
+    wall = time.perf_counter() - t0
+    for line in out.stdout.splitlines()[::-1]:
+        if line.startswith("RESULT "):
+            rec = json.loads(line[7:])
+            rec["case_wall_s"] = wall
+            return rec
+    tail = (out.stderr or out.stdout).strip().splitlines()[-3:]
+    return {"backend": backend, "formulation": formulation, "p": p, "status": "crashed",
+            "skipped_reason": " | ".join(tail)[:300]}
+
+
+def fmt(v, spec):
+    return "-" if v is None else format(v, spec)
+
+
+def table(rows: list[dict]) -> str:
+    head = (f"{'p':>7} {'formulation':<10} {'backend':<20} {'median ms':>10} {'p90 ms':>10} {'setup ms':>10} "
+            f"{'peak MB':>8} {'KKT rel':>8} {'viol rel':>8} {'step err':>8}  status")
+    lines = [head, "-" * len(head)]
+    for r in rows:
+        if r.get("skipped_reason") and r.get("median_ms") is None:
+            lines.append(f"{r['p']:>7} {r['formulation']:<10} {r['backend']:<20} {'skipped':>10}  {r['skipped_reason'][:90]}")
+            continue
+        name = r["backend"] + (f"({r['chosen']})" if r.get("chosen") and r["backend"] in ("auto", "cvxpy-default") else "")
+        lines.append(f"{r['p']:>7} {r['formulation']:<10} {name:<20} {fmt(r.get('median_ms'), '10.3f')} "
+                     f"{fmt(r.get('p90_ms'), '10.3f')} {fmt(r.get('setup_ms'), '10.1f')} {fmt(r.get('peak_mb'), '8.0f')} "
+                     f"{fmt(r.get('kkt_residual'), '8.1e')} {fmt(r.get('max_violation'), '8.1e')} "
+                     f"{fmt(r.get('step_err'), '8.1e')}  {r.get('status', '')[:60]}")
+    return "\n".join(lines)
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--case", nargs=4, metavar=("BACKEND", "FORMULATION", "P", "DATA"))
+    ap.add_argument("--write-data", action="store_true")
+    ap.add_argument("--p", type=int, nargs="*", default=list(P_VALUES), help="trial lengths to run")
+    ap.add_argument("--out", default=str(HERE / "results.json"))
+    args = ap.parse_args()
+    if args.case:
+        b, f, p, data = args.case
+        rec = run_case(b, f, int(p), Path(data), args.write_data)
+        print("RESULT " + json.dumps(rec))
+        return 0
+
+    mach = machine()
+    print(f"machine: {mach['cpu']}, {mach['cores']} cores, Python {mach['python']}, numpy BLAS {mach['numpy_blas']}")
+    print("versions: " + ", ".join(f"{k} {v}" for k, v in mach["versions"].items()))
+    print(f"scenario: reference loop, T = 0.01 s over p/100 s; desired = Section VII optimal rotation forward/back; "
+          f"s = {S_GAIN:g}, every-other deletion, |u| <= {U_MAX} N m, |dr| <= {STEP_BOUND} rad\n")
+    rows: list[dict] = []
+    t_all = time.perf_counter()
+    with tempfile.TemporaryDirectory() as tmp:
+        for p in args.p:
+            data = Path(tmp) / f"trials_p{p}.npz"
+            ref = ("daqp", "condensed") if p <= 1000 else ("pdas", "sparse")
+            order = [ref] + [(b, f) for b, f, _, _ in CASES if (b, f) != ref]
+            for b, f in order:
+                pmax, why = next((c[2], c[3]) for c in CASES if c[:2] == (b, f))
+                if p > pmax:
+                    rec = {"backend": b, "formulation": f, "p": p, "status": "skipped", "skipped_reason": why,
+                           "median_ms": None, "p90_ms": None, "peak_mb": None, "kkt_residual": None,
+                           "max_violation": None}
+                else:
+                    rec = spawn(b, f, p, data, write=(b, f) == ref)
+                    if (b, f) == ref and rec.get("status") in ("timeout", "crashed"):
+                        print(f"reference case failed at p = {p}: {rec.get('skipped_reason')}", file=sys.stderr)
+                for key in ("median_ms", "p90_ms", "peak_mb", "kkt_residual", "max_violation"):
+                    rec.setdefault(key, None)
+                rows.append(rec)
+                print(table([rec]).splitlines()[-1], flush=True)
+    print(f"\nall cases in {time.perf_counter() - t_all:.0f} s\n")
+    print(table(rows))
+    for r in rows:
+        r["machine"] = mach
+    Path(args.out).write_text(json.dumps(rows, indent=1) + "\n")
+    print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
