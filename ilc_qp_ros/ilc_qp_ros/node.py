@@ -255,7 +255,9 @@ class IlcNode(Node):
     def _learn(self, rec) -> None:
         d = self.design
         y = rec.position[1:].reshape(-1)
-        z = rec.demanded_torque[1:].reshape(-1)
+        # torque_base model: the limits bind the model's prediction Pz r + z_free (learner.predict);
+        # measured: the last trial's demanded torque plus the model's increment (Eq. 29, measured u_j).
+        z = rec.demanded_torque[1:].reshape(-1) if self.settings.torque_base == "measured" else None
         e = self.learner.error(y)
         rms_kept = self.learner.rms_kept(e)
         rms_all = float(np.sqrt(np.mean(e**2)))

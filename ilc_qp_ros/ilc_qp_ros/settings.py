@@ -27,6 +27,7 @@ LAWS = ("quadratic_cost", "contraction", "isometry")
 DELETIONS = ("every_other", "none")
 SOLVERS = ("auto", "osqp", "daqp", "clarabel")
 TRAJECTORY_KINDS = ("optimal_rotation", "min_jerk", "file")
+TORQUE_BASES = ("model", "measured")
 _BIG = 1e12
 
 
@@ -76,6 +77,7 @@ class IlcSettings:
     record_timeout: float = _f(0.0, "seconds to wait for a trial's record before skipping it and republishing; 0 = wait forever", 0.0, 1e6, runtime=True)
     divergence_trials: int = _i(3, "stop learning when the error grew this many trials in a row (keeps the best reference); 0 = never", 0, 1000, runtime=True)
     state_file: str = _s("", "file to persist the learning state to after each trial and resume from at start; '' = off")
+    torque_base: str = _s("model", "what the limits are imposed on: model = the model's prediction of the next trial, Pz r + z_free, stays within the limits whatever the plant does; measured = the last trial's measured demanded torque plus the model's increment (Eq. 29 with measured u_j: compensates a repeating disturbance, but under model mismatch or saturation the model-predicted torque of a published reference can leave the limits)", TORQUE_BASES)
     plausible_position: float = _f(0.0, "trial records with any |position| above this are refused as implausible, rad; 0 = 10 max(1 rad, max|y*|)", 0.0, 1e9, runtime=True)
     plausible_torque: float = _f(0.0, "trial records with any |applied torque| above this, or |demanded torque| above 100 times this, are refused as implausible, N m; 0 = 10 times the larger limit magnitude", 0.0, 1e12, runtime=True)
     trajectory__kind: str = _s("optimal_rotation", "desired trajectory: optimal_rotation (Sec. VII), min_jerk, or file", TRAJECTORY_KINDS)
