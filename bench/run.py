@@ -45,6 +45,7 @@ import numpy as np
 
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
+sys.path.insert(0, str(HERE))
 for pkg in ("ilc_qp_ros", "sim_plant", "ilc_qp_ros_msgs_py"):
     sys.path.insert(0, str(ROOT / pkg))
 
@@ -394,6 +395,33 @@ def spawn(backend: str, formulation: str, p: int, data: Path, write: bool) -> di
             "skipped_reason": " | ".join(tail)[:300]}
 
 
+def loop_latency() -> list[dict]:
+    """Issue 6 point 4: the loop's latency over ROS (bench/latency.py), p = 100 and p = 10,000."""
+    out = []
+    try:
+        import latency
+    except ImportError as exc:  # pragma: no cover - no ROS here
+        return [{"backend": "ros-loop", "formulation": "condensed", "p": 100, "status": "skipped",
+                 "skipped_reason": f"rclpy not importable: {exc}", "median_ms": None, "p90_ms": None,
+                 "peak_mb": None, "kkt_residual": None, "max_violation": None}]
+    try:
+        rec = latency.measure(100, trials=20)
+    except Exception as exc:  # noqa: BLE001 - report, do not lose the solver results
+        rec = {"backend": "ros-loop(auto)", "formulation": "condensed", "p": 100, "status": "crashed",
+               "skipped_reason": repr(exc)[:300], "median_ms": None, "p90_ms": None, "peak_mb": None,
+               "kkt_residual": None, "max_violation": None}
+    out.append(rec)
+    print(table([rec]).splitlines()[-1], flush=True)
+    rec = {"backend": "ros-loop(auto)", "formulation": "condensed", "p": 10_000, "status": "skipped",
+           "skipped_reason": "ilc_node builds the condensed law: dense p x p P, Pz, H and constraint rows "
+                             "(several GB at p = 10,000); it needs the sparse formulation of core/sparse.py "
+                             "behind QuadraticCostILC first", "median_ms": None, "p90_ms": None, "peak_mb": None,
+           "kkt_residual": None, "max_violation": None}
+    out.append(rec)
+    print(table([rec]).splitlines()[-1], flush=True)
+    return out
+
+
 def fmt(v, spec):
     return "-" if v is None else format(v, spec)
 
@@ -420,6 +448,7 @@ def main() -> int:
     ap.add_argument("--write-data", action="store_true")
     ap.add_argument("--p", type=int, nargs="*", default=list(P_VALUES), help="trial lengths to run")
     ap.add_argument("--out", default=str(HERE / "results.json"))
+    ap.add_argument("--no-latency", action="store_true", help="skip the ROS loop latency (point 4)")
     args = ap.parse_args()
     if args.case:
         b, f, p, data = args.case
@@ -453,6 +482,8 @@ def main() -> int:
                     rec.setdefault(key, None)
                 rows.append(rec)
                 print(table([rec]).splitlines()[-1], flush=True)
+    if not args.no_latency:
+        rows.extend(loop_latency())
     print(f"\nall cases in {time.perf_counter() - t_all:.0f} s\n")
     print(table(rows))
     for r in rows:

@@ -200,6 +200,7 @@ def test_infeasible_problems_are_reported_not_raised():
 
 
 def test_auto_chooses_by_size_and_falls_back():
+    assert AutoSolver().choose(1000) == ("daqp", "pdas") and AutoSolver().choose(5000)[0] == "pdas"
     auto = AutoSolver(dense_max_n=10)
     rng = np.random.default_rng(0)
     H, g, A, l, u = random_qp(rng, n=8)
@@ -234,3 +235,12 @@ def test_protocol_and_bad_input():
         PDASSolver().setup(np.eye(2), np.eye(2), -np.ones(3), np.ones(2))
     with pytest.raises(QPSetupError, match="l > u"):
         DAQPSolver().setup(np.eye(2), np.eye(2), np.ones(2), -np.ones(2))
+
+
+def test_make_solver_knows_every_backend():
+    from ilc_qp_ros.core.qp import make_solver
+
+    kinds = {"daqp": DAQPSolver, "clarabel": ClarabelSolver, "pdas": PDASSolver, "auto": AutoSolver}
+    for name, cls in kinds.items():
+        assert isinstance(make_solver(name), cls)
+    assert isinstance(make_solver("daqp", iter_limit=5), DAQPSolver)

@@ -80,8 +80,11 @@ CLARABEL_SETTINGS: dict[str, Any] = {
     "chordal_decomposition_enable": False,
 }
 
-#: AutoSolver: DAQP (dense active set) up to this many variables, Clarabel above.
-AUTO_DENSE_MAX_N = 400
+#: AutoSolver: DAQP (dense active set) up to this many variables, PDAS above. Measured on
+#: the condensed reference QP (bench/run.py): p = 100 DAQP 0.26 ms median; p = 1000 DAQP
+#: 8 ms median / 114 ms p90 against 215 ms / 1650 ms for PDAS on the same dense problem.
+#: Above ~2000 the condensed problem itself is the wrong choice (use core/sparse.py).
+AUTO_DENSE_MAX_N = 2000
 
 _INF = 1e30
 
