@@ -402,7 +402,27 @@ def _clip_inf(v: np.ndarray) -> np.ndarray:
     return np.clip(v, -1e30, 1e30)
 
 
-SOLVERS: dict[str, Callable[..., QPSolver]] = {"osqp": OSQPSolver}
+def _backend(class_name: str) -> Callable[..., QPSolver]:
+    """A factory for a backend of ``qp_backends`` (imported on first use: it imports this module)."""
+
+    def factory(**options: Any) -> QPSolver:
+        from . import qp_backends
+
+        return getattr(qp_backends, class_name)(**options)
+
+    factory.__name__ = class_name
+    return factory
+
+
+# "auto": DAQP up to qp_backends.AUTO_DENSE_MAX_N variables, the exact sparse active-set
+# backend (PDAS) above, each falling back to another on failure (chosen from bench/run.py).
+SOLVERS: dict[str, Callable[..., QPSolver]] = {
+    "osqp": OSQPSolver,
+    "daqp": _backend("DAQPSolver"),
+    "clarabel": _backend("ClarabelSolver"),
+    "pdas": _backend("PDASSolver"),
+    "auto": _backend("AutoSolver"),
+}
 
 
 def register_solver(name: str, factory: Callable[..., QPSolver]) -> None:
