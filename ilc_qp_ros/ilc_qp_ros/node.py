@@ -8,10 +8,15 @@ trajectory adjusted to be feasible where it is not, Fig. 3). Then, for each comp
 trial record whose reference index is the one it is waiting for, it computes the error,
 solves the update in a worker callback group (so the node stays responsive while it
 solves), and publishes the next reference and one diagnostics message; it logs one
-line per trial. Records that are malformed, stale, duplicate or for another reference
-are refused with a rate-limited log line and never used for learning. With limits on
-(the default) no reference is published whose model-predicted actuator torque breaks
-them: on a failed update it logs why and republishes the last safe reference.
+line per trial. Records that are malformed (empty, wrong layout or length, NaN/Inf, a
+bad header or flags), implausible (``plausible_position``, ``plausible_torque``), stale,
+duplicate or for a reference not yet published are refused, never used for learning,
+with one log line and one WARN status ``ilc_qp_ros: input`` on ``/diagnostics`` per kind
+per ``LOG_PERIOD_S``. With limits on (the default) no reference is published whose
+model-predicted actuator torque breaks them: on a failed update it logs why and
+republishes the last safe reference. With ``state_file`` it saves its state before each
+reference goes out and, restarted, resumes with the saved reference under the next
+trial index; ``record_timeout`` skips a trial whose record never comes.
 """
 
 from __future__ import annotations
