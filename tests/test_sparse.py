@@ -204,3 +204,23 @@ def test_infeasible_trial_returns_no_step():
     z = np.full(p, 300.0)  # far above the limit, and the step bound forbids getting back
     res = sq.update(np.zeros(p), z)
     assert not res.ok and res.step is None and res.status in ("infeasible", "solver_failed")
+
+
+def test_banded_kkt_solve_equals_a_sparse_lu_solve():
+    import scipy.sparse.linalg as spla
+
+    from ilc_qp_ros.core.qp_backends import BandedKKT
+
+    p = 300
+    sq = SparseQuadraticCostQP(reference_loop(), p, s=1e-6, deletion="every_other",
+                               limits=Limits.symmetric(115.0, step_bound=1.0), solver="pdas")
+    H, A = sq.H.tocsc(), sq.A.tocsr()
+    kkt = BandedKKT(H, A)
+    assert kkt.usable  # the time structure gives a narrow band whatever p
+    rng = np.random.default_rng(0)
+    W = np.concatenate([np.arange(sq.n_eq), sq.n_eq + rng.choice(p, p // 3, replace=False)])
+    rhs = rng.standard_normal(H.shape[0] + W.size)
+    x = kkt.solve(W, rhs)
+    K = sp.bmat([[H, A[W].T], [A[W], None]], format="csc")
+    x_ref = spla.spsolve(K, rhs)
+    assert np.max(np.abs(x - x_ref)) <= 1e-8 * np.max(np.abs(x_ref))

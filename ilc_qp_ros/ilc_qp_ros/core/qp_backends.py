@@ -47,6 +47,7 @@ __all__ = [
     "AUTO_DENSE_MAX_N",
     "PDASSolver",
     "PDASOutcome",
+    "BandedKKT",
     "pdas",
     "refine_active_set",
     "guess_active",
@@ -522,6 +523,68 @@ class PDASOutcome:
         self.factor_time_s = factor_time_s
 
 
+class BandedKKT:
+    """KKT matrices [H A_W'; A_W 0] of one design, factorised as banded LU in a fixed order.
+
+    The reverse Cuthill-McKee order of the full KKT pattern (all rows of A) is computed once;
+    a subset W of rows keeps that order and at most that bandwidth. For the time-structured
+    problems of ``core/sparse.py`` the bandwidth is a few dozen whatever p, so one LAPACK
+    banded LU (dgbtrf, partial pivoting) costs O(p), with no fill beyond the band -- unlike a
+    general sparse LU, whose fill-reducing order grows slightly superlinearly here.
+    ``usable`` is False when the order gives a wide band (then use the sparse LU).
+    """
+
+    def __init__(self, Hs: sp.csc_matrix, As: sp.csr_matrix, max_band: int = 200) -> None:
+        from scipy.sparse.csgraph import reverse_cuthill_mckee
+
+        n, m = Hs.shape[0], As.shape[0]
+        K = sp.bmat([[Hs, As.T], [As, None]], format="csr")
+        self.n, self.m = n, m
+        perm = reverse_cuthill_mckee(K, symmetric_mode=True)
+        pos = np.empty(n + m, dtype=np.int64)
+        pos[perm] = np.arange(n + m)
+        coo = K.tocoo()
+        self._r, self._c, self._v = coo.row, coo.col, coo.data
+        self._pos = pos
+        band = int(np.max(np.abs(pos[coo.row] - pos[coo.col]), initial=0))
+        self.usable = band <= max_band
+
+    def solve(self, W: np.ndarray, rhs: np.ndarray) -> np.ndarray | None:
+        """Solve the KKT system of rows W for rhs (n + |W|,), with one refinement step."""
+        from scipy.linalg import lapack
+
+        n, m = self.n, self.m
+        keep = np.zeros(n + m, dtype=bool)
+        keep[:n] = True
+        keep[n + W] = True
+        order_keep = np.zeros(n + m, dtype=bool)
+        order_keep[self._pos[keep]] = True
+        newpos_in_order = np.cumsum(order_keep) - 1
+        newpos = np.full(n + m, -1, dtype=np.int64)
+        newpos[keep] = newpos_in_order[self._pos[keep]]
+        sel = keep[self._r] & keep[self._c]
+        r, c, v = newpos[self._r[sel]], newpos[self._c[sel]], self._v[sel]
+        N = n + W.size
+        kl = int(np.max(np.abs(r - c), initial=0))
+        ab = np.zeros((3 * kl + 1, N), order="F")
+        ab[2 * kl + r - c, c] = v
+        lub, piv, info = lapack.dgbtrf(ab, kl, kl, overwrite_ab=True)
+        if info != 0:
+            return None
+        # rhs in the local order: index i of (vars, W) -> newpos
+        idx = np.concatenate([np.arange(n), n + W])
+        b = np.empty(N)
+        b[newpos[idx]] = rhs
+        x, info = lapack.dgbtrs(lub, kl, kl, b, piv)
+        if info != 0:
+            return None
+        Kloc = sp.csr_matrix((v, (r, c)), shape=(N, N))
+        dx, _ = lapack.dgbtrs(lub, kl, kl, b - Kloc @ x, piv)
+        x = x + dx
+        out = x[newpos[idx]]
+        return out if np.all(np.isfinite(out)) else None
+
+
 def _kkt_solve(Hs: sp.csc_matrix, AW: sp.csr_matrix, rhs: np.ndarray) -> np.ndarray | None:
     """Solve [H A_W'; A_W 0] s = rhs by sparse LU (COLAMD order, partial pivoting) + refinement.
 
@@ -557,7 +620,7 @@ def _kkt_solve(Hs: sp.csc_matrix, AW: sp.csr_matrix, rhs: np.ndarray) -> np.ndar
 
 
 def pdas(H: Any, g: np.ndarray, A: Any, l: np.ndarray, u: np.ndarray, up: np.ndarray, lo: np.ndarray, *,
-         max_iter: int = 30, rtol: float = 1e-11) -> PDASOutcome:
+         max_iter: int = 30, rtol: float = 1e-11, kkt: BandedKKT | None = None) -> PDASOutcome:
     """Primal-dual active-set method for min 1/2 x'Hx + g'x s.t. l <= Ax <= u (Eqs. 12-13).
 
     Each iteration solves the equality-constrained QP of the current active set W exactly,
@@ -576,6 +639,7 @@ def pdas(H: Any, g: np.ndarray, A: Any, l: np.ndarray, u: np.ndarray, up: np.nda
         max_iter: iterations before giving up (also stops on a repeated active set: cycling).
         rtol: feasibility and dual-sign tolerance, relative to each row's size
             (|A_i|_1 |x|_inf + |bounds|) and to max |y|.
+        kkt: a BandedKKT of (H, A) to factorise with (else, or when it fails, sparse LU).
     """
     Hs = sp.csc_matrix(H, dtype=float)
     As = sp.csr_matrix(A, dtype=float)
@@ -599,7 +663,10 @@ def pdas(H: Any, g: np.ndarray, A: Any, l: np.ndarray, u: np.ndarray, up: np.nda
         seen.add(key)
         W = np.flatnonzero(up | lo)
         t0 = time.perf_counter()
-        sol = _kkt_solve(Hs, As[W], np.concatenate([-g, np.where(up[W], u[W], l[W])]))
+        rhs = np.concatenate([-g, np.where(up[W], u[W], l[W])])
+        sol = kkt.solve(W, rhs) if kkt is not None and kkt.usable else None
+        if sol is None:
+            sol = _kkt_solve(Hs, As[W], rhs)
         tf += time.perf_counter() - t0
         if sol is None:
             return PDASOutcome(None, None, up, lo, it, False, "singular KKT system (dependent active rows)", tf)
@@ -649,7 +716,8 @@ def guess_active(A: Any, l: np.ndarray, u: np.ndarray, x: np.ndarray, y: np.ndar
 
 
 def refine_active_set(H: Any, g: np.ndarray, A: Any, l: np.ndarray, u: np.ndarray, x: np.ndarray,
-                      y: np.ndarray, *, max_iter: int = 30, rtol: float = 1e-11) -> PDASOutcome:
+                      y: np.ndarray, *, max_iter: int = 30, rtol: float = 1e-11,
+                      kkt: BandedKKT | None = None) -> PDASOutcome:
     """:func:`pdas` started from the active set of an approximate answer (x, y).
 
     Why: the ILC Hessian H = sI + P_D'P_D has lambda_min = s (P_D has only p/2 rows), so a
@@ -657,7 +725,7 @@ def refine_active_set(H: Any, g: np.ndarray, A: Any, l: np.ndarray, u: np.ndarra
     s = 1e-6 an interior-point answer accurate to 1e-8 can be off by 1e-2 in the step.
     """
     up, lo = guess_active(A, l, u, x, y)
-    return pdas(H, g, A, l, u, up, lo, max_iter=max_iter, rtol=rtol)
+    return pdas(H, g, A, l, u, up, lo, max_iter=max_iter, rtol=rtol, kkt=kkt)
 
 
 class PDASSolver:
@@ -676,12 +744,16 @@ class PDASSolver:
     Args:
         seed: backend name or QPSolver used when the warm-started iteration fails.
         max_iter: PDAS iterations per attempt. rtol: see :func:`pdas`.
+        banded: factorise the KKT systems as banded LU in a reverse Cuthill-McKee order fixed
+            at set-up (:class:`BandedKKT`; O(p) for the sparse ILC QP), else by sparse LU.
     """
 
     name = "pdas"
 
-    def __init__(self, seed: str | QPSolver = "clarabel", max_iter: int = 30, rtol: float = 1e-11) -> None:
+    def __init__(self, seed: str | QPSolver = "clarabel", max_iter: int = 30, rtol: float = 1e-11,
+                 banded: bool = True) -> None:
         self._seed_spec = seed
+        self.banded = bool(banded)
         self._seed: QPSolver | None = None
         self.max_iter = int(max_iter)
         self.rtol = float(rtol)
@@ -702,6 +774,7 @@ class PDASSolver:
         self._up = np.zeros(m, dtype=bool)
         self._lo = np.zeros(m, dtype=bool)
         self._seed = None
+        self._kkt = BandedKKT(Hm.tocsc(), self._A) if self.banded else None
         self.setup_time_s = time.perf_counter() - t0
 
     def _seed_solver(self) -> QPSolver:
@@ -727,7 +800,8 @@ class PDASSolver:
             return bad
         t0 = time.perf_counter()
         self._l, self._u = lv, uv
-        out = pdas(self._H, gv, self._A, lv, uv, self._up, self._lo, max_iter=self.max_iter, rtol=self.rtol)
+        out = pdas(self._H, gv, self._A, lv, uv, self._up, self._lo, max_iter=self.max_iter, rtol=self.rtol,
+                   kkt=self._kkt)
         iters, seeded, seed_res = out.iterations, False, None
         tf = out.factor_time_s
         if not out.converged:
@@ -736,7 +810,7 @@ class PDASSolver:
             seed_res = self._seed_solver().solve(gv, lv, uv)
             if seed_res.x is not None and seed_res.y is not None:
                 out2 = refine_active_set(self._H, gv, self._A, lv, uv, seed_res.x, seed_res.y,
-                                         max_iter=self.max_iter, rtol=self.rtol)
+                                         max_iter=self.max_iter, rtol=self.rtol, kkt=self._kkt)
                 iters += out2.iterations
                 tf += out2.factor_time_s
                 if out2.converged:
