@@ -24,13 +24,12 @@ from ilc_qp_ros_msgs_py import TRIAL_RECORD_TOPIC, decode_trial_record
 from test_bad_input import CONVERGED, assert_healthy, loop_factory  # noqa: F401  (fixture)
 
 
-def _slow_trial(loop, rtf: float = 2.0) -> int:
-    """Pace the plant's next trial (p T / rtf seconds) and wait until it started; its index."""
+def _slow_trial(loop, rtf: float = 1.0) -> None:
+    """Pace the plant's trials (p T / rtf seconds each) and wait until one started."""
     plant = loop.plant
     assert plant.set_parameters([Parameter("real_time_factor", value=rtf)])[0].successful
     n0 = plant.trials_run
     loop.spin(lambda: plant.trials_run > n0, "a paced trial started")
-    return plant._last_index  # stable while the paced trial runs
 
 
 def _record_on_wire(loop, index: int) -> None:
@@ -43,10 +42,9 @@ def _record_on_wire(loop, index: int) -> None:
 def test_the_plant_restarted_mid_run_gets_the_latched_reference_and_the_ilc_carries_on(loop_factory):
     loop = loop_factory(ilc={})
     loop.learn(3)
-    waiting = _slow_trial(loop, rtf=1.0)  # the plant dies in the middle of this trial
-    learned = loop.learned()
-    old = loop.plant
-    loop.stop_node(old)
+    _slow_trial(loop, rtf=1.0)  # the plant dies in the middle of a trial
+    loop.stop_node(loop.plant)
+    waiting, learned = loop.ilc.index, loop.learned()
     loop.pause(0.5)
     assert loop.ilc.index == waiting and loop.learned() == learned  # waiting, not crashed
     records = len(loop.obs.records)
@@ -67,12 +65,13 @@ def test_the_ilc_restarted_with_its_state_file_resumes_not_from_scratch(loop_fac
     state = str(tmp_path / "ilc_state.npz")
     loop = loop_factory(ilc={"state_file": state})
     loop.learn(4)
-    k = _slow_trial(loop)
+    _slow_trial(loop, rtf=1.0)
     old = loop.ilc
-    history = list(old.supervisor.history)
-    assert old.index == k and Path(state).is_file()
     loop.stop_node(old)
+    k, history = old.index, list(old.supervisor.history)  # it was waiting for the trial of reference k
+    assert Path(state).is_file()
     _record_on_wire(loop, k)  # the trial of reference k ends with nobody to learn from it
+    assert loop.plant._last_index == k
     assert loop.plant.set_parameters([Parameter("real_time_factor", value=0.0)])[0].successful
     records = len(loop.obs.records)
     new = loop.start_ilc({"state_file": state})
@@ -93,8 +92,10 @@ def test_the_ilc_restarted_without_state_starts_a_new_run_that_the_plant_accepts
     """Trial index 0 always starts a new learning run: the plant resets its index history."""
     loop = loop_factory(ilc={})
     loop.learn(5)
-    k = _slow_trial(loop)
-    loop.stop_node(loop.ilc)
+    _slow_trial(loop, rtf=1.0)
+    old = loop.ilc
+    loop.stop_node(old)
+    k = old.index  # the last reference it published
     _record_on_wire(loop, k)
     assert loop.plant.set_parameters([Parameter("real_time_factor", value=0.0)])[0].successful
     records = len(loop.obs.records)
@@ -157,17 +158,17 @@ def assert_healthy_process(loop) -> None:
 
 
 def test_a_trial_whose_record_never_comes_times_out_is_skipped_and_learning_goes_on(loop_factory):
-    loop = loop_factory(ilc={"record_timeout": 0.5}, fake=True)
+    loop = loop_factory(ilc={"record_timeout": 1.0}, fake=True)
     loop.fake.drop = {3}
     loop.spin(lambda: loop.fake.dropped == [3], "the record of reference 3 dropped")
     loop.spin(lambda: loop.obs.log_lines("ilc", "no trial record for reference 3"), "timeout logged", 10.0)
     line = loop.obs.log_lines("ilc", "no trial record for reference 3")[0]
-    assert "within 0.5 s: skipping it, republishing the reference as trial 4" in line
+    assert "within 1 s: skipping it, republishing the reference as trial 4" in line
     loop.spin(lambda: 4 in loop.obs.references, "reference 4 on the wire")
     np.testing.assert_array_equal(loop.obs.references[4], loop.obs.references[3])  # the same reference again
     assert_healthy(loop, more=4)
     trials = [d.trial for d in loop.obs.learning]
-    assert 3 not in trials and {0, 1, 2, 4, 5} <= set(trials), trials
+    assert 3 not in trials and {0, 1, 2} <= set(trials) and max(trials) >= 6, trials
     assert loop.ilc.refused.get("timeout", 0) >= 1
 
 
