@@ -11,8 +11,8 @@ solves), and publishes the next reference and one diagnostics message; it logs o
 line per trial. Records that are malformed (empty, wrong layout or length, NaN/Inf, a
 bad header or flags), implausible (``plausible_position``, ``plausible_torque``), stale,
 duplicate or for a reference not yet published are refused, never used for learning,
-with one log line and one WARN status ``ilc_qp_ros: input`` on ``/diagnostics`` per kind
-per ``LOG_PERIOD_S``. With limits on (the default) no reference is published whose
+with one log line and one status ``ilc_qp_ros: input`` on ``/diagnostics`` (WARN; OK for
+a stale record, as a plant's repeat gives) per kind per ``LOG_PERIOD_S``. With limits on (the default) no reference is published whose
 model-predicted actuator torque breaks them: on a failed update it logs why and
 republishes the last safe reference. With ``state_file`` it saves its state before each
 reference goes out and, restarted, resumes with the saved reference under the next
@@ -213,11 +213,13 @@ class IlcNode(Node):
         self.pub_diag.publish(encode_diagnostics(diag, self.get_clock().now().nanoseconds, hardware_id="ilc"))
 
     def _refuse_diag(self, kind: str, message: str) -> None:
-        """One WARN status named INPUT_STATUS_NAME (rate-limited with the log line by the caller)."""
+        """One status named INPUT_STATUS_NAME (rate-limited with the log line by the caller): OK
+        for a stale record (a plant repeating a reference does that), WARN for every other kind."""
         suppressed = self._suppressed.pop(kind, 0)
         values = {"topic": TRIAL_RECORD_TOPIC, "kind": kind, "count": str(self.refused.get(kind, 0)),
                   "not_reported": str(suppressed), "waiting_for_reference": str(self.index)}
-        status = DiagnosticStatus(level=DiagnosticStatus.WARN, name=INPUT_STATUS_NAME, hardware_id="ilc",
+        level = DiagnosticStatus.OK if kind == "stale" else DiagnosticStatus.WARN
+        status = DiagnosticStatus(level=level, name=INPUT_STATUS_NAME, hardware_id="ilc",
                                   message=f"refused trial record: {message}",
                                   values=[KeyValue(key=k, value=v) for k, v in values.items()])
         msg = DiagnosticArray(status=[status])
