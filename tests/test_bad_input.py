@@ -94,6 +94,7 @@ class Observer:
         self.desired: np.ndarray | None = None
         self.learning: list = []            # decoded per-trial ILC statuses
         self.inputs: list[tuple[str, dict[str, str], str]] = []   # (status name, values, message)
+        self.inputs_with_level: list[tuple[str, dict[str, str], str, int]] = []
         self.logs: list[tuple[str, int, str]] = []                # (logger, level, text)
         self._ignored: set[tuple[float, ...]] = set()
         n = self.node
@@ -141,7 +142,10 @@ class Observer:
             if st.name == DIAGNOSTIC_NAME:
                 self.learning.append(decode_diagnostics(DiagnosticArray(status=[st])))
             else:
-                self.inputs.append((st.name, {kv.key: kv.value for kv in st.values}, st.message))
+                values = {kv.key: kv.value for kv in st.values}
+                self.inputs.append((st.name, values, st.message))
+                level = st.level[0] if isinstance(st.level, (bytes, bytearray)) else int(st.level)
+                self.inputs_with_level.append((st.name, values, st.message, level))
 
     def _log(self, m) -> None:
         self.logs.append((m.name, int(m.level), m.msg))
@@ -448,6 +452,8 @@ def test_every_kind_of_bad_trial_record_is_refused_logged_reported_and_never_lea
         first.setdefault(kind, needle)
     loop.spin(lambda: all(obs.statuses(ILC_INPUT, k) for k in first), "an input status per kind")
     loop.spin(lambda: all(obs.log_lines("ilc", n) for n in first.values()), "a log line per kind")
+    levels = {v["kind"]: lvl for n, v, _m, lvl in obs.inputs_with_level if n == ILC_INPUT}
+    assert levels.pop("stale") == 0 and set(levels.values()) == {1}, levels  # OK for stale (plant repeats), else WARN
     for kind, needle in first.items():
         (values, message), *_ = obs.statuses(ILC_INPUT, kind)
         assert values["topic"] == TRIAL_RECORD_TOPIC and values["waiting_for_reference"] == str(waiting), values

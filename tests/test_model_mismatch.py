@@ -59,6 +59,7 @@ def test_moderate_mismatch_learns_without_diverging_and_the_model_limits_hold(lo
     # not guaranteed: the mismatched plant demands more than the limits
     assert max(demanded) > LIMIT
     assert loop.ilc.context.ok() and loop.plant.trials_run == trials
+    assert "implausible" not in loop.ilc.refused  # a mismatched plant's records pass the plausibility check
 
 
 @pytest.mark.parametrize("model, stop_by", [
@@ -101,3 +102,4 @@ def test_gross_mismatch_is_detected_as_divergence_and_the_best_reference_is_kept
     assert peak <= LIMIT * (1 + 1e-9)
     assert all(np.max(np.abs(r.applied_torque)) <= LIMIT * (1 + 1e-9) for r in obs.genuine_records())
     assert ilc.context.ok() and loop.plant.context.ok()
+    assert "implausible" not in ilc.refused
