@@ -112,22 +112,10 @@ def run_soak(trials: int = 1000, every: int = 50, noise_std: float = 1e-5, stall
     t_record: list[float] = []
 
     with rclpy.Context() as ctx:
-        ilc = IlcNode(context=ctx, parameter_overrides=[Parameter(k, value=v) for k, v in ilc_params.items()])
-        plant = SimPlantNode(context=ctx, parameter_overrides=[Parameter(k, value=v) for k, v in plant_params.items()])
+        # the observer first, then the ILC, then the plant, each matched before the next, so
+        # that the observer sees every message from the first reference on
         obs = rclpy.create_node("soak_observer", context=ctx)
-        result.settings["trial_duration_s"] = plant.params.p * plant.params.T
-        nodes = (ilc, plant, obs)
-        learn = ilc._learn
-
-        def timed_learn(rec) -> None:  # the ILC's whole per-trial step
-            t0 = time.perf_counter()
-            learn(rec)
-            result.update_ms.append(1e3 * (time.perf_counter() - t0))
-            result.rms.append(ilc.supervisor.history[-1])
-
-        ilc._learn = timed_learn
-
-        model = lift(reference_loop({}), plant.params.p)  # the reference scenario, lifted independently
+        models: dict[int, object] = {}  # the reference scenario, lifted independently (per p)
 
         def on_record(msg) -> None:
             counts["records"] += 1
@@ -144,12 +132,43 @@ def run_soak(trials: int = 1000, every: int = 50, noise_std: float = 1e-5, stall
 
         def on_ref(msg) -> None:
             counts["references"] += 1
-            z = model.Pz @ decode_reference(msg).values + model.z_free
+            r = decode_reference(msg).values
+            model = models.get(r.size) or models.setdefault(r.size, lift(reference_loop({}), r.size))
+            z = model.Pz @ r + model.z_free
             result.max_predicted_torque = max(result.max_predicted_torque, float(np.max(np.abs(z))))
 
-        obs.create_subscription(Float64MultiArray, TRIAL_RECORD_TOPIC, on_record, trial_record_qos())
-        obs.create_subscription(DiagnosticArray, DIAGNOSTICS_TOPIC, on_diag, diagnostics_qos())
-        obs.create_subscription(Float64MultiArray, REFERENCE_TOPIC, on_ref, reference_qos())
+        rec_qos, diag_qos = trial_record_qos(), diagnostics_qos()
+        rec_qos.depth = diag_qos.depth = 1000
+        obs.create_subscription(Float64MultiArray, TRIAL_RECORD_TOPIC, on_record, rec_qos)
+        obs.create_subscription(DiagnosticArray, DIAGNOSTICS_TOPIC, on_diag, diag_qos)
+        deep = reference_qos()
+        deep.depth = 1000  # the publisher keeps one; a deeper reader queue counts every reference
+        obs.create_subscription(Float64MultiArray, REFERENCE_TOPIC, on_ref, deep)
+
+        def wait_for(cond, what: str) -> None:
+            deadline = time.monotonic() + 30.0
+            while not cond():
+                if time.monotonic() > deadline:
+                    raise RuntimeError(f"soak: {what} did not happen within 30 s")
+                time.sleep(0.01)
+
+        ilc = IlcNode(context=ctx, parameter_overrides=[Parameter(k, value=v) for k, v in ilc_params.items()])
+        wait_for(lambda: ilc.pub_ref.get_subscription_count() >= 1 and ilc.pub_diag.get_subscription_count() >= 1,
+                 "the observer matching the ILC")
+        plant = SimPlantNode(context=ctx, parameter_overrides=[Parameter(k, value=v) for k, v in plant_params.items()])
+        wait_for(lambda: plant.count_subscribers(TRIAL_RECORD_TOPIC) >= 2 and plant.count_publishers(REFERENCE_TOPIC) >= 1,
+                 "the plant matching the ILC and the observer")
+        result.settings["trial_duration_s"] = plant.params.p * plant.params.T
+        nodes = (ilc, plant, obs)
+        learn = ilc._learn
+
+        def timed_learn(rec) -> None:  # the ILC's whole per-trial step
+            t0 = time.perf_counter()
+            learn(rec)
+            result.update_ms.append(1e3 * (time.perf_counter() - t0))
+            result.rms.append(ilc.supervisor.history[-1])
+
+        ilc._learn = timed_learn
         ex = MultiThreadedExecutor(num_threads=3, context=ctx)
         for n in nodes:
             ex.add_node(n)
@@ -194,6 +213,8 @@ def run_soak(trials: int = 1000, every: int = 50, noise_std: float = 1e-5, stall
             result.stop_reason = ilc.supervisor.stopped
         finally:
             result.wall_s = time.monotonic() - t_start
+            for n in nodes:
+                ex.remove_node(n)
             ex.shutdown()
             for n in nodes:
                 n.destroy_node()
