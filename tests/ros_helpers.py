@@ -83,6 +83,16 @@ def spin_until(
         executor.spin_once(timeout_sec=step_s)
 
 
+def wait_for(condition: Callable[[], bool], timeout_s: float, step_s: float = 0.05) -> bool:
+    """Poll ``condition`` (no spinning) until it holds or ``timeout_s`` passes; return which."""
+    deadline = time.monotonic() + timeout_s
+    while not condition():
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(step_s)
+    return True
+
+
 def track(context, node):
     """Register ``node`` for destruction when the test's context ends (see conftest)."""
     context.test_nodes.append(node)

@@ -180,7 +180,8 @@ def test_two_real_processes_learn(processes, ros_context):
     rms = wire.rms_kept()
     assert rms[11] <= 1e-3 * rms[0], rms
     assert predicted_peak(wire.references) <= LIMIT * (1 + 1e-9)
-    assert "trial 11:" in processes.log("ilc")
+    logged = ros_helpers.wait_for(lambda: "trial 11:" in processes.log("ilc"), 20.0)
+    assert logged, f"the ILC never logged trial 11:\n{processes.log('ilc')[-2000:]}"
 
 
 def test_unconstrained_mode_warns_once_at_start(processes):

@@ -224,3 +224,17 @@ def test_summarize_without_desired_leaves_errors_unknown(bag):
     contents.desired = None
     last = summarize(contents)[-1]
     assert last["rms_error_all"] is None and last["source"]["rms_error_all"] is None
+
+
+def test_other_statuses_on_diagnostics_are_not_warnings():
+    """/diagnostics is a shared topic: input refusals and other nodes' statuses are skipped quietly."""
+    from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+
+    from ilc_qp_ros.report import _learning_diagnostics
+    from ilc_qp_ros_msgs_py import TrialDiagnostics, encode_diagnostics
+
+    other = DiagnosticArray(status=[DiagnosticStatus(name="ilc_qp_ros: input", message="refused")])
+    assert _learning_diagnostics(other) is None
+    learning = encode_diagnostics(TrialDiagnostics(3, 0.1, 0.2, 1.0, 2.0, 0, "ok", 1, 0.5), 0)
+    learning.status.insert(0, other.status[0])
+    assert _learning_diagnostics(learning).trial == 3

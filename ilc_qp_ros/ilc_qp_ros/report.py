@@ -154,6 +154,15 @@ def _message_class(type_name: str) -> type:
     return getattr(module, name)
 
 
+def _learning_diagnostics(msg: Any) -> Any:
+    """The ILC's per-trial learning status, or None for a DiagnosticArray without one."""
+    import ilc_qp_ros_msgs_py as contract
+
+    if not any(status.name == contract.DIAGNOSTIC_NAME for status in msg.status):
+        return None
+    return contract.decode_diagnostics(msg)
+
+
 def read_bag(bag: str | Path, *, torque_limits: tuple[float, float] | None = None,
              sample_time_s: float | None = None) -> BagContents:
     """Read and decode the ILC topics of a bag (see the module doc for what is used).
@@ -178,7 +187,7 @@ def read_bag(bag: str | Path, *, torque_limits: tuple[float, float] | None = Non
         c.TRIAL_RECORD_TOPIC: c.decode_trial_record,
         c.REFERENCE_TOPIC: c.decode_reference,
         c.DESIRED_TOPIC: c.decode_desired,
-        c.DIAGNOSTICS_TOPIC: c.decode_diagnostics,
+        c.DIAGNOSTICS_TOPIC: _learning_diagnostics,
         c.JOINT_STATES_TOPIC: c.decode_joint_state,
     }
     for record in iter_records(path):
@@ -208,6 +217,8 @@ def read_bag(bag: str | Path, *, torque_limits: tuple[float, float] | None = Non
             except (c.ContractError, TypeError) as exc:
                 if len(out.warnings) < 50:
                     out.warnings.append(f"{channel.topic} at {record.log_time} ns: {exc}")
+                continue
+            if decoded is None:  # another status on /diagnostics (input refusals, other nodes)
                 continue
             if channel.topic == c.TRIAL_RECORD_TOPIC:
                 previous = records.get(decoded.reference_index)
