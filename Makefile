@@ -37,7 +37,7 @@ demo: $(VENV)/.pkgs
 	$(RUN) $(VENV)/bin/python tools/demo.py --scenario $(SCENARIO)
 
 paper: $(VENV)/.pkgs
-	$(RUN) $(VENV)/bin/python tools/paper.py
+	$(RUN) $(VENV)/bin/python tools/paper.py --docs docs/figures
 
 bench: $(VENV)/.pkgs
 	$(RUN) $(VENV)/bin/python bench/run.py
