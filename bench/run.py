@@ -31,6 +31,7 @@ Writes bench/results.json (a list of objects) and prints a table.
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import json
 import os
 import platform
@@ -470,7 +471,10 @@ def main() -> int:
             order = [ref] + [(b, f) for b, f, _, _ in CASES if (b, f) != ref]
             for b, f in order:
                 pmax, why = next((c[2], c[3]) for c in CASES if c[:2] == (b, f))
-                if p > pmax:
+                if b == "cvxpy-default" and importlib.util.find_spec("cvxpy") is None:
+                    rec = {"backend": b, "formulation": f, "p": p, "status": "skipped",
+                           "skipped_reason": "cvxpy is not installed (bench-only dependency, cvxpy==1.9.3)"}
+                elif p > pmax:
                     rec = {"backend": b, "formulation": f, "p": p, "status": "skipped", "skipped_reason": why,
                            "median_ms": None, "p90_ms": None, "peak_mb": None, "kkt_residual": None,
                            "max_violation": None}
