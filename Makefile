@@ -39,7 +39,11 @@ demo: $(VENV)/.pkgs
 paper: $(VENV)/.pkgs
 	$(RUN) $(VENV)/bin/python tools/paper.py --docs docs/figures
 
-bench: $(VENV)/.pkgs
+$(VENV)/.bench: $(VENV)/.deps requirements-bench.txt
+	$(VENV)/bin/python -m pip install --quiet --disable-pip-version-check -r requirements-bench.txt -c requirements-lock.txt
+	@touch $@
+
+bench: $(VENV)/.pkgs $(VENV)/.bench
 	$(RUN) $(VENV)/bin/python bench/run.py
 
 soak: $(VENV)/.pkgs
