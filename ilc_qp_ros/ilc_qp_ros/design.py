@@ -29,8 +29,12 @@ from .core.learner import IterativeLearner
 from .core.lifting import LiftedModel, lift
 from .core.models import REFERENCE_PARAMS, ClosedLoop, ModelError, reference_loop
 from .core.qp import SOLVERS as QP_SOLVERS
+from .core.sparse_law import SparseLiftedModel, SparseQuadraticCostILC
 from .core.trajectory import DesiredTrajectory, TrajectoryConfigError, from_config
-from .settings import IlcSettings, SettingsError, load_model_params
+from .settings import CONDENSED_MAX_P, IlcSettings, SettingsError, load_model_params
+
+#: trajectory.kind optimal_rotation builds dense (p, 3, p) matrices: refused above this p.
+OPTIMAL_ROTATION_MAX_P = 2000
 
 #: The reference scenario (DESIGN.md section 4) where the model file says nothing.
 MODEL_DEFAULTS: dict[str, Any] = {**REFERENCE_PARAMS, "p": 100, "u_max": 115.0, "u_min": -115.0}
@@ -42,7 +46,9 @@ class Design:
 
     Attributes:
         settings: the validated parameters. model_params: the model's plant keys.
-        loop: the closed loop. model: its lifting over one trial (p samples).
+        loop: the closed loop. model: its lifting over one trial (p samples): a LiftedModel
+            (condensed) or a SparseLiftedModel (sparse: no dense P, Pz).
+        formulation: "condensed" or "sparse" (what ``formulation`` auto resolved to).
         trajectory: the desired trajectory; y_desired = trajectory q(1..p), (p,) rad.
         limits: actuator limits (None when unconstrained). learner: the stateful learner.
         fingerprint: a hash of what the learning state depends on (for resuming).
@@ -51,12 +57,13 @@ class Design:
     settings: IlcSettings
     model_params: dict[str, Any]
     loop: ClosedLoop
-    model: LiftedModel
+    model: LiftedModel | SparseLiftedModel
     trajectory: DesiredTrajectory
     limits: Limits | None
     learner: IterativeLearner
     fingerprint: str
     notes: list[str] = field(default_factory=list)
+    formulation: str = "condensed"
 
     @property
     def p(self) -> int:
@@ -107,7 +114,22 @@ def build_design(settings: IlcSettings, search: tuple[Path, ...] = ()) -> Design
     for i, name in enumerate(loop.state_names):
         if name in ("q", "qd", "u", "q_prev"):
             x0[i] = float(params.get({"q_prev": "q0"}.get(name, name + "0"), 0.0))
-    model = lift(loop, p, x0=x0)
+    formulation = settings.formulation
+    if formulation == "auto":
+        formulation = "condensed" if p <= CONDENSED_MAX_P else "sparse"
+    if formulation == "sparse" and settings.law != "quadratic_cost":
+        raise SettingsError("formulation", f"p = {p} > {CONDENSED_MAX_P} needs the sparse formulation, which supports "
+                                           f"law quadratic_cost only (got {settings.law!r}); set formulation condensed "
+                                           "to force the dense one")
+    if formulation == "sparse" and settings.solver == "daqp":
+        raise SettingsError("formulation", f"sparse (p = {p}) needs a sparse solver; solver daqp is dense")
+    if settings.trajectory__kind == "optimal_rotation" and p > OPTIMAL_ROTATION_MAX_P:
+        raise SettingsError("trajectory.kind", f"optimal_rotation builds dense (p, 3, p) matrices; p = {p} is above "
+                                               f"{OPTIMAL_ROTATION_MAX_P}: use min_jerk or file for long trials")
+    if formulation == "sparse":
+        model = SparseLiftedModel.build(loop, p, x0=x0)
+    else:
+        model = lift(loop, p, x0=x0)
     if model.y_offset != 1:
         raise SettingsError("model_file", f"the loop's relative degree is {model.y_offset}; the trial record carries y(1..p)")
 
@@ -137,11 +159,15 @@ def build_design(settings: IlcSettings, search: tuple[Path, ...] = ()) -> Design
     if not settings.constrained:
         limits = None
     deletion = "every_other" if settings.deletion == "every_other" else "none"
-    solver = _solver_name(settings.solver)
+    solver = _solver_name(settings.solver) if formulation == "condensed" else (
+        "pdas" if settings.solver == "auto" else settings.solver)
     common = dict(deletion=deletion, limits=limits, dt=float(params["T"]))
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        if settings.law == "quadratic_cost":
+        if formulation == "sparse":
+            law = SparseQuadraticCostILC(model, s=settings.s, Q=settings.q_weight, deletion=deletion,
+                                         limits=limits, dt=float(params["T"]), solver=solver)
+        elif settings.law == "quadratic_cost":
             Q = None if settings.q_weight == 1.0 else settings.q_weight * np.eye(_kept(p, deletion))
             law = QuadraticCostILC(model, s=settings.s, Q=Q, solver=solver, **common)
         else:
@@ -155,10 +181,15 @@ def build_design(settings: IlcSettings, search: tuple[Path, ...] = ()) -> Design
         learner = IterativeLearner(law, y_desired, dt=float(params["T"]))
     notes += [str(w.message) for w in caught]
     h = hashlib.sha256()
-    for part in (model.P, model.Pz, y_desired):
+    if formulation == "sparse":  # no dense P: the loop's matrices, x(0), p and y* determine the lifting
+        sysm = loop.system
+        parts = (sysm.A, sysm.B, sysm.C, sysm.D, x0, np.array([p, loop.ny, loop.nz]), y_desired)
+    else:
+        parts = (model.P, model.Pz, y_desired)
+    for part in parts:
         h.update(np.ascontiguousarray(part).tobytes())
     h.update(json.dumps([settings.law, settings.constrained, settings.s, settings.deletion, u_min, u_max]).encode())
-    return Design(settings, params, loop, model, traj, limits, learner, h.hexdigest()[:16], notes)
+    return Design(settings, params, loop, model, traj, limits, learner, h.hexdigest()[:16], notes, formulation)
 
 
 def _kept(p: int, deletion: str) -> int:

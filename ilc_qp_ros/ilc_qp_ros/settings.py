@@ -25,7 +25,10 @@ import yaml
 
 LAWS = ("quadratic_cost", "contraction", "isometry")
 DELETIONS = ("every_other", "none")
-SOLVERS = ("auto", "osqp", "daqp", "clarabel")
+SOLVERS = ("auto", "osqp", "daqp", "clarabel", "pdas")
+FORMULATIONS = ("auto", "condensed", "sparse")
+#: formulation auto: condensed up to this many samples per trial, sparse above.
+CONDENSED_MAX_P = 2000
 TRAJECTORY_KINDS = ("optimal_rotation", "min_jerk", "file")
 TORQUE_BASES = ("model", "measured")
 _BIG = 1e12
@@ -73,7 +76,8 @@ class IlcSettings:
     rate_limit: float = _f(0.0, "limit on |rate of change of the actuator torque|, N m/s; 0 = none", 0.0, 1e9)
     max_trials: int = _i(0, "stop learning after this many trials; 0 = never", 0, runtime=True)
     error_tolerance: float = _f(0.0, "stop learning when the RMS error at the kept samples falls below this, rad; 0 = never", 0.0, 1e3, runtime=True)
-    solver: str = _s("auto", "QP solver backend; auto chooses by problem size", SOLVERS)
+    solver: str = _s("auto", "QP solver backend; auto chooses by problem size (condensed: daqp, sparse: pdas); daqp is condensed-only", SOLVERS)
+    formulation: str = _s("auto", "QP formulation: condensed (dense p x p lifted matrices, Eqs. 16-17, fastest for short trials), sparse (the trajectory's states as variables, banded dynamics: O(p) memory, for long trials; quadratic_cost only), auto = condensed for p <= 2000, sparse above", FORMULATIONS)
     record_timeout: float = _f(0.0, "seconds to wait for a trial's record before skipping it and republishing; 0 = wait forever", 0.0, 1e6, runtime=True)
     divergence_trials: int = _i(3, "stop learning when the error grew this many trials in a row (keeps the best reference); 0 = never", 0, 1000, runtime=True)
     state_file: str = _s("", "file to persist the learning state to after each trial and resume from at start; '' = off")
@@ -148,6 +152,12 @@ class IlcSettings:
             raise SettingsError("u_min", f"must be below u_max ({self.u_max}), got {self.u_min}")
         if self.trajectory__kind == "file" and not self.trajectory__file:
             raise SettingsError("trajectory.file", "is required when trajectory.kind is 'file'")
+        if self.formulation == "sparse" and self.law != "quadratic_cost":
+            raise SettingsError("formulation", f"sparse supports law quadratic_cost only, got law {self.law!r} "
+                                               "(contraction/isometry need the condensed formulation)")
+        if self.formulation == "sparse" and self.solver == "daqp":
+            raise SettingsError("formulation", "sparse needs a sparse solver (pdas, clarabel, osqp or auto), "
+                                               "got solver 'daqp' (dense)")
         if self.law == "quadratic_cost" and self.s == 0.0 and self.deletion == "none":
             raise SettingsError("s", "must be > 0 without deletion: P is singular to machine precision (Sec. II.D)")
 

@@ -24,8 +24,10 @@ class IterativeLearner:
     """Holds the design (model, law, deletion, limits), y*, the current reference and j.
 
     Args:
-        law: a learning law (QuadraticCostILC, ContractionMappingILC, PartialIsometryILC);
-            its ``model``, ``deletion`` and ``limits`` are the design.
+        law: a learning law (QuadraticCostILC, ContractionMappingILC, PartialIsometryILC, or
+            sparse_law.SparseQuadraticCostILC); its ``model``, ``deletion`` and ``limits`` are
+            the design. A model with ``predict(r)`` is used for predictions instead of P, Pz,
+            and a law with a ``project_feasible`` method projects the first reference itself.
         y_desired: y*(1..p), (p*ny,).
         r_initial: the first reference, (p*m,). Default: the desired output history itself
             (r(k) = y*(k+1), needs m == ny), as the paper does ("one first applies some input
@@ -55,7 +57,11 @@ class IterativeLearner:
         self._r_desired_initial = r0
         self.projection: FeasibleReference | None = None
         if project_initial and self.limits is not None and nz > 0:
-            self.projection = project_feasible(self.model, self.limits, r0, dt=dt, z_initial=z_initial)
+            project = getattr(law, "project_feasible", None)  # a sparse law projects without P, Pz
+            if project is not None:
+                self.projection = project(self.limits, r0, dt=dt, z_initial=z_initial)
+            else:
+                self.projection = project_feasible(self.model, self.limits, r0, dt=dt, z_initial=z_initial)
             if not self.projection.ok or self.projection.r is None:
                 raise LawInputError(f"no feasible initial reference: {self.projection.message}")
             r0 = self.projection.r
@@ -80,6 +86,8 @@ class IterativeLearner:
     def predict(self, r: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Model prediction (y, z) = (P r + y_free, Pz r + z_free) for r (default r_j)."""
         rr = self._r if r is None else _vector(r, self.p * self.m, "r")
+        if hasattr(self.model, "predict"):  # a model without dense P, Pz (sparse_law.SparseLiftedModel)
+            return self.model.predict(rr)
         return (np.asarray(self.model.P) @ rr + np.asarray(self.model.y_free),
                 np.asarray(self.model.Pz) @ rr + np.asarray(self.model.z_free))
 
