@@ -7,12 +7,17 @@
 # Every ROS process runs with ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST and a domain id
 # (see tools/rosenv.sh); set ROS_AUTOMATIC_DISCOVERY_RANGE=SUBNET yourself to span machines.
 
+SHELL := /bin/bash
+.SHELLFLAGS := -o pipefail -c
 PYTHON ?= python3
 VENV ?= .venv
 SCENARIO ?= feasible
 PKGS := ilc_qp_ros_msgs_py sim_plant ilc_qp_ros
 PKG_SOURCES := $(shell find $(PKGS) -type f \( -name '*.py' -o -name '*.xml' -o -name '*.yaml' -o -name '*.cfg' \) -not -path '*/__pycache__/*' 2>/dev/null) $(wildcard $(addsuffix /scripts/*,$(PKGS)) $(addsuffix /resource/*,$(PKGS)))
 RUN := tools/rosenv.sh $(VENV)
+# pip warns once per package about index locations of this machine's pip configuration
+# that do not exist; the warning says nothing about the project, so it is filtered out.
+PIP_QUIET := 2>&1 | { grep -v "is ignored: it is neither a file nor a directory" || true; }
 
 .PHONY: all demo test paper bench soak venv clean
 all: demo
@@ -20,11 +25,11 @@ all: demo
 $(VENV)/.deps: requirements.txt requirements-test.txt requirements-lock.txt
 	@$(PYTHON) -c 'import sys; sys.exit(0 if sys.version_info >= (3, 11) else "Python >= 3.11 is needed, found " + sys.version.split()[0])'
 	@test -x $(VENV)/bin/python || $(PYTHON) -m venv $(VENV) || { echo "python venv failed: on Debian/Ubuntu run 'apt-get install python3-venv'"; exit 1; }
-	$(VENV)/bin/python -m pip install --quiet --disable-pip-version-check -r requirements.txt -r requirements-test.txt -c requirements-lock.txt
+	$(VENV)/bin/python -m pip install --quiet --disable-pip-version-check -r requirements.txt -r requirements-test.txt -c requirements-lock.txt $(PIP_QUIET)
 	@touch $@
 
 $(VENV)/.pkgs: $(VENV)/.deps $(PKG_SOURCES)
-	$(VENV)/bin/python -m pip install --quiet --disable-pip-version-check --no-deps --force-reinstall $(addprefix ./,$(PKGS))
+	$(VENV)/bin/python -m pip install --quiet --disable-pip-version-check --no-deps --force-reinstall $(addprefix ./,$(PKGS)) $(PIP_QUIET)
 	@rm -rf $(addsuffix /build,$(PKGS)) $(addsuffix /*.egg-info,$(PKGS))
 	@touch $@
 
@@ -40,7 +45,7 @@ paper: $(VENV)/.pkgs
 	$(RUN) $(VENV)/bin/python tools/paper.py --docs docs/figures
 
 $(VENV)/.bench: $(VENV)/.deps requirements-bench.txt
-	$(VENV)/bin/python -m pip install --quiet --disable-pip-version-check -r requirements-bench.txt -c requirements-lock.txt
+	$(VENV)/bin/python -m pip install --quiet --disable-pip-version-check -r requirements-bench.txt -c requirements-lock.txt $(PIP_QUIET)
 	@touch $@
 
 bench: $(VENV)/.pkgs $(VENV)/.bench
