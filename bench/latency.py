@@ -38,8 +38,19 @@ def _env(domain: int) -> dict[str, str]:
     return env
 
 
-def measure(p: int = 100, trials: int = 20, solver: str = "auto", timeout_s: float = 120.0) -> dict:
-    """Run the loop for ``trials`` trials of p samples; returns a results.json record."""
+def measure(p: int = 100, trials: int = 20, solver: str = "auto", timeout_s: float = 120.0,
+            formulation: str = "auto", trajectory: str = "") -> dict:
+    """Run the loop for ``trials`` trials of p samples; returns a results.json record.
+
+    For p != 100 the ILC gets a model file with that p (the reference loop otherwise);
+    ``formulation`` auto means condensed for p <= 2000 and sparse above (settings.py);
+    ``trajectory`` '' means the ILC's default (optimal_rotation), min_jerk above p = 2000
+    (optimal_rotation's design is dense in p).
+    """
+    from ilc_qp_ros.settings import CONDENSED_MAX_P
+
+    form = formulation if formulation != "auto" else ("condensed" if p <= CONDENSED_MAX_P else "sparse")
+    kind = trajectory or ("optimal_rotation" if p <= CONDENSED_MAX_P else "min_jerk")
     domain = random.randint(120, 220)
     env = _env(domain)
     os.environ.update({k: env[k] for k in ("ROS_AUTOMATIC_DISCOVERY_RANGE", "ROS_DOMAIN_ID")})
@@ -51,12 +62,16 @@ def measure(p: int = 100, trials: int = 20, solver: str = "auto", timeout_s: flo
     from ilc_qp_ros_msgs_py import (REFERENCE_TOPIC, TRIAL_RECORD_TOPIC, ContractError, decode_reference,
                                     decode_trial_record, reference_qos, trial_record_qos)
 
-    rec: dict = {"backend": f"ros-loop({solver})", "formulation": "condensed", "p": p,
+    rec: dict = {"backend": f"ros-loop({solver})", "formulation": form, "p": p, "trajectory": kind,
                  "what": "trial record j arrives -> reference j+1 arrives (observer node, same host)",
                  "median_ms": None, "p90_ms": None, "peak_mb": None, "kkt_residual": None, "max_violation": None}
     t_rec: dict[int, float] = {}
     t_ref: dict[int, float] = {}
     logs = Path(tempfile.mkdtemp(prefix="ilc_latency_"))
+    ilc_args = ["-p", f"formulation:={form}", "-p", f"trajectory.kind:={kind}"]
+    if p != 100:
+        (logs / "model.yaml").write_text(f"p: {p}\n")
+        ilc_args += ["-p", f"model_file:={logs / 'model.yaml'}"]
     procs = []
     with rclpy.Context() as ctx:
         node = rclpy.create_node("latency_probe", context=ctx)
@@ -85,7 +100,7 @@ def measure(p: int = 100, trials: int = 20, solver: str = "auto", timeout_s: flo
             "sim_plant_node": [sys.executable, str(ROOT / "sim_plant" / "scripts" / "sim_plant_node"),
                                "--ros-args", "-p", "real_time_factor:=0.0", "-p", f"p:={p}"],
             "ilc_node": [sys.executable, str(ROOT / "ilc_qp_ros" / "scripts" / "ilc_node"), "--ros-args",
-                         "-p", f"max_trials:={trials + 1}", "-p", f"solver:={solver}"],
+                         "-p", f"max_trials:={trials + 1}", "-p", f"solver:={solver}", *ilc_args],
         }
         try:
             for name, cmd in cmds.items():
@@ -130,4 +145,5 @@ def measure(p: int = 100, trials: int = 20, solver: str = "auto", timeout_s: flo
 
 
 if __name__ == "__main__":
-    print(measure(int(sys.argv[1]) if len(sys.argv) > 1 else 100))
+    print(measure(int(sys.argv[1]) if len(sys.argv) > 1 else 100,
+                  trials=int(sys.argv[2]) if len(sys.argv) > 2 else 20))

@@ -413,11 +413,12 @@ def loop_latency() -> list[dict]:
                "kkt_residual": None, "max_violation": None}
     out.append(rec)
     print(table([rec]).splitlines()[-1], flush=True)
-    rec = {"backend": "ros-loop(auto)", "formulation": "condensed", "p": 10_000, "status": "skipped",
-           "skipped_reason": "ilc_node builds the condensed law: dense p x p P, Pz, H and constraint rows "
-                             "(several GB at p = 10,000); it needs the sparse formulation of core/sparse.py "
-                             "behind QuadraticCostILC first", "median_ms": None, "p90_ms": None, "peak_mb": None,
-           "kkt_residual": None, "max_violation": None}
+    try:  # p = 10,000: ilc_node on the sparse formulation (formulation auto), min_jerk desired trajectory
+        rec = latency.measure(10_000, trials=5, timeout_s=600.0)
+    except Exception as exc:  # noqa: BLE001
+        rec = {"backend": "ros-loop(auto)", "formulation": "sparse", "p": 10_000, "status": "crashed",
+               "skipped_reason": repr(exc)[:300], "median_ms": None, "p90_ms": None, "peak_mb": None,
+               "kkt_residual": None, "max_violation": None}
     out.append(rec)
     print(table([rec]).splitlines()[-1], flush=True)
     return out
@@ -450,7 +451,21 @@ def main() -> int:
     ap.add_argument("--p", type=int, nargs="*", default=list(P_VALUES), help="trial lengths to run")
     ap.add_argument("--out", default=str(HERE / "results.json"))
     ap.add_argument("--no-latency", action="store_true", help="skip the ROS loop latency (point 4)")
+    ap.add_argument("--latency-only", action="store_true",
+                    help="run only the ROS loop latency and replace its rows in --out (the solver rows are kept)")
     args = ap.parse_args()
+    if args.latency_only:
+        out = Path(args.out)
+        old = json.loads(out.read_text()) if out.is_file() else []
+        new = loop_latency()
+        mach = machine()
+        for r in new:
+            r["machine"] = mach
+        rows = [r for r in old if not str(r.get("backend", "")).startswith("ros-loop")] + new
+        out.write_text(json.dumps(rows, indent=1) + "\n")
+        print(table(new))
+        print(f"wrote {out}")
+        return 0
     if args.case:
         b, f, p, data = args.case
         rec = run_case(b, f, int(p), Path(data), args.write_data)
