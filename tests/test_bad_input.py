@@ -469,7 +469,9 @@ def test_every_kind_of_bad_trial_record_is_refused_logged_reported_and_never_lea
     burst = [obs.ignore(_edit(encode_trial_record(good), _signal_at(1, i), math.nan)) for i in range(P)]
     flood(loop, pub, burst, 200)
     loop.pause(0.2)
-    assert loop.ilc.refused["non-finite"] >= before + 20
+    # a depth-10 queue drops part of a burst when the machine is busy; what matters is that
+    # several arrived inside one rate-limit period (measured: 17 to 100 of the 100 sent)
+    assert loop.ilc.refused["non-finite"] >= before + 5
     allowed = (time.monotonic() - t0) / LOG_PERIOD_S + 1
     assert len(obs.statuses(ILC_INPUT, "non-finite")) - statuses0 <= allowed
     assert len(obs.log_lines("ilc", "(non-finite)")) - lines0 <= allowed

@@ -129,10 +129,26 @@ class IlcNode(Node):
                                  callback_group=self._worker)
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self._published_at = time.monotonic()
+        self._started = False
         self.create_timer(0.5, self._check_timeout)
         self._announce()
         self.pub_des.publish(encode_desired(self.learner.y_desired, first_sample=1))
-        self._publish_reference()
+        if self.settings.start_delay > 0:
+            # Let DDS discovery match the volatile publishers (diagnostics) with observers that
+            # run in other processes (recorder, monitors): a fast loop would otherwise finish
+            # trials before they see them. The latched desired trajectory goes out at once.
+            self._start_timer = self.create_timer(self.settings.start_delay, self._start)
+        else:
+            self._start()
+
+    def _start(self) -> None:
+        if getattr(self, "_start_timer", None) is not None:
+            self._start_timer.cancel()
+            self.destroy_timer(self._start_timer)
+            self._start_timer = None
+        with self._lock:
+            self._started = True
+            self._publish_reference()
 
     # ------------------------------------------------------------------ start-up
     @staticmethod
@@ -310,7 +326,7 @@ class IlcNode(Node):
 
     def _check_timeout(self) -> None:
         timeout = self.settings.record_timeout
-        if not timeout or self.supervisor.stopped:
+        if not timeout or self.supervisor.stopped or not self._started:
             return
         with self._lock:
             if time.monotonic() - self._published_at < timeout:

@@ -78,6 +78,7 @@ class IlcSettings:
     error_tolerance: float = _f(0.0, "stop learning when the RMS error at the kept samples falls below this, rad; 0 = never", 0.0, 1e3, runtime=True)
     solver: str = _s("auto", "QP solver backend; auto chooses by problem size (condensed: daqp, sparse: pdas); daqp is condensed-only", SOLVERS)
     formulation: str = _s("auto", "QP formulation: condensed (dense p x p lifted matrices, Eqs. 16-17, fastest for short trials), sparse (the trajectory's states as variables, banded dynamics: O(p) memory, for long trials; quadratic_cost only), auto = condensed for p <= 2000, sparse above", FORMULATIONS)
+    start_delay: float = _f(1.0, "seconds between start-up and the first reference, so that observers in other processes (recorder, monitors) are matched before the first trial; 0 = at once", 0.0, 60.0)
     record_timeout: float = _f(0.0, "seconds to wait for a trial's record before skipping it and republishing; 0 = wait forever", 0.0, 1e6, runtime=True)
     divergence_trials: int = _i(3, "stop learning when the error grew this many trials in a row (keeps the best reference); 0 = never", 0, 1000, runtime=True)
     state_file: str = _s("", "file to persist the learning state to after each trial and resume from at start; '' = off")
