@@ -112,6 +112,8 @@ def run(scenario: str, trials: int, timeout_s: float, out_root: Path, plant_para
         extra_ilc_args: list[str]) -> int:
     import rclpy
 
+    from ilc_qp_ros_msgs_py import TRIAL_RECORD_TOPIC
+
     out = out_root / scenario
     if out.exists():
         shutil.rmtree(out)
@@ -136,11 +138,21 @@ def run(scenario: str, trials: int, timeout_s: float, out_root: Path, plant_para
         ex = rclpy.executors.SingleThreadedExecutor(context=ctx)
         ex.add_node(monitor.node)
         try:
+            # Start in order and let DDS discovery see each node before the next starts: the
+            # recorder's subscriptions, then the plant's publishers, then the ILC (which itself
+            # waits start_delay before its first reference), so no trial goes unrecorded.
+            ready = {
+                "trial_recorder": lambda: monitor.node.count_subscribers(TRIAL_RECORD_TOPIC) >= 1,
+                "sim_plant_node": lambda: monitor.node.count_publishers(TRIAL_RECORD_TOPIC) >= 1,
+            }
             for name, cmd in commands.items():
                 log = open(logs / f"{name}.log", "wb")
                 procs.append((name, subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)))
-                if name == "trial_recorder":
-                    time.sleep(1.0)  # let the recorder subscribe before the first reference
+                if name in ready:
+                    deadline = time.monotonic() + 30.0
+                    while not ready[name]() and time.monotonic() < deadline:
+                        ex.spin_once(timeout_sec=0.05)
+                    time.sleep(0.5)
             print(Monitor.HEADER)
             start = time.monotonic()
             while len(monitor.rows) < trials:
