@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from .laws import FeasibleReference, LawInputError, LearningLaw, UpdateResult, project_feasible
+from .laws import FeasibleReference, LawInputError, LearningLaw, UpdateResult, _check_vector, project_feasible
 
 __all__ = ["IterativeLearner"]
 
@@ -46,14 +46,14 @@ class IterativeLearner:
         self.limits = law.limits
         p, m, ny, nz = int(self.model.p), int(self.model.m), int(self.model.ny), int(self.model.nz)
         self.p, self.m, self.ny, self.nz = p, m, ny, nz
-        self.y_desired = _vector(y_desired, p * ny, "y_desired")
+        self.y_desired = _check_vector(y_desired, p * ny, "y_desired")
         if r_initial is None:
             if m != ny:
                 raise LawInputError(f"r_initial is required when the reference has m={m} channels "
                                     f"and the tracked output ny={ny}")
             r0 = self.y_desired.copy()
         else:
-            r0 = _vector(r_initial, p * m, "r_initial").copy()
+            r0 = _check_vector(r_initial, p * m, "r_initial").copy()
         self._r_desired_initial = r0
         self.projection: FeasibleReference | None = None
         if project_initial and self.limits is not None and nz > 0:
@@ -85,7 +85,7 @@ class IterativeLearner:
 
     def predict(self, r: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Model prediction (y, z) = (P r + y_free, Pz r + z_free) for r (default r_j)."""
-        rr = self._r if r is None else _vector(r, self.p * self.m, "r")
+        rr = self._r if r is None else _check_vector(r, self.p * self.m, "r")
         if hasattr(self.model, "predict"):  # a model without dense P, Pz (sparse_law.SparseLiftedModel)
             return self.model.predict(rr)
         return (np.asarray(self.model.P) @ rr + np.asarray(self.model.y_free),
@@ -93,7 +93,7 @@ class IterativeLearner:
 
     def error(self, y_measured: np.ndarray) -> np.ndarray:
         """e = y* - y, (p*ny,)."""
-        return self.y_desired - _vector(y_measured, self.p * self.ny, "y_measured")
+        return self.y_desired - _check_vector(y_measured, self.p * self.ny, "y_measured")
 
     def rms_kept(self, e: np.ndarray) -> float:
         """RMS of the error at the samples the deletion keeps."""
@@ -101,7 +101,7 @@ class IterativeLearner:
 
     def restore(self, reference: np.ndarray, j: int) -> None:
         """Resume from a saved state: set r_j (p*m,) and the update count j."""
-        self._r = _vector(reference, self.p * self.m, "reference").copy()
+        self._r = _check_vector(reference, self.p * self.m, "reference").copy()
         self.j = int(j)
 
     # ---- the trial update ---------------------------------------------------------
@@ -116,7 +116,7 @@ class IterativeLearner:
         if z_measured is None and self.nz > 0:
             z = self.predict()[1]
         else:
-            z = None if z_measured is None else _vector(z_measured, self.p * self.nz, "z_measured")
+            z = None if z_measured is None else _check_vector(z_measured, self.p * self.nz, "z_measured")
         self.trials_seen += 1
         self.last_error = e
         result = self.law.update(e, z)
@@ -128,11 +128,3 @@ class IterativeLearner:
         self.j += 1
         return self._r.copy(), result
 
-
-def _vector(v: Any, n: int, name: str) -> np.ndarray:
-    arr = np.asarray(v, dtype=float)
-    if arr.shape != (n,):
-        raise LawInputError(f"{name} has shape {arr.shape}, expected ({n},)")
-    if not np.all(np.isfinite(arr)):
-        raise LawInputError(f"{name} has non-finite entries")
-    return arr

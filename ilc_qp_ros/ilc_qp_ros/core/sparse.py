@@ -46,6 +46,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from .deletion import Deletion
+from .laws import ConstraintSet
 from .qp import QPResult, QPSolver, make_solver
 
 __all__ = [
@@ -532,7 +533,7 @@ class SparseQuadraticCostQP:
         viol = self._violation(vals, li, ui)
         alpha, status, msg = 1.0, "ok", f"QP {res.status}: {res.message}"
         if viol > self.violation_rtol:
-            shrink = self._ratio(vals, li, ui) if viol <= self.shrink_max_violation else None
+            shrink = ConstraintSet.ratio_test(vals, li, ui) if viol <= self.shrink_max_violation else None
             if shrink is None:
                 why = ("exceeds the shrink threshold" if viol > self.shrink_max_violation
                        else "dr = 0 is itself infeasible, so no scaling can help")
@@ -560,20 +561,6 @@ class SparseQuadraticCostQP:
         if vals.size == 0:
             return 0.0
         return float(np.max(np.maximum(np.maximum(l - vals, vals - u), 0.0) / self.scale, initial=0.0))
-
-    @staticmethod
-    def _ratio(vals: np.ndarray, l: np.ndarray, u: np.ndarray) -> float | None:
-        """Largest alpha in [0, 1] with l <= alpha * vals <= u (None if dr = 0 is infeasible)."""
-        if np.any(l > 0) or np.any(u < 0):
-            return None
-        alpha = 1.0
-        over = vals > u
-        if over.any():
-            alpha = min(alpha, float(np.min(u[over] / vals[over])))
-        under = vals < l
-        if under.any():
-            alpha = min(alpha, float(np.min(l[under] / vals[under])))
-        return max(alpha, 0.0)
 
     # ---- accuracy --------------------------------------------------------------------
     def kkt(self, error: np.ndarray, z_measured: np.ndarray | None, x: np.ndarray, y: np.ndarray) -> Any:
