@@ -11,7 +11,6 @@ Shapes (time-major, see lifting.LiftedModel): y* and y (p*ny,), z (p*nz,), r (p*
 
 from __future__ import annotations
 
-from typing import Any
 
 import numpy as np
 
