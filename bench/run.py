@@ -314,7 +314,7 @@ def run_case(backend: str, formulation: str, p: int, data_path: Path, write_data
         d = np.load(data_path)
         E, Z, STEPS = list(d["E"]), list(d["Z"]), list(d["STEPS"])
         n_trials = min(n_trials, len(E))
-    times, kkts, viols, errs, statuses, iters = [], [], [], [], [], []
+    times, kkts, viols, errs, statuses = [], [], [], [], []
     start = time.perf_counter()
     for j in range(n_trials):
         if time.perf_counter() - start > CASE_BUDGET_S[p]:

@@ -19,7 +19,6 @@ import numpy as np
 from rclpy.parameter import Parameter
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 
-import ros_helpers
 from ilc_qp_ros_msgs_py import TRIAL_RECORD_TOPIC, decode_trial_record
 from test_bad_input import CONVERGED, assert_healthy, loop_factory  # noqa: F401  (fixture)
 

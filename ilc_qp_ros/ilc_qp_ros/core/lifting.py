@@ -383,7 +383,7 @@ def sampled_zeros(model: StateSpace | ClosedLoop) -> np.ndarray:
     if sys.n_inputs != sys.n_outputs:
         raise LiftingError(f"sampled_zeros: needs a square system, got {sys.n_outputs} outputs x "
                            f"{sys.n_inputs} inputs (use smallest_singular_value on P instead)")
-    n, m = sys.n_states, sys.n_inputs
+    n = sys.n_states
     if n == 0:
         return np.zeros(0, dtype=complex)
     M = np.block([[sys.A, sys.B], [sys.C, sys.D]])

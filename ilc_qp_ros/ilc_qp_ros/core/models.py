@@ -426,7 +426,7 @@ def actuated_plant(plant: StateSpace, actuator: StateSpace, T: float, *,
     if actuator.n_outputs != plant.n_inputs:
         raise ModelError(f"actuated_plant: actuator has {actuator.n_outputs} outputs, plant has "
                          f"{plant.n_inputs} inputs")
-    np_, na, nw, nu = plant.n_states, actuator.n_states, actuator.n_inputs, plant.n_inputs
+    np_, na, nu = plant.n_states, actuator.n_states, plant.n_inputs
     nd = nu if input_disturbance else 0
     # u = Ca xa + Da w ; plant input = u + d
     A = _blocks([plant.A, plant.B @ actuator.C], [np.zeros((na, np_)), actuator.A])
