@@ -209,3 +209,42 @@ def test_invalid_parameters_fail_fast_naming_the_parameter(ros_context, bad, nee
     with pytest.raises((SettingsError, Exception)) as info:
         IlcNode(context=ros_context, parameter_overrides=[Parameter(k, value=v) for k, v in bad.items()])
     assert needle in str(info.value)
+
+
+def test_node_stays_responsive_while_it_solves(ros_context):
+    """The update runs in the worker callback group: a parameter request is answered mid-solve."""
+    import threading
+
+    from rclpy.parameter_client import AsyncParameterClient
+
+    ilc = ros_helpers.track(ros_context, IlcNode(context=ros_context, parameter_overrides=[
+        Parameter("max_trials", value=3), Parameter("start_delay", value=0.0)]))
+    plant = ros_helpers.track(ros_context, SimPlantNode(context=ros_context))
+    asker = ros_helpers.track(ros_context, rclpy.create_node("asker", context=ros_context))
+    inside, release, events = threading.Event(), threading.Event(), []
+    update = ilc.learner.update
+
+    def slow_update(y, z):  # holds the worker until the answer arrived (or 20 s pass)
+        inside.set()
+        events.append("solve started")
+        release.wait(20.0)
+        events.append("solve finished")
+        return update(y, z)
+
+    ilc.learner.update = slow_update
+    ex = MultiThreadedExecutor(num_threads=4, context=ros_context)
+    for n in (ilc, plant, asker):
+        ex.add_node(n)
+    client = AsyncParameterClient(asker, "ilc")
+    assert ros_helpers.spin_until(ex, inside.is_set, 30.0, "a trial reaches the solver")
+    assert ros_helpers.spin_until(ex, lambda: client.services_are_ready(), 10.0, "parameter services")
+    future = client.get_parameters(["max_trials"])
+    answered = ros_helpers.spin_until(ex, future.done, 10.0, "parameter answer while solving")
+    events.append("answered" if answered else "no answer")
+    release.set()
+    done = ros_helpers.spin_until(ex, lambda: len(ilc.supervisor.history) >= 2, 30.0, "learning goes on")
+    ex.shutdown()
+    assert answered, str(answered)
+    assert events[:3] == ["solve started", "answered", "solve finished"], events
+    assert future.result().values[0].integer_value == 3
+    assert done, str(done)
