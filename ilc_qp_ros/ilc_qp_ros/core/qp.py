@@ -142,6 +142,24 @@ def _as_vector(v: Any, n: int, name: str, *, allow_inf: bool = False) -> np.ndar
     return arr
 
 
+def trial_inputs(g: Any, l: Any, u: Any, n: int, m: int, l_last: np.ndarray, u_last: np.ndarray
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, "QPResult | None"]:
+    """Check one trial's data for ``QPSolver.solve``: g (n,), l and u (m,) or None (keep the last).
+
+    Returns (g, l, u, failure): ``failure`` is a not-ok QPResult when l > u somewhere (the QP is
+    infeasible by construction), else None.
+    """
+    gv = _as_vector(g, n, "g")
+    lv = l_last if l is None else _as_vector(l, m, "l", allow_inf=True)
+    uv = u_last if u is None else _as_vector(u, m, "u", allow_inf=True)
+    if np.any(lv > uv):
+        bad = int(np.argmax(lv - uv))
+        return gv, lv, uv, QPResult(None, None, "invalid bounds", False,
+                                    message=f"l > u at row {bad} ({lv[bad]:.6g} > {uv[bad]:.6g}): "
+                                            "infeasible by construction")
+    return gv, lv, uv, None
+
+
 def kkt_residual(H: Any, g: np.ndarray, A: Any, l: np.ndarray, u: np.ndarray, x: np.ndarray, y: np.ndarray) -> KKTResidual:
     """KKT residuals of (x, y) for min 1/2 x'Hx + g'x s.t. l <= A x <= u (Eqs. 12-13).
 
@@ -327,13 +345,9 @@ class OSQPSolver:
         if self._solver is None:
             raise QPSetupError("OSQPSolver.solve called before setup")
         n, m = self.n, self.m
-        gv = _as_vector(g, n, "g")
-        lv = self._l if l is None else _as_vector(l, m, "l", allow_inf=True)
-        uv = self._u if u is None else _as_vector(u, m, "u", allow_inf=True)
-        if np.any(lv > uv):
-            bad = int(np.argmax(lv - uv))
-            return QPResult(None, None, "invalid bounds", False,
-                            message=f"l > u at row {bad} ({lv[bad]:.6g} > {uv[bad]:.6g}): infeasible by construction")
+        gv, lv, uv, bad = trial_inputs(g, l, u, n, m, self._l, self._u)
+        if bad is not None:
+            return bad
         t0 = time.perf_counter()
         # Scale invariance: x(c g, c l, c u) = c x(g, l, u) and y scales alike. As learning
         # converges g -> 0 while the bounds stay O(limit), so OSQP's absolute tolerance would

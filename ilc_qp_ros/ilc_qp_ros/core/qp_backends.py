@@ -36,7 +36,7 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from .qp import QPResult, QPSetupError, QPSolver, _as_matrix, _as_vector
+from .qp import QPResult, QPSetupError, QPSolver, _as_matrix, _as_vector, trial_inputs
 
 __all__ = [
     "DAQPSolver",
@@ -125,14 +125,6 @@ def _residuals(H: Any, A: Any, g: np.ndarray, l: np.ndarray, u: np.ndarray, x: n
     dscale = max(1.0, float(np.max(np.abs(Hx), initial=0.0)), float(np.max(np.abs(g), initial=0.0)),
                  float(np.max(np.abs(Aty), initial=0.0)))
     return prim, dual, pscale, dscale
-
-
-def _invalid_bounds(l: np.ndarray, u: np.ndarray) -> QPResult | None:
-    if np.any(l > u):
-        bad = int(np.argmax(l - u))
-        return QPResult(None, None, "invalid bounds", False,
-                        message=f"l > u at row {bad} ({l[bad]:.6g} > {u[bad]:.6g}): infeasible by construction")
-    return None
 
 
 # --------------------------------------------------------------------------- DAQP
@@ -249,12 +241,10 @@ class DAQPSolver:
         if self._model is None:
             raise QPSetupError("DAQPSolver.solve called before setup")
         n, m = self._n, self._m
-        gv = np.ascontiguousarray(_as_vector(g, n, "g"))
-        lv = self._l if l is None else _as_vector(l, m, "l", allow_inf=True)
-        uv = self._u if u is None else _as_vector(u, m, "u", allow_inf=True)
-        bad = _invalid_bounds(lv, uv)
+        gv, lv, uv, bad = trial_inputs(g, l, u, n, m, self._l, self._u)
         if bad is not None:
             return bad
+        gv = np.ascontiguousarray(gv)
         bu, bl, sense = self._bounds(lv, uv)
         t0 = time.perf_counter()
         eq_changed = not np.array_equal(sense == 5, self._sense0 == 5)
@@ -382,10 +372,7 @@ class ClarabelSolver:
         if self._solver is None:
             raise QPSetupError("ClarabelSolver.solve called before setup")
         n, m = self._n, self._m
-        gv = _as_vector(g, n, "g")
-        lv = self._l if l is None else _as_vector(l, m, "l", allow_inf=True)
-        uv = self._u if u is None else _as_vector(u, m, "u", allow_inf=True)
-        bad = _invalid_bounds(lv, uv)
+        gv, lv, uv, bad = trial_inputs(g, l, u, n, m, self._l, self._u)
         if bad is not None:
             return bad
         t0 = time.perf_counter()
@@ -792,10 +779,7 @@ class PDASSolver:
         if self._H is None:
             raise QPSetupError("PDASSolver.solve called before setup")
         n, m = self._n, self._m
-        gv = _as_vector(g, n, "g")
-        lv = self._l if l is None else _as_vector(l, m, "l", allow_inf=True)
-        uv = self._u if u is None else _as_vector(u, m, "u", allow_inf=True)
-        bad = _invalid_bounds(lv, uv)
+        gv, lv, uv, bad = trial_inputs(g, l, u, n, m, self._l, self._u)
         if bad is not None:
             return bad
         t0 = time.perf_counter()
