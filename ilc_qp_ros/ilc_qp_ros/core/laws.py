@@ -189,12 +189,13 @@ def _vec(v: Any, name: str, *, allow_inf: bool = False) -> np.ndarray:
     return arr
 
 
-def _check_vector(v: Any, n: int, name: str) -> np.ndarray:
+def _check_vector(v: Any, n: int, name: str, error: type[ValueError] = LawInputError) -> np.ndarray:
+    """``v`` as a finite float vector of shape (n,), else ``error`` naming ``name``."""
     arr = np.asarray(v, dtype=float)
     if arr.shape != (n,):
-        raise LawInputError(f"{name} has shape {arr.shape}, expected ({n},)")
+        raise error(f"{name} has shape {arr.shape}, expected ({n},)")
     if not np.all(np.isfinite(arr)):
-        raise LawInputError(f"{name} has non-finite entries")
+        raise error(f"{name} has non-finite entries")
     return arr
 
 

@@ -46,7 +46,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from .deletion import Deletion
-from .laws import ConstraintSet
+from .laws import ConstraintSet, _check_vector
 from .qp import QPResult, QPSolver, make_solver
 
 __all__ = [
@@ -602,9 +602,4 @@ class SparseQuadraticCostQP:
 
     @staticmethod
     def _check(v: Any, n: int, name: str) -> np.ndarray:
-        a = np.asarray(v, dtype=float)
-        if a.shape != (n,):
-            raise SparseFormulationError(f"{name} has shape {a.shape}, expected ({n},)")
-        if not np.all(np.isfinite(a)):
-            raise SparseFormulationError(f"{name} has non-finite entries")
-        return a
+        return _check_vector(v, n, name, SparseFormulationError)
