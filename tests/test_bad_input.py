@@ -780,9 +780,9 @@ def test_run_time_changes_are_refused_with_the_reason(loop_factory):
     loop.learn(2)
     ilc = loop.ilc
     refused = {
-        "u_max": (Parameter("u_max", value=200.0), "fixed once the design is built"),
-        "law": (Parameter("law", value="contraction"), "fixed once the design is built"),
-        "record_timeout": (Parameter("record_timeout", value=-1.0), "record_timeout"),
+        "u_max": (Parameter("u_max", value=200.0), "read-only"),
+        "law": (Parameter("law", value="contraction"), "read-only"),
+        "record_timeout": (Parameter("record_timeout", value=-2.0), "record_timeout"),
         "divergence_trials": (Parameter("divergence_trials", value=5000), "divergence_trials"),
         "max_trials": (Parameter("max_trials", value="many"), "Wrong parameter type"),  # rclpy's own check
         "plausible_torque": (Parameter("plausible_torque", value=-5.0), "plausible_torque"),
@@ -791,7 +791,7 @@ def test_run_time_changes_are_refused_with_the_reason(loop_factory):
         res = ilc.set_parameters([prm])[0]
         assert not res.successful and reason in res.reason, (name, res.reason)
     assert math.isnan(ilc.get_parameter("u_max").value) and ilc.get_parameter("law").value == "quadratic_cost"
-    assert ilc.settings.record_timeout == 0.0 and ilc.settings.divergence_trials == 3
+    assert ilc.settings.record_timeout == -1.0 and ilc.settings.divergence_trials == 3
 
     # the same through the parameter services, from another node
     client = AsyncParameterClient(loop.injector, "/ilc")
@@ -800,7 +800,7 @@ def test_run_time_changes_are_refused_with_the_reason(loop_factory):
     loop.spin(fut.done, "remote set_parameters answered")
     results = fut.result().results
     assert [r.successful for r in results] == [False, False]
-    assert "fixed once the design is built" in results[0].reason and "record_timeout" in results[1].reason
+    assert "read-only" in results[0].reason and "record_timeout" in results[1].reason
     fut = client.set_parameters([Parameter("record_timeout", value=5.0)])  # a valid change is taken
     loop.spin(fut.done, "valid remote change answered")
     assert fut.result().results[0].successful and ilc.settings.record_timeout == 5.0

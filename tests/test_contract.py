@@ -13,6 +13,7 @@ from std_msgs.msg import Float64MultiArray
 
 from ilc_qp_ros_msgs_py import (
     ContractError,
+    ErrorKind,
     TrialDiagnostics,
     TrialRecord,
     decode_desired,
@@ -107,31 +108,33 @@ def _ref(p=5):
 
 
 @pytest.mark.parametrize(
-    "mutate, needle",
+    "mutate, needle, kind",
     [
-        (lambda m: m.data.__setitem__(0, -1.0), "non-negative"),
-        (lambda m: m.data.__setitem__(0, 2.5), "integer"),
-        (lambda m: m.data.__setitem__(0, math.nan), "finite"),
-        (lambda m: m.data.__setitem__(3, math.inf), "non-finite"),
-        (lambda m: m.data.__setitem__(2, math.nan), "non-finite"),
-        (lambda m: m.data.pop(), "data length"),
-        (lambda m: m.data.append(1.0), "data length"),
-        (lambda m: setattr(m.layout, "data_offset", 0), "data_offset"),
-        (lambda m: m.layout.dim.pop(), "labelled"),
-        (lambda m: setattr(m.layout.dim[0], "label", "time"), "labelled"),
-        (lambda m: setattr(m.layout.dim[0], "stride", 3), "stride"),
+        (lambda m: m.data.__setitem__(0, -1.0), "non-negative", ErrorKind.HEADER),
+        (lambda m: m.data.__setitem__(0, 2.5), "integer", ErrorKind.HEADER),
+        (lambda m: m.data.__setitem__(0, math.nan), "finite", ErrorKind.HEADER),
+        (lambda m: m.data.__setitem__(3, math.inf), "non-finite", ErrorKind.NON_FINITE),
+        (lambda m: m.data.__setitem__(2, math.nan), "non-finite", ErrorKind.NON_FINITE),
+        (lambda m: m.data.pop(), "data length", ErrorKind.LENGTH),
+        (lambda m: m.data.append(1.0), "data length", ErrorKind.LENGTH),
+        (lambda m: setattr(m.layout, "data_offset", 0), "data_offset", ErrorKind.LAYOUT),
+        (lambda m: m.layout.dim.pop(), "labelled", ErrorKind.LAYOUT),
+        (lambda m: setattr(m.layout.dim[0], "label", "time"), "labelled", ErrorKind.LAYOUT),
+        (lambda m: setattr(m.layout.dim[0], "stride", 3), "stride", ErrorKind.LAYOUT),
     ],
 )
-def test_malformed_reference_raises_contract_error(mutate, needle):
+def test_malformed_reference_raises_contract_error(mutate, needle, kind):
     msg = _ref()
     mutate(msg)
-    with pytest.raises(ContractError, match=needle):
+    with pytest.raises(ContractError, match=needle) as info:
         decode_reference(msg)
+    assert info.value.kind is kind
 
 
 def test_reference_missing_or_empty_and_wrong_expectations():
-    with pytest.raises(ContractError, match="labelled"):
+    with pytest.raises(ContractError, match="empty message") as info:
         decode_reference(Float64MultiArray())
+    assert info.value.kind is ErrorKind.EMPTY
     with pytest.raises(ContractError, match="expected 6 samples"):
         decode_reference(_ref(5), samples=6)
     with pytest.raises(ContractError, match="expected 2 channel"):
@@ -150,8 +153,9 @@ def test_malformed_trial_record_raises_contract_error():
     rec = TrialRecord(1, 2, np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(3, bool))
     msg = encode_trial_record(rec)
     msg.data[2 + 12] = 0.5  # a saturated flag that is not 0 or 1
-    with pytest.raises(ContractError, match="saturated"):
+    with pytest.raises(ContractError, match="saturated") as info:
         decode_trial_record(msg)
+    assert info.value.kind is ErrorKind.FLAGS
     msg = encode_trial_record(rec)
     msg.data[1] = -3.0
     with pytest.raises(ContractError, match="trial_seq"):

@@ -19,6 +19,7 @@ import numpy as np
 from rclpy.parameter import Parameter
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 
+import ros_helpers
 from ilc_qp_ros_msgs_py import TRIAL_RECORD_TOPIC, decode_trial_record
 from test_bad_input import CONVERGED, assert_healthy, loop_factory  # noqa: F401  (fixture)
 
@@ -205,7 +206,8 @@ def _read_bag(path: Path, complete: bool, tmp: Path) -> tuple[list, int]:
                 if ch.topic == TRIAL_RECORD_TOPIC]
     with AnyReader([path]) as rb:
         conns = [c for c in rb.connections if c.topic == TRIAL_RECORD_TOPIC]
-        theirs = [rb.deserialize(data, c.msgtype) for c, _, data in rb.messages(connections=conns)]
+        # (rosbags reads every connection for an empty list: a bag cut before the first record has none)
+        theirs = [rb.deserialize(data, c.msgtype) for c, _, data in rb.messages(connections=conns)] if conns else []
     assert len(ours) == len(theirs)
     for (_, a), b in zip(ours, theirs):
         assert list(a.data) == list(b.data)
@@ -247,6 +249,10 @@ def test_the_recorder_killed_at_random_moments_leaves_readable_bags(loop_factory
         path = out / f"run{round_}.mcap"
         records, raw = _read_bag(path, complete=sig == signal.SIGTERM, tmp=tmp_path)
         assert len(records) >= written, f"seed {seed} round {round_}: {len(records)} in the bag, {written} logged"
+        # the observer in this process may take a record a moment after the recorder did
+        keys = {(r.reference_index, r.trial_seq) for r in records}
+        ros_helpers.spin_until(loop.ex, lambda: keys <= {(r.reference_index, r.trial_seq) for r in obs.records},
+                               5.0, "observer caught up")
         on_wire = {(r.reference_index, r.trial_seq): r for r in obs.records}
         for rec in records:
             wire = on_wire.get((rec.reference_index, rec.trial_seq))

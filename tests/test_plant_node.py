@@ -274,7 +274,7 @@ def test_process_loads_params_file_logs_rejections_and_stops_cleanly(ros_context
     log = processes.log("plant")
     assert code == 0, log
     assert f"expected {P_TEST} samples, got {P_TEST - 2}" in log
-    assert "shut down after 1 trial(s)" in log
+    assert "stopped (SIGINT): 1 trial(s) run" in log
     assert "Traceback" not in log, log
 
 

@@ -425,7 +425,7 @@ def test_recorder_process_stopped_by_sigterm_mid_trial_keeps_every_trial(ros_con
     os.killpg(proc.pid, signal.SIGTERM)
     assert proc.wait(timeout=15) == 0, processes.log("recorder")
     log = processes.log("recorder")
-    assert "SIGTERM: finishing the bag" in log and "closed" in log
+    assert "stopped (SIGTERM)" in log and "closed" in log
     path = out / "term.mcap"
     got, summary = read_mcap_ros2(path)  # the summary is there: a complete file
     assert summary is not None and summary.statistics.message_count == sum(len(v) for v in got.values())

@@ -8,33 +8,32 @@ as ``ros2 run PKG EXE --ros-args --params-file FILE`` would (the executables und
 ``<prefix>/lib/<pkg>/``), prints one table row per trial from the ILC's diagnostics,
 stops everything cleanly after the last trial and turns the bag into a report:
 ``bags/<scenario>/<scenario>.mcap`` and ``bags/<scenario>/report/``.
+
+Nothing is left to timing: the ILC holds its first reference until this driver's monitor
+and the recorder are matched on ``/diagnostics`` (``wait_for_observers``), and the plant its
+first trial until the recorder is matched on ``/joint_states``; the monitor and the recorder
+keep deep queues, so they get every per-trial message at any speed of the loop. At the end
+the bag is counted: every trial's record, diagnostics and p + 1 joint states must be in it.
+Stopped by SIGINT or SIGTERM, the driver stops its three processes and exits with status 130
+or 143; nothing is left running.
 """
 
 from __future__ import annotations
 
 import argparse
 import os
-import shutil
 import signal
-import subprocess
 import sys
 import time
 from pathlib import Path
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from procs import Children, Stopped, ros_defaults  # noqa: E402
+
 REPO = Path(__file__).resolve().parents[1]
 SCENARIOS = ("feasible", "feasible-unconstrained", "infeasible", "contraction", "isometry")
 
-
-def _ros_defaults() -> None:
-    os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
-    os.environ.setdefault("ROS_DOMAIN_ID", "42")
-    os.environ.pop("ROS_LOCALHOST_ONLY", None)
-    paths = [p for p in os.environ.get("AMENT_PREFIX_PATH", "").split(os.pathsep) if p]
-    if sys.prefix not in paths:
-        os.environ["AMENT_PREFIX_PATH"] = os.pathsep.join([sys.prefix] + paths)
-
-
-_ros_defaults()
+ros_defaults()
 
 
 def executable(pkg: str, exe: str) -> list[str]:
@@ -68,12 +67,13 @@ class Monitor:
         import rclpy
         from diagnostic_msgs.msg import DiagnosticArray
 
-        from ilc_qp_ros_msgs_py import DIAGNOSTICS_TOPIC, diagnostics_qos
+        from ilc_qp_ros_msgs_py import DIAGNOSTICS_TOPIC, SUBSCRIBER_DEPTH, diagnostics_qos
 
         self.node = rclpy.create_node("demo_monitor", context=context)
         self.rows: dict[int, object] = {}
         self.stopped_message = ""
-        self.node.create_subscription(DiagnosticArray, DIAGNOSTICS_TOPIC, self._on_diag, diagnostics_qos())
+        self.node.create_subscription(DiagnosticArray, DIAGNOSTICS_TOPIC, self._on_diag,
+                                      diagnostics_qos(SUBSCRIBER_DEPTH))
 
     def _on_diag(self, msg) -> None:
         from ilc_qp_ros_msgs_py import ContractError, decode_diagnostics
@@ -94,25 +94,44 @@ class Monitor:
             self.stopped_message = d.message
 
 
-def stop(procs: list[tuple[str, subprocess.Popen]], timeout_s: float = 15.0) -> dict[str, int]:
-    codes = {}
-    for name, proc in procs:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGINT)
-    for name, proc in procs:
-        try:
-            codes[name] = proc.wait(timeout=timeout_s)
-        except subprocess.TimeoutExpired:
-            os.killpg(proc.pid, signal.SIGKILL)
-            codes[name] = proc.wait()
-    return codes
+def count_bag(bag: Path) -> dict[str, int]:
+    """Messages per topic in a finished bag (its summary)."""
+    from mcap.reader import make_reader
+
+    with open(bag, "rb") as f:
+        summary = make_reader(f).get_summary()
+    if summary is None or summary.statistics is None:
+        return {}
+    topics = {cid: ch.topic for cid, ch in summary.channels.items()}
+    out: dict[str, int] = {}
+    for cid, n in summary.statistics.channel_message_counts.items():
+        out[topics[cid]] = out.get(topics[cid], 0) + n
+    return out
+
+
+def check_bag(bag: Path, trials: int, samples: int) -> list[str]:
+    """What is missing from the bag of a run of ``trials`` trials of ``samples`` samples (empty: nothing)."""
+    import ilc_qp_ros_msgs_py as c
+
+    counts = count_bag(bag)
+    problems = []
+    if counts.get(c.TRIAL_RECORD_TOPIC, 0) < trials:
+        problems.append(f"{counts.get(c.TRIAL_RECORD_TOPIC, 0)} trial records, expected {trials}")
+    if counts.get(c.JOINT_STATES_TOPIC, 0) < trials * samples:
+        problems.append(f"{counts.get(c.JOINT_STATES_TOPIC, 0)} joint states, expected {trials} x {samples}")
+    if counts.get(c.DIAGNOSTICS_TOPIC, 0) < trials:
+        problems.append(f"{counts.get(c.DIAGNOSTICS_TOPIC, 0)} diagnostics, expected at least {trials}")
+    return problems
 
 
 def run(scenario: str, trials: int, timeout_s: float, out_root: Path, plant_params: str | None,
         extra_ilc_args: list[str]) -> int:
-    import rclpy
+    import shutil
 
-    from ilc_qp_ros_msgs_py import TRIAL_RECORD_TOPIC
+    import rclpy
+    import yaml
+
+    from ilc_qp_ros_msgs_py import JOINT_STATES_TOPIC
 
     out = out_root / scenario
     if out.exists():
@@ -122,57 +141,54 @@ def run(scenario: str, trials: int, timeout_s: float, out_root: Path, plant_para
     logs.mkdir()
     ilc_yaml = config("ilc_qp_ros", f"{scenario}.yaml")
     plant_yaml = plant_params or config("sim_plant", "default.yaml")
+    from ilc_qp_ros_msgs_py.fields import unwrap_params_file
+
+    plant_values = unwrap_params_file(yaml.safe_load(Path(plant_yaml).read_text()), lambda k, why: SystemExit(
+        f"{plant_yaml}: {k}: {why}"))
+    samples = int(plant_values.get("p", 100)) + 1
     commands = {
-        "trial_recorder": executable("ilc_qp_ros", "trial_recorder") + ["--ros-args", "-p", f"output:={out}"],
-        "sim_plant_node": executable("sim_plant", "sim_plant_node") + ["--ros-args", "--params-file", plant_yaml],
+        "trial_recorder": executable("ilc_qp_ros", "trial_recorder") + ["--output", str(out)],
+        "sim_plant_node": executable("sim_plant", "sim_plant_node")
+        + ["--ros-args", "--params-file", plant_yaml, "-p", "wait_for_observers:=1"],
         "ilc_node": executable("ilc_qp_ros", "ilc_node")
-        + ["--ros-args", "--params-file", ilc_yaml, "-p", f"max_trials:={trials}"] + extra_ilc_args,
+        + ["--ros-args", "--params-file", ilc_yaml, "-p", f"max_trials:={trials}", "-p", "wait_for_observers:=2",
+           "-p", "start_delay:=0.0"] + extra_ilc_args,
     }
     print(f"scenario {scenario}: {trials} trials; ROS_DOMAIN_ID={os.environ['ROS_DOMAIN_ID']}, "
           f"discovery {os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE']}")
     print(f"  ILC parameters   {ilc_yaml}\n  plant parameters {plant_yaml}\n  logs             {logs}/")
-    procs: list[tuple[str, subprocess.Popen]] = []
     status = 0
-    with rclpy.Context() as ctx:
+    started = time.monotonic()
+    with rclpy.Context() as ctx, Children() as children:
         monitor = Monitor(ctx)
         ex = rclpy.executors.SingleThreadedExecutor(context=ctx)
         ex.add_node(monitor.node)
         try:
-            # Start in order and let DDS discovery see each node before the next starts: the
-            # recorder's subscriptions, then the plant's publishers, then the ILC (which itself
-            # waits start_delay before its first reference), so no trial goes unrecorded.
-            ready = {
-                "trial_recorder": lambda: monitor.node.count_subscribers(TRIAL_RECORD_TOPIC) >= 1,
-                "sim_plant_node": lambda: monitor.node.count_publishers(TRIAL_RECORD_TOPIC) >= 1,
-            }
             for name, cmd in commands.items():
-                log = open(logs / f"{name}.log", "wb")
-                procs.append((name, subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)))
-                if name in ready:
-                    deadline = time.monotonic() + 30.0
-                    while not ready[name]() and time.monotonic() < deadline:
-                        ex.spin_once(timeout_sec=0.05)
-                    time.sleep(0.5)
+                children.start(name, cmd, logs / f"{name}.log")
             print(Monitor.HEADER)
-            start = time.monotonic()
             while len(monitor.rows) < trials:
                 ex.spin_once(timeout_sec=0.1)
-                dead = [(n, p.returncode) for n, p in procs if p.poll() is not None]
+                dead = children.dead()
                 if dead:
                     print(f"error: {dead[0][0]} exited with status {dead[0][1]}; see {logs}/{dead[0][0]}.log")
                     status = 1
                     break
-                if time.monotonic() - start > timeout_s:
+                if time.monotonic() - started > timeout_s:
                     print(f"error: only {len(monitor.rows)} of {trials} trials after {timeout_s:.0f} s")
                     status = 1
                     break
-            end = time.monotonic() + 1.0  # let the recorder take the last messages
+            # the recorder has the last trial's messages once the monitor has (both subscribe alike);
+            # a moment for the joint states of the last trial, which precede its record
+            end = time.monotonic() + 0.5
             while time.monotonic() < end:
                 ex.spin_once(timeout_sec=0.05)
         finally:
-            codes = stop(procs)
+            codes = children.stop_all()
+            ex.shutdown()
+    elapsed = time.monotonic() - started
     for name, code in codes.items():
-        if code not in (0, -signal.SIGINT):
+        if code != 0:
             print(f"error: {name} exited with status {code}; see {logs}/{name}.log")
             status = 1
     if monitor.stopped_message:
@@ -181,11 +197,19 @@ def run(scenario: str, trials: int, timeout_s: float, out_root: Path, plant_para
     if not bag.is_file():
         print(f"error: no bag at {bag}")
         return 1
-    report = subprocess.run(executable("ilc_qp_ros", "ilc_report") + [str(bag), "--out", str(out / "report")])
+    problems = check_bag(bag, trials, samples)
+    counts = count_bag(bag)
+    print(f"bag: {counts.get(JOINT_STATES_TOPIC, 0)} joint states, " +
+          ", ".join(f"{n} on {t}" for t, n in sorted(counts.items()) if t != JOINT_STATES_TOPIC))
+    for p in problems:
+        print(f"error: the bag is incomplete: {p}")
+        status = 1
+    with Children() as children:
+        report = children.run("ilc_report", executable("ilc_qp_ros", "ilc_report") + [str(bag), "--out", str(out / "report")])
     if report.returncode != 0:
         print("error: ilc_report failed")
         return 1
-    print(f"bag    {bag}\nreport {out / 'report'}/")
+    print(f"bag    {bag}\nreport {out / 'report'}/\n{trials} trials in {elapsed:.1f} s")
     return status
 
 
@@ -199,7 +223,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--ilc-arg", action="append", default=[], help="extra -p NAME:=VALUE for ilc_node")
     a = ap.parse_args(argv)
     extra = [x for kv in a.ilc_arg for x in ("-p", kv)]
-    return run(a.scenario, a.trials, a.timeout, a.out, a.plant_params, extra)
+    try:
+        return run(a.scenario, a.trials, a.timeout, a.out, a.plant_params, extra)
+    except KeyboardInterrupt as exc:  # SIGINT, or SIGTERM (Stopped): the children are stopped by now
+        name = "SIGTERM" if isinstance(exc, Stopped) else "SIGINT"
+        print(f"demo stopped by {name}; every process it started has been stopped", file=sys.stderr)
+        return 128 + (signal.SIGTERM if isinstance(exc, Stopped) else signal.SIGINT)
 
 
 if __name__ == "__main__":

@@ -2,41 +2,52 @@
 
     ros2 run ilc_qp_ros ilc_node --ros-args --params-file ilc_qp_ros/config/feasible.yaml
 
-On start it builds the design once (model, lifting, desired trajectory, law) and
-publishes the desired trajectory and the first reference (trial 0; the desired
-trajectory adjusted to be feasible where it is not, Fig. 3). Then, for each complete
-trial record whose reference index is the one it is waiting for, it computes the error,
-solves the update on the node's worker thread (the record subscription has its own
-callback group, and the executor thread stays free for parameters and other callbacks
-while it solves), and publishes the next reference and one diagnostics message; it logs one
-line per trial. Records that are malformed (empty, wrong layout or length, NaN/Inf, a
-bad header or flags), implausible (``plausible_position``, ``plausible_torque``), stale,
-duplicate or for a reference not yet published are refused, never used for learning,
-with one log line and one status ``ilc_qp_ros: input`` on ``/diagnostics`` (WARN; OK for
-a stale record, as a plant's repeat gives) per kind per ``LOG_PERIOD_S``. With limits on (the default) no reference is published whose
-model-predicted actuator torque breaks them: on a failed update it logs why and
-republishes the last safe reference. With ``state_file`` it saves its state before each
-reference goes out and, restarted, resumes with the saved reference under the next
-trial index; ``record_timeout`` skips a trial whose record never comes.
+On start it builds the design once (model, lifting, desired trajectory, law), publishes
+the desired trajectory, and, once ``start_delay`` has passed and ``wait_for_observers``
+subscribers are matched on ``/diagnostics``, the first reference (trial 0; the desired
+trajectory adjusted to be feasible where it is not, Fig. 3). Then, for each complete trial
+record whose reference index is the one it is waiting for, it computes the error, solves
+the update on the node's solver thread (the executor thread stays free for parameters,
+timers and input while it solves), and publishes the next reference and one diagnostics
+message; it logs one line per trial.
+
+Liveness (nothing a single message or restart does can stop the loop):
+
+- The reference in force, the index awaited and "not learning" change together, under one
+  lock, in the same step that publishes the next reference: a plant fast enough to answer
+  before the solver thread returns finds the node already waiting for that record.
+- ``record_timeout`` (automatic by default: 3 trial durations p T plus 2 s) runs while a
+  plant is matched to the reference: a record that never comes (lost, refused by the plant,
+  a plant that restarted mid-trial) makes the node republish the reference under the next
+  index, so the plant runs it again.
+- The record subscription keeps ``INPUT_DEPTH`` messages, so a flood of bad messages cannot
+  push the one good record out of the queue before the node takes it.
+- Records that are malformed (empty, wrong layout or length, NaN/Inf, a bad header or
+  flags), implausible (``plausible_position``, ``plausible_torque``), stale, duplicate or for
+  a reference not yet published are refused, never used for learning, with one log line and
+  one status ``ilc_qp_ros: input`` on ``/diagnostics`` (WARN; OK for a stale record, as a
+  plant's repeat gives) per kind per ``LOG_PERIOD_S``.
+
+Safety: with limits on (the default) no reference is published whose model-predicted
+actuator torque breaks them; on a failed update it logs why and republishes the last safe
+reference. With ``state_file`` it saves its state before each reference goes out and,
+restarted, resumes with the saved reference under the next trial index. SIGINT and SIGTERM
+stop it cleanly (exit status 0) between two steps of the solver thread.
 """
 
 from __future__ import annotations
 
 import math
-import sys
 import queue
+import sys
 import threading
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
-import rclpy
-from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult
-from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
-from rclpy.exceptions import ParameterException
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from diagnostic_msgs.msg import DiagnosticArray
+from rcl_interfaces.msg import SetParametersResult
 from rclpy.node import Node
 from std_msgs.msg import Float64MultiArray
 
@@ -57,38 +68,40 @@ from ilc_qp_ros_msgs_py import (
     reference_qos,
     trial_record_qos,
 )
-
-from ilc_qp_ros_msgs_py.cli import print_usage, wants_help
+from ilc_qp_ros_msgs_py.scaffold import LOG_PERIOD_S, Level, RefusalReporter, declare_all, run_node
 
 from .design import Design, Supervisor, build_design, load_state, plausibility, save_state
 from .settings import IlcSettings, SettingsError
 
-#: Seconds between two log lines (and input diagnostics) of the same kind of refused input.
-LOG_PERIOD_S = 2.0
+__all__ = ["IlcNode", "main", "INPUT_DEPTH", "INPUT_STATUS_NAME", "LOG_PERIOD_S", "auto_record_timeout"]
+
 #: Name of the DiagnosticStatus that reports refused input (the per-trial status is DIAGNOSTIC_NAME).
 INPUT_STATUS_NAME = "ilc_qp_ros: input"
+#: Depth of the record subscription's queue (the plant's writer keeps 10): room for a flood.
+INPUT_DEPTH = 1000
+#: Automatic record timeout: this many trial durations plus RECORD_TIMEOUT_MARGIN_S.
+RECORD_TIMEOUT_TRIALS = 3.0
+RECORD_TIMEOUT_MARGIN_S = 2.0
+#: Period of the housekeeping timer (start gating, record timeout), s.
+TICK_S = 0.05
 
 
-def _descriptor(f) -> ParameterDescriptor:
-    md = f.metadata
-    d = ParameterDescriptor(description=md["desc"], read_only=False)
-    if isinstance(f.default, bool):
-        pass
-    elif isinstance(f.default, float):
-        if not math.isnan(f.default):
-            d.floating_point_range = [FloatingPointRange(from_value=float(md["low"]), to_value=float(md["high"]))]
-    elif isinstance(f.default, int):
-        d.integer_range = [IntegerRange(from_value=int(md["low"]), to_value=int(md["high"]), step=1)]
-    elif md.get("choices"):
-        d.additional_constraints = "one of: " + ", ".join(md["choices"])
-    return d
+def auto_record_timeout(p: int, T: float) -> float:
+    """The automatic ``record_timeout``: 3 trial durations (3 p T) plus 2 s."""
+    return RECORD_TIMEOUT_TRIALS * p * T + RECORD_TIMEOUT_MARGIN_S
 
 
 class IlcNode(Node):
-    """The ILC node. Raises ``SettingsError`` / ``ValueError`` at start-up on bad parameters."""
+    """The ILC node. Raises ``SettingsError`` / ``ValueError`` at start-up on bad parameters.
 
-    def __init__(self, **kwargs: Any) -> None:
+    ``hooks`` (tests only) maps a point of the solver thread to a callable run there:
+    ``"after_publish"`` runs right after the next reference went out, still on the solver
+    thread (a delay there widens the window in which a fast plant's record arrives).
+    """
+
+    def __init__(self, hooks: dict[str, Callable[[], None]] | None = None, **kwargs: Any) -> None:
         super().__init__(ILC_NODE_NAME, **kwargs)
+        self.hooks = dict(hooks or {})
         try:
             self._setup()
         except BaseException:
@@ -96,65 +109,46 @@ class IlcNode(Node):
             raise
 
     def _setup(self) -> None:
-        values = {}
-        for f in IlcSettings.specs():
-            name = IlcSettings.ros_name(f.name)
-            try:
-                values[name] = self.declare_parameter(name, f.default, _descriptor(f)).value
-            except ParameterException as exc:  # out of range or wrong type in an override / params file
-                raise SettingsError(name, str(exc)) from None
+        values = declare_all(self, IlcSettings.specs(), SettingsError)
         self.settings = IlcSettings.from_mapping(values)
-        self._share = self._share_config_dir()
-        self.design: Design = build_design(self.settings, search=self._share)
+        self.design: Design = build_design(self.settings, search=self._share_config_dir())
         for note in self.design.notes:
             self.get_logger().warning(note)
         s = self.settings
         self.supervisor = Supervisor(s.max_trials, s.error_tolerance, s.divergence_trials)
         self._lock = threading.Lock()
-        self._last_log: dict[str, float] = {}
-        #: refused trial records by kind (malformed kinds, "implausible", "stale", "duplicate", "future", ...)
-        self.refused: dict[str, int] = {}
-        self._suppressed: dict[str, int] = {}
         self._last_used: tuple[int, int] | None = None   # (reference index, plant trial_seq) last learned from
         self.plausible = plausibility(self.design)
         self.learner = self.design.learner
         self.p = self.design.p
-        self.index = 0                      # trial index of the reference in force
+        self.index = 0                      # trial index of the reference in force (the record awaited)
         self.reference = self.learner.initial_reference()
+        self.trials_learned = 0
+        self.timeouts = 0
         self._resume()
 
         self.pub_ref = self.create_publisher(Float64MultiArray, REFERENCE_TOPIC, reference_qos())
         self.pub_des = self.create_publisher(Float64MultiArray, DESIRED_TOPIC, desired_qos())
         self.pub_diag = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, diagnostics_qos())
+        self.input = RefusalReporter(self, self.pub_diag, status_name=INPUT_STATUS_NAME, hardware_id="ilc",
+                                     topic=self.resolve_topic_name(TRIAL_RECORD_TOPIC),
+                                     context=lambda: {"waiting_for_reference": str(self.index)})
         self._in_progress = False
+        self._closing = False
         self._jobs: queue.Queue = queue.Queue()
         self._worker_thread = threading.Thread(target=self._work, name="ilc_solver", daemon=True)
         self._worker_thread.start()
-        self._worker = MutuallyExclusiveCallbackGroup()
-        self.create_subscription(Float64MultiArray, TRIAL_RECORD_TOPIC, self._on_record, trial_record_qos(),
-                                 callback_group=self._worker)
+        self.sub_record = self.create_subscription(Float64MultiArray, TRIAL_RECORD_TOPIC, self._on_record,
+                                                   trial_record_qos(INPUT_DEPTH))
         self.add_on_set_parameters_callback(self._on_set_parameters)
+        self._created_at = time.monotonic()
         self._published_at = time.monotonic()
         self._started = False
-        self.create_timer(0.5, self._check_timeout)
+        self._waiting_logged = 0.0
+        self._timer = self.create_timer(TICK_S, self._tick)
         self._announce()
         self.pub_des.publish(encode_desired(self.learner.y_desired, first_sample=1))
-        if self.settings.start_delay > 0:
-            # Let DDS discovery match the volatile publishers (diagnostics) with observers that
-            # run in other processes (recorder, monitors): a fast loop would otherwise finish
-            # trials before they see them. The latched desired trajectory goes out at once.
-            self._start_timer = self.create_timer(self.settings.start_delay, self._start)
-        else:
-            self._start()
-
-    def _start(self) -> None:
-        if getattr(self, "_start_timer", None) is not None:
-            self._start_timer.cancel()
-            self.destroy_timer(self._start_timer)
-            self._start_timer = None
-        with self._lock:
-            self._started = True
-            self._publish_reference()
+        self._tick()
 
     # ------------------------------------------------------------------ start-up
     @staticmethod
@@ -165,6 +159,12 @@ class IlcNode(Node):
             return (Path(get_package_share_directory("ilc_qp_ros")) / "config",)
         except Exception:  # noqa: BLE001 - not installed through ament: search nothing
             return ()
+
+    @property
+    def record_timeout(self) -> float:
+        """The record timeout in force, s (0 = wait forever)."""
+        t = self.settings.record_timeout
+        return auto_record_timeout(self.p, float(self.design.model_params["T"])) if t < 0 else t
 
     def _resume(self) -> None:
         if not self.settings.state_file:
@@ -191,10 +191,12 @@ class IlcNode(Node):
     def _announce(self) -> None:
         s, d = self.settings, self.design
         lo, hi = d.u_limits
+        timeout = f"{self.record_timeout:g} s" if self.record_timeout > 0 else "off"
         self.get_logger().info(
             f"ILC ready: law {s.law}{'' if s.constrained else ' (UNCONSTRAINED)'}, p = {self.p}, "
             f"T = {d.model_params['T']} s, deletion {s.deletion}, s = {s.s:g}, limits [{lo:g}, {hi:g}] N m, "
-            f"solver {s.solver}, trajectory {s.trajectory__kind} (peak torque {d.trajectory.peak_torque():.1f} N m)")
+            f"solver {s.solver}, trajectory {s.trajectory__kind} (peak torque {d.trajectory.peak_torque():.1f} N m), "
+            f"record timeout {timeout}")
         if not s.constrained:
             self.get_logger().warning(
                 "constrained:=false: learning ignores the actuator limits and may command the actuator past them")
@@ -204,90 +206,80 @@ class IlcNode(Node):
                 f"initial command adjusted to be feasible (Fig. 3): the desired trajectory as command would "
                 f"break the limits by {100 * proj.desired_violation:.2f} %")
 
-    # ------------------------------------------------------------------ helpers
-    def _throttled(self, kind: str, text: str, level: str = "warning") -> bool:
-        """Count one refusal of ``kind``; log it at most once per LOG_PERIOD_S. True if logged."""
-        self.refused[kind] = self.refused.get(kind, 0) + 1
-        now = time.monotonic()
-        if now - self._last_log.get(kind, -math.inf) < LOG_PERIOD_S:
-            self._suppressed[kind] = self._suppressed.get(kind, 0) + 1
-            return False
-        self._last_log[kind] = now
-        n = self.refused[kind]
-        line = text + (f" ({n} so far)" if n > 1 else "")
-        # One call site per severity: rclpy refuses a logging call site whose severity changes.
-        if level == "info":
-            self.get_logger().info(line)
+    def _tick(self) -> None:
+        """Housekeeping on the executor thread: start gating, then the record timeout."""
+        if not self._started:
+            self._try_start()
         else:
-            self.get_logger().warning(line)
-        return True
+            self._check_timeout()
 
-    def _refuse(self, kind: str, text: str, level: str = "warning") -> None:
-        """Refuse one trial record: a rate-limited log line and input DiagnosticStatus (never learned from)."""
-        if self._throttled(kind, text, level):
-            self._refuse_diag(kind, text)
+    def _try_start(self) -> None:
+        now = time.monotonic()
+        waited = now - self._created_at
+        observers = self.pub_diag.get_subscription_count()
+        if waited < self.settings.start_delay or observers < self.settings.wait_for_observers:
+            if waited >= self.settings.start_delay and now - self._waiting_logged >= 10.0:
+                self._waiting_logged = now
+                self.get_logger().info(f"waiting for {self.settings.wait_for_observers} subscriber(s) on "
+                                       f"{self.pub_diag.topic_name} before the first trial ({observers} matched)")
+            return
+        with self._lock:
+            self._started = True
+            self._publish_reference()
 
+    # ------------------------------------------------------------------ helpers
     def _publish_reference(self) -> None:
+        """Publish the reference in force under ``self.index`` (the caller holds the lock)."""
         self.pub_ref.publish(encode_reference(self.index, self.reference))
         self._published_at = time.monotonic()
 
     def _publish_diag(self, diag: TrialDiagnostics) -> None:
         self.pub_diag.publish(encode_diagnostics(diag, self.get_clock().now().nanoseconds, hardware_id="ilc"))
 
-    def _refuse_diag(self, kind: str, message: str) -> None:
-        """One status named INPUT_STATUS_NAME (rate-limited with the log line by the caller): OK
-        for a stale record (a plant repeating a reference does that), WARN for every other kind."""
-        suppressed = self._suppressed.pop(kind, 0)
-        values = {"topic": TRIAL_RECORD_TOPIC, "kind": kind, "count": str(self.refused.get(kind, 0)),
-                  "not_reported": str(suppressed), "waiting_for_reference": str(self.index)}
-        level = DiagnosticStatus.OK if kind == "stale" else DiagnosticStatus.WARN
-        status = DiagnosticStatus(level=level, name=INPUT_STATUS_NAME, hardware_id="ilc",
-                                  message=f"refused trial record: {message}",
-                                  values=[KeyValue(key=k, value=v) for k, v in values.items()])
-        msg = DiagnosticArray(status=[status])
-        msg.header.stamp = self.get_clock().now().to_msg()
-        self.pub_diag.publish(msg)
+    def _refuse(self, kind: str, text: str, level: Level = Level.WARN) -> None:
+        self.input.refuse(kind, f"refused trial record ({kind}): {text}", level)
+
+    @property
+    def refused(self) -> dict[str, int]:
+        """Refused trial records by kind (malformed kinds, "implausible", "stale", "duplicate", "future")."""
+        return self.input.counts
 
     # ------------------------------------------------------------------ trial records
     def _on_record(self, msg: Float64MultiArray) -> None:
         try:
             rec = decode_trial_record(msg, samples=self.p + 1, joints=self.design.model.ny)
         except ContractError as exc:
-            kind = _malformed_kind(msg, str(exc))
-            self._refuse(kind, f"refused trial record ({kind}): {exc}")
+            self._refuse(str(exc.kind), str(exc))
             return
         with self._lock:
             idx, seq = rec.reference_index, rec.trial_seq
-            if self._in_progress and idx == self.index and (idx, seq) != self._last_used:
-                self._refuse("stale", f"refused trial record for reference {idx} (plant trial {seq}): the trial of "
-                                      f"reference {idx} is being learned from; stale: a repeat", "info")
-                return
             if idx != self.index or self._in_progress:
                 if idx > self.index:
-                    kind, why = "future", "this node has not published that reference yet"
+                    kind, why, level = "future", "this node has not published that reference yet", Level.WARN
                 elif (idx, seq) == self._last_used:
-                    kind, why = "duplicate", "this very record was learned from already"
+                    kind, why, level = "duplicate", "this very record was learned from already", Level.WARN
+                elif idx == self.index:
+                    kind, why, level = "stale", "the trial of this reference is being learned from; a repeat", Level.OK
                 else:
-                    kind, why = "stale", "an older reference (a repeat, or its trial was skipped)"
-                self._refuse(kind, f"refused trial record for reference {idx} (plant trial {seq}): "
-                                   f"waiting for the trial of reference {self.index}; {kind}: {why}",
-                             "warning" if kind == "future" else "info")
+                    kind, why, level = "stale", "an older reference (a repeat, or its trial was skipped)", Level.OK
+                self._refuse(kind, f"record for reference {idx} (plant trial {seq}) while waiting for the trial "
+                                   f"of reference {self.index}: {why}", level)
                 return
             reason = self.plausible.check(rec.position, rec.applied_torque, rec.demanded_torque)
             if reason:
-                self._refuse("implausible", f"refused trial record for reference {idx} (implausible): {reason} "
+                self._refuse("implausible", f"record for reference {idx}: {reason} "
                                             f"(parameters plausible_position, plausible_torque)")
                 return
             if self.supervisor.stopped:
-                self._throttled("stopped", f"learning has stopped ({self.supervisor.stopped}); "
-                                           f"trial of reference {idx} not used", "info")
+                self.input.refuse("stopped", f"learning has stopped ({self.supervisor.stopped}); "
+                                             f"trial of reference {idx} not used", Level.OK)
                 return
             self._last_used = (idx, seq)
             self._in_progress = True
         self._jobs.put(rec)
 
     def _work(self) -> None:
-        """The solver worker: learns from one accepted record at a time, off the executor thread."""
+        """The solver thread: learns from one accepted record at a time, off the executor thread."""
         while True:
             rec = self._jobs.get()
             if rec is None:
@@ -297,20 +289,21 @@ class IlcNode(Node):
             except Exception as exc:  # noqa: BLE001 - never let the worker die: log, keep the last safe reference
                 self.get_logger().error(f"update of trial {self.index} failed unexpectedly: {exc!r}; "
                                         f"republishing the last safe reference")
-                with self._lock:
-                    self.index += 1
-                    self._publish_reference()
-            finally:
-                with self._lock:
-                    self._in_progress = False
+                self._advance(self.index + 1, self.reference)
+            hook = self.hooks.get("after_publish")
+            if hook is not None:
+                hook()
 
-    def destroy_node(self) -> None:
-        worker = getattr(self, "_worker_thread", None)
-        if worker is not None:
-            self._jobs.put(None)
-            if worker.is_alive() and worker is not threading.current_thread():
-                worker.join(timeout=5.0)
-        super().destroy_node()
+    def _advance(self, next_index: int, reference: np.ndarray, publish: bool = True) -> None:
+        """In one step: the reference in force, the index awaited, learning done, the reference out."""
+        with self._lock:
+            self.index = next_index
+            self.reference = reference
+            self._in_progress = False
+            if self.settings.state_file:  # saved before publishing (see _resume)
+                save_state(self.settings.state_file, self.design, self.index, self.reference, self.supervisor)
+            if publish and not self._closing:
+                self._publish_reference()
 
     def _learn(self, rec) -> None:
         d = self.design
@@ -322,33 +315,37 @@ class IlcNode(Node):
         rms_kept = self.learner.rms_kept(e)
         rms_all = float(np.sqrt(np.mean(e**2)))
         trial = self.index
+        reference = self.reference
         applied = float(np.max(np.abs(rec.applied_torque)))
         demanded = float(np.max(np.abs(rec.demanded_torque)))
         saturated = int(np.count_nonzero(rec.saturated))
-        stop = self.supervisor.observe(trial, rms_kept, self.reference)
-        status, iters, ms, level, message = "not_solved", 0, 0.0, 0, ""
+        stop = self.supervisor.observe(trial, rms_kept, reference)
+        status, iters, ms, level, message = "not_solved", 0, 0.0, Level.OK, ""
         if stop:
             if self.supervisor.diverged and self.supervisor.best_reference is not None:
-                self.reference = self.supervisor.best_reference
-                self.learner.restore(self.reference, self.learner.j)
-                level = 2
+                reference = self.supervisor.best_reference
+                self.learner.restore(reference, self.learner.j)
+                level = Level.ERROR
             message = f"learning stopped: {stop}"
         else:
             r_next, res = self.learner.update(y, z)
             status, iters, ms = str(res.status), int(res.iterations), 1e3 * res.solve_time_s
             if r_next is None:
-                level = 1
+                level = Level.WARN
                 message = f"update failed ({status}: {res.message}); repeating the last safe reference"
             else:
-                self.reference = r_next
-                message = f"max predicted |u| {float(np.max(np.abs(res.z_predicted))) if res.z_predicted is not None else math.nan:.2f} N m"
-        self.index = trial + 1
+                reference = r_next
+                peak = float(np.max(np.abs(res.z_predicted))) if res.z_predicted is not None else math.nan
+                message = f"max predicted |u| {peak:.2f} N m"
         lo, hi = d.u_limits
         extra = {"learning": "stopped" if stop else "on", "law": self.settings.law,
                  "constrained": str(self.settings.constrained).lower(), "reference_index": str(trial),
                  "torque_lower": repr(lo), "torque_upper": repr(hi)}
+        if self._closing:
+            return
         self._publish_diag(TrialDiagnostics(trial, rms_kept, rms_all, applied, demanded, saturated, status, iters,
-                                            ms, level, message, extra))
+                                            ms, int(level), message, extra))
+        self.trials_learned += 1
         self.get_logger().info(
             f"trial {trial}: rms error {rms_kept:.3e} rad (kept), {rms_all:.3e} rad (all); max |u| {applied:.2f} N m "
             f"(demanded {demanded:.2f}), {saturated} saturated samples; QP {status}, {iters} it, {ms:.2f} ms")
@@ -356,41 +353,35 @@ class IlcNode(Node):
             self.get_logger().warning(message) if level else self.get_logger().info(message)
         elif level:
             self.get_logger().error(message)
-        if self.settings.state_file:
-            save_state(self.settings.state_file, d, self.index, self.reference, self.supervisor)
-        if not stop or self.supervisor.diverged:
-            self._publish_reference()
+        # After a stop the plant keeps the last reference; a divergence stop republishes the best one.
+        self._advance(trial + 1, reference, publish=not stop or self.supervisor.diverged)
 
     def _check_timeout(self) -> None:
-        timeout = self.settings.record_timeout
-        if not timeout or self.supervisor.stopped or not self._started:
+        timeout = self.record_timeout
+        if not timeout or self.supervisor.stopped:
             return
         with self._lock:
-            if self._in_progress or time.monotonic() - self._published_at < timeout:
+            if self._in_progress:
+                return
+            if self.pub_ref.get_subscription_count() == 0:
+                self._published_at = time.monotonic()  # no plant: nothing can run, nothing is late
+                return
+            if time.monotonic() - self._published_at < timeout:
                 return
             skipped = self.index
             self.index += 1
-            self._throttled("timeout", f"no trial record for reference {skipped} within {timeout:g} s: "
-                                       f"skipping it, republishing the reference as trial {self.index}")
+            self.timeouts += 1
+            self.input.refuse("timeout", f"no trial record for reference {skipped} within {timeout:g} s: "
+                                         f"skipping it, republishing the reference as trial {self.index}")
             if self.settings.state_file:  # saved before publishing, as after a trial (see _resume)
                 save_state(self.settings.state_file, self.design, self.index, self.reference, self.supervisor)
             self._publish_reference()
 
     # ------------------------------------------------------------------ parameters
     def _on_set_parameters(self, params) -> SetParametersResult:
-        specs = {IlcSettings.ros_name(f.name): f for f in IlcSettings.specs()}
-        changes = {}
-        for prm in params:
-            f = specs.get(prm.name)
-            if f is None:
-                return SetParametersResult(successful=False, reason=f"unknown parameter {prm.name}")
-            if not f.metadata.get("runtime"):
-                return SetParametersResult(
-                    successful=False, reason=f"{prm.name} is fixed once the design is built; restart the node to change it")
-            changes[f.name] = prm.value
+        # rclpy refuses changes to read-only parameters (fixed once the design is built) itself.
         try:
-            new = IlcSettings(**{**{f.name: getattr(self.settings, f.name) for f in IlcSettings.specs()}, **changes})
-            new.validate()
+            new = self.settings.replace(**{prm.name: prm.value for prm in params})
         except (SettingsError, TypeError) as exc:
             return SetParametersResult(successful=False, reason=str(exc))
         self.settings = new
@@ -400,51 +391,35 @@ class IlcNode(Node):
         self.supervisor.divergence_trials = new.divergence_trials
         return SetParametersResult(successful=True)
 
+    # ------------------------------------------------------------------ shutdown
+    def shutdown(self) -> None:
+        """Stop the solver thread (it finishes a solve in progress, publishing nothing more)."""
+        worker = getattr(self, "_worker_thread", None)
+        if worker is None:  # start-up failed before the thread existed
+            return
+        with self._lock:
+            self._closing = True
+        if worker is not None and worker.is_alive() and worker is not threading.current_thread():
+            self._jobs.put(None)
+            worker.join(timeout=30.0)
 
-def _malformed_kind(msg: Float64MultiArray, text: str) -> str:
-    """Classify a ContractError of a trial record: empty, non-finite, header, flags, length or layout."""
-    if not msg.data and not msg.layout.dim:
-        return "empty"
-    if "non-finite" in text:
-        return "non-finite"
-    if "reference index" in text or "trial_seq" in text:
-        return "header"
-    if "saturated flags" in text:
-        return "flags"
-    if "expected" in text and ("samples" in text or "joint" in text or "signals" in text) or "data length" in text:
-        return "length"
-    return "layout"
+    def stop_summary(self) -> str:
+        return (f"{self.trials_learned} trial(s) learned, waiting for the record of reference {self.index}"
+                + (f", {self.timeouts} record timeout(s)" if self.timeouts else ""))
+
+    def destroy_node(self) -> None:
+        self.shutdown()
+        super().destroy_node()
 
 
 def main(argv: list[str] | None = None) -> int:
-    argv = list(sys.argv if argv is None else argv)
-    if wants_help(argv):
-        print_usage("ilc_node", "Iterative learning control: one QP per trial, next reference published.",
-                    ((IlcSettings.ros_name(f.name), f.default, f.metadata["desc"]) for f in IlcSettings.specs()))
-        return 0
-    context = rclpy.Context()
-    rclpy.init(args=argv, context=context)
-    node = None
-    try:
-        try:
-            node = IlcNode(context=context)
-        except (SettingsError, ValueError) as exc:
-            rclpy.logging.get_logger(ILC_NODE_NAME).fatal(f"cannot start: {exc}")
-            return 2
-        # One executor thread; the solve runs on the node's own worker thread. rclpy's
-        # MultiThreadedExecutor added 14-52 ms (median) and up to 0.4 s (p90) to the loop's
-        # latency at p = 100 here, against 1.8-2.7 ms and 4 ms with this arrangement.
-        executor = SingleThreadedExecutor(context=context)
-        executor.add_node(node)
-        executor.spin()
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        if node is not None:
-            node.destroy_node()
-        if context.ok():
-            rclpy.shutdown(context=context)
-    return 0
+    """Entry point of ``ilc_node``."""
+    # One executor thread; the solve runs on the node's own solver thread. rclpy's
+    # MultiThreadedExecutor added tens of ms to the loop's latency (bench/results.json).
+    return run_node(lambda context: IlcNode(context=context), prog="ilc_node",
+                    summary="Iterative learning control: one QP per trial, next reference published.",
+                    options=((s.name, s.default, s.text) for s in IlcSettings.specs().values()),
+                    argv=argv, startup_errors=(SettingsError, ValueError))
 
 
 if __name__ == "__main__":

@@ -27,20 +27,16 @@ and writes what arrives, byte for byte as received, with :class:`~.mcap_writer.B
 from __future__ import annotations
 
 import os
-import signal
 import sys
 import time
 from pathlib import Path
 from typing import Any, Callable
 
-import rclpy
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
-from rclpy.signals import SignalHandlerOptions
 from rcl_interfaces.msg import IntegerRange, ParameterDescriptor
 
 from ilc_qp_ros_msgs_py import topics as contract
-from ilc_qp_ros_msgs_py.cli import print_usage, wants_help
+from ilc_qp_ros_msgs_py.scaffold import run_node
 
 from .mcap_writer import BagError, BagWriter, DefinitionNotFoundError, QosPolicy, compressions_available, type_name_of
 
@@ -48,8 +44,9 @@ __all__ = ["TrialRecorder", "main", "resolve_output"]
 
 #: A chunk left open this long without new messages is closed (seconds).
 _IDLE_FLUSH_S = 0.2
-#: Queue depth for the latched per-trial topics (the publishers keep depth 1).
-_PER_TRIAL_DEPTH = 10
+#: Queue depth of the per-trial topics' subscriptions (reference, desired, trial record,
+#: diagnostics): room for a flood of other messages on the same topic.
+_PER_TRIAL_DEPTH = contract.SUBSCRIBER_DEPTH
 #: (parameter, default topic, message type, QoS factory, closes a trial step)
 _TOPICS = (
     ("reference_topic", contract.REFERENCE_TOPIC, "std_msgs.msg:Float64MultiArray", "reference", True),
@@ -58,12 +55,6 @@ _TOPICS = (
     ("trial_record_topic", contract.TRIAL_RECORD_TOPIC, "std_msgs.msg:Float64MultiArray", "trial_record", True),
     ("diagnostics_topic", contract.DIAGNOSTICS_TOPIC, "diagnostic_msgs.msg:DiagnosticArray", "diagnostics", True),
 )
-
-
-def _deeper(qos: Any, depth: int) -> Any:
-    """The same QoS with a longer queue: depth does not affect matching with the publisher."""
-    qos.depth = max(int(qos.depth), depth)
-    return qos
 
 
 def _import_type(spec: str) -> type:
@@ -130,7 +121,7 @@ class TrialRecorder(Node):
             ),
         )
         self.declare_parameter(
-            "samples_per_trial", 1000,
+            "samples_per_trial", 5000,
             ParameterDescriptor(
                 description="Joint-state subscription depth: at least the samples of one trial.",
                 read_only=True, integer_range=[IntegerRange(from_value=1, to_value=1_000_000, step=1)],
@@ -153,11 +144,11 @@ class TrialRecorder(Node):
         self.trials_recorded = 0
         depth = int(self.get_parameter("samples_per_trial").value)
         qos_of: dict[str, Callable[[], Any]] = {
-            "reference": lambda: _deeper(contract.reference_qos(), _PER_TRIAL_DEPTH),
-            "desired": lambda: _deeper(contract.desired_qos(), _PER_TRIAL_DEPTH),
+            "reference": lambda: contract.reference_qos(_PER_TRIAL_DEPTH),
+            "desired": lambda: contract.desired_qos(_PER_TRIAL_DEPTH),
             "joint_states": lambda: contract.joint_states_qos(depth),
-            "trial_record": contract.trial_record_qos,
-            "diagnostics": contract.diagnostics_qos,
+            "trial_record": lambda: contract.trial_record_qos(_PER_TRIAL_DEPTH),
+            "diagnostics": lambda: contract.diagnostics_qos(_PER_TRIAL_DEPTH),
         }
         self._subscriptions_by_topic = {}
         names = []
@@ -225,60 +216,51 @@ class TrialRecorder(Node):
         counts = ", ".join(f"{k}: {v}" for k, v in bag.message_counts.items()) or "no messages"
         self.get_logger().info(f"closed {self.path} ({counts}; {self.trials_recorded} trials)")
 
+    def shutdown(self) -> None:
+        self.close()
+
+    def stop_summary(self) -> str:
+        return f"{self.trials_recorded} trial record(s) recorded to {self.path}"
+
     def destroy_node(self) -> None:
         self.close()
         super().destroy_node()
 
 
+def _output_argument(args: list[str]) -> list[str]:
+    """``--output PATH`` / ``-o PATH`` / ``--output=PATH`` before ``--ros-args``: the ``output`` parameter."""
+    cut = args.index("--ros-args") if "--ros-args" in args else len(args)
+    head, ros = args[:cut], args[cut:]
+    out, rest, i = None, [head[0]] if head else [], 1
+    while i < len(head):
+        a = head[i]
+        if a in ("--output", "-o"):
+            if i + 1 >= len(head):
+                raise SystemExit(f"trial_recorder: {a} needs a path")
+            out, i = head[i + 1], i + 2
+            continue
+        if a.startswith("--output="):
+            out = a.split("=", 1)[1]
+        else:
+            rest.append(a)
+        i += 1
+    if out is None:
+        return args
+    ros = ros or ["--ros-args"]
+    return rest + ros + ["-p", f"output:={out}"]
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``trial_recorder``: record until SIGINT or SIGTERM, then finish the bag."""
-    args = list(sys.argv if argv is None else argv)
-    if wants_help(args):
-        print_usage("trial_recorder", "Record the ILC topics of every trial to an MCAP bag (rosbag2 layout); "
-                    "Ctrl-C or SIGTERM finishes the file.",
-                    [("output", "bags/<time>", "folder (writes <folder>/<name>.mcap + metadata.yaml) or a .mcap path")])
-        return 0
+    args = _output_argument(list(sys.argv if argv is None else argv))
     if not os.environ.get("AMENT_PREFIX_PATH"):
         os.environ["AMENT_PREFIX_PATH"] = sys.prefix  # message definitions of this environment
-    stop = {"signal": None}
-
-    def on_signal(signum: int, _frame: Any) -> None:
-        stop["signal"] = signum
-
-    context = rclpy.Context()
-    rclpy.init(args=args, context=context, signal_handler_options=SignalHandlerOptions.NO)
-    previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
-    node = None
-    executor = SingleThreadedExecutor(context=context)
-    status = 0
-    try:
-        try:
-            node = TrialRecorder(context=context)
-        except (BagError, FileExistsError, OSError) as exc:
-            rclpy.logging.get_logger(contract.RECORDER_NODE_NAME).error(str(exc))
-            return 2
-        executor.add_node(node)
-        while stop["signal"] is None and context.ok():
-            executor.spin_once(timeout_sec=0.1)
-    except ExternalShutdownException:
-        pass
-    finally:
-        if node is not None:
-            if stop["signal"] is not None:
-                node.get_logger().info(f"{signal.Signals(stop['signal']).name}: finishing the bag")
-            try:
-                node.close()
-            except Exception as exc:  # the file stays readable up to the last flushed chunk
-                node.get_logger().error(f"could not finish the bag: {exc}")
-                status = 1
-            executor.remove_node(node)
-            node.destroy_node()
-        executor.shutdown()
-        if context.ok():
-            rclpy.shutdown(context=context)
-        for s, handler in previous.items():
-            signal.signal(s, handler)
-    return status
+    return run_node(lambda context: TrialRecorder(context=context), prog="trial_recorder",
+                    summary="Record the ILC topics of every trial to an MCAP bag (rosbag2 layout); "
+                            "Ctrl-C or SIGTERM finishes the file.\n\n"
+                            "  -o, --output PATH   bag folder (writes PATH/<name>.mcap + metadata.yaml) or a .mcap file",
+                    options=[("output", "bags/recording_<time>", "the same as --output")],
+                    argv=args, startup_errors=(BagError, FileExistsError, OSError))
 
 
 if __name__ == "__main__":

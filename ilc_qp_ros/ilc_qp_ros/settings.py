@@ -15,13 +15,14 @@ hardware.
 
 from __future__ import annotations
 
-import dataclasses
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Mapping
 
 import yaml
+
+from ilc_qp_ros_msgs_py.fields import FieldSpec, check_value, flatten, param, ros_name, specs_of, unwrap_params_file
 
 LAWS = ("quadratic_cost", "contraction", "isometry")
 DELETIONS = ("every_other", "none")
@@ -43,19 +44,19 @@ class SettingsError(ValueError):
 
 
 def _f(default: float, desc: str, lo: float = -_BIG, hi: float = _BIG, runtime: bool = False) -> Any:
-    return field(default=default, metadata=dict(desc=desc, low=lo, high=hi, runtime=runtime))
+    return param(default, desc, low=lo, high=hi, read_only=not runtime)
 
 
 def _i(default: int, desc: str, lo: int = 0, hi: int = 2**31 - 1, runtime: bool = False) -> Any:
-    return field(default=default, metadata=dict(desc=desc, low=lo, high=hi, runtime=runtime))
+    return param(default, desc, low=lo, high=hi, read_only=not runtime)
 
 
 def _s(default: str, desc: str, choices: tuple[str, ...] = (), runtime: bool = False) -> Any:
-    return field(default=default, metadata=dict(desc=desc, choices=choices, runtime=runtime))
+    return param(default, desc, choices=choices, read_only=not runtime)
 
 
 def _b(default: bool, desc: str, runtime: bool = False) -> Any:
-    return field(default=default, metadata=dict(desc=desc, runtime=runtime))
+    return param(default, desc, read_only=not runtime)
 
 
 @dataclass(frozen=True)
@@ -78,8 +79,9 @@ class IlcSettings:
     error_tolerance: float = _f(0.0, "stop learning when the RMS error at the kept samples falls below this, rad; 0 = never", 0.0, 1e3, runtime=True)
     solver: str = _s("auto", "QP solver backend; auto chooses by problem size (condensed: daqp, sparse: pdas); daqp is condensed-only", SOLVERS)
     formulation: str = _s("auto", "QP formulation: condensed (dense p x p lifted matrices, Eqs. 16-17, fastest for short trials), sparse (the trajectory's states as variables, banded dynamics: O(p) memory, for long trials; quadratic_cost only), auto = condensed for p <= 2000, sparse above", FORMULATIONS)
-    start_delay: float = _f(1.0, "seconds between start-up and the first reference, so that observers in other processes (recorder, monitors) are matched before the first trial; 0 = at once", 0.0, 60.0)
-    record_timeout: float = _f(0.0, "seconds to wait for a trial's record before skipping it and republishing; 0 = wait forever", 0.0, 1e6, runtime=True)
+    start_delay: float = _f(1.0, "seconds between start-up and the first reference (at least; see wait_for_observers); 0 = at once", 0.0, 60.0)
+    wait_for_observers: int = _i(0, "before the first reference, wait until this many subscribers are matched on /diagnostics (a recorder, a monitor), so that they see every trial; 0 = do not wait", 0, 1000)
+    record_timeout: float = _f(-1.0, "seconds to wait for a trial's record (while a plant is matched) before skipping the trial and republishing the reference under the next index; -1 = automatic, 3 trial durations (3 p T) + 2 s; 0 = wait forever", -1.0, 1e6, runtime=True)
     divergence_trials: int = _i(3, "stop learning when the error grew this many trials in a row (keeps the best reference); 0 = never", 0, 1000, runtime=True)
     state_file: str = _s("", "file to persist the learning state to after each trial and resume from at start; '' = off")
     torque_base: str = _s("model", "what the limits are imposed on: model = the model's prediction of the next trial, Pz r + z_free, stays within the limits whatever the plant does; measured = the last trial's measured demanded torque plus the model's increment (Eq. 29 with measured u_j: compensates a repeating disturbance, but under model mismatch or saturation the model-predicted torque of a published reference can leave the limits)", TORQUE_BASES)
@@ -91,64 +93,51 @@ class IlcSettings:
     trajectory__amplitude: float = _f(2.35, "min_jerk: rotation, rad", -1e3, 1e3)
     trajectory__file: str = _s("", "file: CSV or .npy of q(0..p), rad")
 
+    def __post_init__(self) -> None:
+        # A YAML or ROS integer for a float parameter means that number.
+        for spec in self.specs().values():
+            value = getattr(self, spec.field)
+            if spec.type is float and isinstance(value, int) and not isinstance(value, bool):
+                object.__setattr__(self, spec.field, float(value))
+
     @staticmethod
     def ros_name(field_name: str) -> str:
-        return field_name.replace("__", ".")
+        return ros_name(field_name)
 
     @classmethod
-    def specs(cls) -> list[dataclasses.Field]:
-        return list(dataclasses.fields(cls))
+    def specs(cls) -> dict[str, FieldSpec]:
+        """Every parameter's spec, keyed by ROS name (``trajectory.kind``), in declaration order."""
+        return specs_of(cls)
 
     @classmethod
     def from_mapping(cls, values: Mapping[str, Any]) -> "IlcSettings":
         """Build from ROS-style names (``trajectory.kind``) or nested dicts; unknown keys are errors."""
-        flat: dict[str, Any] = {}
-
-        def walk(prefix: str, m: Mapping[str, Any]) -> None:
-            for k, v in m.items():
-                key = f"{prefix}{k}"
-                if isinstance(v, Mapping):
-                    walk(key + ".", v)
-                else:
-                    flat[key] = v
-
-        walk("", values)
-        names = {cls.ros_name(f.name): f for f in cls.specs()}
+        specs = cls.specs()
         kwargs = {}
-        for key, v in flat.items():
-            if key not in names:
-                raise SettingsError(key, f"unknown parameter; known: {', '.join(sorted(names))}")
-            kwargs[names[key].name] = v
+        for key, v in flatten(values).items():
+            if key not in specs:
+                raise SettingsError(key, f"unknown parameter; known: {', '.join(sorted(specs))}")
+            kwargs[specs[key].field] = v
         out = cls(**kwargs)
+        out.validate()
+        return out
+
+    def replace(self, **changes: Any) -> "IlcSettings":
+        """A validated copy with some parameters (ROS names) changed."""
+        specs = self.specs()
+        values = {s.field: getattr(self, s.field) for s in specs.values()}
+        for key, v in changes.items():
+            if key not in specs:
+                raise SettingsError(key, "unknown parameter")
+            values[specs[key].field] = v
+        out = IlcSettings(**values)
         out.validate()
         return out
 
     def validate(self) -> None:
         """Check types, ranges, choices and cross-parameter conditions."""
-        for f in self.specs():
-            name, v, md = self.ros_name(f.name), getattr(self, f.name), f.metadata
-            if isinstance(f.default, bool):
-                if not isinstance(v, bool):
-                    raise SettingsError(name, f"must be true or false, got {v!r}")
-            elif isinstance(f.default, float):
-                if isinstance(v, bool) or not isinstance(v, (int, float)):
-                    raise SettingsError(name, f"must be a number, got {v!r}")
-                if not math.isnan(f.default) and not math.isfinite(v):
-                    raise SettingsError(name, f"must be finite, got {v!r}")
-                if math.isfinite(v) and not md["low"] <= v <= md["high"]:
-                    raise SettingsError(name, f"must be in [{md['low']:g}, {md['high']:g}], got {v!r}")
-                if math.isinf(v):
-                    raise SettingsError(name, f"must be finite or NaN, got {v!r}")
-            elif isinstance(f.default, int):
-                if isinstance(v, bool) or not isinstance(v, int):
-                    raise SettingsError(name, f"must be an integer, got {v!r}")
-                if not md["low"] <= v <= md["high"]:
-                    raise SettingsError(name, f"must be in [{md['low']}, {md['high']}], got {v!r}")
-            else:
-                if not isinstance(v, str):
-                    raise SettingsError(name, f"must be a string, got {v!r}")
-                if md.get("choices") and v not in md["choices"]:
-                    raise SettingsError(name, f"must be one of {', '.join(md['choices'])}; got {v!r}")
+        for spec in self.specs().values():
+            check_value(spec, getattr(self, spec.field), SettingsError)
         if not math.isnan(self.u_max) and not math.isnan(self.u_min) and not self.u_min < self.u_max:
             raise SettingsError("u_min", f"must be below u_max ({self.u_max}), got {self.u_min}")
         if self.trajectory__kind == "file" and not self.trajectory__file:
@@ -188,10 +177,7 @@ def load_model_params(path: str | Path | None, search: tuple[Path, ...] = ()) ->
         raise SettingsError("model_file", f"{c} is not valid YAML: {exc}") from None
     if not isinstance(doc, Mapping):
         raise SettingsError("model_file", f"{c} must hold a mapping")
-    if len(doc) == 1:
-        (only,) = doc.values()
-        if isinstance(only, Mapping) and "ros__parameters" in only:
-            doc = only["ros__parameters"]
+    doc = unwrap_params_file(doc, SettingsError)
     params = {k: v for k, v in doc.items() if k in MODEL_KEYS}
     if "p" not in params and "T" not in params and "I" not in params:
         raise SettingsError("model_file", f"{c} has none of the plant keys {', '.join(MODEL_KEYS)}")

@@ -36,7 +36,7 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension, MultiArrayLayout
 
-from .errors import ContractError
+from .errors import ContractError, ErrorKind
 
 TRIAL_SIGNALS: tuple[str, ...] = (
     "position",
@@ -56,21 +56,21 @@ _MAX_EXACT_INT = 2**53
 def _as_index(value: float, what: str) -> int:
     """Check that a float header field holds a non-negative integer and return it."""
     if not math.isfinite(value):
-        raise ContractError(f"{what} must be finite, got {value!r}")
+        raise ContractError(f"{what} must be finite, got {value!r}", ErrorKind.HEADER)
     if value < 0:
-        raise ContractError(f"{what} must be non-negative, got {value!r}")
+        raise ContractError(f"{what} must be non-negative, got {value!r}", ErrorKind.HEADER)
     if value != math.floor(value):
-        raise ContractError(f"{what} must be an integer, got {value!r}")
+        raise ContractError(f"{what} must be an integer, got {value!r}", ErrorKind.HEADER)
     if value >= _MAX_EXACT_INT:
-        raise ContractError(f"{what} must be below 2**53, got {value!r}")
+        raise ContractError(f"{what} must be below 2**53, got {value!r}", ErrorKind.HEADER)
     return int(value)
 
 
 def _check_index_in(value: int, what: str) -> float:
     if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)):
-        raise ContractError(f"{what} must be an int, got {type(value).__name__}")
+        raise ContractError(f"{what} must be an int, got {type(value).__name__}", ErrorKind.VALUE)
     if not 0 <= int(value) < _MAX_EXACT_INT:
-        raise ContractError(f"{what} must be in [0, 2**53), got {value}")
+        raise ContractError(f"{what} must be in [0, 2**53), got {value}", ErrorKind.VALUE)
     return float(value)
 
 
@@ -80,7 +80,8 @@ def _finite(values: np.ndarray, what: str) -> np.ndarray:
         first = int(np.flatnonzero(bad.ravel())[0])
         raise ContractError(
             f"{what} holds {int(bad.sum())} non-finite value(s); first at flat index {first}: "
-            f"{values.ravel()[first]!r}"
+            f"{values.ravel()[first]!r}",
+            ErrorKind.NON_FINITE,
         )
     return values
 
@@ -102,8 +103,10 @@ def _check_layout(
 ) -> tuple[np.ndarray, tuple[int, ...]]:
     """Validate a Float64MultiArray layout; return (all data, dim sizes)."""
     if not isinstance(msg, Float64MultiArray):
-        raise ContractError(f"{what}: expected std_msgs/Float64MultiArray, got {type(msg).__name__}")
+        raise ContractError(f"{what}: expected std_msgs/Float64MultiArray, got {type(msg).__name__}", ErrorKind.TYPE)
     dims = list(msg.layout.dim)
+    if not dims and len(msg.data) == 0:
+        raise ContractError(f"{what}: empty message (no layout, no data)", ErrorKind.EMPTY)
     got = [d.label for d in dims]
     if got != list(labels):
         raise ContractError(f"{what}: layout dims must be labelled {list(labels)}, got {got}")
@@ -119,13 +122,14 @@ def _check_layout(
                 f"{what}: dim '{d.label}' stride must be {expect}, got {d.stride}"
             )
     if any(s == 0 for s in sizes):
-        raise ContractError(f"{what}: empty dimension in sizes {sizes}")
+        raise ContractError(f"{what}: empty dimension in sizes {sizes}", ErrorKind.LENGTH)
     data = np.asarray(msg.data, dtype=np.float64)
     expect_len = offset + int(np.prod(sizes))
     if data.size != expect_len:
         raise ContractError(
             f"{what}: data length must be {expect_len} (offset {offset} + {'x'.join(map(str, sizes))}),"
-            f" got {data.size}"
+            f" got {data.size}",
+            ErrorKind.LENGTH,
         )
     return data, sizes
 
@@ -150,7 +154,7 @@ def _encode_samples(first: int, values: np.ndarray, channels: int, what: str) ->
     arr = np.asarray(values, dtype=np.float64).ravel()
     if channels < 1 or arr.size == 0 or arr.size % channels:
         raise ContractError(
-            f"{what}: {arr.size} values do not fill whole samples of {channels} channel(s)"
+            f"{what}: {arr.size} values do not fill whole samples of {channels} channel(s)", ErrorKind.VALUE
         )
     _finite(arr, what)
     p = arr.size // channels
@@ -166,9 +170,9 @@ def _decode_samples(
     data, (p, m) = _check_layout(msg, what, ("sample", "channel"), 1)
     index = _as_index(float(data[0]), f"{what}: {header}")
     if samples is not None and p != samples:
-        raise ContractError(f"{what}: expected {samples} samples, got {p}")
+        raise ContractError(f"{what}: expected {samples} samples, got {p}", ErrorKind.LENGTH)
     if channels is not None and m != channels:
-        raise ContractError(f"{what}: expected {channels} channel(s), got {m}")
+        raise ContractError(f"{what}: expected {channels} channel(s), got {m}", ErrorKind.LENGTH)
     return Reference(index, _finite(data[1:].copy(), f"{what} values"), m)
 
 
@@ -245,7 +249,7 @@ def _as_2d(a: np.ndarray, name: str) -> np.ndarray:
     if arr.ndim == 1:
         arr = arr[:, None]
     if arr.ndim != 2 or arr.size == 0:
-        raise ContractError(f"trial record: {name} must have shape (samples,) or (samples, joints)")
+        raise ContractError(f"trial record: {name} must have shape (samples,) or (samples, joints)", ErrorKind.VALUE)
     return arr
 
 
@@ -259,7 +263,7 @@ def encode_trial_record(record: TrialRecord) -> Float64MultiArray:
     shape = arrays[0].shape
     for name, a in zip(TRIAL_SIGNALS, arrays):
         if a.shape != shape:
-            raise ContractError(f"trial record: {name} has shape {a.shape}, position {shape}")
+            raise ContractError(f"trial record: {name} has shape {a.shape}, position {shape}", ErrorKind.VALUE)
         _finite(a, f"trial record {name}")
     msg = Float64MultiArray()
     msg.layout = _layout(((SIGNAL_DIM_LABEL, len(TRIAL_SIGNALS)), ("sample", shape[0]), ("joint", shape[1])), 2)
@@ -273,17 +277,17 @@ def decode_trial_record(
     """Decode and check a per-trial record; optionally require S samples, n joints."""
     data, (nsig, s, n) = _check_layout(msg, "trial record", (SIGNAL_DIM_LABEL, "sample", "joint"), 2)
     if nsig != len(TRIAL_SIGNALS):
-        raise ContractError(f"trial record: expected {len(TRIAL_SIGNALS)} signals, got {nsig}")
+        raise ContractError(f"trial record: expected {len(TRIAL_SIGNALS)} signals, got {nsig}", ErrorKind.LENGTH)
     if samples is not None and s != samples:
-        raise ContractError(f"trial record: expected {samples} samples, got {s}")
+        raise ContractError(f"trial record: expected {samples} samples, got {s}", ErrorKind.LENGTH)
     if joints is not None and n != joints:
-        raise ContractError(f"trial record: expected {joints} joint(s), got {n}")
+        raise ContractError(f"trial record: expected {joints} joint(s), got {n}", ErrorKind.LENGTH)
     ref = _as_index(float(data[0]), "trial record: reference index")
     seq = _as_index(float(data[1]), "trial record: trial_seq")
     body = _finite(data[2:], "trial record values").reshape(nsig, s, n)
     sat = body[4]
     if not np.all((sat == 0.0) | (sat == 1.0)):
-        raise ContractError("trial record: saturated flags must be 0.0 or 1.0")
+        raise ContractError("trial record: saturated flags must be 0.0 or 1.0", ErrorKind.FLAGS)
     return TrialRecord(ref, seq, body[0].copy(), body[1].copy(), body[2].copy(), body[3].copy(), sat == 1.0)
 
 
@@ -306,7 +310,7 @@ def stamp_to_ns(stamp: Time) -> int:
 
 def ns_to_stamp(ns: int) -> Time:
     if ns < 0:
-        raise ContractError(f"stamp must be non-negative, got {ns} ns")
+        raise ContractError(f"stamp must be non-negative, got {ns} ns", ErrorKind.VALUE)
     return Time(sec=int(ns // 1_000_000_000), nanosec=int(ns % 1_000_000_000))
 
 
@@ -323,7 +327,8 @@ def encode_joint_state(
     if any(a.shape != (len(names),) for a in arrays):
         raise ContractError(
             f"joint state: position/velocity/effort must each have {len(names)} entries, "
-            f"got {[a.shape for a in arrays]}"
+            f"got {[a.shape for a in arrays]}",
+            ErrorKind.VALUE,
         )
     for label, a in zip(("position", "velocity", "effort"), arrays):
         _finite(a, f"joint state {label}")
@@ -338,16 +343,16 @@ def encode_joint_state(
 def decode_joint_state(msg: JointState) -> JointSample:
     """Decode and check one joint-state sample (all three arrays required)."""
     if not isinstance(msg, JointState):
-        raise ContractError(f"joint state: expected sensor_msgs/JointState, got {type(msg).__name__}")
+        raise ContractError(f"joint state: expected sensor_msgs/JointState, got {type(msg).__name__}", ErrorKind.TYPE)
     n = len(msg.name)
     arrays = []
     for label in ("position", "velocity", "effort"):
         a = np.asarray(getattr(msg, label), dtype=np.float64)
         if a.shape != (n,):
-            raise ContractError(f"joint state: {label} has {a.size} entries for {n} joint name(s)")
+            raise ContractError(f"joint state: {label} has {a.size} entries for {n} joint name(s)", ErrorKind.LENGTH)
         arrays.append(_finite(a, f"joint state {label}"))
     if n == 0:
-        raise ContractError("joint state: no joints")
+        raise ContractError("joint state: no joints", ErrorKind.EMPTY)
     return JointSample(stamp_to_ns(msg.header.stamp), tuple(msg.name), *arrays)
 
 
@@ -389,13 +394,13 @@ _FLOAT_FIELDS = ("rms_error", "rms_error_all", "max_abs_torque", "max_abs_torque
 def encode_diagnostics(diag: TrialDiagnostics, stamp_ns: int, hardware_id: str = "ilc") -> DiagnosticArray:
     """Encode per-trial diagnostics; floats as ``repr`` so they decode exactly."""
     if diag.level not in (0, 1, 2, 3):
-        raise ContractError(f"diagnostics: level must be 0..3, got {diag.level}")
+        raise ContractError(f"diagnostics: level must be 0..3, got {diag.level}", ErrorKind.VALUE)
     values = [KeyValue(key=k, value=str(int(getattr(diag, k)))) for k in _INT_FIELDS]
     values += [KeyValue(key=k, value=repr(float(getattr(diag, k)))) for k in _FLOAT_FIELDS]
     values.append(KeyValue(key="qp_status", value=diag.qp_status))
     for k, v in diag.extra.items():
         if k in _INT_FIELDS or k in _FLOAT_FIELDS or k == "qp_status":
-            raise ContractError(f"diagnostics: extra key '{k}' shadows a field")
+            raise ContractError(f"diagnostics: extra key '{k}' shadows a field", ErrorKind.VALUE)
         values.append(KeyValue(key=str(k), value=str(v)))
     status = DiagnosticStatus(
         level=bytes([diag.level]), name=DIAGNOSTIC_NAME, message=diag.message,
@@ -409,10 +414,10 @@ def encode_diagnostics(diag: TrialDiagnostics, stamp_ns: int, hardware_id: str =
 def decode_diagnostics(msg: DiagnosticArray) -> TrialDiagnostics:
     """Find the ILC status in a DiagnosticArray and decode it."""
     if not isinstance(msg, DiagnosticArray):
-        raise ContractError(f"diagnostics: expected DiagnosticArray, got {type(msg).__name__}")
+        raise ContractError(f"diagnostics: expected DiagnosticArray, got {type(msg).__name__}", ErrorKind.TYPE)
     found = [s for s in msg.status if s.name == DIAGNOSTIC_NAME]
     if not found:
-        raise ContractError(f"diagnostics: no status named '{DIAGNOSTIC_NAME}'")
+        raise ContractError(f"diagnostics: no status named '{DIAGNOSTIC_NAME}'", ErrorKind.EMPTY)
     status = found[0]
     kv = {v.key: v.value for v in status.values}
     out: dict[str, object] = {}
@@ -423,9 +428,9 @@ def decode_diagnostics(msg: DiagnosticArray) -> TrialDiagnostics:
             out[k] = float(kv.pop(k))
         out["qp_status"] = kv.pop("qp_status")
     except KeyError as exc:
-        raise ContractError(f"diagnostics: missing key {exc.args[0]!r}") from None
+        raise ContractError(f"diagnostics: missing key {exc.args[0]!r}", ErrorKind.LAYOUT) from None
     except ValueError as exc:
-        raise ContractError(f"diagnostics: bad value: {exc}") from None
+        raise ContractError(f"diagnostics: bad value: {exc}", ErrorKind.VALUE) from None
     level = status.level
     level = level[0] if isinstance(level, (bytes, bytearray)) else int(level)
     return TrialDiagnostics(level=level, message=status.message, extra=kv, **out)  # type: ignore[arg-type]

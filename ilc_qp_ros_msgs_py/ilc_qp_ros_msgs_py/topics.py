@@ -8,6 +8,8 @@
 | ``/sim_plant/trial`` | std_msgs/Float64MultiArray     | reliable, volatile, depth 10          |
 | ``/diagnostics``     | diagnostic_msgs/DiagnosticArray| reliable, volatile, depth 10 (default)|
 
+Depths are the writers'; readers of the per-trial topics keep ``SUBSCRIBER_DEPTH``.
+
 The reference is latched (transient local, depth 1) so that a plant that starts
 late, or restarts, still receives the latest reference. Every reference carries
 the trial index it is meant for; the plant echoes it in its per-trial record, so
@@ -53,35 +55,42 @@ def _reliable(depth: int, durability: DurabilityPolicy) -> QoSProfile:
     )
 
 
-def reference_qos() -> QoSProfile:
-    """QoS of ``/ilc/reference``: reliable, transient local, depth 1 (latched)."""
-    return _reliable(1, DurabilityPolicy.TRANSIENT_LOCAL)
+#: Queue depth a subscriber keeps for the per-trial topics (reference, desired, trial record,
+#: diagnostics). Depth is not part of QoS matching: a deeper reader queue than the writer's
+#: only means that a flood of other messages cannot push the one good message out before
+#: the node takes it.
+SUBSCRIBER_DEPTH = 1000
 
 
-def desired_qos() -> QoSProfile:
-    """QoS of ``/ilc/desired``: reliable, transient local, depth 1 (latched)."""
-    return _reliable(1, DurabilityPolicy.TRANSIENT_LOCAL)
+def reference_qos(depth: int = 1) -> QoSProfile:
+    """QoS of ``/ilc/reference``: reliable, transient local, depth 1 (latched); subscribers pass a deeper ``depth``."""
+    return _reliable(depth, DurabilityPolicy.TRANSIENT_LOCAL)
+
+
+def desired_qos(depth: int = 1) -> QoSProfile:
+    """QoS of ``/ilc/desired``: reliable, transient local, depth 1 (latched); subscribers pass a deeper ``depth``."""
+    return _reliable(depth, DurabilityPolicy.TRANSIENT_LOCAL)
 
 
 def joint_states_qos(samples_per_trial: int) -> QoSProfile:
-    """QoS of ``/joint_states``: reliable, depth >= one trial's samples.
+    """QoS of ``/joint_states``: reliable, volatile, depth >= one trial's samples.
 
-    Fast DDS keeps at most 5000 unread samples per reader whatever the depth, so a
-    subscriber of a trial longer than that must keep up (sim_plant paces its bursts);
-    the per-trial record is the authoritative copy of a trial either way.
+    The plant's writer keeps one trial (p + 1 samples) and, when anyone subscribes, paces
+    the stream (``joint_states_rate``) and waits after each trial until every subscriber
+    has acknowledged it, so a reader that takes that many messages per second loses none.
+    Fast DDS keeps at most 5000 unread samples per reader whatever the depth.
 
     Args:
-        samples_per_trial: messages published per trial (p + 1 with the
-            initial sample).
+        samples_per_trial: messages published per trial (p + 1 with the initial sample).
     """
     return _reliable(max(int(samples_per_trial), 10), DurabilityPolicy.VOLATILE)
 
 
-def trial_record_qos() -> QoSProfile:
-    """QoS of ``/sim_plant/trial``: reliable, volatile, depth 10."""
-    return _reliable(10, DurabilityPolicy.VOLATILE)
+def trial_record_qos(depth: int = 10) -> QoSProfile:
+    """QoS of ``/sim_plant/trial``: reliable, volatile, depth 10; subscribers pass a deeper ``depth``."""
+    return _reliable(depth, DurabilityPolicy.VOLATILE)
 
 
-def diagnostics_qos() -> QoSProfile:
-    """QoS of ``/diagnostics``: the ROS default (reliable, volatile, depth 10)."""
-    return _reliable(10, DurabilityPolicy.VOLATILE)
+def diagnostics_qos(depth: int = 10) -> QoSProfile:
+    """QoS of ``/diagnostics``: the ROS default (reliable, volatile, depth 10); subscribers pass a deeper ``depth``."""
+    return _reliable(depth, DurabilityPolicy.VOLATILE)

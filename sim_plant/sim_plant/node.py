@@ -23,6 +23,15 @@ Behaviour (topic contract: :mod:`ilc_qp_ros_msgs_py`):
   sequence number, position, velocity, applied and demanded torque, saturated flags);
 * ``real_time_factor`` 0 runs a trial as fast as possible; r > 0 publishes sample k at
   ``k T / r`` wall-clock seconds after the trial start (the record after the last one);
+* while anyone subscribes to ``/joint_states``, the samples go out at most
+  ``joint_states_rate`` per second (a fast trial is paced to it) and, after each trial,
+  the plant waits until every subscriber has acknowledged them (at most ACK_TIMEOUT_S):
+  the writer keeps one trial, so no sample is overwritten before a reader has it, and a
+  subscriber that takes that many messages per second gets every one. Without
+  subscribers trials run at full speed. ``wait_for_observers`` holds the first trial
+  until that many subscribers are matched;
+* the reference subscription keeps ``SUBSCRIBER_DEPTH`` messages, so a flood of bad
+  references cannot push the good one out before the plant takes it;
 * ``repeat_period`` > 0 reruns the last valid reference (same reference index, next
   sequence number) that many seconds after the previous trial started, while no new
   reference arrives — as the paper allows while the next reference is computed.
@@ -30,7 +39,8 @@ Behaviour (topic contract: :mod:`ilc_qp_ros_msgs_py`):
 Every plant parameter (:mod:`sim_plant.params`) is a ROS parameter with description
 and range; changes at run time are validated as a whole (the change is refused with
 the reason otherwise) and take effect at once, or at the next trial if a paced trial
-is being published. ``p`` is read-only (it sizes the joint-state QoS depth).
+is being published. ``p`` is read-only (it sizes the joint-state QoS depth). SIGINT and
+SIGTERM stop the node cleanly, also in the middle of a trial (exit status 0).
 """
 
 from __future__ import annotations
@@ -42,32 +52,20 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-import rclpy
-from rcl_interfaces.msg import (
-    FloatingPointRange,
-    IntegerRange,
-    ParameterDescriptor,
-    ParameterType,
-    SetParametersResult,
-)
-from rclpy.exceptions import (
-    InvalidParameterTypeException,
-    InvalidParameterValueException,
-    ParameterException,
-)
-from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-from rclpy.executors import ExternalShutdownException
+from diagnostic_msgs.msg import DiagnosticArray
+from rcl_interfaces.msg import SetParametersResult
+from rclpy.duration import Duration
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
-from ilc_qp_ros_msgs_py.cli import print_usage, wants_help
 from ilc_qp_ros_msgs_py import (
     DIAGNOSTICS_TOPIC,
     JOINT_STATES_TOPIC,
     PLANT_NODE_NAME,
     REFERENCE_TOPIC,
+    SUBSCRIBER_DEPTH,
     TRIAL_RECORD_TOPIC,
     ContractError,
     TrialRecord,
@@ -79,45 +77,28 @@ from ilc_qp_ros_msgs_py import (
     reference_qos,
     trial_record_qos,
 )
+from ilc_qp_ros_msgs_py.scaffold import LOG_PERIOD_S, RefusalReporter, declare_all, run_node
 
-from .params import ParameterError, ParamSpec, PlantParams, param_specs
+from .params import ParameterError, PlantParams, param_specs
 from .physics import Plant, TrialResult
 
-__all__ = ["SimPlantNode", "descriptor_for", "main"]
+__all__ = ["SimPlantNode", "main"]
 
-#: Minimum seconds between two warnings (and input statuses) of the same kind of rejected reference.
-REJECT_LOG_PERIOD_S = 2.0
+#: Seconds between two warnings (and input statuses) of the same kind of rejected reference.
+REJECT_LOG_PERIOD_S = LOG_PERIOD_S
 #: References with any |r(k)| above this (rad; N m for the open_loop controller) are implausible.
 MAX_ABS_REFERENCE = 1e3
 #: Name of the DiagnosticStatus reporting rejected references.
 INPUT_STATUS_NAME = "sim_plant: input"
 #: Service-timer period for paced trials, repeats and chunked publishing, s.
 TICK_S = 0.005
-#: Joint-state messages published in the callback that starts a trial (at most), and in
-#: each later service-timer callback. Long trials thus go out at <= PUBLISH_CHUNK/TICK_S
-#: (4,000 samples/s) after a first burst, so that a subscriber in the same executor keeps
-#: up: rclpy takes one message per subscription per wait cycle, and Fast DDS holds at most
-#: 5000 unread samples per reader by default whatever the QoS depth (an in-process reader
-#: that falls further behind loses samples and stalls).
+#: Joint-state messages published in one callback at the most, so that the executor stays
+#: responsive during long trials.
 PUBLISH_BURST = 1000
-PUBLISH_CHUNK = 20
-
-_ROS_TYPES = {float: ParameterType.PARAMETER_DOUBLE, int: ParameterType.PARAMETER_INTEGER,
-              str: ParameterType.PARAMETER_STRING, bool: ParameterType.PARAMETER_BOOL}
-
-
-def descriptor_for(spec: ParamSpec) -> ParameterDescriptor:
-    """The ROS ParameterDescriptor of one plant parameter (description, type, range)."""
-    d = ParameterDescriptor(name=spec.name, type=_ROS_TYPES[spec.type], description=spec.description,
-                            read_only=spec.read_only)
-    if spec.type is float:
-        d.floating_point_range = [FloatingPointRange(
-            from_value=float(spec.low), to_value=float(spec.high), step=0.0)]
-    elif spec.type is int:
-        d.integer_range = [IntegerRange(from_value=int(spec.low), to_value=int(spec.high), step=1)]
-    if spec.choices:
-        d.additional_constraints = "one of: " + ", ".join(spec.choices)
-    return d
+#: Token-bucket capacity of the joint-state pacing: samples that may go out at once.
+PACING_BURST = 1000
+#: Longest wait for the subscribers' acknowledgement of a trial's joint states, s.
+ACK_TIMEOUT_S = 1.0
 
 
 @dataclass
@@ -138,9 +119,8 @@ class SimPlantNode(Node):
     def __init__(self, node_name: str = PLANT_NODE_NAME, **kwargs: Any) -> None:
         super().__init__(node_name, **kwargs)
         self._lock = threading.RLock()
-        self._specs = param_specs()
         try:
-            self._plant = Plant(self._declare_all())
+            self._plant = Plant(PlantParams.from_dict(declare_all(self, param_specs(), ParameterError)))
         except ParameterError:
             self.destroy_node()
             raise
@@ -154,46 +134,35 @@ class SimPlantNode(Node):
         self._last_start_wall: float | None = None
         self._stamp_floor_ns = 0
         self._timer = None
-        self._reject_log: dict[str, tuple[float, int]] = {}
-        #: rejected references by kind ("layout", "stale", "duplicate", ...), for monitoring
-        self.rejections: dict[str, int] = {}
-        #: the last rejection message
-        self.last_rejection: str = ""
-        #: rejection warnings actually logged (at most one per kind per REJECT_LOG_PERIOD_S)
-        self.rejection_warnings = 0
+        self._tokens = float(PACING_BURST)
+        self._tokens_at = time.monotonic()
+        self._waiting_logged = False
+        #: trials whose joint states some subscriber had not acknowledged within ACK_TIMEOUT_S
+        self.unacked_trials = 0
 
         self._pub_js = self.create_publisher(JointState, JOINT_STATES_TOPIC, joint_states_qos(p + 1))
         self._pub_rec = self.create_publisher(Float64MultiArray, TRIAL_RECORD_TOPIC, trial_record_qos())
         self._pub_diag = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, diagnostics_qos())
+        self.input = RefusalReporter(self, self._pub_diag, status_name=INPUT_STATUS_NAME, hardware_id="sim_plant",
+                                     topic=self.resolve_topic_name(REFERENCE_TOPIC),
+                                     context=lambda: {"last_accepted_index": str(self._last_index)})
         self._sub = self.create_subscription(Float64MultiArray, REFERENCE_TOPIC, self._on_reference,
-                                             reference_qos())
+                                             reference_qos(SUBSCRIBER_DEPTH))
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self._update_timer()
         P = self._plant.params
         self.get_logger().info(
             f"ready: p={P.p}, T={P.T} s, limits [{P.u_min}, {P.u_max}] N m, controller {P.controller}, "
             f"integrator {P.method}, real_time_factor {P.real_time_factor}, "
-            f"repeat_period {P.repeat_period} s; waiting for {REFERENCE_TOPIC}")
+            f"repeat_period {P.repeat_period} s; waiting for {self._sub.topic_name}")
 
     # ------------------------------------------------------------------ parameters
-
-    def _declare_all(self) -> PlantParams:
-        values: dict[str, Any] = {}
-        for name, spec in self._specs.items():
-            try:
-                self.declare_parameter(name, spec.default, descriptor_for(spec))
-            except InvalidParameterTypeException as exc:
-                raise ParameterError(name, f"wrong type ({exc}); write floats with a decimal point") from None
-            except (InvalidParameterValueException, ParameterException) as exc:
-                raise ParameterError(name, str(exc)) from None
-            values[name] = self.get_parameter(name).value
-        return PlantParams.from_dict(values)
 
     def _on_set_parameters(self, params: list[Parameter]) -> SetParametersResult:
         with self._lock:
             base = self._staged or self._plant.params
             try:
-                candidate = base.replace(**{p.name: p.value for p in params if p.name in self._specs})
+                candidate = base.replace(**{p.name: p.value for p in params if p.name in param_specs()})
             except ParameterError as exc:
                 return SetParametersResult(successful=False, reason=str(exc))
             if candidate == self._plant.params and self._staged is None:
@@ -219,28 +188,24 @@ class SimPlantNode(Node):
         """The parameters in force (changes made during a paced trial apply at the next one)."""
         return self._plant.params
 
+    @property
+    def rejections(self) -> dict[str, int]:
+        """Rejected references by kind ("layout", "stale", "duplicate", ...)."""
+        return self.input.counts
+
+    @property
+    def last_rejection(self) -> str:
+        return self.input.last_message
+
+    @property
+    def rejection_warnings(self) -> int:
+        """Rejection warnings actually logged (at most one per kind per REJECT_LOG_PERIOD_S)."""
+        return self.input.logged
+
     # ------------------------------------------------------------------ references
 
     def _reject(self, kind: str, message: str) -> None:
-        self.rejections[kind] = self.rejections.get(kind, 0) + 1
-        self.last_rejection = message
-        now = time.monotonic()
-        last, suppressed = self._reject_log.get(kind, (-1e18, 0))
-        if now - last >= REJECT_LOG_PERIOD_S:
-            extra = f" ({suppressed} similar rejection(s) not logged)" if suppressed else ""
-            self.get_logger().warning(f"rejected reference: {message}; keeping the last valid one{extra}")
-            self.rejection_warnings += 1
-            self._reject_log[kind] = (now, 0)
-            values = {"topic": REFERENCE_TOPIC, "kind": kind, "count": str(self.rejections[kind]),
-                      "not_reported": str(suppressed), "last_accepted_index": str(self._last_index)}
-            status = DiagnosticStatus(level=DiagnosticStatus.WARN, name=INPUT_STATUS_NAME, hardware_id="sim_plant",
-                                      message=f"rejected reference: {message}",
-                                      values=[KeyValue(key=k, value=v) for k, v in values.items()])
-            diag = DiagnosticArray(status=[status])
-            diag.header.stamp = self.get_clock().now().to_msg()
-            self._pub_diag.publish(diag)
-        else:
-            self._reject_log[kind] = (last, suppressed + 1)
+        self.input.refuse(kind, f"rejected reference ({kind}): {message}; keeping the last valid one")
 
     def _on_reference(self, msg: Float64MultiArray) -> None:
         with self._lock:
@@ -248,12 +213,7 @@ class SimPlantNode(Node):
             try:
                 ref = decode_reference(msg, samples=p, channels=1)
             except ContractError as exc:
-                text = str(exc)
-                kind = "non-finite" if "non-finite" in text else (
-                    "length" if "samples" in text or "channel" in text else "layout")
-                if not msg.data and not msg.layout.dim:
-                    kind, text = "empty", f"empty message ({text})"
-                self._reject(kind, text)
+                self._reject(str(exc.kind), str(exc))
                 return
             big = np.abs(ref.values)
             if big.max() > MAX_ABS_REFERENCE:
@@ -282,12 +242,24 @@ class SimPlantNode(Node):
 
     def _update_timer(self) -> None:
         P = self._plant.params
-        want = self._active is not None or P.repeat_period > 0.0
+        want = self._active is not None or P.repeat_period > 0.0 or self._pending is not None
         if want and self._timer is None:
             self._timer = self.create_timer(TICK_S, self._service)
         elif not want and self._timer is not None:
             self.destroy_timer(self._timer)
             self._timer = None
+
+    def _observed(self) -> bool:
+        """Whether the subscribers the first trial waits for (``wait_for_observers``) are matched."""
+        want = self._plant.params.wait_for_observers
+        if self._seq > 0 or want == 0:
+            return True
+        have = self._pub_js.get_subscription_count()
+        if have < want and not self._waiting_logged:
+            self._waiting_logged = True
+            self.get_logger().info(f"waiting for {want} subscriber(s) on {self._pub_js.topic_name} before "
+                                   f"the first trial ({have} matched)")
+        return have >= want
 
     def _service(self) -> None:
         """Advance a paced trial, then start the pending trial or a due repeat."""
@@ -297,9 +269,10 @@ class SimPlantNode(Node):
                 if self._active is not None:
                     return
             if self._pending is not None:
-                idx, r = self._pending
-                self._pending = None
-                self._start_trial(idx, r)
+                if self._observed():
+                    idx, r = self._pending
+                    self._pending = None
+                    self._start_trial(idx, r)
             elif self._last_valid is not None and self._plant.params.repeat_period > 0.0:
                 if time.monotonic() - self._last_start_wall >= self._plant.params.repeat_period:
                     self._start_trial(*self._last_valid, repeat=True)
@@ -328,6 +301,15 @@ class SimPlantNode(Node):
         self._publish_due(time.monotonic())
         self._update_timer()
 
+    def _paced_budget(self, now: float, subscribers: int) -> int:
+        """Joint-state samples the pacing allows now (token bucket at ``joint_states_rate``)."""
+        rate = self._plant.params.joint_states_rate
+        if rate <= 0.0 or subscribers == 0:
+            return PUBLISH_BURST
+        self._tokens = min(float(PACING_BURST), self._tokens + rate * (now - self._tokens_at))
+        self._tokens_at = now
+        return int(self._tokens)
+
     def _publish_due(self, now: float) -> None:
         a = self._active
         assert a is not None
@@ -337,45 +319,44 @@ class SimPlantNode(Node):
         last_k = res.p
         if P.real_time_factor > 0.0:
             last_k = min(last_k, int((now - a.wall0) * P.real_time_factor / P.T + 1e-9))
-        last_k = min(last_k, a.next_k + (PUBLISH_CHUNK if a.next_k else PUBLISH_BURST) - 1)
+        subscribers = self._pub_js.get_subscription_count()
+        budget = self._paced_budget(now, subscribers)
+        last_k = min(last_k, a.next_k + min(budget, PUBLISH_BURST) - 1)
         names = [P.joint_name]
         for k in range(a.next_k, last_k + 1):
             self._pub_js.publish(encode_joint_state(
                 a.stamp0_ns + k * T_ns, names, res.measured[k:k + 1], res.velocity[k:k + 1],
                 res.applied_torque[k:k + 1]))
-        a.next_k = last_k + 1
+        if subscribers and P.joint_states_rate > 0.0:
+            self._tokens -= max(0, last_k + 1 - a.next_k)
+        a.next_k = max(a.next_k, last_k + 1)
         if a.next_k > res.p:
+            if subscribers and P.joint_states_rate > 0.0:
+                # The writer keeps one trial: wait until every reader has this one before the next.
+                if not self._pub_js.wait_for_all_acked(Duration(seconds=ACK_TIMEOUT_S)):
+                    self.unacked_trials += 1
+                    if self.unacked_trials == 1 or self.unacked_trials % 100 == 0:
+                        self.get_logger().warning(
+                            f"a /joint_states subscriber did not acknowledge trial {a.seq} within "
+                            f"{ACK_TIMEOUT_S:g} s ({self.unacked_trials} such trial(s)); it may miss samples")
             self._pub_rec.publish(encode_trial_record(TrialRecord(
                 reference_index=a.reference_index, trial_seq=a.seq, position=res.measured,
                 velocity=res.velocity, applied_torque=res.applied_torque,
                 demanded_torque=res.demanded_torque, saturated=res.saturated.astype(np.float64))))
             self._active = None
 
+    def stop_summary(self) -> str:
+        with self._lock:
+            during = f", stopped during trial {self._active.seq}" if self._active is not None else ""
+        return f"{self.trials_run} trial(s) run{during}"
+
 
 def main(args: list[str] | None = None) -> int:
-    """Entry point of ``sim_plant_node``; returns the process exit code (0 on Ctrl-C)."""
-    if wants_help(args):
-        print_usage("sim_plant_node", "The simulated one-link robot under feedback control, one trial per reference.",
-                    ((s.name, s.default, s.description) for s in param_specs().values()))
-        return 0
-    rclpy.init(args=args)
-    node = None
-    code = 0
-    try:
-        node = SimPlantNode()
-        rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except ParameterError as exc:
-        rclpy.logging.get_logger(PLANT_NODE_NAME).error(f"invalid parameters: {exc}")
-        code = 2
-    finally:
-        if node is not None:
-            name = node.get_name()
-            node.destroy_node()  # first, so the log line below does not go to a dead /rosout
-            rclpy.logging.get_logger(name).info(f"shut down after {node.trials_run} trial(s)")
-        rclpy.try_shutdown()
-    return code
+    """Entry point of ``sim_plant_node``; returns the process exit code (0 on SIGINT/SIGTERM)."""
+    return run_node(lambda context: SimPlantNode(context=context), prog="sim_plant_node",
+                    summary="The simulated one-link robot under feedback control, one trial per reference.",
+                    options=((s.name, s.default, s.text) for s in param_specs().values()),
+                    argv=args, startup_errors=(ParameterError,))
 
 
 if __name__ == "__main__":

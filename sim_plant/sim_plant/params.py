@@ -28,9 +28,11 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Mapping
+
+from ilc_qp_ros_msgs_py.fields import FieldSpec, check_value, coerce, param, specs_of, unwrap_params_file
 
 __all__ = [
     "CONTROLLERS",
@@ -64,42 +66,19 @@ class ParameterError(ValueError):
         self.name = name
 
 
-@dataclass(frozen=True)
-class ParamSpec:
-    """Metadata of one parameter.
-
-    Attributes:
-        name: the flat key (YAML and ROS parameter name).
-        type: ``float``, ``int``, ``bool`` or ``str``.
-        default: the reference-scenario value.
-        description: one line, with the unit.
-        unit: SI unit text ("" if dimensionless).
-        low / high: inclusive range for numbers (None for str/bool).
-        choices: the allowed values for strings (empty if free text).
-        read_only: whether the node refuses runtime changes.
-    """
-
-    name: str
-    type: type
-    default: Any
-    description: str
-    unit: str = ""
-    low: float | int | None = None
-    high: float | int | None = None
-    choices: tuple[str, ...] = ()
-    read_only: bool = False
+#: Metadata of one parameter (name, type, default, description, unit, range, choices, read-only).
+ParamSpec = FieldSpec
 
 
 def _p(default: Any, description: str, unit: str = "", low: Any = None, high: Any = None,
        choices: tuple[str, ...] = (), read_only: bool = False) -> Any:
-    return field(default=default, metadata=dict(
-        description=description, unit=unit, low=low, high=high, choices=choices,
-        read_only=read_only))
+    """A plant parameter; all may change at run time except those marked read-only."""
+    return param(default, description, unit, low, high, choices, read_only)
 
 
 @dataclass(frozen=True)
 class PlantParams:
-    """All parameters of the simulated plant; defaults are DESIGN.md section 4.
+    """All parameters of the simulated plant; defaults are the reference scenario.
 
     Units are SI: rad, s, N m, kg m^2. The defaults reproduce the paper's Section VII
     situation (Eq. (46) with a first-order actuator lag whose output is limited to
@@ -158,6 +137,14 @@ class PlantParams:
         0.0, "if > 0, rerun the last valid reference this many wall-clock seconds after the "
         "previous trial started while no new reference arrives (0 disables)", "s", 0.0, 1e6)
     joint_name: str = _p("joint1", "joint name in sensor_msgs/JointState", "")
+    joint_states_rate: float = _p(
+        5000.0, "while anyone subscribes to /joint_states, publish at most this many samples per "
+        "second (a trial that runs faster than real time is paced to it) and wait after each "
+        "trial until every subscriber has acknowledged its samples, so that a subscriber that "
+        "takes this many messages per second gets every one (0 = no limit)", "1/s", 0.0, 1e9)
+    wait_for_observers: int = _p(
+        0, "hold the first trial until this many subscribers are matched on /joint_states "
+        "(a recorder), so that they get every sample; 0 = do not wait", "", 0, 1000)
 
     # ------------------------------------------------------------------ construction
 
@@ -225,18 +212,8 @@ class PlantParams:
         Raises:
             ParameterError: naming the first offending parameter.
         """
-        specs = param_specs()
-        for name, spec in specs.items():
-            value = getattr(self, name)
-            _check_type(spec, value)
-            if spec.type in (int, float):
-                if isinstance(value, float) and not math.isfinite(value):
-                    raise ParameterError(name, f"must be finite, got {value!r}")
-                if not spec.low <= value <= spec.high:
-                    raise ParameterError(
-                        name, f"{value!r} is outside [{spec.low}, {spec.high}] {spec.unit}".rstrip())
-            if spec.choices and value not in spec.choices:
-                raise ParameterError(name, f"{value!r} is not one of {list(spec.choices)}")
+        for name, spec in param_specs().items():
+            check_value(spec, getattr(self, name), ParameterError)
         if not self.u_min < self.u_max:
             raise ParameterError("u_min", f"must be below u_max ({self.u_min} >= {self.u_max})")
         if not self.u_min <= self.u0 <= self.u_max:
@@ -264,54 +241,21 @@ class PlantParams:
 
 def param_specs() -> dict[str, ParamSpec]:
     """Metadata of every parameter, in declaration order, keyed by name."""
-    out: dict[str, ParamSpec] = {}
-    hints = {"float": float, "int": int, "str": str, "bool": bool}
-    for f in dataclasses.fields(PlantParams):
-        md = f.metadata
-        typ = hints[f.type] if isinstance(f.type, str) else f.type
-        desc = md["description"] + (f" [{md['unit']}]" if md["unit"] else "")
-        out[f.name] = ParamSpec(f.name, typ, f.default, desc, md["unit"], md["low"], md["high"],
-                                md["choices"], md["read_only"])
-    return out
-
-
-def _check_type(spec: ParamSpec, value: Any) -> None:
-    if isinstance(value, bool) and spec.type is not bool:
-        raise ParameterError(spec.name, f"must be {spec.type.__name__}, got bool {value!r}")
-    if spec.type is float and not isinstance(value, float):
-        raise ParameterError(spec.name, f"must be float, got {type(value).__name__} {value!r}")
-    if spec.type is not float and not isinstance(value, spec.type):
-        raise ParameterError(
-            spec.name, f"must be {spec.type.__name__}, got {type(value).__name__} {value!r}")
+    return specs_of(PlantParams)
 
 
 def _coerce(spec: ParamSpec, value: Any) -> Any:
     """Accept YAML ints for floats and integral floats for ints; refuse everything else."""
-    if isinstance(value, bool) and spec.type is not bool:
-        raise ParameterError(spec.name, f"must be {spec.type.__name__}, got bool {value!r}")
-    if spec.type is float and isinstance(value, int):
-        return float(value)
-    if spec.type is int and isinstance(value, float) and value.is_integer():
-        return int(value)
-    _check_type(spec, value)
-    return value
+    return coerce(spec, value, ParameterError)
 
 
 def _unwrap(data: Mapping[str, Any]) -> dict[str, Any]:
-    if not isinstance(data, Mapping):
-        raise ParameterError("<file>", f"expected a mapping, got {type(data).__name__}")
-    if len(data) == 1:
-        (key, body), = data.items()
-        if isinstance(body, Mapping) and "ros__parameters" in body:
-            inner = body["ros__parameters"]
-            if not isinstance(inner, Mapping):
-                raise ParameterError(f"{key}.ros__parameters", "must be a mapping")
-            return dict(inner)
-    nested = [k for k, v in data.items() if isinstance(v, Mapping)]
+    flat = unwrap_params_file(data, ParameterError)
+    nested = [k for k, v in flat.items() if isinstance(v, Mapping)]
     if nested:
         raise ParameterError(nested[0], "expected a flat mapping of plant parameters, or one "
                              "'<node>: {ros__parameters: {...}}' entry")
-    return dict(data)
+    return flat
 
 
 def load_yaml(path: str | Path, *, ignore_unknown: bool = False) -> PlantParams:

@@ -1,0 +1,147 @@
+"""Child processes of the project's drivers (demo, paper, soak, benchmarks), never left behind.
+
+    with Children() as children:
+        proc = children.start("sim_plant_node", cmd, log_path)
+        ...
+
+- Every child leads its own session (so a terminal's Ctrl-C reaches the driver only, and
+  the driver stops the children in order) and is asked by the kernel to get SIGTERM if the
+  driver dies (``PR_SET_PDEATHSIG``), even by SIGKILL.
+- SIGTERM to the driver raises :class:`Stopped` in its main thread (SIGINT raises
+  ``KeyboardInterrupt`` as usual), so its ``finally`` blocks and this context manager run:
+  on leaving, every child still running gets SIGINT, then SIGTERM, then SIGKILL, each after
+  a grace period, and is waited for.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+from types import FrameType
+
+__all__ = ["Children", "Stopped", "stop_on_signals", "ros_defaults"]
+
+_PR_SET_PDEATHSIG = 1
+
+
+class Stopped(KeyboardInterrupt):
+    """The driver got SIGTERM (a subclass of KeyboardInterrupt, so both stop it the same way)."""
+
+
+def _raise_stopped(signum: int, _frame: FrameType | None) -> None:
+    raise Stopped(signal.Signals(signum).name)
+
+
+def stop_on_signals() -> None:
+    """SIGTERM raises :class:`Stopped`; SIGINT raises KeyboardInterrupt, also in a background job."""
+    signal.signal(signal.SIGTERM, _raise_stopped)
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+
+
+def ros_defaults() -> None:
+    """The project's networking defaults for this process and its children (as tools/rosenv.sh)."""
+    os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    os.environ.setdefault("ROS_DOMAIN_ID", "42")
+    os.environ.pop("ROS_LOCALHOST_ONLY", None)
+    paths = [p for p in os.environ.get("AMENT_PREFIX_PATH", "").split(os.pathsep) if p]
+    if sys.prefix not in paths:
+        os.environ["AMENT_PREFIX_PATH"] = os.pathsep.join([sys.prefix] + paths)
+
+
+def _die_with_parent() -> None:  # runs in the child between fork and exec
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
+    except (OSError, AttributeError):  # not Linux: the driver's finally blocks still stop the children
+        pass
+
+
+class Children:
+    """The child processes of one driver; see the module docstring."""
+
+    def __init__(self, grace_s: float = 15.0) -> None:
+        self.grace_s = grace_s
+        self.items: list[tuple[str, subprocess.Popen]] = []
+        self.codes: dict[str, int] = {}
+
+    def __enter__(self) -> "Children":
+        stop_on_signals()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop_all()
+
+    def start(self, name: str, cmd: list[str], log: Path | None = None, **kwargs) -> subprocess.Popen:
+        """Start ``cmd`` in its own session, its output to ``log`` (or inherited)."""
+        out = open(log, "wb") if log is not None else None
+        try:
+            proc = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT if out else None,
+                                    start_new_session=True, preexec_fn=_die_with_parent, **kwargs)
+        finally:
+            if out is not None:
+                out.close()
+        self.items.append((name, proc))
+        return proc
+
+    def run(self, name: str, cmd: list[str], timeout_s: float | None = None, **kwargs) -> subprocess.CompletedProcess:
+        """Run ``cmd`` to the end (stopped with the others if the driver is stopped)."""
+        proc = self.start(name, cmd, **kwargs)
+        try:
+            out, err = proc.communicate(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            self.stop(proc)
+            out, err = proc.communicate()
+            raise subprocess.TimeoutExpired(cmd, timeout_s, out, err) from None
+        finally:
+            self.items = [(n, p) for n, p in self.items if p is not proc]
+        return subprocess.CompletedProcess(cmd, proc.returncode, out, err)
+
+    def dead(self) -> list[tuple[str, int]]:
+        """Children that have exited, with their status."""
+        return [(n, p.returncode) for n, p in self.items if p.poll() is not None]
+
+    def stop(self, proc: subprocess.Popen) -> int:
+        """SIGINT, then SIGTERM, then SIGKILL to the child's process group, each after the grace period."""
+        for sig, wait in ((signal.SIGINT, self.grace_s), (signal.SIGTERM, 5.0), (signal.SIGKILL, 5.0)):
+            if proc.poll() is not None:
+                break
+            try:
+                os.killpg(proc.pid, sig)
+            except ProcessLookupError:
+                break
+            try:
+                proc.wait(timeout=wait)
+            except subprocess.TimeoutExpired:
+                continue
+        return proc.wait()
+
+    def stop_all(self) -> dict[str, int]:
+        """Stop every child (all signalled at once, then waited for); their exit statuses by name."""
+        # A second Ctrl-C or SIGTERM must not cut the clean-up short.
+        previous = {s: signal.signal(s, signal.SIG_IGN) for s in (signal.SIGINT, signal.SIGTERM)}
+        try:
+            return self._stop_all()
+        finally:
+            for s, h in previous.items():
+                signal.signal(s, h)
+
+    def _stop_all(self) -> dict[str, int]:
+        for _, proc in self.items:
+            if proc.poll() is None:
+                try:
+                    os.killpg(proc.pid, signal.SIGINT)
+                except ProcessLookupError:
+                    pass
+        deadline = time.monotonic() + self.grace_s
+        for name, proc in self.items:
+            try:
+                proc.wait(timeout=max(0.1, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                pass
+            self.codes[name] = self.stop(proc)
+        self.items = []
+        return self.codes
