@@ -135,7 +135,7 @@ class Flooder:
             msg_type = _cls(types[0])
             asked = subs[0].qos_profile
             contract = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=asked.reliability,
-                                  durability=DurabilityPolicy.VOLATILE)
+                                  durability=asked.durability)
             latched = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.RELIABLE,
                                  durability=DurabilityPolicy.TRANSIENT_LOCAL)
             self.pubs[topic] = [self.node.create_publisher(msg_type, topic, q) for q in (contract, latched)]
@@ -143,7 +143,7 @@ class Flooder:
             if types[0] == "std_msgs/msg/Float64MultiArray":
                 self.node.create_subscription(msg_type, topic, lambda m, t=topic: self._remember(t, m),
                                               QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
-                                                         durability=DurabilityPolicy.TRANSIENT_LOCAL))
+                                                         durability=DurabilityPolicy.VOLATILE))
             print(f"flooding {topic} ({types[0]}; {len(subs)} subscriber(s))", flush=True)
 
     def _remember(self, topic: str, msg: Any) -> None:
@@ -183,8 +183,11 @@ def main(argv: list[str] | None = None) -> int:
 
     for s in (signal.SIGINT, signal.SIGTERM):
         signal.signal(s, on_signal)
-    with rclpy.Context() as ctx:
-        rclpy.init(context=ctx, signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
+    from rclpy.signals import SignalHandlerOptions
+
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx, signal_handler_options=SignalHandlerOptions.NO)
+    try:
         node = rclpy.create_node("flooder", context=ctx)
         ex = SingleThreadedExecutor(context=ctx)
         ex.add_node(node)
@@ -208,6 +211,8 @@ def main(argv: list[str] | None = None) -> int:
               f"{len(flood.sent)} topic(s): " + ", ".join(f"{t} {n}" for t, n in sorted(flood.sent.items())),
               flush=True)
         node.destroy_node()
+    finally:
+        rclpy.shutdown(context=ctx)
     return 0
 
 

@@ -32,11 +32,14 @@ import time
 from pathlib import Path
 from typing import Any, Callable
 
-from rclpy.node import Node
 from rcl_interfaces.msg import IntegerRange, ParameterDescriptor
+from rclpy.node import Node
+from rclpy.serialization import deserialize_message
+from std_msgs.msg import Float64MultiArray
 
+from ilc_qp_ros_msgs_py import decode_trial_record
 from ilc_qp_ros_msgs_py import topics as contract
-from ilc_qp_ros_msgs_py.scaffold import run_node
+from ilc_qp_ros_msgs_py.scaffold import LOG_PERIOD_S, run_node
 
 from .mcap_writer import BagError, BagWriter, DefinitionNotFoundError, QosPolicy, compressions_available, type_name_of
 
@@ -142,6 +145,9 @@ class TrialRecorder(Node):
             overwrite=bool(self.get_parameter("overwrite").value),
         )
         self.trials_recorded = 0
+        #: messages on the trial-record topic that are not valid trial records (recorded all the same)
+        self.malformed_records = 0
+        self._malformed_logged = -LOG_PERIOD_S
         depth = int(self.get_parameter("samples_per_trial").value)
         qos_of: dict[str, Callable[[], Any]] = {
             "reference": lambda: contract.reference_qos(_PER_TRIAL_DEPTH),
@@ -188,9 +194,20 @@ class TrialRecorder(Node):
             if per_trial:
                 bag.flush()
             if is_trial:
+                try:
+                    rec = decode_trial_record(deserialize_message(data, Float64MultiArray))
+                except Exception as exc:  # noqa: BLE001 - a ContractError, or bytes that do not deserialize
+                    # recorded as they came, but not counted as a trial; the log stays bounded under a flood
+                    self.malformed_records += 1
+                    if time.monotonic() - self._malformed_logged >= LOG_PERIOD_S:
+                        self._malformed_logged = time.monotonic()
+                        self.get_logger().warning(f"recorded a message on {topic} that is not a trial record "
+                                                  f"({self.malformed_records} so far): {exc}")
+                    return
                 self.trials_recorded += 1
                 self.get_logger().info(
-                    f"trial record {self.trials_recorded} written ({bag.message_count} messages in the bag)"
+                    f"trial record {self.trials_recorded} written (reference {rec.reference_index}, "
+                    f"{bag.message_count} messages in the bag)"
                 )
 
         return on_message
