@@ -1,0 +1,86 @@
+"""State-space models and the closed loops of the paper (Sections II, IV, V, VII).
+
+Everything is a :class:`StateSpace` (discrete, or continuous before :func:`c2d_zoh`), SISO
+or MIMO, with ``x[k+1] = A x[k] + B u[k]``, ``y[k] = C x[k] + D u[k]``.  One module per
+concept:
+
+=================  ==========================================================================
+``statespace``     :class:`StateSpace`, :func:`c2d_zoh` (scipy's ZOH), :func:`series`,
+                   :class:`ModelError`
+``plant``          :class:`Plant` (inputs u, d; outputs y, z), :func:`first_order_lag`,
+                   :func:`actuated_plant` (actuator and plant discretised together)
+``controllers``    controllers of Eqs. (19)-(21) and Section V.E, feedback filters of
+                   Eq. (30), observer/regulator gains of Eqs. (32)-(33)
+``loops``          :class:`ClosedLoop` and the loops of Section IV and Eqs. (22)-(40),
+                   rate outputs; the sample alignment of constrained signals
+``scenario``       the reference scenario of Section VII: :func:`link_plant` (the one
+                   model of the link), :func:`reference_loop`, :data:`REFERENCE_PARAMS`
+=================  ==========================================================================
+
+Every public name is importable from ``ilc_qp_ros.core.models``.
+"""
+
+from .controllers import (
+    compensator,
+    dc_reference_gain,
+    integral,
+    kalman_predictor_gain,
+    low_pass_filter,
+    lqr_gain,
+    pd,
+    pd_delay,
+    pd_from_continuous,
+    pid,
+    place_observer,
+    place_state_feedback,
+    proportional,
+    proportional_delay,
+    rate_feedback,
+    unity_filter,
+)
+from .loops import (
+    ClosedLoop,
+    filtered_feedback_loop,
+    observer_feedback_loop,
+    plant_input_loop,
+    unity_feedback_loop,
+    with_rate_outputs,
+)
+from .plant import Plant, actuated_plant, first_order_lag
+from .scenario import REFERENCE_PARAMS, link_plant, reference_loop
+from .statespace import ModelError, StateSpace, c2d_zoh, series
+
+__all__ = [
+    "ModelError",
+    "StateSpace",
+    "Plant",
+    "ClosedLoop",
+    "c2d_zoh",
+    "series",
+    "first_order_lag",
+    "actuated_plant",
+    "proportional",
+    "proportional_delay",
+    "pd",
+    "pd_delay",
+    "pd_from_continuous",
+    "integral",
+    "pid",
+    "compensator",
+    "unity_filter",
+    "rate_feedback",
+    "low_pass_filter",
+    "kalman_predictor_gain",
+    "place_observer",
+    "place_state_feedback",
+    "lqr_gain",
+    "dc_reference_gain",
+    "plant_input_loop",
+    "unity_feedback_loop",
+    "filtered_feedback_loop",
+    "observer_feedback_loop",
+    "with_rate_outputs",
+    "reference_loop",
+    "REFERENCE_PARAMS",
+    "link_plant",
+]
