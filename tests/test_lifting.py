@@ -293,7 +293,7 @@ def test_mimo_transmission_zeros_drop_rank():
 
 
 def test_reference_loop_zero_and_tiny_singular_value():
-    """DESIGN.md section 4: a zero near -3.31; P(p=100) has a tiny singular value, P_D does not."""
+    """The reference scenario: a zero near -3.31; P(p=100) has a tiny singular value, P_D does not."""
     cl = M.reference_loop()
     z = Lf.sampled_zeros(cl)
     assert abs(z[0] - (-3.3109)) < 1e-3 and abs(z[0].imag) < 1e-12

@@ -112,15 +112,18 @@ def test_c2d_first_order_lag_closed_form():
 @settings(max_examples=30, deadline=None)
 @given(seed=st.integers(0, 2**31), n=st.integers(1, 5), m=st.integers(1, 3), q=st.integers(1, 3),
        T=st.floats(1e-3, 0.5))
-def test_c2d_matches_scipy_cont2discrete(seed, n, m, q, T):
+def test_c2d_matches_expm_and_quadrature(seed, n, m, q, T):
+    """c2d_zoh uses scipy's augmented-matrix ZOH; the reference here is Ad = e^{AT} and
+    Bd = int_0^T e^{As} B ds by adaptive quadrature (no augmented matrix)."""
     rng = np.random.default_rng(seed)
     A, B, C = rng.standard_normal((n, n)), rng.standard_normal((n, m)), rng.standard_normal((q, n))
     D = rng.standard_normal((q, m))
     d = M.c2d_zoh(M.StateSpace(A, B, C, D), T)
-    Ad, Bd, Cd, Dd, _ = scipy.signal.cont2discrete((A, B, C, D), T, method="zoh")
+    Ad = scipy.linalg.expm(A * T)
+    Bd, _ = scipy.integrate.quad_vec(lambda s: scipy.linalg.expm(A * s) @ B, 0.0, T, epsabs=1e-14, epsrel=1e-13)
     assert np.allclose(d.A, Ad, rtol=1e-10, atol=1e-12)
     assert np.allclose(d.B, Bd, rtol=1e-10, atol=1e-12)
-    assert np.array_equal(d.C, Cd) and np.array_equal(d.D, Dd)
+    assert np.array_equal(d.C, C) and np.array_equal(d.D, D)
 
 
 def test_c2d_rejects_discrete_and_bad_T():
@@ -580,7 +583,7 @@ def test_reference_loop_defaults_and_zero():
     w_to_q = M.link_plant().system.select(outputs=[0])
     z = sampled_zeros(w_to_q)
     assert len(z) == 2
-    assert np.min(np.abs(z + 3.31)) < 0.01  # DESIGN.md section 4: a zero near -3.31
+    assert np.min(np.abs(z + 3.31)) < 0.01  # the reference scenario: a zero near -3.31
     assert np.sum(np.abs(z) > 1) == 1
     # the loop keeps the plant's zeros (and gains one at 0 from the rate filter)
     zc = sampled_zeros(cl)
@@ -604,7 +607,7 @@ def test_reference_loop_params_dict():
 
 
 def reference_by_ode(r: np.ndarray, I=10.0, b=1.0, tau=0.02, Kp=1000.0, Kv=0.14, T=0.01):
-    """Continuous plant and actuator integrated numerically; the controller as written in DESIGN.md."""
+    """Continuous plant and actuator integrated numerically; the controller as its difference equation."""
     x = np.zeros(3)  # q, qd, u
     q_prev = None
     q, u, w = [x[0]], [x[2]], []

@@ -1,7 +1,7 @@
 """Tests of core/trajectory.py: the desired trajectories of the reference scenario.
 
-Independent checks: the plant is re-discretised here with scipy.signal.cont2discrete,
-lifted by simulating unit pulses, and the QP optimum is certified by an active-set KKT
+Independent checks: the plant's matrices are written out here and discretised with
+scipy.signal.cont2discrete, lifted by simulating unit pulses (not through core.lifting), and the QP optimum is certified by an active-set KKT
 solve in numpy and cross-checked with a second solver (OSQP, polished).
 """
 
@@ -17,7 +17,6 @@ from hypothesis import strategies as st
 from ilc_qp_ros.core.trajectory import (
     DEFAULT_SMOOTHING,
     DesiredTrajectory,
-    LinkModel,
     TrajectoryConfigError,
     from_config,
     min_jerk,
@@ -25,7 +24,7 @@ from ilc_qp_ros.core.trajectory import (
     scaled,
 )
 
-# Reference scenario, DESIGN.md section 4.
+# Reference scenario (Section VII).
 I, B_DAMP, TAU, T, P = 10.0, 1.0, 0.02, 0.01, 100
 U_MAX, KP, KV = 115.0, 1000.0, 0.14
 PLANT = {"I": I, "b": B_DAMP, "tau": TAU, "T": T, "p": P, "Kp": KP, "Kv": KV}
@@ -182,14 +181,16 @@ def test_discrete_model_with_w_reproduces_states(ref):
     np.testing.assert_allclose(x[:, 0], ref.q, rtol=0, atol=1e-12 * np.max(np.abs(ref.q)))
     np.testing.assert_allclose(x[:, 1], ref.qd, rtol=0, atol=1e-12 * np.max(np.abs(ref.qd)))
     np.testing.assert_allclose(x[:, 2], ref.u, rtol=0, atol=1e-12 * U_MAX)
-    # and the module's own model agrees with the independent discretisation
-    Am, Bm = ref.model.discrete()
+    # and the module's model (the link plant of core.models, states [q, qd, u]) agrees with
+    # the independent discretisation
+    assert ref.model.state_names == ("q", "qd", "u")
+    Am, Bm = ref.model.system.A, ref.model.system.B[:, 0]
     np.testing.assert_allclose(Am, A, rtol=0, atol=1e-14)
     np.testing.assert_allclose(Bm, Bv, rtol=0, atol=1e-14)
 
 
 def closed_loop_q(r: np.ndarray, Kp: float, Kv: float) -> np.ndarray:
-    """Reference loop of DESIGN.md section 4, stepped sample by sample from rest."""
+    """The reference loop, stepped sample by sample from rest."""
     A, Bv = zoh(I, B_DAMP, TAU, T)
     x = np.zeros(3)
     q_prev = 0.0  # q(-1) = q(0)
@@ -290,7 +291,7 @@ def test_smoothing_zero_approaches_bang_bang():
 
 
 def test_default_scenario_numbers(ref):
-    """DESIGN.md section 4: rides the limit for roughly a third, about 2.35 rad."""
+    """The reference scenario: rides the limit for roughly a third, about 2.35 rad."""
     frac = ref.fraction_at_limit(U_MAX)
     assert 0.30 <= frac <= 0.40, frac  # 0.38 (36 samples strictly active + 2 within 0.5 %)
     assert 2.30 <= ref.q[-1] <= 2.40, ref.q[-1]  # 2.353 rad
@@ -426,12 +427,12 @@ def test_scaled_rejects_non_finite(ref):
 
 
 def test_link_model_validates():
-    with pytest.raises(ValueError, match="tau"):
-        LinkModel(10.0, 1.0, 0.0, 0.01)
+    with pytest.raises(TrajectoryConfigError, match="tau"):
+        optimal_rotation(I, B_DAMP, 0.0, T, P, U_MAX)
 
 
 SCENARIOS_YAML = """
-# Desired trajectories of the reference scenario (DESIGN.md section 4).
+# Desired trajectories of the reference scenario.
 # Plant keys I, b, tau, T, p come from the plant parameters (or may be given here).
 feasible:
   kind: optimal_rotation

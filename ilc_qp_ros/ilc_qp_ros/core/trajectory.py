@@ -1,10 +1,11 @@
-"""Desired trajectories for the reference scenario (DESIGN.md section 4, paper Section VII).
+"""Desired trajectories for the reference scenario (the paper's Section VII).
 
 The plant is the one-link robot of Eq. (46), ``I q'' + b q' = u``, driven through a
 first-order actuator lag ``tau u' = w - u``; the controller output ``w`` is held by a
 zero-order hold over each sample period ``T``.  The state is ``x = [q, qd, u]``
-(rad, rad/s, N m) and the input is ``w`` (N m).  The model is built here, on its own,
-so that this module depends on numpy/scipy and a QP solver only.
+(rad, rad/s, N m) and the input is ``w`` (N m).  The model is the ILC's one model of the
+link, :func:`ilc_qp_ros.core.models.link_plant`, and its lifted (Toeplitz) form comes from
+:mod:`ilc_qp_ros.core.lifting`.
 
 Trajectories are sampled at ``k = 0..p``; the ILC tracks ``q(1..p)``
 (:meth:`DesiredTrajectory.y_desired`).
@@ -30,15 +31,16 @@ from types import MappingProxyType
 from typing import Any
 
 import numpy as np
-import scipy.linalg
 import scipy.sparse as sp
+
+from .lifting import markov_parameters, toeplitz
+from .models import Plant, StateSpace, link_plant
 
 __all__ = [
     "DEFAULT_SMOOTHING",
     "AT_LIMIT_REL_TOL",
     "TrajectoryConfigError",
     "TrajectorySolveError",
-    "LinkModel",
     "DesiredTrajectory",
     "optimal_rotation",
     "scaled",
@@ -112,71 +114,23 @@ def _samples(name: str, value: Any, minimum: int = 3) -> int:
 # --------------------------------------------------------------------------- model
 
 
-@dataclass(frozen=True)
-class LinkModel:
-    """One-link robot, Eq. (46), with a first-order actuator lag and a ZOH input.
+def _link_model(I: float, b: float, tau: float, T: float) -> Plant:
+    """The link plant of :func:`~ilc_qp_ros.core.models.link_plant`, parameters checked here
+    so that an error names the trajectory key (TrajectoryConfigError)."""
+    params = {name: _positive(name, value) for name, value in (("I", I), ("b", b), ("tau", tau), ("T", T))}
+    return link_plant(params)
 
-    ``q' = qd``, ``I qd' = u - b qd``, ``tau u' = w - u``; state ``x = [q, qd, u]``.
 
-    Attributes: ``I`` (kg m^2), ``b`` (N m s/rad), ``tau`` (s), ``T`` (sample period, s).
+def _lifted_states(plant: Plant, p: int) -> np.ndarray:
+    """Lifted map from rest: ``G`` (p, n, p) with ``x(k) = G[k-1] @ w``, k = 1..p.
+
+    The Toeplitz matrix of Eq. (5) of the state map (C = I): ``G[k-1, :, j] = A^(k-1-j) B``
+    for ``j < k``, zero otherwise.
     """
-
-    I: float
-    b: float
-    tau: float
-    T: float
-
-    def __post_init__(self) -> None:
-        for name in ("I", "b", "tau", "T"):
-            object.__setattr__(self, name, _positive(name, getattr(self, name)))
-
-    def continuous(self) -> tuple[np.ndarray, np.ndarray]:
-        """Continuous-time ``(Ac (3, 3), Bc (3,))`` with ``x' = Ac x + Bc w``."""
-        I, b, tau = self.I, self.b, self.tau
-        Ac = np.array([[0.0, 1.0, 0.0], [0.0, -b / I, 1.0 / I], [0.0, 0.0, -1.0 / tau]])
-        Bc = np.array([0.0, 0.0, 1.0 / tau])
-        return Ac, Bc
-
-    def discrete(self, dt: float | None = None) -> tuple[np.ndarray, np.ndarray]:
-        """Exact ZOH discretisation ``(A (3, 3), B (3,))`` over ``dt`` (default ``T``).
-
-        ``[[A, B], [0, 1]] = expm([[Ac, Bc], [0, 0]] dt)``, so ``x(t + dt) = A x(t) + B w``
-        for ``w`` constant over the interval.  ``dt < T`` gives intersample states.
-        """
-        h = self.T if dt is None else _positive("dt", dt)
-        Ac, Bc = self.continuous()
-        M = np.zeros((4, 4))
-        M[:3, :3] = Ac
-        M[:3, 3] = Bc
-        E = scipy.linalg.expm(M * h)
-        return E[:3, :3].copy(), E[:3, 3].copy()
-
-    def simulate(self, w: np.ndarray, x0: np.ndarray | None = None) -> np.ndarray:
-        """Step the sampled model: ``w`` (N,) N m -> states ``x`` (N+1, 3), ``x[0] = x0``."""
-        w = np.asarray(w, dtype=float).reshape(-1)
-        A, B = self.discrete()
-        x = np.zeros((w.size + 1, 3))
-        if x0 is not None:
-            x[0] = np.asarray(x0, dtype=float).reshape(3)
-        for k in range(w.size):
-            x[k + 1] = A @ x[k] + B * w[k]
-        return x
-
-    def lifted(self, p: int) -> np.ndarray:
-        """Lifted map from zero state: ``G`` (p, 3, p) with ``x(k) = G[k-1] @ w``, k = 1..p.
-
-        ``G[k-1, :, j] = A^(k-1-j) B`` for ``j < k``, zero otherwise (lower block Toeplitz).
-        """
-        p = _samples("p", p, minimum=1)
-        A, B = self.discrete()
-        markov = np.zeros((p, 3))
-        v = B.copy()
-        for d in range(p):
-            markov[d] = v
-            v = A @ v
-        lag = np.arange(p)[:, None] - np.arange(p)[None, :]  # (k-1) - j
-        G = np.where((lag >= 0)[:, None, :], markov[np.clip(lag, 0, None)].transpose(0, 2, 1), 0.0)
-        return G
+    s = plant.system
+    n = s.n_states
+    states = StateSpace(s.A, s.B[:, :plant.nu], np.eye(n), None, s.dt)
+    return toeplitz(markov_parameters(states, p, start=1)).reshape(p, n, p)
 
 
 # --------------------------------------------------------------------------- trajectory
@@ -207,7 +161,8 @@ class DesiredTrajectory:
             generated through the model have one (an arbitrary q cannot be inverted
             exactly: the sampled model w -> q has a zero outside the unit circle).
         kind: how it was made ("optimal_rotation", "min_jerk", "file", ...).
-        model: the model that generated q from w, or None.
+        model: the model that generated q from w (the link plant of
+            :func:`ilc_qp_ros.core.models.link_plant`), or None.
         info: read-only metadata (solver status, objective, u_max, smoothing, scale, ...).
     """
 
@@ -217,7 +172,7 @@ class DesiredTrajectory:
     u: np.ndarray | None = None
     w: np.ndarray | None = None
     kind: str = "custom"
-    model: LinkModel | None = None
+    model: Plant | None = None
     info: Mapping[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -267,7 +222,7 @@ class DesiredTrajectory:
     def ideal_reference(self, Kp: float, Kv: float) -> np.ndarray:
         """Reference r(0..p-1), rad, shape (p,), that reproduces this trajectory exactly.
 
-        Inverts the reference controller of DESIGN.md section 4 (the paper's Fig. 1),
+        Inverts the reference controller (the paper's Fig. 1),
         ``w(k) = Kp (r(k) - f(k))``, ``f(k) = q(k) + Kv (q(k) - q(k-1)) / T`` with
         ``q(-1) = q(0)``:  ``r(k) = w(k) / Kp + f(k)``.  Since every w sequence is then
         reachable by the closed loop, the trajectory is feasible for it.
@@ -326,12 +281,12 @@ def optimal_rotation(
     """The optimal-control problem of Section VII (feasible desired trajectory, Fig. 2).
 
     Over w(0..p-1) (N m), from rest ``x(0) = [0, 0, 0]`` and with the model of Eq. (46)
-    plus the actuator lag (:class:`LinkModel`)::
+    plus the actuator lag (:func:`~ilc_qp_ros.core.models.link_plant`)::
 
         maximise   q(p) - smoothing * sum_{k=0}^{p-1} (u(k+1) - u(k))^2
         subject to qd(p) = 0,  u(p) = 0,  |u(k)| <= u_max - margin,  k = 1..p
 
-    Every sampled quantity is linear in w (:meth:`LinkModel.lifted`), so this is a convex
+    Every sampled quantity is linear in w (the lifted state map, Eq. 5), so this is a convex
     QP with a positive-definite Hessian (unique optimum).  It is solved with Clarabel
     (interior point, tolerances 1e-12) in the scaled variable w/(u_max - margin) with a
     normalised cost; a status other than Solved raises :class:`TrajectorySolveError`.
@@ -354,7 +309,7 @@ def optimal_rotation(
         iterations, solve_time_s (Clarabel's), wall_time_s (build + solve), scale = 1.
     """
     t0 = time.perf_counter()
-    model = LinkModel(I, b, tau, T)
+    model = _link_model(I, b, tau, T)
     p = _samples("p", p)
     u_max = _positive("u_max", u_max)
     smoothing = _nonneg("smoothing", smoothing)
@@ -363,8 +318,9 @@ def optimal_rotation(
     if bound <= 0.0:
         raise TrajectoryConfigError(f"margin ({margin}) must be smaller than u_max ({u_max})")
 
-    G = model.lifted(p)
-    Gq, Gqd, Gu = G[:, 0, :], G[:, 1, :], G[:, 2, :]
+    G = _lifted_states(model, p)
+    iq, iqd, iu = (model.state_names.index(name) for name in ("q", "qd", "u"))
+    Gq, Gqd, Gu = G[:, iq, :], G[:, iqd, :], G[:, iu, :]
     # Variable v = w / bound, so the torque bounds read |Gu v| <= 1.  The objective
     # -q(p) + s ||D u||^2 becomes bound (-Gq[-1] v + s bound ||Du v||^2); it is divided by
     # bound * max|Gq[-1]| so that max|c| = 1 (this makes the interior-point solution about
@@ -378,16 +334,16 @@ def optimal_rotation(
     v, _, sol = _clarabel_solve(P, c, A_eq, A_in, np.ones(2 * p))
     w = bound * v
 
-    x = np.zeros((p + 1, 3))
+    x = np.zeros((p + 1, model.system.n_states))
     x[1:] = G @ w
-    du = np.diff(x[:, 2])
-    objective = float(x[-1, 0] - smoothing * du @ du)
+    du = np.diff(x[:, iu])
+    objective = float(x[-1, iq] - smoothing * du @ du)
     info = {
         "u_max": u_max,
         "margin": margin,
         "smoothing": smoothing,
         "objective": objective,
-        "rotation": float(x[-1, 0]),
+        "rotation": float(x[-1, iq]),
         "status": str(sol.status),
         "iterations": int(sol.iterations),
         "solve_time_s": float(sol.solve_time),
@@ -395,7 +351,7 @@ def optimal_rotation(
         "scale": 1.0,
     }
     return DesiredTrajectory(
-        T=model.T, q=x[:, 0], qd=x[:, 1], u=x[:, 2], w=w,
+        T=model.dt, q=x[:, iq], qd=x[:, iqd], u=x[:, iu], w=w,
         kind="optimal_rotation", model=model, info=info,
     )
 
