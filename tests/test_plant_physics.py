@@ -2,7 +2,8 @@
 
 Independent references used here: closed-form solutions of I q'' + b q' = u for
 constant and exponential torques, a zero-order-hold discretisation written here with
-scipy.linalg.expm, and the desired-trajectory module of ilc_qp_ros (its own model).
+scipy.linalg.expm, and the desired-trajectory module of ilc_qp_ros (the ILC's model of the
+link, written separately from the plant's dynamics).
 """
 
 from __future__ import annotations
@@ -28,7 +29,6 @@ from sim_plant import (
     param_specs,
     simulate_trial,
 )
-from sim_plant.physics import expm
 
 REPO = Path(__file__).resolve().parents[1]
 DEFAULT_YAML = REPO / "sim_plant" / "config" / "default.yaml"
@@ -47,7 +47,7 @@ def zoh_closed_loop(P: PlantParams, r: np.ndarray) -> dict[str, np.ndarray]:
     """The linear discrete model, written independently of sim_plant.
 
     Continuous x = [q, qd, u]: q' = qd, qd' = (u - b qd)/I, u' = (w - u)/tau.
-    ZOH over T via expm of the augmented matrix; controller recursions as in DESIGN.md 4.
+    ZOH over T via expm of the augmented matrix; controller recursions of the reference scenario.
     Returns q, qd, u at k = 0..p and w at k = 0..p-1.
     """
     A = np.array([[0, 1, 0], [0, -P.b / P.I, 1 / P.I], [0, 0, -1 / P.tau]], dtype=float)
@@ -80,17 +80,6 @@ def zoh_closed_loop(P: PlantParams, r: np.ndarray) -> dict[str, np.ndarray]:
 
 
 # ------------------------------------------------------------------ helpers and input checks
-
-
-def test_expm_matches_scipy():
-    rng = np.random.default_rng(3)
-    for scale in (1e-3, 0.3, 2.0, 5.0):
-        M = rng.normal(size=(4, 4)) * scale
-        E = scipy.linalg.expm(M)
-        assert np.max(np.abs(expm(M) - E)) <= 1e-12 * np.max(np.abs(E))
-    P = PlantParams()  # the matrices the plant uses: fast lag pole times a long interval
-    M = np.array([[0, 1, 0], [0, -P.b / P.I, 1 / P.I], [0, 0, -1 / P.tau]]) * 0.5
-    np.testing.assert_allclose(expm(M), scipy.linalg.expm(M), rtol=1e-12, atol=1e-15)
 
 
 def test_check_reference_rejects_bad_input():
@@ -386,7 +375,7 @@ def test_reference_scenario_with_the_desired_trajectory():
     r = y*(1..p) (the commanded trajectory initialised by the desired one): the demanded
     torque exceeds 115 N m and the applied torque never does, at any instant. And r
     computed by inverting the controller reproduces the trajectory to rounding: the
-    plant and the trajectory module's model (written separately) agree.
+    plant and the ILC's model of the link (written separately) agree.
     """
     trajectory = pytest.importorskip("ilc_qp_ros.core.trajectory")
     P = load_yaml(DEFAULT_YAML)

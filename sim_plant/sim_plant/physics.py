@@ -1,7 +1,9 @@
 """Continuous-time one-link robot under a digital controller with a saturating actuator.
 
-ROS-free (numpy only). This is the stand-in for hardware: it integrates the
-continuous-time dynamics between samples; the ILC only has a discrete model.
+ROS-free (numpy and scipy). This is the stand-in for hardware: it integrates the
+continuous-time dynamics between samples; the ILC only has a discrete model. The dynamics
+are written here on their own (this package does not use ilc_qp_ros), so the plant is an
+independent check of the ILC's models; the matrix exponentials come from scipy.
 
 Plant (the paper's Eq. (46), with optional nonlinear terms, both off by default)::
 
@@ -26,7 +28,7 @@ torque constraints of Eqs. (29)/(31) are enough for this actuator).
 
 Digital controller, period T, from the measured position y(k) = q(kT) + noise(k):
 
-* ``p_rate`` (DESIGN.md section 4): f(k) = y(k) + Kv (y(k) - y(k-1))/T with
+* ``p_rate`` (the reference scenario): f(k) = y(k) + Kv (y(k) - y(k-1))/T with
   y(-1) = y(0); w(k) = Kp (r(k) - f(k)).
 * ``pd``: e(k) = r(k) - y(k), e(-1) = e(0); w(k) = Kp e(k) + Kd (e(k) - e(k-1))/T.
 * ``pid``: as ``pd`` plus Ki s(k) with s(k) = s(k-1) + T e(k), s(-1) = 0 (backward
@@ -59,12 +61,17 @@ above, so the limit holds exactly at every instant for both methods.
 
 from __future__ import annotations
 
+import functools
 import math
+from contextlib import AbstractContextManager
 from dataclasses import dataclass
-from typing import Callable
+from typing import Any, Callable
 
 import numpy as np
+import scipy.linalg
+import scipy.signal
 from numpy.typing import ArrayLike
+from threadpoolctl import ThreadpoolController
 
 from .params import PlantParams
 
@@ -74,7 +81,6 @@ __all__ = [
     "Plant",
     "TrialResult",
     "check_reference",
-    "expm",
     "simulate_trial",
 ]
 
@@ -166,34 +172,28 @@ class TrialResult:
 # ---------------------------------------------------------------------- maths helpers
 
 
-def expm(M: np.ndarray) -> np.ndarray:
-    """Matrix exponential by scaling and squaring of a Taylor series (numpy only).
+@functools.cache
+def _blas() -> ThreadpoolController:
+    return ThreadpoolController()
 
-    Accurate to a few ulps for the small, well-scaled matrices used here
-    (``(n, n)`` with n <= 4).
+
+def _one_blas_thread() -> AbstractContextManager[Any]:
+    """A context in which BLAS/LAPACK run on one thread, for the matrix exponentials below.
+
+    They are 3x3 and 4x4 (one per clamp instant and intersample point, so up to thousands
+    per trial): OpenBLAS's threads only add overhead to them, which reaches milliseconds per
+    call when the cores are busy; on one thread scipy's expm takes ~20-30 us.
     """
-    M = np.asarray(M, dtype=np.float64)
-    norm = float(np.max(np.sum(np.abs(M), axis=1))) if M.size else 0.0
-    s = max(0, math.ceil(math.log2(norm / 0.25))) if norm > 0.25 else 0
-    A = M / (2.0**s)
-    E = np.eye(M.shape[0])
-    term = np.eye(M.shape[0])
-    for k in range(1, 18):
-        term = term @ A / k
-        E = E + term
-    for _ in range(s):
-        E = E @ E
-    return E
+    return _blas().limit(limits=1, user_api="blas")
 
 
 def _zoh(A: np.ndarray, B: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray]:
     """Phi = e^{A t}, Gamma = int_0^t e^{A s} ds B (exact zero-order-hold transition)."""
     n = A.shape[0]
-    M = np.zeros((n + 1, n + 1))
-    M[:n, :n] = A * t
-    M[:n, n] = B * t
-    E = expm(M)
-    return E[:n, :n], E[:n, n]
+    with _one_blas_thread():
+        Phi, Gam, *_ = scipy.signal.cont2discrete((A, B.reshape(n, 1), np.zeros((1, n)), np.zeros((1, 1))),
+                                                  t, method="zoh")
+    return Phi, Gam[:, 0]
 
 
 def check_reference(reference: ArrayLike, p: int) -> np.ndarray:
@@ -308,7 +308,8 @@ class _Exact:
     def held(self, t: float) -> np.ndarray:
         hit = self._held.get(t)
         if hit is None:
-            hit = self._held[t] = expm(self.Ac * t)
+            with _one_blas_thread():
+                hit = self._held[t] = scipy.linalg.expm(self.Ac * t)
             if len(self._held) > 4096:
                 self._held.clear()
         return hit
@@ -348,7 +349,7 @@ def simulate_trial(params: PlantParams, reference: ArrayLike, *,
                    record_intersample: bool = False) -> TrialResult:
     """Run one trial from the reset state; a pure, deterministic function.
 
-    Implements the sampled closed loop of DESIGN.md section 4 around the
+    Implements the sampled closed loop of the reference scenario around the
     continuous-time plant of Eq. (46) (module docstring for every definition).
 
     Args:
