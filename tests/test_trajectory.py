@@ -1,8 +1,9 @@
 """Tests of core/trajectory.py: the desired trajectories of the reference scenario.
 
 Independent checks: the plant's matrices are written out here and discretised with
-scipy.signal.cont2discrete, lifted by simulating unit pulses (not through core.lifting), and the QP optimum is certified by an active-set KKT
-solve in numpy and cross-checked with a second solver (OSQP, polished).
+scipy.signal.cont2discrete, lifted by simulating unit pulses (not through core.lifting),
+and the QP optimum is certified by an active-set KKT solve in numpy and cross-checked with
+a second solver (OSQP, polished).
 """
 
 from __future__ import annotations

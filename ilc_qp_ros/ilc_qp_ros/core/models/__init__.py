@@ -20,6 +20,7 @@ concept:
 Every public name is importable from ``ilc_qp_ros.core.models``.
 """
 
+from . import controllers, loops, plant, scenario, statespace
 from .controllers import (
     compensator,
     dc_reference_gain,
@@ -50,37 +51,9 @@ from .plant import Plant, actuated_plant, first_order_lag
 from .scenario import REFERENCE_PARAMS, link_plant, reference_loop
 from .statespace import ModelError, StateSpace, c2d_zoh, series
 
-__all__ = [
-    "ModelError",
-    "StateSpace",
-    "Plant",
-    "ClosedLoop",
-    "c2d_zoh",
-    "series",
-    "first_order_lag",
-    "actuated_plant",
-    "proportional",
-    "proportional_delay",
-    "pd",
-    "pd_delay",
-    "pd_from_continuous",
-    "integral",
-    "pid",
-    "compensator",
-    "unity_filter",
-    "rate_feedback",
-    "low_pass_filter",
-    "kalman_predictor_gain",
-    "place_observer",
-    "place_state_feedback",
-    "lqr_gain",
-    "dc_reference_gain",
-    "plant_input_loop",
-    "unity_feedback_loop",
-    "filtered_feedback_loop",
-    "observer_feedback_loop",
-    "with_rate_outputs",
-    "reference_loop",
-    "REFERENCE_PARAMS",
-    "link_plant",
-]
+__all__: list[str] = []
+__all__ += statespace.__all__
+__all__ += plant.__all__
+__all__ += controllers.__all__
+__all__ += loops.__all__
+__all__ += scenario.__all__
