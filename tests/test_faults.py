@@ -181,7 +181,7 @@ def _read_bag(path: Path, complete: bool, tmp: Path) -> tuple[list, int]:
     from mcap_ros2.decoder import DecoderFactory
     from rosbags.highlevel import AnyReader
 
-    from ilc_qp_ros.mcap_writer import recover
+    from ilc_qp_ros.bag import recover
 
     raw = 0  # trial records an independent streaming reader finds in the file as it is
     channels: dict[int, str] = {}

@@ -21,20 +21,19 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import ros_helpers
-from ilc_qp_ros.mcap_writer import (
-    DELIMITER,
+from ilc_qp_ros.bag import (
     BagError,
     BagWriter,
     DefinitionNotFoundError,
     QosPolicy,
-    full_message_definition,
+    find_definition,
     iter_records,
-    msg_dependencies,
+    parse_qos_profiles,
     parse_type_name,
     qos_profiles_yaml,
     recover,
-    type_description_hash,
 )
+from ilc_qp_ros.bag.definitions import FROM_INSTALLED_FILES, FROM_TYPESTORE
 
 P = 20  # samples per trial in these tests (the plant sends P + 1 joint states)
 
@@ -154,62 +153,225 @@ def assert_same_as_sent(sent: dict[str, list], got: dict[str, list], what: str):
 # --------------------------------------------------------------------------- schemas and QoS
 
 
-def test_schema_text_is_the_msg_file_then_each_dependency_once_in_rosbag2_order():
-    text = full_message_definition("diagnostic_msgs/msg/DiagnosticArray")
-    own = (Path(sys.prefix) / "share/diagnostic_msgs/msg/DiagnosticArray.msg").read_text()
-    assert text.startswith(own)
-    lines = text.splitlines()
-    headers = [lines[i + 1] for i, line in enumerate(lines) if line == DELIMITER]
-    assert headers == [
-        "MSG: diagnostic_msgs/DiagnosticStatus",  # sorted, depth first
-        "MSG: diagnostic_msgs/KeyValue",
-        "MSG: std_msgs/Header",
-        "MSG: builtin_interfaces/Time",
+DELIMITER = "=" * 80
+#: The message types the recorder records (one per topic of the contract).
+RECORDED_TYPES = ("std_msgs/msg/Float64MultiArray", "sensor_msgs/msg/JointState", "diagnostic_msgs/msg/DiagnosticArray")
+#: rclpy's field type names (IDL) of the .msg primitive types that are spelled differently.
+_IDL_NAMES = {"float64": "double", "float32": "float", "byte": "octet", "bool": "boolean", "char": "uint8"}
+
+
+def _idl_type(msg_type: str) -> str:
+    """A .msg field type as rclpy's ``get_fields_and_field_types`` spells it."""
+    base, _, array = msg_type.partition("[")
+    base, _, bound = base.partition("<=")
+    base = _IDL_NAMES.get(base, base)
+    if bound:
+        base = f"{base}<{bound}>"
+    if not array:
+        return base
+    size = array.rstrip("]")
+    if size.startswith("<="):
+        return f"sequence<{base}, {size[2:]}>"
+    return f"{base}[{size}]" if size else f"sequence<{base}>"
+
+
+def _sections(text: str) -> dict[str, str]:
+    """The sections of a complete definition: type name (``pkg/Type``, '' for the first) -> body."""
+    first, *rest = text.split(f"{DELIMITER}\n")
+    out = {"": first}
+    for part in rest:
+        header, body = part.split("\n", 1)
+        assert header.startswith("MSG: ") and header[5:] not in out, f"{header!r} twice or malformed"
+        out[header[5:]] = body
+    return out
+
+
+def _assert_section_is_the_rclpy_type(type_name: str, body: str) -> None:
+    """The fields (names, types, order) and constants of a section are those of rclpy's class."""
+    package, name = type_name.split("/")
+    cls = getattr(__import__(f"{package}.msg", fromlist=[name]), name)
+    fields, constants = [], {}
+    for line in body.splitlines():
+        if not line:
+            continue
+        field_type, field_name = line.split(" ", 1)
+        if "=" in field_name:
+            constants[field_name.split("=")[0]] = field_name.split("=", 1)[1]
+        else:
+            fields.append((field_name, _idl_type(field_type)))
+    assert fields == list(cls.get_fields_and_field_types().items()), type_name
+    for constant, value in constants.items():
+        have = getattr(cls, constant)
+        assert (have[0] if isinstance(have, bytes) else have) == int(value), (type_name, constant)
+
+
+def test_schema_text_is_each_type_once_with_the_fields_rclpy_serialises():
+    text = find_definition("diagnostic_msgs/msg/DiagnosticArray").text
+    sections = _sections(text)
+    assert list(sections) == [
+        "",  # DiagnosticArray itself; then each type once, in the order first met (depth first)
+        "std_msgs/Header",
+        "builtin_interfaces/Time",
+        "diagnostic_msgs/DiagnosticStatus",
+        "diagnostic_msgs/KeyValue",
     ]
-    # each section is the installed file's text, verbatim
-    sections = text.split(f"\n{DELIMITER}\n")
-    for header_and_body in sections[1:]:
-        header, body = header_and_body.split("\n", 1)
-        pkg, name = header[len("MSG: "):].split("/")
-        assert body == (Path(sys.prefix) / f"share/{pkg}/msg/{name}.msg").read_text()
-    f64 = full_message_definition("std_msgs/Float64MultiArray")
+    # every section holds what the generated Python class (what rclpy serialises) holds
+    for type_name in RECORDED_TYPES:
+        for section_type, body in _sections(find_definition(type_name).text).items():
+            _assert_section_is_the_rclpy_type(section_type or type_name.replace("/msg/", "/"), body)
+    f64 = find_definition("std_msgs/Float64MultiArray").text
     assert [ln for ln in f64.splitlines() if ln.startswith("MSG: ")] == [
         "MSG: std_msgs/MultiArrayLayout", "MSG: std_msgs/MultiArrayDimension"]
+    assert {find_definition(t).source for t in RECORDED_TYPES} == {FROM_TYPESTORE}
 
 
 def test_schema_text_is_understood_by_rosbags_type_parser():
     from rosbags.typesys import get_types_from_msg
 
-    types = get_types_from_msg(full_message_definition("sensor_msgs/msg/JointState"), "sensor_msgs/msg/JointState")
+    types = get_types_from_msg(find_definition("sensor_msgs/msg/JointState").text, "sensor_msgs/msg/JointState")
     assert set(types) >= {"sensor_msgs/msg/JointState", "std_msgs/msg/Header", "builtin_interfaces/msg/Time"}
 
 
-@pytest.mark.parametrize(
-    ("text", "deps"),
-    [
-        ("float64[] data\nMultiArrayLayout layout # c\n", ["pkg/MultiArrayLayout"]),
-        ("# Header header\nstd_msgs/Header header\n", ["std_msgs/Header"]),
-        ("byte OK=0\nstring<=8 name\nint32[<=3] small\nwstring w\n", []),
-        ("geometry_msgs/msg/Point[4] corners\nPoint p\n", ["geometry_msgs/Point", "pkg/Point"]),
-        ("  KeyValue[] values\n\n---\nbool ok\n", ["pkg/KeyValue"]),
-    ],
-)
-def test_msg_dependencies(text, deps):
-    assert msg_dependencies(text, "pkg") == deps
+def _installed_descriptions() -> dict[str, str]:
+    """RIHS01 hash of every installed message type, from rosidl's generated ``.json`` description."""
+    out = {}
+    for path in sorted((Path(sys.prefix) / "share").glob("*/msg/*.json")):
+        name = f"{path.parent.parent.name}/msg/{path.stem}"
+        hashes = yaml.safe_load(path.read_text())["type_hashes"]
+        out[name] = next(h["hash_string"] for h in hashes if h["type_name"] == name)
+    return out
 
 
-def test_type_names_and_hashes():
+def test_hashes_equal_rosidls_for_every_installed_type_from_either_source():
+    from rosbags.typesys import Stores, get_typestore
+
+    installed = _installed_descriptions()
+    assert len(installed) > 100 and set(RECORDED_TYPES) <= set(installed)
+    sources = {FROM_TYPESTORE: 0, FROM_INSTALLED_FILES: 0}
+    for type_name, want in installed.items():
+        found = find_definition(type_name)
+        assert found.type_hash == want, (type_name, found.source)
+        sources[found.source] += 1
+        # an announced hash the typestore's does not match: the installed files are used
+        forced = find_definition(type_name, "RIHS01_" + "0" * 64)
+        assert forced.source == FROM_INSTALLED_FILES and forced.type_hash == want, type_name
+        assert forced.text == found.text, type_name  # the typestore holds the installed definitions
+        assert find_definition(type_name, want).source == found.source
+    assert sources[FROM_TYPESTORE] > 100
+    # nav_msgs/msg/Goals is newer than the typestore: defined from the installed files
+    assert find_definition("nav_msgs/msg/Goals").source == FROM_INSTALLED_FILES
+    # rosbags 0.11.9 hashes a .msg char as IDL char (rosidl: uint8); the correction is needed
+    # while this holds (when it fails, rosbags agrees with rosidl and the correction can go)
+    assert get_typestore(Stores.ROS2_JAZZY).hash_rihs01("std_msgs/msg/Char") != installed["std_msgs/msg/Char"]
+
+
+def test_hashes_are_what_rclpy_publishers_announce(ros_context, executor):
+    """For every recorded type (and a char type, and one the typestore lacks)."""
+    import rclpy
+
+    from ilc_qp_ros.recorder import _TOPICS
+
+    recorded = {spec.replace(".msg:", "/msg/") for _, _, spec, _, _ in _TOPICS}
+    assert recorded == set(RECORDED_TYPES)
+    node = rclpy.create_node("hash_announcer", context=ros_context)
+    executor.add_node(node)
+    topics = {}
+    for i, type_name in enumerate(sorted(recorded) + ["std_msgs/msg/Char", "nav_msgs/msg/Goals"]):
+        package, _, name = type_name.split("/")
+        cls = getattr(__import__(f"{package}.msg", fromlist=[name]), name)
+        topics[f"/hash_check_{i}"] = type_name
+        node.create_publisher(cls, f"/hash_check_{i}", 1)
+
+    def announced() -> dict[str, str]:
+        infos = {t: node.get_publishers_info_by_topic(t) for t in topics}
+        return {t: str(i[0].topic_type_hash) for t, i in infos.items() if i}
+
+    assert ros_helpers.spin_until(executor, lambda: len(announced()) == len(topics), 10.0, "publishers in the graph")
+    for topic, got in announced().items():
+        assert got.startswith("RIHS01_") and got == find_definition(topics[topic]).type_hash, topics[topic]
+
+
+def test_types_the_typestore_lacks_are_defined_from_the_installed_msg_files(tmp_path, monkeypatch):
+    """A package of its own (every .msg syntax the definitions meet), read back by two readers."""
+    from rosbags.highlevel import AnyReader
+    from rosbags.typesys import get_types_from_msg
+    from rosbags.typesys.store import Typestore
+
+    pkg = "ilc_bag_test_msgs"
+    share = tmp_path / "share"
+    (share / "ament_index/resource_index/packages").mkdir(parents=True)
+    (share / f"ament_index/resource_index/packages/{pkg}").write_text("")
+    files = {
+        "Outer": "# comment line\nfloat64[] data\nInner inner # a type of this package\n"
+                 "std_msgs/Header header\ngeometry_msgs/msg/Point[2] corners\nInner[<=3] few\n"
+                 "byte OK=0\nstring<=8 name\nint32[<=3] small\nchar c\n",
+        "Inner": "# Header header\nPoint p\nbool ok\n",
+        "Point": "float64 x\n",
+    }
+    (share / pkg / "msg").mkdir(parents=True)
+    for name, text in files.items():
+        (share / pkg / "msg" / f"{name}.msg").write_text(text)
+    monkeypatch.setenv("AMENT_PREFIX_PATH", f"{tmp_path}{os.pathsep}{os.environ['AMENT_PREFIX_PATH']}")
+    type_name = f"{pkg}/msg/Outer"
+    found = find_definition(type_name)
+    assert found.source == FROM_INSTALLED_FILES and found.type_hash.startswith("RIHS01_")
+    assert list(_sections(found.text)) == [
+        "", f"{pkg}/Inner", f"{pkg}/Point", "std_msgs/Header", "builtin_interfaces/Time", "geometry_msgs/Point"]
+    assert "# comment" not in found.text and "string<=8 name" in found.text and "int32[<=3] small" in found.text
+
+    # one message, serialised by rosbags from the schema text, read back by mcap_ros2 and rosbags
+    store = Typestore()
+    store.register(get_types_from_msg(found.text, type_name))
+    T = store.types
+    msg = T[type_name](
+        data=np.array([1.5, -2.0]),
+        inner=T[f"{pkg}/msg/Inner"](p=T[f"{pkg}/msg/Point"](x=3.0), ok=True),
+        header=T["std_msgs/msg/Header"](stamp=T["builtin_interfaces/msg/Time"](sec=4, nanosec=5), frame_id="f"),
+        corners=[T["geometry_msgs/msg/Point"](x=float(i), y=0.0, z=-1.0) for i in range(2)],
+        few=[T[f"{pkg}/msg/Inner"](p=T[f"{pkg}/msg/Point"](x=6.0), ok=False)],
+        name="eight ch", small=np.array([7, 8], dtype=np.int32), c=65,
+    )
+    path = tmp_path / "custom.mcap"
+    with BagWriter(path) as bag:
+        bag.add_topic("/custom", type_name)
+        bag.write("/custom", bytes(store.serialize_cdr(msg, type_name)), 1)
+
+    def values(m) -> tuple:
+        return (list(m.data), m.inner.p.x, bool(m.inner.ok), m.header.stamp.sec, m.header.stamp.nanosec,
+                m.header.frame_id, [(p.x, p.z) for p in m.corners], [(i.p.x, bool(i.ok)) for i in m.few],
+                m.name, [int(x) for x in m.small], int(m.c))
+
+    want = ([1.5, -2.0], 3.0, True, 4, 5, "f", [(0.0, -1.0), (1.0, -1.0)], [(6.0, False)], "eight ch", [7, 8], 65)
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+
+    with open(path, "rb") as f:
+        decoded = [d for *_, d in make_reader(f, decoder_factories=[DecoderFactory()]).iter_decoded_messages()]
+    assert [values(d) for d in decoded] == [want]
+    with AnyReader([path]) as reader:
+        assert [values(reader.deserialize(raw, c.msgtype)) for c, _, raw in reader.messages()] == [want]
+
+
+def test_type_names_and_hashes(tmp_path):
+    from mcap.reader import make_reader
+
     assert parse_type_name("std_msgs/Float64MultiArray") == ("std_msgs", "msg", "Float64MultiArray")
     for bad in ("Float64MultiArray", "std_msgs/msg/", "a/b/c/d", "std_msgs/idl/X", "1pkg/X"):
         with pytest.raises(BagError):
             parse_type_name(bad)
     with pytest.raises(DefinitionNotFoundError):
-        full_message_definition("std_msgs/msg/NoSuchType")
+        find_definition("std_msgs/msg/NoSuchType")
     with pytest.raises(DefinitionNotFoundError):
-        full_message_definition("no_such_pkg_xyz/msg/X")
-    # the hash rclpy reports for a live publisher is the one from the installed description
-    assert type_description_hash("std_msgs/msg/Float64MultiArray").startswith("RIHS01_")
-    assert type_description_hash("std_msgs/msg/NoSuchType") == ""
+        find_definition("no_such_pkg_xyz/msg/X")
+    assert find_definition("std_msgs/msg/Float64MultiArray").type_hash.startswith("RIHS01_")
+    # a type without definition, recorded with an empty schema (as the recorder does): no hash
+    with BagWriter(tmp_path / "x.mcap") as bag:
+        with pytest.raises(DefinitionNotFoundError):
+            bag.add_topic("/x", "std_msgs/msg/NoSuchType")
+        bag.add_topic("/x", "std_msgs/msg/NoSuchType", message_definition="")
+    with open(tmp_path / "x.mcap", "rb") as f:
+        channels = list(make_reader(f).get_summary().channels.values())
+    assert [ch.metadata["topic_type_hash"] for ch in channels] == [""]
 
 
 def test_qos_yaml_parses_back_in_rosbags_with_the_same_policies():
@@ -229,6 +391,12 @@ def test_qos_yaml_parses_back_in_rosbags_with_the_same_policies():
     assert (a.deadline.sec, a.deadline.nsec) == (1, 5)
     assert b.history == QosHistory.UNKNOWN and b.reliability == QosReliability.RELIABLE
     assert qos_profiles_yaml([]) == ""
+    # and back, as recovery reads it
+    assert parse_qos_profiles(text) == [QosPolicy.from_profile(profile), QosPolicy(history="unknown", depth=0)]
+    assert parse_qos_profiles("") == []
+    for bad in ("history: keep_last", "- history: keep_last\n  depth: 1", "[1, 2]", "- {"):
+        with pytest.raises(BagError):
+            parse_qos_profiles(bad)
 
 
 # --------------------------------------------------------------------------- writer
@@ -383,7 +551,7 @@ def test_recorder_in_process_records_every_message_as_published(ros_context, exe
     assert [(q["reliability"], q["durability"]) for q in qos[c.REFERENCE_TOPIC]] == [("reliable", "transient_local")]
     assert [q["durability"] for q in qos[c.JOINT_STATES_TOPIC]] == ["volatile"]
     hashes = {ch.topic: ch.metadata["topic_type_hash"] for ch in summary.channels.values()}
-    assert hashes[c.JOINT_STATES_TOPIC] == type_description_hash("sensor_msgs/msg/JointState")
+    assert hashes[c.JOINT_STATES_TOPIC] == find_definition("sensor_msgs/msg/JointState").type_hash
     # one chunk at least per per-trial message: the trial boundaries are chunk boundaries
     assert summary.statistics.chunk_count >= 3 * 3
 

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 import ilc_qp_ros_msgs_py as c
-from ilc_qp_ros.mcap_writer import BagError, BagWriter
+from ilc_qp_ros.bag import BagError, BagWriter
 from ilc_qp_ros.report import draw_torque, draw_trajectories, main, read_bag, summarize
 
 P = 30          # reference samples per trial

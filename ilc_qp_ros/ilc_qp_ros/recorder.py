@@ -4,8 +4,8 @@ Run it as ``ros2 run ilc_qp_ros trial_recorder --ros-args -p output:=bags/demo``
 console script ``trial_recorder``). It subscribes, with the QoS of the topic contract,
 to the reference and the desired trajectory (both latched, so a late start still gets
 the latest), the joint states, the per-trial record of the plant and the diagnostics,
-and writes what arrives, byte for byte as received, with :class:`~.mcap_writer.BagWriter`
-(the layout rosbag2's MCAP storage plugin writes; see :mod:`ilc_qp_ros.mcap_writer`).
+and writes what arrives, byte for byte as received, with :class:`~.bag.BagWriter`
+(the layout rosbag2's MCAP storage plugin writes; see :mod:`ilc_qp_ros.bag`).
 
 - ``output`` naming a folder (``bags/demo``) writes ``bags/demo/demo.mcap`` and, on
   exit, ``bags/demo/metadata.yaml`` (``ros2 bag info bags/demo`` then works);
@@ -17,8 +17,8 @@ and writes what arrives, byte for byte as received, with :class:`~.mcap_writer.B
   0.2 s in the traffic. A recorder killed outright (SIGKILL) so leaves a file holding
   every trial record that arrived (the record carries the whole trial: outputs,
   applied and demanded torque, saturation), readable by a streaming reader
-  (:func:`~.mcap_writer.iter_records`, and ``ilc_report``);
-  :func:`~.mcap_writer.recover` turns it into a finished file. Joint-state samples
+  (:class:`~.bag.BagReader`, and ``ilc_report``);
+  :func:`~.bag.recover` turns it into a finished file. Joint-state samples
   taken after a trial's record (the executor interleaves topics) go into the next chunk.
 - Ctrl-C (SIGINT) and SIGTERM end the recording cleanly: the summary section and
   ``metadata.yaml`` are written and the process exits with status 0.
@@ -42,7 +42,7 @@ from rcl_interfaces.msg import IntegerRange, ParameterDescriptor
 from ilc_qp_ros_msgs_py import topics as contract
 from ilc_qp_ros_msgs_py.cli import print_usage, wants_help
 
-from .mcap_writer import BagError, BagWriter, DefinitionNotFoundError, QosPolicy, compressions_available, type_name_of
+from .bag import BagError, BagWriter, DefinitionNotFoundError, QosPolicy, compressions_available, type_name_of
 
 __all__ = ["TrialRecorder", "main", "resolve_output"]
 

@@ -44,7 +44,7 @@ from typing import Any, Iterable, Sequence
 import numpy as np
 import yaml
 
-from .mcap_writer import BagError, iter_records
+from .bag import BagError, BagReader
 
 __all__ = [
     "BagContents",
@@ -171,13 +171,10 @@ def read_bag(bag: str | Path, *, torque_limits: tuple[float, float] | None = Non
         BagError: no such bag, not MCAP, or no per-trial record in it.
     """
     import ilc_qp_ros_msgs_py as c
-    from mcap.records import Channel, Footer, Message, Schema
     from rclpy.serialization import deserialize_message
 
     path = find_bag_file(bag)
     out = BagContents(path=path, complete=False)
-    schemas: dict[int, Schema] = {}
-    channels: dict[int, Channel] = {}
     classes: dict[int, type | None] = {}
     references: dict[int, np.ndarray] = {}
     diagnostics: dict[int, Any] = {}
@@ -190,52 +187,47 @@ def read_bag(bag: str | Path, *, torque_limits: tuple[float, float] | None = Non
         c.DIAGNOSTICS_TOPIC: _learning_diagnostics,
         c.JOINT_STATES_TOPIC: c.decode_joint_state,
     }
-    for record in iter_records(path):
-        if isinstance(record, Schema):
-            schemas[record.id] = record
-        elif isinstance(record, Channel):
-            channels[record.id] = record
-        elif isinstance(record, Footer):
-            out.complete = True
-        elif isinstance(record, Message):
-            channel = channels.get(record.channel_id)
-            if channel is None or channel.topic not in decoders:
-                continue
-            out.message_counts[channel.topic] = out.message_counts.get(channel.topic, 0) + 1
-            if record.channel_id not in classes:
-                schema = schemas.get(channel.schema_id)
-                try:
-                    classes[record.channel_id] = _message_class(schema.name) if schema else None
-                except (ImportError, AttributeError, ValueError):
-                    classes[record.channel_id] = None
-                    out.warnings.append(f"{channel.topic}: message type {schema.name if schema else '?'} not installed")
-            cls = classes[record.channel_id]
-            if cls is None:
-                continue
+    reader = BagReader(path)
+    for item in reader:
+        topic, record = item.topic, item.message
+        if topic not in decoders:
+            continue
+        out.message_counts[topic] = out.message_counts.get(topic, 0) + 1
+        if record.channel_id not in classes:
+            schema = item.schema
             try:
-                decoded = decoders[channel.topic](deserialize_message(record.data, cls))
-            except (c.ContractError, TypeError) as exc:
-                if len(out.warnings) < 50:
-                    out.warnings.append(f"{channel.topic} at {record.log_time} ns: {exc}")
-                continue
-            if decoded is None:  # another status on /diagnostics (input refusals, other nodes)
-                continue
-            if channel.topic == c.TRIAL_RECORD_TOPIC:
-                previous = records.get(decoded.reference_index)
-                records[decoded.reference_index] = Trial(
-                    decoded.reference_index, decoded.position, decoded.applied_torque,
-                    decoded.demanded_torque, decoded.saturated,
-                    records=1 + (previous.records if previous else 0),
-                )
-            elif channel.topic == c.REFERENCE_TOPIC:
-                references[decoded.trial_index] = decoded.values.reshape(-1, decoded.channels)
-            elif channel.topic == c.DESIRED_TOPIC:
-                out.desired = decoded.values.reshape(-1, decoded.channels)
-                out.desired_first = decoded.trial_index
-            elif channel.topic == c.DIAGNOSTICS_TOPIC:
-                diagnostics[decoded.trial] = decoded
-            else:
-                stamps.append(decoded.stamp_ns)
+                classes[record.channel_id] = _message_class(schema.name) if schema else None
+            except (ImportError, AttributeError, ValueError):
+                classes[record.channel_id] = None
+                out.warnings.append(f"{topic}: message type {schema.name if schema else '?'} not installed")
+        cls = classes[record.channel_id]
+        if cls is None:
+            continue
+        try:
+            decoded = decoders[topic](deserialize_message(record.data, cls))
+        except (c.ContractError, TypeError) as exc:
+            if len(out.warnings) < 50:
+                out.warnings.append(f"{topic} at {record.log_time} ns: {exc}")
+            continue
+        if decoded is None:  # another status on /diagnostics (input refusals, other nodes)
+            continue
+        if topic == c.TRIAL_RECORD_TOPIC:
+            previous = records.get(decoded.reference_index)
+            records[decoded.reference_index] = Trial(
+                decoded.reference_index, decoded.position, decoded.applied_torque,
+                decoded.demanded_torque, decoded.saturated,
+                records=1 + (previous.records if previous else 0),
+            )
+        elif topic == c.REFERENCE_TOPIC:
+            references[decoded.trial_index] = decoded.values.reshape(-1, decoded.channels)
+        elif topic == c.DESIRED_TOPIC:
+            out.desired = decoded.values.reshape(-1, decoded.channels)
+            out.desired_first = decoded.trial_index
+        elif topic == c.DIAGNOSTICS_TOPIC:
+            diagnostics[decoded.trial] = decoded
+        else:
+            stamps.append(decoded.stamp_ns)
+    out.complete = reader.complete
     if not records:
         raise BagError(f"{path}: no valid per-trial record on {c.TRIAL_RECORD_TOPIC}"
                        + (f" ({out.warnings[0]})" if out.warnings else ""))
