@@ -265,6 +265,20 @@ def test_hashes_equal_rosidls_for_every_installed_type_from_either_source():
     assert get_typestore(Stores.ROS2_JAZZY).hash_rihs01("std_msgs/msg/Char") != installed["std_msgs/msg/Char"]
 
 
+def test_an_unmatched_hash_without_installed_files_keeps_the_typestore_definition(monkeypatch):
+    from ilc_qp_ros.bag import definitions
+
+    def not_installed(type_name):
+        raise DefinitionNotFoundError(f"{type_name} not installed")
+
+    monkeypatch.setattr(definitions, "_interface_file", not_installed)
+    other = "RIHS01_" + "1" * 64
+    found = find_definition("std_msgs/msg/Float64MultiArray", other)
+    assert found.source == FROM_TYPESTORE and found == find_definition("std_msgs/msg/Float64MultiArray")
+    with pytest.raises(DefinitionNotFoundError, match="not installed"):
+        find_definition("nav_msgs/msg/Goals", other)  # neither source has it
+
+
 def test_hashes_are_what_rclpy_publishers_announce(ros_context, executor):
     """For every recorded type (and a char type, and one the typestore lacks)."""
     import rclpy

@@ -37,7 +37,6 @@ from __future__ import annotations
 from .definitions import (
     MessageDefinition,
     find_definition,
-    find_interface_file,
     parse_type_name,
     type_name_of,
 )
@@ -60,7 +59,6 @@ __all__ = [
     "bag_metadata",
     "compressions_available",
     "find_definition",
-    "find_interface_file",
     "iter_records",
     "parse_qos_profiles",
     "parse_type_name",

@@ -31,9 +31,10 @@ import sys
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
+from typing import Any, Callable, cast
 
 from rosbags.interfaces import Nodetype
-from rosbags.interfaces.typing import FieldDesc, Typesdict
+from rosbags.interfaces.typing import Constdefs, Fielddefs, FieldDesc, Typesdict
 from rosbags.typesys import Stores, TypesysError, get_types_from_msg, get_typestore
 from rosbags.typesys.store import Typestore
 
@@ -44,7 +45,6 @@ __all__ = [
     "FROM_TYPESTORE",
     "MessageDefinition",
     "find_definition",
-    "find_interface_file",
     "parse_type_name",
     "type_name_of",
 ]
@@ -110,8 +110,8 @@ def find_definition(type_name: str, type_hash: str | None = None) -> MessageDefi
     Args:
         type_hash: the hash the topic's publishers announce, if known. The typestore's
             definition is used only when its hash is this one; else the installed files'.
-            When neither matches, the installed files' definition is returned (its
-            ``type_hash`` is then its own, not ``type_hash``).
+            When neither matches, the installed files' definition is returned (the
+            typestore's if no files are installed); its ``type_hash`` is its own.
 
     Raises:
         BagError: the type name is malformed.
@@ -125,11 +125,17 @@ def find_definition(type_name: str, type_hash: str | None = None) -> MessageDefi
 @lru_cache(maxsize=256)
 def _find_definition(type_name: str, type_hash: str | None) -> MessageDefinition:
     store = _jazzy_typestore()
+    found = None
     if type_name in store.fielddefs:
         found = _definition(store, type_name, FROM_TYPESTORE)
         if type_hash is None or found.type_hash == type_hash:
             return found
-    return _definition(_installed_typestore(type_name), type_name, FROM_INSTALLED_FILES)
+    try:
+        return _definition(_installed_typestore(type_name), type_name, FROM_INSTALLED_FILES)
+    except DefinitionNotFoundError:
+        if found is None:
+            raise
+        return found  # the typestore's, not matching the announced hash, is all there is
 
 
 @lru_cache(maxsize=1)
@@ -144,36 +150,42 @@ def _definition(store: Typestore, type_name: str, source: str) -> MessageDefinit
 
 def _nested_type(desc: FieldDesc) -> str | None:
     """The message type a field holds (itself or as array/sequence elements), or None."""
-    kind, arg = desc
+    kind, arg = cast("tuple[Nodetype, Any]", desc)
     if kind in (Nodetype.ARRAY, Nodetype.SEQUENCE):
-        kind, arg = arg[0]  # type: ignore[index, misc]
-    return arg if kind == Nodetype.NAME else None  # type: ignore[return-value]
+        kind, arg = arg[0]
+    return str(arg) if kind == Nodetype.NAME else None
 
 
 def _char_as_uint8(desc: FieldDesc) -> FieldDesc:
     """The field with a ``.msg`` ``char`` written as ``uint8``, as rosidl hashes it."""
-    kind, arg = desc
-    if kind == Nodetype.BASE and arg[0] == "char":  # type: ignore[index]
-        return (Nodetype.BASE, ("uint8", arg[1]))  # type: ignore[index]
+    kind, arg = cast("tuple[Nodetype, Any]", desc)
+    if kind == Nodetype.BASE and arg[0] == "char":
+        return (Nodetype.BASE, ("uint8", arg[1]))
     if kind in (Nodetype.ARRAY, Nodetype.SEQUENCE):
-        element, size = arg  # type: ignore[misc]
-        return (kind, (_char_as_uint8(element), size))  # type: ignore[return-value]
+        element, size = arg
+        return cast(FieldDesc, (kind, (_char_as_uint8(element), size)))
     return desc
+
+
+def _type_tree(type_name: str, definition_of: Callable[[str], tuple[Constdefs, Fielddefs]]) -> Typesdict:
+    """``type_name`` and every type it uses (recursively), each with ``definition_of(name)``."""
+    tree: Typesdict = {}
+    pending = [type_name]
+    while pending:
+        name = pending.pop()
+        if name not in tree:
+            tree[name] = definition_of(name)
+            pending.extend(n for _, desc in tree[name][1] if (n := _nested_type(desc)) is not None)
+    return tree
 
 
 def _rihs01(store: Typestore, type_name: str) -> str:
     """RIHS01 hash of ``type_name`` in ``store``, with ``char`` fields hashed as rosidl does."""
-    as_hashed: Typesdict = {}
-    pending = [type_name]
-    while pending:
-        name = pending.pop()
-        if name in as_hashed:
-            continue
-        consts, fields = store.fielddefs[name]
-        as_hashed[name] = (consts, [(field, _char_as_uint8(desc)) for field, desc in fields])
-        pending.extend(n for _, desc in fields if (n := _nested_type(desc)) is not None)
     hashing = Typestore()
-    hashing.register(as_hashed)
+    hashing.register({
+        name: (consts, [(field, _char_as_uint8(desc)) for field, desc in fields])
+        for name, (consts, fields) in _type_tree(type_name, store.fielddefs.__getitem__).items()
+    })
     return hashing.hash_rihs01(type_name)
 
 
@@ -200,35 +212,30 @@ def _share_directory(package: str) -> Path:
     )
 
 
-def find_interface_file(type_name: str, extension: str = ".msg") -> Path:
-    """Path of the installed definition file of ``type_name`` (``.msg``, or ``.json`` etc.).
+def _interface_file(type_name: str) -> Path:
+    """Path of the installed ``.msg`` file of ``type_name`` (``pkg/msg/Type``).
 
     Raises:
-        BagError: the type name is malformed.
         DefinitionNotFoundError: the package or the file is not installed.
     """
-    package, kind, name = parse_type_name(type_name)
-    path = _share_directory(package) / kind / f"{name}{extension}"
+    package, kind, name = type_name.split("/")
+    path = _share_directory(package) / kind / f"{name}.msg"
     if not path.is_file():
-        raise DefinitionNotFoundError(f"no {extension} definition for {type_name!r}: {path} does not exist")
+        raise DefinitionNotFoundError(f"no .msg definition for {type_name!r}: {path} does not exist")
     return path
+
+
+def _parse_installed(type_name: str) -> tuple[Constdefs, Fielddefs]:
+    """Constants and fields of ``type_name`` from its installed ``.msg`` file."""
+    path = _interface_file(type_name)
+    try:
+        return get_types_from_msg(path.read_text(encoding="utf-8"), type_name)[type_name]
+    except TypesysError as exc:
+        raise DefinitionNotFoundError(f"{path} (definition of {type_name!r}) cannot be parsed: {exc}") from None
 
 
 def _installed_typestore(type_name: str) -> Typestore:
     """A typestore of ``type_name`` and every type it uses, all parsed from installed files."""
-    types: Typesdict = {}
-    pending = [type_name]
-    while pending:
-        name = pending.pop()
-        if name in types:
-            continue
-        path = find_interface_file(name)
-        try:
-            parsed = get_types_from_msg(path.read_text(encoding="utf-8"), name)
-        except TypesysError as exc:
-            raise DefinitionNotFoundError(f"{path} (definition of {name!r}) cannot be parsed: {exc}") from None
-        types.update(parsed)
-        pending.extend(n for _, desc in parsed[name][1] if (n := _nested_type(desc)) is not None)
     store = Typestore()
-    store.register(types)
+    store.register(_type_tree(type_name, _parse_installed))
     return store
