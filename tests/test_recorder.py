@@ -23,6 +23,7 @@ from hypothesis import strategies as st
 import ros_helpers
 from ilc_qp_ros.bag import (
     BagError,
+    BagReader,
     BagWriter,
     DefinitionNotFoundError,
     QosPolicy,
@@ -523,6 +524,28 @@ def test_a_file_cut_anywhere_yields_every_flushed_trial(tmp_path_factory, cut):
     if n < len(data):
         with pytest.raises(BagError, match="ends early"):
             list(iter_records(cut_path, strict=True))
+    # the reader the report and recovery use: the same messages, each with its channel
+    reader = BagReader(cut_path)
+    items = list(reader)
+    assert [(i.message.log_time, i.message.data) for i in items] == [(m.log_time, m.data) for m in got]
+    assert [i.topic for i in items] == [topics[m.channel_id] for m in got]
+    assert all(i.schema is not None and i.schema.id == i.channel.schema_id for i in items)
+    assert reader.complete == (n >= len(data) - 8)  # only the closing magic bytes may be missing
+
+
+def test_reader_refuses_a_message_on_a_channel_never_defined(tmp_path):
+    """A malformed file (no writer of a bag does this), not a file cut short."""
+    from mcap.writer import Writer
+
+    path = tmp_path / "orphan.mcap"
+    with open(path, "wb") as f:
+        writer = Writer(f, use_chunking=False)
+        writer.start(profile="ros2")
+        writer.add_message(channel_id=7, log_time=1, data=b"\x00\x01\x00\x00", publish_time=1)
+        writer.finish()
+    assert sum(1 for _ in iter_records(path)) > 0
+    with pytest.raises(BagError, match="unknown channel 7"):
+        list(BagReader(path))
 
 
 # --------------------------------------------------------------------------- the node
