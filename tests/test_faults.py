@@ -241,6 +241,7 @@ def test_the_recorder_killed_at_random_moments_leaves_readable_bags(loop_factory
         loop.pause(rng.uniform(0.05, 1.2))
         os.killpg(proc.pid, sig)
         code = proc.wait(timeout=15)
+        loop.pause(0.3)  # the observer too gets the records the recorder got just before the signal
         log = processes.log(name)
         assert code == (0 if sig == signal.SIGTERM else -signal.SIGKILL), log
         written = log.count("written (")
