@@ -182,7 +182,7 @@ def _read_bag(path: Path, complete: bool, tmp: Path) -> tuple[list, int]:
     from mcap_ros2.decoder import DecoderFactory
     from rosbags.highlevel import AnyReader
 
-    from ilc_qp_ros.mcap_writer import recover
+    from ilc_qp_ros.bag import recover
 
     raw = 0  # trial records an independent streaming reader finds in the file as it is
     channels: dict[int, str] = {}
@@ -243,6 +243,7 @@ def test_the_recorder_killed_at_random_moments_leaves_readable_bags(loop_factory
         loop.pause(rng.uniform(0.05, 1.2))
         os.killpg(proc.pid, sig)
         code = proc.wait(timeout=15)
+        loop.pause(0.3)  # the observer too gets the records the recorder got just before the signal
         log = processes.log(name)
         assert code == (0 if sig == signal.SIGTERM else -signal.SIGKILL), log
         written = log.count("written (")
