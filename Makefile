@@ -1,9 +1,9 @@
 # ilc_qp_ros: one command for the main job, one for the tests. Each sets itself up.
-#   make demo [SCENARIO=feasible|feasible-unconstrained|infeasible|contraction|isometry]
+#   make demo [SCENARIO=feasible|feasible-unconstrained|infeasible|contraction|isometry] [DEMO_OUT=dir]
 #   make test
 #   make paper   (Figs. 2-4 of the paper through the ROS nodes)
 #   make bench   (solver benchmarks -> bench/results.json)
-#   make soak    (1,000 trials, memory and time per trial over time)
+#   make soak    (10,000 trials at full speed with a recorder: stalls, memory, time per trial)
 # Every ROS process runs with ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST and a domain id
 # (see tools/rosenv.sh); set ROS_AUTOMATIC_DISCOVERY_RANGE=SUBNET yourself to span machines.
 
@@ -39,7 +39,7 @@ test: $(VENV)/.pkgs
 	$(RUN) $(VENV)/bin/python -m pytest tests
 
 demo: $(VENV)/.pkgs
-	$(RUN) $(VENV)/bin/python tools/demo.py --scenario $(SCENARIO)
+	$(RUN) $(VENV)/bin/python tools/demo.py --scenario $(SCENARIO) $(if $(DEMO_OUT),--out $(DEMO_OUT))
 
 paper: $(VENV)/.pkgs
 	$(RUN) $(VENV)/bin/python tools/paper.py --docs docs/figures

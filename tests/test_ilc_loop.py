@@ -52,7 +52,8 @@ class Wire:
         self.desired = None
         self.node.create_subscription(Float64MultiArray, REFERENCE_TOPIC, self._ref, reference_qos())
         self.node.create_subscription(Float64MultiArray, DESIRED_TOPIC, self._des, desired_qos())
-        self.node.create_subscription(Float64MultiArray, TRIAL_RECORD_TOPIC, self._rec, trial_record_qos())
+        self.record_sub = self.node.create_subscription(Float64MultiArray, TRIAL_RECORD_TOPIC, self._rec,
+                                                        trial_record_qos(100))
 
     def _ref(self, m):
         r = decode_reference(m)
@@ -172,6 +173,8 @@ def test_two_real_processes_learn(processes, ros_context):
     wire = Wire(ros_context)
     ex = ros_helpers.make_executor(ros_context, [wire.node])
     processes.start("plant", exe("sim_plant", "sim_plant_node"))
+    # the observer matched to the plant's records before the loop starts (12 trials take 0.1 s)
+    assert ros_helpers.spin_until(ex, lambda: wire.record_sub.get_publisher_count() >= 1, 60.0, "wire matched")
     processes.start("ilc", exe("ilc_qp_ros", "ilc_node") + ["--ros-args", "-p", "max_trials:=12"])
     res = ros_helpers.spin_until(ex, lambda: len({r.reference_index for r in wire.records}) >= 12
                                  and wire.desired is not None, 90.0, "12 trials from two processes")

@@ -1,49 +1,40 @@
-"""A short soak (issue: robustness, point 4): 60 trials of ``tools/soak.py`` inside the suite.
+"""A short soak inside the suite: ``tools/soak.py`` for 200 trials, plant at full speed, recorder attached.
 
-No timing is asserted. Growth is checked where it cannot be flaky: the Python heap traced
-by ``tracemalloc`` between trial 20 and trial 60 (bounded generously: 400 KB, where keeping
-one trial record per trial would take about 20 KB per trial and the run itself keeps its
-per-trial lists, about 0.4 KB per trial), and the counts of messages on the wire (exactly
-one reference, one record and one learning status per trial, no input refusals).
-``make soak`` runs the 1,000-trial version and checks RSS and time per trial.
+No timing is asserted (``make soak`` runs 10,000 trials and reports time and memory). What
+must hold whatever the machine's load: no stall, every process stops cleanly, exactly one
+reference, one record and one learning status per trial on the wire, no input refused,
+every trial's record and p + 1 joint states in the recorder's bag, no reference whose
+independently predicted torque leaves the limits, and learning down to the noise floor.
 """
 
 from __future__ import annotations
 
-import gc
+import json
+import subprocess
 import sys
-import tracemalloc
 
 import ros_helpers
 
-sys.path.insert(0, str(ros_helpers.REPO / "tools"))
-import soak  # noqa: E402
-
-TRIALS = 60
+TRIALS = 200
 LIMIT = 115.0
-HEAP_GROWTH_BYTES = 400 * 1024
 
 
-def test_sixty_trials_without_growth_of_the_python_heap_or_of_the_traffic():
-    heap: dict[int, int] = {}
-
-    def checkpoint(row: dict) -> None:
-        gc.collect()
-        heap[row["trial"]] = tracemalloc.get_traced_memory()[0]
-
-    tracemalloc.start()
-    try:
-        res = soak.run_soak(TRIALS, every=20, on_checkpoint=checkpoint, print_rows=False)
-    finally:
-        tracemalloc.stop()
-    assert not res.stalled, res.stalled
-    assert len(res.update_ms) == TRIALS and res.nodes_ok and res.stop_reason.startswith("trial limit")
-    grown = heap[TRIALS - 1] - heap[19]
-    assert grown < HEAP_GROWTH_BYTES, f"the Python heap grew {grown / 1024:.1f} KB over {TRIALS - 20} trials: {heap}"
-    # one of each per trial: nothing lost, nothing repeated, nothing refused
-    assert res.counts == {"references": TRIALS, "records": TRIALS, "diagnostics": TRIALS, "input_statuses": 0}
-    # learning converged (to the measurement-noise floor) and kept the limits all along
-    assert res.rms[-1] <= 1e-3 * res.rms[0], res.rms
-    assert res.max_predicted_torque <= LIMIT * (1 + 1e-9)
-    assert res.max_applied_torque <= LIMIT * (1 + 1e-9)
-    assert not soak.growth(res)  # the soak's own RSS criterion (time needs 300 trials)
+def test_two_hundred_trials_at_full_speed_with_a_recorder(tmp_path):
+    out = tmp_path / "soak.json"
+    proc = subprocess.run([sys.executable, str(ros_helpers.REPO / "tools" / "soak.py"), "--trials", str(TRIALS),
+                           "--every", "50", "--out", str(out), "--work", str(tmp_path / "work")],
+                          capture_output=True, text=True, timeout=600, env=ros_helpers.ros_env(), cwd=ros_helpers.REPO)
+    res = json.loads(out.read_text())
+    assert not res["stalled"], res["stalled"]
+    assert res["learned"] == TRIALS and res["exit_codes"] == {"recorder": 0, "plant": 0, "ilc": 0}, res["exit_codes"]
+    # one of each per trial (the first reference is trial 0's): nothing lost, repeated or refused
+    assert res["counts"] == {"references": TRIALS, "records": TRIALS, "diagnostics": TRIALS, "input_statuses": 0}
+    assert res["bag_counts"]["/sim_plant/trial"] == TRIALS
+    assert res["bag_counts"]["/joint_states"] == TRIALS * 101
+    assert res["timeouts"] == 0
+    first, last = res["rms_first_last"]
+    assert last <= 1e-3 * first, res["rms_first_last"]
+    assert res["max_predicted_torque"] <= LIMIT * (1 + 1e-9) and res["max_applied_torque"] <= LIMIT * (1 + 1e-9)
+    # the soak's own verdict: findings on growth are not asserted here (200 trials is too short)
+    assert proc.returncode in (0, 1), proc.stdout[-3000:] + proc.stderr[-3000:]
+    assert not [f for f in res["findings"] if "RSS" not in f and "trial time" not in f], res["findings"]

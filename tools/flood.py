@@ -201,10 +201,11 @@ def main(argv: list[str] | None = None) -> int:
                 flood.discover()
                 next_discovery = now + 1.0
             due = int((now - t0) * a.rate) - sent
-            for _ in range(min(due, 200)):
-                flood.publish_one()
-            sent += max(0, min(due, 200)) if flood.pubs else due
-            ex.spin_once(timeout_sec=0.002)
+            if flood.pubs:
+                for _ in range(due):
+                    flood.publish_one()
+            sent += due
+            ex.spin_once(timeout_sec=0.001)
         elapsed = time.monotonic() - t0
         total = sum(flood.sent.values())
         print(f"flooder: {total} messages in {elapsed:.1f} s ({total / max(elapsed, 1e-9):.0f}/s) on "

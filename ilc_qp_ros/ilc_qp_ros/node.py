@@ -306,6 +306,7 @@ class IlcNode(Node):
                 self._publish_reference()
 
     def _learn(self, rec) -> None:
+        t0 = time.perf_counter()
         d = self.design
         y = rec.position[1:].reshape(-1)
         # torque_base model: the limits bind the model's prediction Pz r + z_free (learner.predict);
@@ -340,7 +341,8 @@ class IlcNode(Node):
         lo, hi = d.u_limits
         extra = {"learning": "stopped" if stop else "on", "law": self.settings.law,
                  "constrained": str(self.settings.constrained).lower(), "reference_index": str(trial),
-                 "torque_lower": repr(lo), "torque_upper": repr(hi)}
+                 "torque_lower": repr(lo), "torque_upper": repr(hi),
+                 "update_ms": f"{1e3 * (time.perf_counter() - t0):.4f}"}
         if self._closing:
             return
         self._publish_diag(TrialDiagnostics(trial, rms_kept, rms_all, applied, demanded, saturated, status, iters,

@@ -1,0 +1,148 @@
+"""Liveness: no single late, lost or early message stops the loop, and no sample is lost.
+
+- The race that stalled the loop (a fast plant's record for the next reference arriving
+  before the solver thread had marked the update done) is widened deterministically: a hook
+  sleeps on the solver thread right after the next reference went out. Every such window
+  must see the plant's record arrive and be accepted, and the loop must go on.
+- A record that never comes (the plant runs the trial, the record is lost) is recovered by
+  the automatic record timeout (3 p T + 2 s), which republishes the reference under the
+  next index; the plant runs it and learning continues.
+- At full speed with a subscriber using the contract's joint-state QoS, every sample of
+  every trial arrives (the plant paces the stream and waits for acknowledgements).
+"""
+
+from __future__ import annotations
+
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from rclpy.parameter import Parameter
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray
+
+import ros_helpers
+from ilc_qp_ros.node import IlcNode, auto_record_timeout
+from ilc_qp_ros_msgs_py import (
+    JOINT_STATES_TOPIC,
+    REFERENCE_TOPIC,
+    TRIAL_RECORD_TOPIC,
+    TrialRecord,
+    decode_reference,
+    encode_trial_record,
+    joint_states_qos,
+    reference_qos,
+    trial_record_qos,
+)
+from sim_plant.node import SimPlantNode
+from sim_plant.params import PlantParams
+from sim_plant.physics import Plant
+
+
+def _spin(ex, cond, what, timeout=60.0):
+    res = ros_helpers.spin_until(ex, cond, timeout, what)
+    assert res, str(res)
+
+
+def test_a_record_that_arrives_while_the_solver_thread_is_still_busy_is_learned_from(ros_context):
+    """The deterministic version of the stall at trials 1,223 and 10,173 of a long run."""
+    windows: list[bool] = []
+    holder: dict[str, IlcNode] = {}
+
+    def widen() -> None:  # runs on the solver thread, right after the next reference went out
+        ilc = holder["ilc"]
+        deadline = time.monotonic() + 2.0
+        while time.monotonic() < deadline and ilc._jobs.qsize() == 0 and not ilc.supervisor.stopped:
+            time.sleep(0.005)
+        windows.append(ilc._jobs.qsize() >= 1)  # the plant's record came and was accepted meanwhile
+
+    trials = 8
+    ilc = IlcNode(hooks={"after_publish": widen}, context=ros_context, parameter_overrides=[
+        Parameter("max_trials", value=trials), Parameter("start_delay", value=0.0)])
+    holder["ilc"] = ros_helpers.track(ros_context, ilc)
+    plant = ros_helpers.track(ros_context, SimPlantNode(context=ros_context))
+    ex = ros_helpers.make_executor(ros_context, [ilc, plant])
+    try:
+        _spin(ex, lambda: len(ilc.supervisor.history) >= trials, f"{trials} trials learned")
+    finally:
+        ex.shutdown()
+    # every window but the last (after the stop no reference goes out) held an accepted record
+    assert len(windows) >= trials - 1 and all(windows[: trials - 1]), windows
+    assert ilc.refused.get("stale", 0) == 0 and ilc.timeouts == 0, ilc.refused
+    assert ilc.supervisor.history[-1] < 1e-3 * ilc.supervisor.history[0]
+
+
+class LossyPlant:
+    """Runs every reference on the simulated plant; drops the records of the indices in ``drop``."""
+
+    def __init__(self, context, drop: set[int]) -> None:
+        import rclpy
+
+        self.node = rclpy.create_node("lossy_plant", context=context)
+        self.plant = Plant(PlantParams())
+        self.drop, self.ran, self.sent = set(drop), [], []
+        self.last = -1
+        self.pub = self.node.create_publisher(Float64MultiArray, TRIAL_RECORD_TOPIC, trial_record_qos())
+        self.node.create_subscription(Float64MultiArray, REFERENCE_TOPIC, self._on_ref, reference_qos(100))
+
+    def _on_ref(self, msg) -> None:
+        ref = decode_reference(msg)
+        if ref.trial_index <= self.last:
+            return
+        self.last = ref.trial_index
+        res = self.plant.run_trial(ref.values)
+        self.ran.append(ref.trial_index)
+        if ref.trial_index in self.drop:
+            return
+        self.sent.append(ref.trial_index)
+        self.pub.publish(encode_trial_record(TrialRecord(ref.trial_index, len(self.ran), res.measured, res.velocity,
+                                                         res.applied_torque, res.demanded_torque,
+                                                         res.saturated.astype(float))))
+
+
+def test_a_lost_record_is_recovered_by_the_automatic_record_timeout(ros_context):
+    assert auto_record_timeout(100, 0.01) == pytest.approx(5.0)
+    ilc = ros_helpers.track(ros_context, IlcNode(context=ros_context, parameter_overrides=[
+        Parameter("max_trials", value=6), Parameter("start_delay", value=0.0)]))
+    assert ilc.record_timeout == pytest.approx(5.0)  # the default: automatic
+    plant = LossyPlant(ros_context, drop={2})
+    ros_helpers.track(ros_context, plant.node)
+    ex = ros_helpers.make_executor(ros_context, [ilc, plant.node])
+    try:
+        _spin(ex, lambda: len(ilc.supervisor.history) >= 6, "six trials learned despite a lost record", 60.0)
+    finally:
+        ex.shutdown()
+    assert plant.ran[:4] == [0, 1, 2, 3] and 2 not in plant.sent
+    assert ilc.timeouts == 1 and ilc.refused.get("timeout") == 1
+    # the reference of the lost trial ran again under index 3: learning lost nothing
+    h = ilc.supervisor.history
+    assert h[-1] < h[2] < h[0]
+
+
+def test_every_joint_state_reaches_a_subscriber_with_the_contract_qos_at_full_speed(ros_context, processes, tmp_path):
+    import rclpy
+    from ament_index_python.packages import get_package_prefix
+
+    trials, samples = 40, 101
+    node = ros_helpers.track(ros_context, rclpy.create_node("js_counter", context=ros_context))
+    got: list[int] = []
+    node.create_subscription(JointState, JOINT_STATES_TOPIC, lambda m: got.append(
+        m.header.stamp.sec * 10**9 + m.header.stamp.nanosec), joint_states_qos(samples))
+    records: list[int] = []
+    node.create_subscription(Float64MultiArray, TRIAL_RECORD_TOPIC, lambda m: records.append(1), trial_record_qos(100))
+    ex = ros_helpers.make_executor(ros_context, [node])
+    exe = lambda pkg, name: [sys.executable, str(Path(get_package_prefix(pkg)) / "lib" / pkg / name)]  # noqa: E731
+    processes.start("plant", exe("sim_plant", "sim_plant_node") + ["--ros-args", "-p", "wait_for_observers:=1"])
+    processes.start("ilc", exe("ilc_qp_ros", "ilc_node") + ["--ros-args", "-p", f"max_trials:={trials + 1}",
+                                                           "-p", "start_delay:=0.0"])
+    try:
+        _spin(ex, lambda: len(records) >= trials, f"{trials} trials", 120.0)
+        _spin(ex, lambda: len(got) >= trials * samples, "every joint state", 10.0)
+    finally:
+        ex.shutdown()
+    stamps = np.array(got[: trials * samples])
+    assert len(set(stamps.tolist())) == trials * samples  # each sample once, none lost, none repeated
+    assert np.all(np.diff(stamps) > 0)                     # in order
