@@ -4,10 +4,10 @@
 YAML), builds the closed loop and lifts it (``core.models``, ``core.lifting``), makes the
 desired trajectory (``core.trajectory``), the law (``core.laws``) and the learner
 (``core.learner``), projecting an infeasible first command onto the limits (Fig. 3).
-``Supervisor`` then watches the trials: it stops learning at the trial count or error
-tolerance, detects divergence (the error growing several trials in a row, as happens
-when the model is badly wrong) and keeps the best reference so far.
-``save_state`` / ``load_state`` persist the learning state so a restarted node resumes.
+``plausibility`` gives the bounds beyond which a trial record is refused.
+``build_supervisor`` makes the design's ``supervisor.Supervisor`` (stops, divergence,
+stalls, the best reference so far); ``save_state`` / ``load_state`` persist the learning
+state, its history included, so a restarted node resumes.
 """
 
 from __future__ import annotations
@@ -32,6 +32,7 @@ from .core.qp import SOLVERS as QP_SOLVERS
 from .core.sparse_law import SparseLiftedModel, SparseQuadraticCostILC
 from .core.trajectory import DesiredTrajectory, TrajectoryConfigError, from_config
 from .settings import CONDENSED_MAX_P, IlcSettings, SettingsError, load_model_params
+from .supervisor import Supervisor
 
 #: trajectory.kind optimal_rotation builds dense (p, 3, p) matrices: refused above this p.
 OPTIMAL_ROTATION_MAX_P = 2000
@@ -244,50 +245,13 @@ def plausibility(design: Design, settings: IlcSettings | None = None) -> Plausib
 # ------------------------------------------------------------------------------ supervision
 
 
-@dataclass
-class Supervisor:
-    """Decides when learning stops and remembers the best reference so far.
-
-    Args:
-        max_trials: stop after this many trials (0 = never).
-        error_tolerance: stop when the kept-sample RMS error is below this (0 = never), rad.
-        divergence_trials: stop when the error grew this many trials in a row (0 = never).
-    """
-
-    max_trials: int = 0
-    error_tolerance: float = 0.0
-    divergence_trials: int = 3
-    history: list[float] = field(default_factory=list)
-    best_rms: float = math.inf
-    best_reference: np.ndarray | None = None
-    best_trial: int = -1
-    stopped: str = ""
-    _growth: int = 0
-
-    def observe(self, trial: int, rms: float, reference: np.ndarray) -> str:
-        """Record trial ``trial``'s RMS error (its reference produced it); return a stop reason or ''."""
-        if self.history and rms > self.history[-1] * (1.0 + 1e-9):
-            self._growth += 1
-        else:
-            self._growth = 0
-        self.history.append(rms)
-        if rms < self.best_rms:
-            self.best_rms, self.best_reference, self.best_trial = rms, np.array(reference, copy=True), trial
-        if self.stopped:
-            return self.stopped
-        if self.divergence_trials and self._growth >= self.divergence_trials:
-            self.stopped = (f"diverging: the RMS error grew {self._growth} trials in a row "
-                            f"(to {rms:.3e} rad); keeping the best reference, from trial {self.best_trial} "
-                            f"(RMS {self.best_rms:.3e} rad)")
-        elif self.error_tolerance and rms < self.error_tolerance:
-            self.stopped = f"converged: RMS error {rms:.3e} rad below the tolerance {self.error_tolerance:.3e} rad"
-        elif self.max_trials and trial + 1 >= self.max_trials:
-            self.stopped = f"trial limit reached ({self.max_trials} trials)"
-        return self.stopped
-
-    @property
-    def diverged(self) -> bool:
-        return self.stopped.startswith("diverging")
+def build_supervisor(design: Design, settings: IlcSettings | None = None) -> Supervisor:
+    """The supervisor of this design (``supervisor.Supervisor``): the node's parameters, the
+    round-off part of the noise allowance from y*, and what the likely cause of a stall needs
+    (p, the torque limits when constrained, the kept samples)."""
+    return Supervisor.from_settings(settings or design.settings, design.learner.y_desired, p=design.p,
+                                    limits=design.u_limits if design.limits is not None else None,
+                                    kept=design.learner.deletion.row_mask)
 
 
 # ------------------------------------------------------------------------------ persistence

@@ -60,13 +60,15 @@ from ilc_qp_ros_msgs_py import (
 
 from ilc_qp_ros_msgs_py.cli import print_usage, wants_help
 
-from .design import Design, Supervisor, build_design, load_state, plausibility, save_state
+from .design import Design, build_design, build_supervisor, load_state, plausibility, save_state
 from .settings import IlcSettings, SettingsError
 
 #: Seconds between two log lines (and input diagnostics) of the same kind of refused input.
 LOG_PERIOD_S = 2.0
 #: Name of the DiagnosticStatus that reports refused input (the per-trial status is DIAGNOSTIC_NAME).
 INPUT_STATUS_NAME = "ilc_qp_ros: input"
+#: Name of the DiagnosticStatus that reports a stall of the error (WARN) and its end (OK).
+STALL_STATUS_NAME = "ilc_qp_ros: stall"
 
 
 def _descriptor(f) -> ParameterDescriptor:
@@ -108,8 +110,7 @@ class IlcNode(Node):
         self.design: Design = build_design(self.settings, search=self._share)
         for note in self.design.notes:
             self.get_logger().warning(note)
-        s = self.settings
-        self.supervisor = Supervisor(s.max_trials, s.error_tolerance, s.divergence_trials)
+        self.supervisor = build_supervisor(self.design)
         self._lock = threading.Lock()
         self._last_log: dict[str, float] = {}
         #: refused trial records by kind (malformed kinds, "implausible", "stale", "duplicate", "future", ...)
@@ -325,7 +326,10 @@ class IlcNode(Node):
         applied = float(np.max(np.abs(rec.applied_torque)))
         demanded = float(np.max(np.abs(rec.demanded_torque)))
         saturated = int(np.count_nonzero(rec.saturated))
-        stop = self.supervisor.observe(trial, rms_kept, self.reference)
+        verdict = self.supervisor.observe(trial, rms_kept, self.reference, self.learner.last_result, e)
+        stop = verdict.stop
+        if verdict.new_stall or verdict.stall_over:
+            self._report_stall(verdict)
         status, iters, ms, level, message = "not_solved", 0, 0.0, 0, ""
         if stop:
             if self.supervisor.diverged and self.supervisor.best_reference is not None:
@@ -361,6 +365,24 @@ class IlcNode(Node):
         if not stop or self.supervisor.diverged:
             self._publish_reference()
 
+    def _report_stall(self, verdict) -> None:
+        """One log line and one STALL_STATUS_NAME status: WARN when a stall starts, OK when it ends."""
+        sup = self.supervisor
+        values = {"trial": str(verdict.trial), "rms_kept": repr(verdict.rms), "best_rms": repr(sup.best_rms),
+                  "best_trial": str(sup.best_trial), "stall_trials": str(sup.stall_trials),
+                  "allowance": repr(sup.allowance(sup.best_rms)), "cause": verdict.cause_kind or "unknown",
+                  "limit_share": repr(verdict.limit_share)}
+        level = DiagnosticStatus.WARN if verdict.new_stall else DiagnosticStatus.OK
+        status = DiagnosticStatus(level=level, name=STALL_STATUS_NAME, hardware_id="ilc", message=verdict.message,
+                                  values=[KeyValue(key=k, value=v) for k, v in values.items()])
+        msg = DiagnosticArray(status=[status])
+        msg.header.stamp = self.get_clock().now().to_msg()
+        self.pub_diag.publish(msg)
+        if verdict.new_stall:
+            self.get_logger().warning(f"trial {verdict.trial}: {verdict.message}")
+        else:
+            self.get_logger().info(f"trial {verdict.trial}: {verdict.message}")
+
     def _check_timeout(self) -> None:
         timeout = self.settings.record_timeout
         if not timeout or self.supervisor.stopped or not self._started:
@@ -395,9 +417,7 @@ class IlcNode(Node):
             return SetParametersResult(successful=False, reason=str(exc))
         self.settings = new
         self.plausible = plausibility(self.design, new)
-        self.supervisor.max_trials = new.max_trials
-        self.supervisor.error_tolerance = new.error_tolerance
-        self.supervisor.divergence_trials = new.divergence_trials
+        self.supervisor.configure(new)
         return SetParametersResult(successful=True)
 
 

@@ -23,6 +23,8 @@ from typing import Any, Mapping
 
 import yaml
 
+from .supervisor import DEFAULT_RTOL, DEFAULT_STALL_TRIALS
+
 LAWS = ("quadratic_cost", "contraction", "isometry")
 DELETIONS = ("every_other", "none")
 SOLVERS = ("auto", "osqp", "daqp", "clarabel", "pdas")
@@ -80,7 +82,10 @@ class IlcSettings:
     formulation: str = _s("auto", "QP formulation: condensed (dense p x p lifted matrices, Eqs. 16-17, fastest for short trials), sparse (the trajectory's states as variables, banded dynamics: O(p) memory, for long trials; quadratic_cost only), auto = condensed for p <= 2000, sparse above", FORMULATIONS)
     start_delay: float = _f(1.0, "seconds between start-up and the first reference, so that observers in other processes (recorder, monitors) are matched before the first trial; 0 = at once", 0.0, 60.0)
     record_timeout: float = _f(0.0, "seconds to wait for a trial's record before skipping it and republishing; 0 = wait forever", 0.0, 1e6, runtime=True)
-    divergence_trials: int = _i(3, "stop learning when the error grew this many trials in a row (keeps the best reference); 0 = never", 0, 1000, runtime=True)
+    divergence_trials: int = _i(3, "stop learning when the kept RMS error grew by more than the noise allowance (allowance_rtol, allowance_atol) this many trials in a row (keeps the best reference); 0 = never", 0, 1000, runtime=True)
+    stall_trials: int = _i(DEFAULT_STALL_TRIALS, "report a stall (WARN on /diagnostics, one log line, with the likely cause) when the kept RMS error has not improved by more than the noise allowance in this many trials; learning goes on; 0 = never", 0, 100000, runtime=True)
+    allowance_rtol: float = _f(DEFAULT_RTOL, "noise allowance on the kept RMS error e, relative part: changes below allowance_rtol * e + allowance_atol are noise, neither growth (divergence) nor improvement (stall); raise it to the trial-to-trial scatter of the error when the position is measured with noise", 0.0, 100.0, runtime=True)
+    allowance_atol: float = _f(0.0, "noise allowance, absolute part, rad; 0 = automatic: 100 eps max|y*| (round-off never counts)", 0.0, 1e3, runtime=True)
     state_file: str = _s("", "file to persist the learning state to after each trial and resume from at start; '' = off")
     torque_base: str = _s("model", "what the limits are imposed on: model = the model's prediction of the next trial, Pz r + z_free, stays within the limits whatever the plant does; measured = the last trial's measured demanded torque plus the model's increment (Eq. 29 with measured u_j: compensates a repeating disturbance, but under model mismatch or saturation the model-predicted torque of a published reference can leave the limits)", TORQUE_BASES)
     plausible_position: float = _f(0.0, "trial records with any |position| above this are refused as implausible, rad; 0 = 10 max(1 rad, max|y*|)", 0.0, 1e9, runtime=True)
