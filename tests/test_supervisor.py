@@ -186,6 +186,20 @@ def test_learning_cases_are_neither_stopped_nor_stalled(tmp_path, settings, plan
     assert min(1 - min(h[i - w + 1:i + 1]) / min(h[:i - w + 1]) for i in range(w, trials)) > 5 * DEFAULT_RTOL
 
 
+def test_with_position_noise_the_allowance_must_cover_the_scatter_of_the_error(tmp_path):
+    """noise_std 1e-4 rad: the default allowance reads noisy trials in a row as growth; an
+    allowance_rtol sized to the measured scatter (module docstring) does not."""
+    noisy = {"noise_std": 1e-4}
+    run = run_loop(40, tmp_path, plant=noisy)
+    assert run.supervisor.diverged and run.stop_trial() == 34, run.supervisor.stopped
+    run = run_loop(100, tmp_path, plant=noisy, allowance_rtol=0.3)
+    h = np.asarray(run.history[20:])
+    assert 0.2 < h.std() / h.mean() < 0.4   # the scatter at the floor
+    assert run.stop_trial() is None and len(run.history) == 100
+    stall = run.stalls()[0]                   # the noise floor is a stall whose cause it cannot tell
+    assert stall.cause == "" and stall.limit_share < 0.75, stall
+
+
 # =============================================================================== measured: stopped
 
 

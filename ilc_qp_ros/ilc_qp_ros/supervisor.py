@@ -24,13 +24,17 @@ are noise: they count neither as growth (divergence) nor as improvement (stall).
   2e-3 sits between 9.5e-4 and 3.5e-3, about 2x from each.
 - ``atol = ROUNDOFF_ULPS * eps * max|y*|`` (100 units of round-off of the largest desired
   position; 5.2e-14 rad on the reference scenario). The exact model at s = 1e-8 reaches
-  the round-off floor by trial 11: 3.2e-16 to 6.2e-16 rad (0.6 to 1.2 eps max|y*|), moving
-  by up to 2.7e-16 rad a trial; a min-jerk move at p = 100 sits at 0.4 to 0.8 eps max|y*|.
-  The allowance is 85x the largest of these errors, so round-off never counts as growth.
+  the round-off floor by trial 11 and stays there (300 trials): 3.2e-16 to 7.5e-16 rad (0.6
+  to 1.4 eps max|y*|), moving by up to 4.3e-16 rad a trial; a min-jerk move at p = 100
+  sits at 0.4 to 0.8 eps max|y*|. atol is 70x the largest of these errors, so round-off
+  never counts as growth.
 
 With measurement noise on the position the RMS error itself scatters from trial to trial
-(noise_std 1e-4 rad: 30 % and more at its floor): raise ``allowance_rtol`` to about that
-scatter, or the growth of a few noisy trials in a row reads as divergence.
+(noise_std 1e-4 or 1e-6 rad: a standard deviation of 23-33 % of the mean at its floor, over
+300 trials): raise ``allowance_rtol`` to about that scatter (0.3 there: no stop in 300
+trials, where 2e-3 stops them by trial 14-34), or a few noisy trials growing in a row read
+as divergence. The allowance then also hides slower divergences (model inertia 5x: not
+stopped at 0.3).
 
 **Divergence** (``divergence_trials`` = D, default 3): the error grew by more than the
 allowance in each of the last D trials, e_i > e_(i-1) + allowance(e_(i-1)). Each of those
@@ -53,16 +57,18 @@ says so once (``new_stall``), with the likely cause; learning goes on; a real im
 (below the best before the window by more than the allowance) ends the episode
 (``stall_over``). W = 10: the slowest learning case measured (the contraction law, Eq. 43,
 at its 300th trial) still improves by 2 % in 10 trials, 10x the allowance; the stalls
-measured are flat within the allowance from their third to fifth trial on.
+measured are reported at trials 11 to 17.
 
 **Likely cause.** Where the update that produced the trial's reference (passed to
 ``observe``) reports the model's predicted torque (``UpdateResult.z_predicted``) and the
 error vector is given: if at least ``LIMIT_SHARE`` of the squared kept error lies at
 samples where that torque is at a limit, the limits block the learning (the desired
-trajectory is out of the model's reach within the limits). Measured at the stall: 96-100 %
-(infeasible trajectory 97 %, model inertia 0.2x 100 %, plant inertia 0.8x 96-100 %), while
-learning cases show 0-18 %. A failed update (the last safe reference repeats) is the other
-cause it can tell.
+trajectory is out of the model's reach within the limits). Measured at the stall (first
+verdict): 95-100 % (infeasible trajectory 97 %, model inertia 0.2x 100 %, plant inertia
+0.8x 99 %, 0.9x 96 %, 1.1x 95 %); 54 % at a noise floor (noise_std 1e-4 rad) and for the
+slow path-feasible sequential contraction law, whose causes it cannot tell; 0-18 % while
+learning. ``LIMIT_SHARE`` = 0.75 sits between. A failed update (the last safe reference
+repeats) is the other cause it can tell.
 """
 
 from __future__ import annotations
@@ -90,7 +96,7 @@ DEFAULT_STALL_TRIALS = 10
 STALL_FLOOR_FACTOR = 10.0
 #: Share of the squared kept error at samples where the predicted torque is at a limit above
 #: which a stall is put down to the limits.
-LIMIT_SHARE = 0.5
+LIMIT_SHARE = 0.75
 #: A predicted torque within this fraction of the larger limit magnitude counts as at the limit.
 AT_LIMIT_RTOL = 1e-6
 
@@ -140,7 +146,8 @@ class Supervisor:
     The rules and their measured defaults are in the module docstring. Verdicts depend on
     ``history`` only (and on the update and error passed for the cause), so a supervisor
     whose ``history``, ``best_*`` and ``stopped`` are restored from a saved state goes on
-    where it was.
+    where it was. ``history`` is appended to by ``observe``; to restore it, assign a list.
+    Each verdict costs O(``stall_trials`` + ``divergence_trials``), whatever the history's length.
 
     Args:
         max_trials: stop after this many trials (0 = never).
@@ -172,6 +179,8 @@ class Supervisor:
     best_reference: np.ndarray | None = None
     best_trial: int = -1
     stopped: str = ""
+    _mins: list[float] = field(default_factory=list, init=False, repr=False, compare=False)
+    _mins_of: list[float] | None = field(default=None, init=False, repr=False, compare=False)
 
     @classmethod
     def from_settings(cls, settings: "IlcSettings", y_desired: np.ndarray, *, p: int = 0,
@@ -207,12 +216,22 @@ class Supervisor:
                 break
         return n
 
-    def _stalled(self, h: list[float]) -> bool:
-        """The stall condition at the last trial of ``h``."""
-        w = self.stall_trials
-        if not w or len(h) <= w:
+    def _prefix_min(self, n: int) -> float:
+        """min(history[:n]), n >= 1, from running minima kept alongside the history."""
+        h = self.history
+        if self._mins_of is not h or len(self._mins) > len(h):
+            self._mins, self._mins_of = [], h
+        mins = self._mins
+        for x in h[len(mins):]:
+            mins.append(min(mins[-1], x) if mins else x)
+        return mins[n - 1]
+
+    def _stalled(self, n: int) -> bool:
+        """The stall condition at trial ``n - 1`` of the history (its first ``n`` trials)."""
+        w, h = self.stall_trials, self.history
+        if not w or n <= w:
             return False
-        before, recent = min(h[:-w]), min(h[-w:])
+        before, recent = self._prefix_min(n - w), min(h[n - w:n])
         floor = max(self.error_tolerance, STALL_FLOOR_FACTOR * self.atol)
         if not math.isfinite(before) or recent <= floor:
             return False
@@ -246,12 +265,12 @@ class Supervisor:
             self.stopped = f"trial limit reached ({self.max_trials} trials)"
         if self.stopped:
             return Verdict(trial, rms, stop=self.stopped, diverged=self.diverged, message=self.stopped)
-        stalled, was = self._stalled(h), self._stalled(h[:-1])
+        stalled, was = self._stalled(len(h)), self._stalled(len(h) - 1)
         if stalled and not was:
             kind, cause, share = self._cause(update, error)
             w = self.stall_trials
             message = (f"stalled: the RMS error has not improved by more than the noise allowance "
-                       f"({self.allowance(min(h[:-w])):.2e} rad) in {w} trials (best {self.best_rms:.4e} rad at trial "
+                       f"({self.allowance(self._prefix_min(len(h) - w)):.2e} rad) in {w} trials (best {self.best_rms:.4e} rad at trial "
                        f"{self.best_trial}, now {rms:.4e} rad); learning goes on")
             if cause:
                 message += f"; likely cause: {cause}"
