@@ -94,6 +94,7 @@ def run_soak(trials: int = 10_000, every: int = 500, noise_std: float = 1e-5, st
 
     from ilc_qp_ros.core.lifting import lift
     from ilc_qp_ros.core.models import reference_loop
+    from ilc_qp_ros.node import STALL_STATUS_NAME
     from ilc_qp_ros_msgs_py import (DIAGNOSTIC_NAME, DIAGNOSTICS_TOPIC, REFERENCE_TOPIC, SUBSCRIBER_DEPTH,
                                     TRIAL_RECORD_TOPIC, decode_diagnostics, decode_reference, decode_trial_record,
                                     diagnostics_qos, reference_qos, trial_record_qos)
@@ -105,7 +106,8 @@ def run_soak(trials: int = 10_000, every: int = 500, noise_std: float = 1e-5, st
     plant_params = {"noise_std": noise_std, "noise_seed": 1, "wait_for_observers": 1}
     result = SoakResult(trials, settings={"ilc": ilc_params, "plant": plant_params, "every": every,
                                           "work": str(work)})
-    counts = result.counts = {"references": 0, "records": 0, "diagnostics": 0, "input_statuses": 0}
+    counts = result.counts = {"references": 0, "records": 0, "diagnostics": 0, "input_statuses": 0,
+                              "stall_statuses": 0}
     t_record: list[float] = []
     model = lift(reference_loop({}), 100)
 
@@ -131,6 +133,8 @@ def run_soak(trials: int = 10_000, every: int = 500, noise_std: float = 1e-5, st
                     d = decode_diagnostics(msg)
                     result.rms.append(d.rms_error)
                     result.update_ms.append(float(d.extra.get("update_ms", "nan")))
+                elif st.name == STALL_STATUS_NAME:
+                    counts["stall_statuses"] += 1  # a stall at the noise floor is reported, and ends, now and then
                 else:
                     counts["input_statuses"] += 1
                     kv = {v.key: v.value for v in st.values}

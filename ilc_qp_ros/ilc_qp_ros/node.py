@@ -68,15 +68,18 @@ from ilc_qp_ros_msgs_py import (
     reference_qos,
     trial_record_qos,
 )
-from ilc_qp_ros_msgs_py.scaffold import LOG_PERIOD_S, Level, RefusalReporter, declare_all, run_node
+from ilc_qp_ros_msgs_py.scaffold import LOG_PERIOD_S, Level, RefusalReporter, declare_all, publish_status, run_node
 
-from .design import Design, Supervisor, build_design, load_state, plausibility, save_state
+from .design import Design, build_design, build_supervisor, load_state, plausibility, save_state
 from .settings import IlcSettings, SettingsError
 
-__all__ = ["IlcNode", "main", "INPUT_DEPTH", "INPUT_STATUS_NAME", "LOG_PERIOD_S", "auto_record_timeout"]
+__all__ = ["IlcNode", "main", "INPUT_DEPTH", "INPUT_STATUS_NAME", "STALL_STATUS_NAME", "LOG_PERIOD_S",
+           "auto_record_timeout"]
 
 #: Name of the DiagnosticStatus that reports refused input (the per-trial status is DIAGNOSTIC_NAME).
 INPUT_STATUS_NAME = "ilc_qp_ros: input"
+#: Name of the DiagnosticStatus that reports a stall of the error (WARN) and its end (OK).
+STALL_STATUS_NAME = "ilc_qp_ros: stall"
 #: Depth of the record subscription's queue (the plant's writer keeps 10): room for a flood.
 INPUT_DEPTH = 1000
 #: Automatic record timeout: this many trial durations plus RECORD_TIMEOUT_MARGIN_S.
@@ -114,8 +117,7 @@ class IlcNode(Node):
         self.design: Design = build_design(self.settings, search=self._share_config_dir())
         for note in self.design.notes:
             self.get_logger().warning(note)
-        s = self.settings
-        self.supervisor = Supervisor(s.max_trials, s.error_tolerance, s.divergence_trials)
+        self.supervisor = build_supervisor(self.design)
         self._lock = threading.Lock()
         self._last_used: tuple[int, int] | None = None   # (reference index, plant trial_seq) last learned from
         self.plausible = plausibility(self.design)
@@ -320,7 +322,10 @@ class IlcNode(Node):
         applied = float(np.max(np.abs(rec.applied_torque)))
         demanded = float(np.max(np.abs(rec.demanded_torque)))
         saturated = int(np.count_nonzero(rec.saturated))
-        stop = self.supervisor.observe(trial, rms_kept, reference)
+        verdict = self.supervisor.observe(trial, rms_kept, reference, self.learner.last_result, e)
+        stop = verdict.stop
+        if verdict.new_stall or verdict.stall_over:
+            self._report_stall(verdict)
         status, iters, ms, level, message = "not_solved", 0, 0.0, Level.OK, ""
         if stop:
             if self.supervisor.diverged and self.supervisor.best_reference is not None:
@@ -358,6 +363,20 @@ class IlcNode(Node):
         # After a stop the plant keeps the last reference; a divergence stop republishes the best one.
         self._advance(trial + 1, reference, publish=not stop or self.supervisor.diverged)
 
+    def _report_stall(self, verdict) -> None:
+        """One log line and one STALL_STATUS_NAME status: WARN when a stall starts, OK when it ends."""
+        sup = self.supervisor
+        values = {"trial": str(verdict.trial), "rms_kept": repr(verdict.rms), "best_rms": repr(sup.best_rms),
+                  "best_trial": str(sup.best_trial), "stall_trials": str(sup.stall_trials),
+                  "allowance": repr(sup.allowance(sup.best_rms)), "cause": verdict.cause_kind or "unknown",
+                  "limit_share": repr(verdict.limit_share)}
+        publish_status(self, self.pub_diag, STALL_STATUS_NAME, "ilc", Level.WARN if verdict.new_stall else Level.OK,
+                       verdict.message, values)
+        if verdict.new_stall:
+            self.get_logger().warning(f"trial {verdict.trial}: {verdict.message}")
+        else:
+            self.get_logger().info(f"trial {verdict.trial}: {verdict.message}")
+
     def _check_timeout(self) -> None:
         timeout = self.record_timeout
         if not timeout or self.supervisor.stopped:
@@ -388,9 +407,7 @@ class IlcNode(Node):
             return SetParametersResult(successful=False, reason=str(exc))
         self.settings = new
         self.plausible = plausibility(self.design, new)
-        self.supervisor.max_trials = new.max_trials
-        self.supervisor.error_tolerance = new.error_tolerance
-        self.supervisor.divergence_trials = new.divergence_trials
+        self.supervisor.configure(new)
         return SetParametersResult(successful=True)
 
     # ------------------------------------------------------------------ shutdown

@@ -24,6 +24,8 @@ import yaml
 
 from ilc_qp_ros_msgs_py.fields import FieldSpec, check_value, flatten, param, ros_name, specs_of, unwrap_params_file
 
+from .supervisor import DEFAULT_RTOL, DEFAULT_STALL_TRIALS
+
 LAWS = ("quadratic_cost", "contraction", "isometry")
 DELETIONS = ("every_other", "none")
 SOLVERS = ("auto", "osqp", "daqp", "clarabel", "pdas")
@@ -82,7 +84,10 @@ class IlcSettings:
     start_delay: float = _f(1.0, "seconds between start-up and the first reference (at least; see wait_for_observers); 0 = at once", 0.0, 60.0)
     wait_for_observers: int = _i(0, "before the first reference, wait until this many subscribers are matched on /diagnostics (a recorder, a monitor), so that they see every trial; 0 = do not wait", 0, 1000)
     record_timeout: float = _f(-1.0, "seconds to wait for a trial's record (while a plant is matched) before skipping the trial and republishing the reference under the next index; -1 = automatic, 3 trial durations (3 p T) + 2 s; 0 = wait forever", -1.0, 1e6, runtime=True)
-    divergence_trials: int = _i(3, "stop learning when the error grew this many trials in a row (keeps the best reference); 0 = never", 0, 1000, runtime=True)
+    divergence_trials: int = _i(3, "stop learning when the kept RMS error grew by more than the noise allowance (allowance_rtol, allowance_atol) this many trials in a row (keeps the best reference); 0 = never", 0, 1000, runtime=True)
+    stall_trials: int = _i(DEFAULT_STALL_TRIALS, "report a stall (WARN on /diagnostics, one log line, with the likely cause) when the kept RMS error has not improved by more than the noise allowance in this many trials; learning goes on; 0 = never", 0, 100000, runtime=True)
+    allowance_rtol: float = _f(DEFAULT_RTOL, "noise allowance on the kept RMS error e, relative part: changes below allowance_rtol * e + allowance_atol are noise, neither growth (divergence) nor improvement (stall); raise it to the trial-to-trial scatter of the error when the position is measured with noise", 0.0, 100.0, runtime=True)
+    allowance_atol: float = _f(0.0, "noise allowance, absolute part, rad; 0 = automatic: 100 eps max|y*| (round-off never counts)", 0.0, 1e3, runtime=True)
     state_file: str = _s("", "file to persist the learning state to after each trial and resume from at start; '' = off")
     torque_base: str = _s("model", "what the limits are imposed on: model = the model's prediction of the next trial, Pz r + z_free, stays within the limits whatever the plant does; measured = the last trial's measured demanded torque plus the model's increment (Eq. 29 with measured u_j: compensates a repeating disturbance, but under model mismatch or saturation the model-predicted torque of a published reference can leave the limits)", TORQUE_BASES)
     plausible_position: float = _f(0.0, "trial records with any |position| above this are refused as implausible, rad; 0 = 10 max(1 rad, max|y*|)", 0.0, 1e9, runtime=True)

@@ -25,7 +25,8 @@ from typing import Any, Callable, Iterable, Mapping, Protocol
 from .cli import print_usage, wants_help
 from .fields import FieldSpec
 
-__all__ = ["Level", "descriptor", "RefusalReporter", "StartupError", "run_node", "POLL_S", "LOG_PERIOD_S"]
+__all__ = ["Level", "descriptor", "declare_all", "publish_status", "RefusalReporter", "StartupError", "run_node",
+           "POLL_S", "LOG_PERIOD_S"]
 
 #: Longest time between a signal and the end of the spin loop, s.
 POLL_S = 0.1
@@ -145,14 +146,20 @@ class RefusalReporter:
         return True
 
     def publish_status(self, level: Level, message: str, values: Mapping[str, str]) -> None:
-        from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+        publish_status(self._node, self._pub, self.status_name, self.hardware_id, level, message,
+                       {"topic": self.topic, **values, **self._context()})
 
-        kv = {"topic": self.topic, **values, **self._context()}
-        status = DiagnosticStatus(level=Level(level).byte, name=self.status_name, hardware_id=self.hardware_id,
-                                  message=message, values=[KeyValue(key=k, value=str(v)) for k, v in kv.items()])
-        msg = DiagnosticArray(status=[status])
-        msg.header.stamp = self._node.get_clock().now().to_msg()
-        self._pub.publish(msg)
+
+def publish_status(node: Any, publisher: _Publisher, name: str, hardware_id: str, level: Level, message: str,
+                   values: Mapping[str, Any]) -> None:
+    """Publish one ``DiagnosticStatus`` (in a ``DiagnosticArray`` stamped with the node's clock)."""
+    from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+
+    status = DiagnosticStatus(level=Level(level).byte, name=name, hardware_id=hardware_id, message=message,
+                              values=[KeyValue(key=str(k), value=str(v)) for k, v in values.items()])
+    msg = DiagnosticArray(status=[status])
+    msg.header.stamp = node.get_clock().now().to_msg()
+    publisher.publish(msg)
 
 
 class _Stop:
