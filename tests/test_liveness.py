@@ -112,14 +112,15 @@ def test_a_lost_record_is_recovered_by_the_automatic_record_timeout(ros_context)
     ros_helpers.track(ros_context, plant.node)
     ex = ros_helpers.make_executor(ros_context, [ilc, plant.node])
     try:
-        _spin(ex, lambda: len(ilc.supervisor.history) >= 6, "six trials learned despite a lost record", 60.0)
+        res = ros_helpers.spin_until(ex, lambda: bool(ilc.supervisor.stopped), 60.0, "six trial indices run")
+        assert res, f"{res}: plant ran {plant.ran}, sent {plant.sent}; ILC refused {ilc.refused}, index {ilc.index}"
     finally:
         ex.shutdown()
     assert plant.ran[:4] == [0, 1, 2, 3] and 2 not in plant.sent
     assert ilc.timeouts == 1 and ilc.refused.get("timeout") == 1
-    # the reference of the lost trial ran again under index 3: learning lost nothing
+    # the reference of the lost trial ran again under index 3: five trials learned of six indices
     h = ilc.supervisor.history
-    assert h[-1] < h[2] < h[0]
+    assert len(h) == 5 and h[-1] < h[2] < h[0], h
 
 
 def test_every_joint_state_reaches_a_subscriber_with_the_contract_qos_at_full_speed(ros_context, processes, tmp_path):
@@ -140,7 +141,8 @@ def test_every_joint_state_reaches_a_subscriber_with_the_contract_qos_at_full_sp
                                                            "-p", "start_delay:=0.0"])
     try:
         _spin(ex, lambda: len(records) >= trials, f"{trials} trials", 120.0)
-        _spin(ex, lambda: len(got) >= trials * samples, "every joint state", 10.0)
+        res = ros_helpers.spin_until(ex, lambda: len(got) >= trials * samples, 10.0, "every joint state")
+        assert res, f"{res}: {len(got)} of {trials * samples} joint states, {len(records)} records"
     finally:
         ex.shutdown()
     stamps = np.array(got[: trials * samples])

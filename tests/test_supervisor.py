@@ -250,8 +250,8 @@ def test_allowance_is_rtol_times_the_error_plus_atol_and_its_defaults_follow_the
 def test_new_parameters_are_range_checked_and_runtime(name, value):
     with pytest.raises(SettingsError, match=name):
         IlcSettings(**{name: value}).validate()
-    spec = {f.name: f for f in IlcSettings.specs()}[name]
-    assert spec.metadata["runtime"] and spec.metadata["desc"]
+    spec = IlcSettings.specs()[name]
+    assert not spec.read_only and spec.description
 
 
 def test_growth_within_the_allowance_is_noise_and_beyond_it_stops_at_the_dth_growth():

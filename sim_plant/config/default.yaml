@@ -37,5 +37,5 @@ sim_plant:
     real_time_factor: 0.0    # 0 = as fast as possible, 1 = real time
     repeat_period: 0.0       # s; 0 = run only on a new reference
     joint_name: joint1
-    joint_states_rate: 5000.0 # samples/s at most while /joint_states has subscribers; 0 = no limit
+    joint_states_rate: 2000.0 # samples/s at most while /joint_states has subscribers; 0 = no limit
     wait_for_observers: 0    # hold the first trial until this many /joint_states subscribers are matched

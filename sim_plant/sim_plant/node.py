@@ -95,8 +95,6 @@ TICK_S = 0.005
 #: Joint-state messages published in one callback at the most, so that the executor stays
 #: responsive during long trials.
 PUBLISH_BURST = 1000
-#: Token-bucket capacity of the joint-state pacing: samples that may go out at once.
-PACING_BURST = 1000
 #: Longest wait for the subscribers' acknowledgement of a trial's joint states, s.
 ACK_TIMEOUT_S = 1.0
 
@@ -134,7 +132,9 @@ class SimPlantNode(Node):
         self._last_start_wall: float | None = None
         self._stamp_floor_ns = 0
         self._timer = None
-        self._tokens = float(PACING_BURST)
+        # Joint-state pacing: a token bucket holding at most one trial's samples (the contract's
+        # reader depth), refilled at joint_states_rate.
+        self._tokens = float(p + 1)
         self._tokens_at = time.monotonic()
         self._waiting_logged = False
         #: trials whose joint states some subscriber had not acknowledged within ACK_TIMEOUT_S
@@ -306,7 +306,7 @@ class SimPlantNode(Node):
         rate = self._plant.params.joint_states_rate
         if rate <= 0.0 or subscribers == 0:
             return PUBLISH_BURST
-        self._tokens = min(float(PACING_BURST), self._tokens + rate * (now - self._tokens_at))
+        self._tokens = min(float(self._plant.params.p + 1), self._tokens + rate * (now - self._tokens_at))
         self._tokens_at = now
         return int(self._tokens)
 

@@ -138,7 +138,7 @@ class PlantParams:
         "previous trial started while no new reference arrives (0 disables)", "s", 0.0, 1e6)
     joint_name: str = _p("joint1", "joint name in sensor_msgs/JointState", "")
     joint_states_rate: float = _p(
-        5000.0, "while anyone subscribes to /joint_states, publish at most this many samples per "
+        2000.0, "while anyone subscribes to /joint_states, publish at most this many samples per "
         "second (a trial that runs faster than real time is paced to it) and wait after each "
         "trial until every subscriber has acknowledged its samples, so that a subscriber that "
         "takes this many messages per second gets every one (0 = no limit)", "1/s", 0.0, 1e9)
