@@ -22,13 +22,12 @@ from __future__ import annotations
 
 import argparse
 import os
-import signal
 import sys
 import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from procs import Children, Stopped, ros_defaults  # noqa: E402
+from procs import Children, guarded, ros_defaults  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 SCENARIOS = ("feasible", "feasible-unconstrained", "infeasible", "contraction", "isometry")
@@ -223,13 +222,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--ilc-arg", action="append", default=[], help="extra -p NAME:=VALUE for ilc_node")
     a = ap.parse_args(argv)
     extra = [x for kv in a.ilc_arg for x in ("-p", kv)]
-    try:
-        return run(a.scenario, a.trials, a.timeout, a.out, a.plant_params, extra)
-    except KeyboardInterrupt as exc:  # SIGINT, or SIGTERM (Stopped): the children are stopped by now
-        name = "SIGTERM" if isinstance(exc, Stopped) else "SIGINT"
-        print(f"demo stopped by {name}; every process it started has been stopped", file=sys.stderr)
-        return 128 + (signal.SIGTERM if isinstance(exc, Stopped) else signal.SIGINT)
+    return run(a.scenario, a.trials, a.timeout, a.out, a.plant_params, extra)
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(guarded(main, name="demo"))

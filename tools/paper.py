@@ -33,6 +33,7 @@ import yaml
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import demo  # noqa: E402  (sets the ROS networking defaults first)
+from procs import guarded  # noqa: E402
 
 from ilc_qp_ros.design import build_design  # noqa: E402
 from ilc_qp_ros.report import draw_error, draw_torque, draw_trajectories, read_bag, summarize  # noqa: E402
@@ -197,4 +198,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(guarded(main, name="paper"))

@@ -24,7 +24,7 @@ import time
 from pathlib import Path
 from types import FrameType
 
-__all__ = ["Children", "Stopped", "stop_on_signals", "ros_defaults"]
+__all__ = ["Children", "Stopped", "stop_on_signals", "ros_defaults", "guarded"]
 
 _PR_SET_PDEATHSIG = 1
 
@@ -41,6 +41,19 @@ def stop_on_signals() -> None:
     """SIGTERM raises :class:`Stopped`; SIGINT raises KeyboardInterrupt, also in a background job."""
     signal.signal(signal.SIGTERM, _raise_stopped)
     signal.signal(signal.SIGINT, signal.default_int_handler)
+
+
+def guarded(main, argv=None, name: str = "") -> int:
+    """Run a driver's ``main(argv)``: SIGINT and SIGTERM stop it (its children stopped by then),
+    with one line on stderr and exit status 130 (SIGINT) or 143 (SIGTERM)."""
+    stop_on_signals()
+    try:
+        return main(argv)
+    except KeyboardInterrupt as exc:
+        sig = signal.SIGTERM if isinstance(exc, Stopped) else signal.SIGINT
+        print(f"{name or Path(sys.argv[0]).name} stopped by {sig.name}; every process it started has been stopped",
+              file=sys.stderr)
+        return 128 + int(sig)
 
 
 def ros_defaults() -> None:
@@ -78,9 +91,10 @@ class Children:
     def start(self, name: str, cmd: list[str], log: Path | None = None, **kwargs) -> subprocess.Popen:
         """Start ``cmd`` in its own session, its output to ``log`` (or inherited)."""
         out = open(log, "wb") if log is not None else None
+        if out is not None:
+            kwargs.update(stdout=out, stderr=subprocess.STDOUT)
         try:
-            proc = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT if out else None,
-                                    start_new_session=True, preexec_fn=_die_with_parent, **kwargs)
+            proc = subprocess.Popen(cmd, start_new_session=True, preexec_fn=_die_with_parent, **kwargs)
         finally:
             if out is not None:
                 out.close()

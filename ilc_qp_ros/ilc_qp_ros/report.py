@@ -100,7 +100,8 @@ class BagContents:
         torque_limits: ``(lower, upper)`` N m and ``limits_source`` ('diagnostics',
             'saturated samples', 'command line') or None.
         complete: False when the file was cut short (recorder killed).
-        warnings: messages that did not follow the contract, skipped.
+        warnings: messages that did not follow the contract, skipped (the first 50).
+        skipped: how many such messages there were, by topic.
     """
 
     path: Path
@@ -112,6 +113,7 @@ class BagContents:
     limits_source: str | None = None
     complete: bool = True
     warnings: list[str] = field(default_factory=list)
+    skipped: dict[str, int] = field(default_factory=dict)
     message_counts: dict[str, int] = field(default_factory=dict)
 
 
@@ -206,6 +208,7 @@ def read_bag(bag: str | Path, *, torque_limits: tuple[float, float] | None = Non
         try:
             decoded = decoders[topic](deserialize_message(record.data, cls))
         except (c.ContractError, TypeError) as exc:
+            out.skipped[topic] = out.skipped.get(topic, 0) + 1
             if len(out.warnings) < 50:
                 out.warnings.append(f"{topic} at {record.log_time} ns: {exc}")
             continue
@@ -559,6 +562,9 @@ def main(argv: list[str] | None = None) -> int:
         return 1
     for w in contents.warnings[:10]:
         print(f"ilc_report: warning: skipped {w}", file=sys.stderr)
+    if sum(contents.skipped.values()) > 10:
+        print("ilc_report: warning: skipped " + ", ".join(f"{n} messages on {t}" for t, n in sorted(contents.skipped.items()))
+              + " in all (they do not follow the topic contract)", file=sys.stderr)
     if not contents.complete:
         print(f"ilc_report: warning: {contents.path} was cut short; read up to its last complete chunk",
               file=sys.stderr)

@@ -54,6 +54,7 @@ from typing import Any
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray
 from rcl_interfaces.msg import SetParametersResult
+from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.duration import Duration
 from rclpy.node import Node
 from rclpy.parameter import Parameter
@@ -96,7 +97,7 @@ TICK_S = 0.005
 #: responsive during long trials.
 PUBLISH_BURST = 1000
 #: Longest wait for the subscribers' acknowledgement of a trial's joint states, s.
-ACK_TIMEOUT_S = 1.0
+ACK_TIMEOUT_S = 0.5
 
 
 @dataclass
@@ -139,6 +140,7 @@ class SimPlantNode(Node):
         self._waiting_logged = False
         #: trials whose joint states some subscriber had not acknowledged within ACK_TIMEOUT_S
         self.unacked_trials = 0
+        self._ack_suspended: int | None = None  # subscriber count at the last unanswered wait
 
         self._pub_js = self.create_publisher(JointState, JOINT_STATES_TOPIC, joint_states_qos(p + 1))
         self._pub_rec = self.create_publisher(Float64MultiArray, TRIAL_RECORD_TOPIC, trial_record_qos())
@@ -146,8 +148,11 @@ class SimPlantNode(Node):
         self.input = RefusalReporter(self, self._pub_diag, status_name=INPUT_STATUS_NAME, hardware_id="sim_plant",
                                      topic=self.resolve_topic_name(REFERENCE_TOPIC),
                                      context=lambda: {"last_accepted_index": str(self._last_index)})
+        # Its own callback group: under a multi-threaded executor the service timer (always ready
+        # while a trial or repeats run) cannot starve the reference subscription; the lock orders them.
         self._sub = self.create_subscription(Float64MultiArray, REFERENCE_TOPIC, self._on_reference,
-                                             reference_qos(SUBSCRIBER_DEPTH))
+                                             reference_qos(SUBSCRIBER_DEPTH),
+                                             callback_group=MutuallyExclusiveCallbackGroup())
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self._update_timer()
         P = self._plant.params
@@ -331,14 +336,18 @@ class SimPlantNode(Node):
             self._tokens -= max(0, last_k + 1 - a.next_k)
         a.next_k = max(a.next_k, last_k + 1)
         if a.next_k > res.p:
-            if subscribers and P.joint_states_rate > 0.0:
+            if subscribers and P.joint_states_rate > 0.0 and subscribers != self._ack_suspended:
                 # The writer keeps one trial: wait until every reader has this one before the next.
+                # A reader that does not answer (a process killed without a goodbye stays matched
+                # until its lease runs out) is not waited for again until the subscribers change.
+                self._ack_suspended = None
                 if not self._pub_js.wait_for_all_acked(Duration(seconds=ACK_TIMEOUT_S)):
                     self.unacked_trials += 1
-                    if self.unacked_trials == 1 or self.unacked_trials % 100 == 0:
-                        self.get_logger().warning(
-                            f"a /joint_states subscriber did not acknowledge trial {a.seq} within "
-                            f"{ACK_TIMEOUT_S:g} s ({self.unacked_trials} such trial(s)); it may miss samples")
+                    self._ack_suspended = subscribers
+                    self.get_logger().warning(
+                        f"a {self._pub_js.topic_name} subscriber did not acknowledge trial {a.seq} within "
+                        f"{ACK_TIMEOUT_S:g} s; not waiting for acknowledgements until the subscribers change "
+                        f"({self.unacked_trials} time(s)); a slow subscriber may miss samples")
             self._pub_rec.publish(encode_trial_record(TrialRecord(
                 reference_index=a.reference_index, trial_seq=a.seq, position=res.measured,
                 velocity=res.velocity, applied_torque=res.applied_torque,

@@ -1,0 +1,92 @@
+"""The drivers (``make demo``, ``make paper``, ``make soak``, the benchmarks) leave nothing running.
+
+Each driver is started with a marker in its environment, which every process it starts
+inherits; it is stopped in the middle of its run (its nodes learning) by SIGINT, by SIGTERM
+(what ``timeout``, systemd and docker send) or by SIGKILL (no clean-up possible: the kernel's
+parent-death signal stops the children). Afterwards no process carrying the marker may be left.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+import uuid
+from pathlib import Path
+
+import pytest
+
+import ros_helpers
+
+REPO = ros_helpers.REPO
+
+
+def _marked(marker: str) -> list[int]:
+    """PIDs of live processes whose environment holds the marker."""
+    out = []
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit():
+            continue
+        try:
+            if f"ILC_DRIVER_MARKER={marker}".encode() in (d / "environ").read_bytes():
+                state = next(line for line in (d / "status").read_text().splitlines() if line.startswith("State:"))
+                if "Z" not in state.split()[1]:
+                    out.append(int(d.name))
+        except (OSError, StopIteration):
+            continue
+    return out
+
+
+def _start(cmd: list[str], marker: str, log: Path) -> subprocess.Popen:
+    return subprocess.Popen(cmd, stdout=open(log, "wb"), stderr=subprocess.STDOUT, cwd=REPO,
+                            env=ros_helpers.ros_env(ILC_DRIVER_MARKER=marker), start_new_session=True)
+
+
+def _wait_for_learning(logs: Path, what: str, timeout: float = 120.0) -> None:
+    log = logs / "ilc_node.log"
+    ok = ros_helpers.wait_for(lambda: log.is_file() and "trial 2:" in log.read_text(errors="replace"), timeout)
+    assert ok, f"{what}: the ILC never learned 3 trials"
+
+
+def _stop_and_check(proc: subprocess.Popen, sig: int, marker: str, log: Path) -> None:
+    children = [p for p in _marked(marker) if p != proc.pid]
+    assert len(children) >= 3, f"expected the driver's nodes to be running, found {children}"
+    os.kill(proc.pid, sig)
+    code = proc.wait(timeout=60)
+    text = log.read_text(errors="replace")
+    if sig == signal.SIGKILL:
+        assert code == -signal.SIGKILL
+    else:
+        assert code == 128 + sig, f"exit {code}:\n{text[-3000:]}"
+        assert f"stopped by {signal.Signals(sig).name}" in text and "Traceback" not in text, text[-3000:]
+    left = ros_helpers.wait_for(lambda: not _marked(marker), 30.0)
+    assert left, f"processes left running after {signal.Signals(sig).name}: {_marked(marker)}"
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM, signal.SIGKILL], ids=["SIGINT", "SIGTERM", "SIGKILL"])
+def test_the_demo_driver_stopped_mid_run_leaves_nothing_running(tmp_path, sig):
+    marker = uuid.uuid4().hex
+    proc = _start([sys.executable, str(REPO / "tools" / "demo.py"), "--trials", "2000", "--out", str(tmp_path)],
+                  marker, tmp_path / "driver.log")
+    _wait_for_learning(tmp_path / "feasible" / "logs", "demo")
+    _stop_and_check(proc, sig, marker, tmp_path / "driver.log")
+
+
+def test_the_soak_driver_stopped_by_sigterm_leaves_nothing_running(tmp_path):
+    marker = uuid.uuid4().hex
+    proc = _start([sys.executable, str(REPO / "tools" / "soak.py"), "--trials", "5000", "--out",
+                   str(tmp_path / "soak.json"), "--work", str(tmp_path / "work")], marker, tmp_path / "driver.log")
+    log = tmp_path / "work" / "ilc.log"
+    assert ros_helpers.wait_for(lambda: log.is_file() and "trial 2:" in log.read_text(errors="replace"), 120.0)
+    _stop_and_check(proc, signal.SIGTERM, marker, tmp_path / "driver.log")
+
+
+def test_the_paper_driver_stopped_by_sigint_leaves_nothing_running(tmp_path):
+    marker = uuid.uuid4().hex
+    proc = _start([sys.executable, str(REPO / "tools" / "paper.py"), "--trials", "2000", "--out", str(tmp_path)],
+                  marker, tmp_path / "driver.log")
+    _wait_for_learning(tmp_path / "feasible-unconstrained" / "logs", "paper")
+    _stop_and_check(proc, signal.SIGINT, marker, tmp_path / "driver.log")
+    time.sleep(0.1)
