@@ -16,7 +16,7 @@ same trials, so steps can be compared with the reference step.
 
 Each case runs in its own process (clean peak memory, and a hard time cap):
   time      -- per trial, the law update: g, l, u, the solve, the safety check
-               (QuadraticCostILC.update / SparseQuadraticCostQP.update; for the baselines
+               (QuadraticCostILC.update / SparseQuadraticCostILC.update; for the baselines
                the parameter update + solve); median and p90 over the trials.
   memory    -- peak resident set size of the case's process (resource.getrusage
                ru_maxrss, includes the solvers' C allocations) and the same after imports.
@@ -127,17 +127,15 @@ def rss_mb() -> float:
 
 # --------------------------------------------------------------------------- cases
 class Condensed:
-    """QuadraticCostILC (core/laws.py) with a QP backend from make_solver or qp_backends."""
+    """QuadraticCostILC (core/laws) with a QP backend from the registry (core/qp)."""
 
     def __init__(self, backend: str, p: int):
-        from ilc_qp_ros.core import qp_backends as qb
         from ilc_qp_ros.core.laws import QuadraticCostILC
         from ilc_qp_ros.core.lifting import lift
         from ilc_qp_ros.core.models import reference_loop
-        from ilc_qp_ros.core.qp import OSQPSolver
+        from ilc_qp_ros.core.qp import make_solver
 
-        solver = {"daqp": qb.DAQPSolver, "clarabel": qb.ClarabelSolver, "osqp": OSQPSolver,
-                  "auto": qb.AutoSolver}[backend]()
+        solver = make_solver(backend)
         self.lm = lift(reference_loop(), p)
         self.law = QuadraticCostILC(self.lm, s=S_GAIN, deletion="every_other", limits=limits(),
                                     solver=solver, warn_sampled_zero=False)
@@ -254,13 +252,13 @@ class CvxpyDefault:
 
 
 class Sparse:
-    """SparseQuadraticCostQP (core/sparse.py) with a backend."""
+    """SparseQuadraticCostILC (core/laws) with a backend."""
 
     def __init__(self, backend: str, p: int):
         from ilc_qp_ros.core.models import reference_loop
-        from ilc_qp_ros.core.sparse import SparseQuadraticCostQP
+        from ilc_qp_ros.core.laws import SparseQuadraticCostILC
 
-        self.q = SparseQuadraticCostQP(reference_loop(), p, s=S_GAIN, deletion="every_other", limits=limits(),
+        self.q = SparseQuadraticCostILC(reference_loop(), p, s=S_GAIN, deletion="every_other", limits=limits(),
                                        solver=backend)
         self.chosen = ""
 

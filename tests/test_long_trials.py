@@ -27,11 +27,7 @@ def model_file(tmp_path, p: int) -> str:
     return str(f)
 
 
-@pytest.mark.parametrize("peak", [
-    pytest.param(0.0, marks=pytest.mark.xfail(strict=True, reason=(
-        "known: on the feasible trajectory the pdas backend's active-set refinement does not converge "
-        "(30 iterations) and returns Clarabel's unrefined point, about 2 % from the exact step"))),
-    140.0])
+@pytest.mark.parametrize("peak", [0.0, 140.0])
 def test_sparse_design_gives_the_condensed_steps(tmp_path, peak):
     """p = 400, the paper's trajectory (feasible, and scaled to the infeasible 140 N m peak).
 

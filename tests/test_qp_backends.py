@@ -1,4 +1,4 @@
-"""QP backends (core/qp_backends.py): DAQP, Clarabel, the active-set (PDAS) backend, auto.
+"""QP backends (core/qp/): DAQP, Clarabel, the active-set (PDAS) backend, auto.
 
 Every backend is checked against the KKT conditions (qp.kkt_residual) and against the
 others. Tolerances, and why:
@@ -17,15 +17,8 @@ import numpy as np
 import pytest
 import scipy.sparse as sp
 
-from ilc_qp_ros.core.qp import QPSetupError, QPSolver, kkt_residual
-from ilc_qp_ros.core.qp_backends import (
-    AutoSolver,
-    ClarabelSolver,
-    DAQPSolver,
-    PDASSolver,
-    pdas,
-    refine_active_set,
-)
+from ilc_qp_ros.core.qp import AutoSolver, ClarabelSolver, DAQPSolver, PDASSolver, QPSetupError, QPSolver, kkt_residual
+from ilc_qp_ros.core.qp.active_set import pdas, refine_active_set
 
 pytest.importorskip("daqp")
 pytest.importorskip("clarabel")

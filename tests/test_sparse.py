@@ -1,4 +1,4 @@
-"""The non-condensed formulation (core/sparse.py) against the condensed one (core/laws.py).
+"""The sparse formulation (core/sparse.py, laws.SparseQuadraticCostILC) against the condensed one (laws.QuadraticCostILC).
 
 Same answer: on the reference loop the sparse step (exact active-set backend, PDAS) equals
 QuadraticCostILC's step (DAQP on the condensed QP) to 1e-7 relative at p = 100 and
@@ -17,11 +17,11 @@ import numpy as np
 import pytest
 import scipy.sparse as sp
 
-from ilc_qp_ros.core.laws import Limits, QuadraticCostILC
+from ilc_qp_ros.core.laws import LawInputError, Limits, QuadraticCostILC, SparseQuadraticCostILC
 from ilc_qp_ros.core.lifting import lift
 from ilc_qp_ros.core.models import ClosedLoop, StateSpace, reference_loop
-from ilc_qp_ros.core.qp_backends import DAQPSolver
-from ilc_qp_ros.core.sparse import SparseFormulationError, SparseQuadraticCostQP, SparseTrialModel
+from ilc_qp_ros.core.qp import DAQPSolver
+from ilc_qp_ros.core.sparse import SparseFormulationError, SparseTrialModel
 from ilc_qp_ros.core.trajectory import optimal_rotation
 
 pytest.importorskip("daqp")
@@ -75,7 +75,7 @@ def run_both(p: int, trials: int, *, s: float = 1e-6, limits: Limits | None = No
     lm = lift(cl, p)
     lim = limits or Limits.symmetric(115.0, step_bound=1.0)
     law = QuadraticCostILC(lm, s=s, deletion="every_other", limits=lim, dt=0.01, solver=DAQPSolver())
-    sq = SparseQuadraticCostQP(cl, p, s=s, deletion="every_other", limits=lim, dt=0.01, solver=solver)
+    sq = SparseQuadraticCostILC(cl, p, s=s, deletion="every_other", limits=lim, dt=0.01, solver=solver)
     ystar = chained_rotation(p)
     r = ystar.copy()
     out = []
@@ -137,7 +137,7 @@ def test_mimo_with_feedthrough_and_reset_matches_condensed():
     lm = lift(cl, p)
     lim = Limits(lower=[-0.8, -0.5], upper=[0.8, 0.5], step_bound=2.0)
     law = QuadraticCostILC(lm, s=1e-3, deletion="none", limits=lim, solver=DAQPSolver(), warn_sampled_zero=False)
-    sq = SparseQuadraticCostQP(cl, p, s=1e-3, limits=lim)
+    sq = SparseQuadraticCostILC(cl, p, s=1e-3, limits=lim)
     rng = np.random.default_rng(2)
     e = rng.standard_normal(p * 2)
     z = rng.uniform(-0.3, 0.3, p * 2)
@@ -164,7 +164,7 @@ def test_set_up_builds_no_dense_p_by_p_array():
     p = 20_000
     cl = reference_loop()
     tracemalloc.start()
-    sq = SparseQuadraticCostQP(cl, p, s=1e-6, deletion="every_other",
+    sq = SparseQuadraticCostILC(cl, p, s=1e-6, deletion="every_other",
                                limits=Limits.symmetric(115.0, step_bound=1.0), solver="pdas")
     _, peak = tracemalloc.get_traced_memory()
     tracemalloc.stop()
@@ -182,25 +182,26 @@ def test_bad_input_raises_specific_errors():
         SparseTrialModel(cl, 0)
     with pytest.raises(SparseFormulationError, match="ClosedLoop"):
         SparseTrialModel("loop", 10)
-    with pytest.raises(SparseFormulationError, match="exactly one of s"):
-        SparseQuadraticCostQP(cl, 10)
-    with pytest.raises(SparseFormulationError, match="dense matrix"):
-        SparseQuadraticCostQP(cl, 10, s=1.0, Q=np.eye(10))
-    sq = SparseQuadraticCostQP(cl, 10, s=1.0, limits=Limits.symmetric(115.0))
-    with pytest.raises(SparseFormulationError, match="z_measured"):
+    # the law's input errors are the law interface's (LawInputError), as for the condensed law
+    with pytest.raises(LawInputError, match="exactly one of s"):
+        SparseQuadraticCostILC(cl, 10)
+    with pytest.raises(LawInputError, match="dense matrix"):
+        SparseQuadraticCostILC(cl, 10, s=1.0, Q=np.eye(10))
+    sq = SparseQuadraticCostILC(cl, 10, s=1.0, limits=Limits.symmetric(115.0))
+    with pytest.raises(LawInputError, match="z_measured"):
         sq.update(np.zeros(10))
-    with pytest.raises(SparseFormulationError, match="shape"):
+    with pytest.raises(LawInputError, match="shape"):
         sq.update(np.zeros(9), np.zeros(10))
-    with pytest.raises(SparseFormulationError, match="non-finite"):
+    with pytest.raises(LawInputError, match="non-finite"):
         sq.update(np.full(10, np.nan), np.zeros(10))
-    with pytest.raises(SparseFormulationError, match="limits.lower"):
-        SparseQuadraticCostQP(cl, 10, s=1.0, limits=Limits(lower=np.zeros(3), upper=np.ones(3)))
+    with pytest.raises(LawInputError, match="Limits.lower"):
+        SparseQuadraticCostILC(cl, 10, s=1.0, limits=Limits(lower=np.zeros(3), upper=np.ones(3)))
 
 
 def test_infeasible_trial_returns_no_step():
     cl = reference_loop()
     p = 20
-    sq = SparseQuadraticCostQP(cl, p, s=1e-3, limits=Limits.symmetric(115.0, step_bound=1e-4))
+    sq = SparseQuadraticCostILC(cl, p, s=1e-3, limits=Limits.symmetric(115.0, step_bound=1e-4))
     z = np.full(p, 300.0)  # far above the limit, and the step bound forbids getting back
     res = sq.update(np.zeros(p), z)
     assert not res.ok and res.step is None and res.status in ("infeasible", "solver_failed")
@@ -209,10 +210,10 @@ def test_infeasible_trial_returns_no_step():
 def test_banded_kkt_solve_equals_a_sparse_lu_solve():
     import scipy.sparse.linalg as spla
 
-    from ilc_qp_ros.core.qp_backends import BandedKKT
+    from ilc_qp_ros.core.qp import BandedKKT
 
     p = 300
-    sq = SparseQuadraticCostQP(reference_loop(), p, s=1e-6, deletion="every_other",
+    sq = SparseQuadraticCostILC(reference_loop(), p, s=1e-6, deletion="every_other",
                                limits=Limits.symmetric(115.0, step_bound=1.0), solver="pdas")
     H, A = sq.H.tocsc(), sq.A.tocsr()
     kkt = BandedKKT(H, A)

@@ -24,12 +24,12 @@ from typing import Any
 
 import numpy as np
 
-from .core.laws import ContractionMappingILC, Limits, PartialIsometryILC, QuadraticCostILC
+from .core.laws import (ContractionMappingILC, LearningLaw, Limits, PartialIsometryILC, QuadraticCostILC,
+                        SparseQuadraticCostILC)
 from .core.learner import IterativeLearner
 from .core.lifting import LiftedModel, lift
 from .core.models import REFERENCE_PARAMS, ClosedLoop, ModelError, reference_loop
-from .core.qp import SOLVERS as QP_SOLVERS
-from .core.sparse_law import SparseLiftedModel, SparseQuadraticCostILC
+from .core.sparse import SparseLiftedModel
 from .core.trajectory import DesiredTrajectory, TrajectoryConfigError, from_config
 from .settings import CONDENSED_MAX_P, IlcSettings, SettingsError, load_model_params
 
@@ -72,14 +72,6 @@ class Design:
     @property
     def u_limits(self) -> tuple[float, float]:
         return float(self.model_params["u_min"]), float(self.model_params["u_max"])
-
-
-def _solver_name(name: str) -> str:
-    if name in QP_SOLVERS:
-        return name
-    if name == "auto":
-        return "daqp" if "daqp" in QP_SOLVERS else "osqp"
-    raise SettingsError("solver", f"backend {name!r} is not available here; have {', '.join(sorted(QP_SOLVERS))}")
 
 
 def build_design(settings: IlcSettings, search: tuple[Path, ...] = ()) -> Design:
@@ -127,7 +119,7 @@ def build_design(settings: IlcSettings, search: tuple[Path, ...] = ()) -> Design
         raise SettingsError("trajectory.kind", f"optimal_rotation builds dense (p, 3, p) matrices; p = {p} is above "
                                                f"{OPTIMAL_ROTATION_MAX_P}: use min_jerk or file for long trials")
     if formulation == "sparse":
-        model = SparseLiftedModel.build(loop, p, x0=x0)
+        model = SparseLiftedModel(loop, p, x0=x0)
     else:
         model = lift(loop, p, x0=x0)
     if model.y_offset != 1:
@@ -159,12 +151,12 @@ def build_design(settings: IlcSettings, search: tuple[Path, ...] = ()) -> Design
     if not settings.constrained:
         limits = None
     deletion = "every_other" if settings.deletion == "every_other" else "none"
-    solver = _solver_name(settings.solver) if formulation == "condensed" else (
-        "pdas" if settings.solver == "auto" else settings.solver)
+    solver = settings.solver  # a name from the QP registry (settings validates it); auto chooses by problem
     common = dict(deletion=deletion, limits=limits, dt=float(params["T"]))
+    law: LearningLaw
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        if formulation == "sparse":
+        if isinstance(model, SparseLiftedModel):
             law = SparseQuadraticCostILC(model, s=settings.s, Q=settings.q_weight, deletion=deletion,
                                          limits=limits, dt=float(params["T"]), solver=solver)
         elif settings.law == "quadratic_cost":

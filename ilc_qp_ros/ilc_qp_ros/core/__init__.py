@@ -10,8 +10,10 @@ from .lifting import (LiftedModel, LiftingError, UnstableSampledZeroWarning, has
                       markov_parameters, relative_degree, sampled_zeros, smallest_singular_value, toeplitz,
                       warn_if_deletion_needed)
 from .deletion import Deletion, SampledZeroWarning, check_sampled_zero, reciprocal_condition
-from .qp import (OSQP_SETTINGS, SOLVERS, KKTResidual, OSQPSolver, QPResult, QPSetupError, QPSolver, kkt_residual,
-                 make_solver, register_solver)
+from .qp import (KKTResidual, QPResult, QPSetupError, QPSolver, kkt_residual, make_solver, register_solver,
+                 solver_names)
+from .sparse import SparseFormulationError, SparseLiftedModel, SparseTrialModel
 from .laws import (ConstraintSet, ContractionMappingILC, FeasibleReference, LawInputError, LearningLaw, Limits,
-                   PartialIsometryILC, QuadraticCostILC, UpdateResult, UpdateStatus, project_feasible)
+                   PartialIsometryILC, QuadraticCostILC, SparseQuadraticCostILC, TrialModel, UpdateResult,
+                   UpdateStatus, project_feasible)
 from .learner import IterativeLearner

@@ -11,10 +11,9 @@ Shapes (time-major, see lifting.LiftedModel): y* and y (p*ny,), z (p*nz,), r (p*
 
 from __future__ import annotations
 
-
 import numpy as np
 
-from .laws import FeasibleReference, LawInputError, LearningLaw, UpdateResult, _check_vector, project_feasible
+from .laws import FeasibleReference, LawInputError, LearningLaw, UpdateResult, check_vector
 
 __all__ = ["IterativeLearner"]
 
@@ -23,16 +22,16 @@ class IterativeLearner:
     """Holds the design (model, law, deletion, limits), y*, the current reference and j.
 
     Args:
-        law: a learning law (QuadraticCostILC, ContractionMappingILC, PartialIsometryILC, or
-            sparse_law.SparseQuadraticCostILC); its ``model``, ``deletion`` and ``limits`` are
-            the design. A model with ``predict(r)`` is used for predictions instead of P, Pz,
-            and a law with a ``project_feasible`` method projects the first reference itself.
+        law: a ``laws.LearningLaw`` (QuadraticCostILC, SparseQuadraticCostILC,
+            ContractionMappingILC, PartialIsometryILC); its ``model``, ``deletion`` and
+            ``limits`` are the design. Predictions are the model's (``TrialModel.predict``),
+            and the law projects the first reference in its own formulation.
         y_desired: y*(1..p), (p*ny,).
         r_initial: the first reference, (p*m,). Default: the desired output history itself
             (r(k) = y*(k+1), needs m == ny), as the paper does ("one first applies some input
             history, perhaps equal to the desired output history").
         project_initial: adjust an infeasible initial reference to the closest feasible one
-            (``project_feasible``, Fig. 3) when the law has limits.
+            (``LearningLaw.project_feasible``, Fig. 3) when the law has limits.
         dt, z_initial: passed to ``project_feasible`` (rate limits).
     """
 
@@ -45,22 +44,18 @@ class IterativeLearner:
         self.limits = law.limits
         p, m, ny, nz = int(self.model.p), int(self.model.m), int(self.model.ny), int(self.model.nz)
         self.p, self.m, self.ny, self.nz = p, m, ny, nz
-        self.y_desired = _check_vector(y_desired, p * ny, "y_desired")
+        self.y_desired = check_vector(y_desired, p * ny, "y_desired")
         if r_initial is None:
             if m != ny:
                 raise LawInputError(f"r_initial is required when the reference has m={m} channels "
                                     f"and the tracked output ny={ny}")
             r0 = self.y_desired.copy()
         else:
-            r0 = _check_vector(r_initial, p * m, "r_initial").copy()
+            r0 = check_vector(r_initial, p * m, "r_initial").copy()
         self._r_desired_initial = r0
         self.projection: FeasibleReference | None = None
         if project_initial and self.limits is not None and nz > 0:
-            project = getattr(law, "project_feasible", None)  # a sparse law projects without P, Pz
-            if project is not None:
-                self.projection = project(self.limits, r0, dt=dt, z_initial=z_initial)
-            else:
-                self.projection = project_feasible(self.model, self.limits, r0, dt=dt, z_initial=z_initial)
+            self.projection = law.project_feasible(self.limits, r0, dt=dt, z_initial=z_initial)
             if not self.projection.ok or self.projection.r is None:
                 raise LawInputError(f"no feasible initial reference: {self.projection.message}")
             r0 = self.projection.r
@@ -84,15 +79,12 @@ class IterativeLearner:
 
     def predict(self, r: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Model prediction (y, z) = (P r + y_free, Pz r + z_free) for r (default r_j)."""
-        rr = self._r if r is None else _check_vector(r, self.p * self.m, "r")
-        if hasattr(self.model, "predict"):  # a model without dense P, Pz (sparse_law.SparseLiftedModel)
-            return self.model.predict(rr)
-        return (np.asarray(self.model.P) @ rr + np.asarray(self.model.y_free),
-                np.asarray(self.model.Pz) @ rr + np.asarray(self.model.z_free))
+        rr = self._r if r is None else check_vector(r, self.p * self.m, "r")
+        return self.model.predict(rr)
 
     def error(self, y_measured: np.ndarray) -> np.ndarray:
         """e = y* - y, (p*ny,)."""
-        return self.y_desired - _check_vector(y_measured, self.p * self.ny, "y_measured")
+        return self.y_desired - check_vector(y_measured, self.p * self.ny, "y_measured")
 
     def rms_kept(self, e: np.ndarray) -> float:
         """RMS of the error at the samples the deletion keeps."""
@@ -100,7 +92,7 @@ class IterativeLearner:
 
     def restore(self, reference: np.ndarray, j: int) -> None:
         """Resume from a saved state: set r_j (p*m,) and the update count j."""
-        self._r = _check_vector(reference, self.p * self.m, "reference").copy()
+        self._r = check_vector(reference, self.p * self.m, "reference").copy()
         self.j = int(j)
 
     # ---- the trial update ---------------------------------------------------------
@@ -115,7 +107,7 @@ class IterativeLearner:
         if z_measured is None and self.nz > 0:
             z = self.predict()[1]
         else:
-            z = None if z_measured is None else _check_vector(z_measured, self.p * self.nz, "z_measured")
+            z = None if z_measured is None else check_vector(z_measured, self.p * self.nz, "z_measured")
         self.trials_seen += 1
         self.last_error = e
         result = self.law.update(e, z)

@@ -1,0 +1,544 @@
+"""Exact active-set solves: the refinement every backend's answer goes through when it is not exact.
+
+For a guessed active set W (rows at their upper or lower bound, equality rows always), the
+equality-constrained QP of Eqs. (12)-(13) is one linear KKT system,
+
+    [H  A_W'] [x  ]   [-g  ]
+    [A_W  0 ] [y_W] = [ b_W ]       (b_W: the bound each active row is held at),
+
+solved here directly (LU with partial pivoting and iterative refinement). The primal-dual
+active-set method (:func:`pdas`) moves rows the new x violates into W and rows whose
+multiplier has the wrong sign out of it, until neither happens: then x is feasible, every
+multiplier has the right sign and stationarity holds to rounding error -- the optimum,
+whatever the conditioning of H. Why it matters here: the ILC Hessian H = sI + P_D'P_D has
+lambda_min(H) = s (P_D has only p/2 rows), so a stationarity error e of an iterative
+solver becomes a step error of about e / s; an interior-point answer accurate to 1e-8 is
+1e-2 away from the step at s = 1e-6.
+
+:class:`KKTSolver` picks the factorisation once per design: dense LU for dense problems
+(the condensed QP), a banded LU in a fixed reverse Cuthill-McKee order for the time-banded
+sparse QP (:class:`BandedKKT`, O(p)), a general sparse LU otherwise.
+:func:`verify` is the acceptance step of every backend: accept an answer that passes the
+acceptance rule (``interface.KKTResidual.inaccuracy``), otherwise refine it from its own
+active set, otherwise refuse it.
+"""
+
+from __future__ import annotations
+
+import time
+import warnings
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import scipy.linalg as sla
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+from .interface import ACCEPT_RTOL, QPData, QPProblem
+
+__all__ = [
+    "PDAS_RTOL",
+    "BandedKKT",
+    "KKTSolver",
+    "PDASOutcome",
+    "Verified",
+    "guess_active",
+    "pdas",
+    "primal_active_set",
+    "refine_active_set",
+    "verify",
+]
+
+#: Feasibility and multiplier-sign tolerance of the active-set iteration, relative to each
+#: row's size (||A_i||_1 |x|_inf + |l_i| + |u_i|) and to max |y|: a tenth of the acceptance
+#: tolerance, so that a converged answer passes the acceptance rule.
+PDAS_RTOL = 0.1 * ACCEPT_RTOL
+
+#: KKTSolver uses dense LU for dense problems up to this many unknowns (n + |W|).
+DENSE_KKT_MAX = 6000
+
+
+@dataclass
+class PDASOutcome:
+    """Result of :func:`pdas`: x, y (None unless converged), the final active masks, iterations."""
+
+    x: np.ndarray | None
+    y: np.ndarray | None
+    up: np.ndarray
+    lo: np.ndarray
+    iterations: int
+    converged: bool
+    reason: str
+    factor_time_s: float = 0.0
+
+
+# --------------------------------------------------------------------------- KKT systems
+class BandedKKT:
+    """KKT matrices [H A_W'; A_W 0] of one design, factorised as banded LU in a fixed order.
+
+    The reverse Cuthill-McKee order of the full KKT pattern (all rows of A) is computed once;
+    a subset W of rows keeps that order and at most that bandwidth. For the time-structured
+    problems of the sparse formulation the bandwidth is a few dozen whatever p, so one LAPACK
+    banded LU (dgbtrf, partial pivoting) costs O(p), with no fill beyond the band -- unlike a
+    general sparse LU, whose fill-reducing order grows slightly superlinearly here.
+    ``usable`` is False when the order gives a wide band (then use the sparse LU).
+    """
+
+    def __init__(self, Hs: sp.spmatrix, As: sp.spmatrix, max_band: int = 200) -> None:
+        from scipy.sparse.csgraph import reverse_cuthill_mckee
+
+        n, m = Hs.shape[0], As.shape[0]
+        K = sp.bmat([[Hs, As.T], [As, None]], format="csr")
+        self.n, self.m = n, m
+        perm = reverse_cuthill_mckee(K, symmetric_mode=True)
+        pos = np.empty(n + m, dtype=np.int64)
+        pos[perm] = np.arange(n + m)
+        coo = K.tocoo()
+        self._r, self._c, self._v = coo.row, coo.col, coo.data
+        self._pos = pos
+        band = int(np.max(np.abs(pos[coo.row] - pos[coo.col]), initial=0))
+        self.usable = band <= max_band
+
+    def solve(self, W: np.ndarray, rhs: np.ndarray) -> np.ndarray | None:
+        """Solve the KKT system of rows W for rhs (n + |W|,), with one refinement step; None if singular."""
+        from scipy.linalg import lapack
+
+        n, m = self.n, self.m
+        keep = np.zeros(n + m, dtype=bool)
+        keep[:n] = True
+        keep[n + W] = True
+        order_keep = np.zeros(n + m, dtype=bool)
+        order_keep[self._pos[keep]] = True
+        newpos_in_order = np.cumsum(order_keep) - 1
+        newpos = np.full(n + m, -1, dtype=np.int64)
+        newpos[keep] = newpos_in_order[self._pos[keep]]
+        sel = keep[self._r] & keep[self._c]
+        r, c, v = newpos[self._r[sel]], newpos[self._c[sel]], self._v[sel]
+        N = n + W.size
+        kl = int(np.max(np.abs(r - c), initial=0))
+        ab = np.zeros((3 * kl + 1, N), order="F")
+        ab[2 * kl + r - c, c] = v
+        lub, piv, info = lapack.dgbtrf(ab, kl, kl, overwrite_ab=True)
+        if info != 0:
+            return None
+        idx = np.concatenate([np.arange(n), n + W])
+        b = np.empty(N)
+        b[newpos[idx]] = rhs
+        x, info = lapack.dgbtrs(lub, kl, kl, b, piv)
+        if info != 0:
+            return None
+        Kloc = sp.csr_matrix((v, (r, c)), shape=(N, N))
+        dx, _ = lapack.dgbtrs(lub, kl, kl, b - Kloc @ x, piv)
+        x = x + dx
+        out = x[newpos[idx]]
+        return out if np.all(np.isfinite(out)) else None
+
+
+def _regularised(solve_reg, K_apply, rhs: np.ndarray, steps: int = 10) -> np.ndarray | None:
+    """Iterative refinement of a solve with the -delta I regularised matrix against the exact K."""
+    sol = solve_reg(rhs)
+    for _ in range(steps):
+        sol = sol + solve_reg(rhs - K_apply(sol))
+    return sol if np.all(np.isfinite(sol)) else None
+
+
+class KKTSolver:
+    """Solves [H A_W'; A_W 0] s = rhs for row subsets W of one design's A (chosen once per design).
+
+    Dense problems (the condensed QP) use a dense LU with partial pivoting; sparse ones a
+    banded LU when the design's KKT pattern has a narrow band (:class:`BandedKKT`), else a
+    sparse LU (COLAMD order). Every solve gets iterative refinement. Dependent active rows
+    (e.g. a torque row, its neighbour and the rate row between them, all at their limits)
+    make the matrix singular; then the matrix with -delta I in the multiplier block is
+    factorised instead and the solution refined against the exact one (it converges to a
+    solution whenever the active rows are consistent, with least-norm-like multipliers).
+    """
+
+    def __init__(self, data: QPData, *, banded: bool = True) -> None:
+        self.data = data
+        n, m = data.n, data.m
+        if data.dense:
+            self.dense = n <= DENSE_KKT_MAX
+        else:  # a sparse matrix that is mostly full (the condensed QP handed over as sparse)
+            self.dense = n <= DENSE_KKT_MAX and data.H.nnz + data.A.nnz > 0.2 * (n * n + m * n)
+        if self.dense:
+            self._H = np.asarray(data.H if data.dense else data.H.toarray(), dtype=float)
+            self._A = np.asarray(data.A if data.dense else data.A.toarray(), dtype=float)
+        else:
+            self._Hs = sp.csc_matrix(data.H)
+            self._As = sp.csr_matrix(data.A)
+        self._banded = BandedKKT(self._Hs, self._As) if (banded and not self.dense) else None
+        self._delta_scale = max(1.0, float(np.max(data.a_row, initial=0.0))) ** 2
+
+    @property
+    def kind(self) -> str:
+        return "dense LU" if self.dense else ("banded LU" if self._banded is not None and self._banded.usable
+                                              else "sparse LU")
+
+    def solve(self, W: np.ndarray, rhs: np.ndarray) -> np.ndarray | None:
+        """Solution of the KKT system of rows W (n + |W| unknowns), or None if it cannot be solved."""
+        if self.dense:
+            return self._solve_dense(W, rhs)
+        if self._banded is not None and self._banded.usable:
+            sol = self._banded.solve(W, rhs)
+            if sol is not None:
+                return sol
+        return self._solve_sparse(W, rhs)
+
+    def _solve_dense(self, W: np.ndarray, rhs: np.ndarray) -> np.ndarray | None:
+        n, k = self._H.shape[0], W.size
+        AW = self._A[W]
+        K = np.zeros((n + k, n + k))
+        K[:n, :n] = self._H
+        K[:n, n:] = AW.T
+        K[n:, :n] = AW
+        rnorm = float(np.max(np.abs(rhs), initial=0.0)) + 1e-300
+        if k <= n:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", sla.LinAlgWarning)
+                lu = sla.lu_factor(K, check_finite=False)
+            if np.all(np.abs(np.diag(lu[0])) > 0):
+                sol = sla.lu_solve(lu, rhs, check_finite=False)
+                sol = sol + sla.lu_solve(lu, rhs - K @ sol, check_finite=False)
+                if np.all(np.isfinite(sol)) and np.max(np.abs(K @ sol - rhs)) <= 1e-8 * rnorm * (1 + np.abs(K).max()):
+                    return sol
+        if k == 0:
+            return None
+        Kd = K.copy()
+        Kd[n:, n:] -= 1e-10 * self._delta_scale * np.eye(k)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", sla.LinAlgWarning)
+            lu = sla.lu_factor(Kd, check_finite=False)
+        return _regularised(lambda b: sla.lu_solve(lu, b, check_finite=False), lambda s: K @ s, rhs)
+
+    def _solve_sparse(self, W: np.ndarray, rhs: np.ndarray) -> np.ndarray | None:
+        Hs, AW = self._Hs, self._As[W]
+        K = sp.bmat([[Hs, AW.T], [AW, None]], format="csc") if AW.shape[0] else Hs
+        k, n = AW.shape
+        rnorm = float(np.max(np.abs(rhs), initial=0.0)) + 1e-300
+        if k <= n:  # more active rows than variables: certainly singular, do not ask SuperLU
+            try:
+                lu = spla.splu(K, permc_spec="COLAMD", diag_pivot_thresh=1.0)
+                sol = lu.solve(rhs)
+                sol += lu.solve(rhs - K @ sol)
+                if np.all(np.isfinite(sol)) and np.max(np.abs(K @ sol - rhs)) <= 1e-8 * rnorm * (1 + abs(K).max()):
+                    return sol
+            except RuntimeError:  # exactly singular
+                pass
+        if k == 0:
+            return None
+        delta = 1e-10 * self._delta_scale
+        Kd = (K - sp.block_diag([sp.csc_matrix(Hs.shape), delta * sp.identity(k)], format="csc")).tocsc()
+        try:
+            lu = spla.splu(Kd, permc_spec="COLAMD", diag_pivot_thresh=1.0)
+        except RuntimeError:
+            return None
+        return _regularised(lu.solve, lambda s: K @ s, rhs)
+
+
+# --------------------------------------------------------------------------- the iteration
+def pdas(H: Any, g: np.ndarray, A: Any, l: np.ndarray, u: np.ndarray, up: np.ndarray, lo: np.ndarray, *,
+         max_iter: int = 30, rtol: float = PDAS_RTOL, accept_rtol: float = ACCEPT_RTOL,
+         kkt: KKTSolver | None = None) -> PDASOutcome:
+    """Primal-dual active-set method for min 1/2 x'Hx + g'x s.t. l <= Ax <= u (Eqs. 12-13).
+
+    Each iteration solves the equality-constrained QP of the current active set W exactly
+    (``kkt``), then moves the rows the new x violates into W and the rows whose multiplier
+    has the wrong sign out of it (the primal-dual active-set rule: row i is upper-active iff
+    y_i + c (A_i x - u_i) > 0, with c -> 0 on W and the complement). It stops when no row
+    moves: then x is feasible, every active multiplier has the right sign and stationarity
+    holds to rounding error -- the exact optimum, whatever the conditioning of H; the answer
+    is returned only if it passes the acceptance rule at ``accept_rtol``. Started from the
+    previous trial's active set it usually needs one or two iterations in ILC (consecutive
+    trials have nearly the same active set).
+
+    Args:
+        H (n, n), A (m, n): dense or sparse; g (n,); l, u (m,) (may be +/-inf; l = u: equality).
+        up, lo: (m,) bool initial guess of the rows active at their upper / lower bound.
+        max_iter: iterations before giving up (also stops on a repeated active set: cycling).
+        rtol: feasibility and dual-sign tolerance, relative to each row's size
+            (||A_i||_1 |x|_inf + |l_i| + |u_i|) and to max |y|.
+        accept_rtol: the acceptance tolerance the converged answer must pass.
+        kkt: the design's KKTSolver for (H, A) (built here when not given).
+    """
+    kkt, problem = _prepared(H, g, A, l, u, kkt)
+    return _pdas(kkt, problem, up, lo, max_iter=max_iter, rtol=rtol, accept_rtol=accept_rtol)
+
+
+def _prepared(H: Any, g: np.ndarray, A: Any, l: np.ndarray, u: np.ndarray,
+              kkt: KKTSolver | None) -> tuple[KKTSolver, QPProblem]:
+    if kkt is None:
+        kkt = KKTSolver(QPData(H if isinstance(H, np.ndarray) else sp.csc_matrix(H, dtype=float),
+                               A if isinstance(A, np.ndarray) else sp.csr_matrix(A, dtype=float)))
+    elif kkt.data.H is not H or kkt.data.A is not A:
+        raise ValueError("pdas: kkt was built for other matrices than H, A")
+    return kkt, QPProblem(kkt.data, np.asarray(g, dtype=float), np.asarray(l, dtype=float),
+                          np.asarray(u, dtype=float))
+
+
+def _pdas(kkt: KKTSolver, problem: QPProblem, up: np.ndarray, lo: np.ndarray, *, max_iter: int,
+          rtol: float, accept_rtol: float) -> PDASOutcome:
+    d, g, l, u = problem.data, problem.g, problem.l, problem.u
+    n, m = d.n, d.m
+    fin_u, fin_l = np.isfinite(u), np.isfinite(l)
+    eq = fin_u & (l == u)
+    bmag = np.where(fin_u, np.abs(np.where(fin_u, u, 0.0)), 0.0) + np.where(fin_l, np.abs(np.where(fin_l, l, 0.0)), 0.0)
+    up = (np.asarray(up, dtype=bool) | eq) & fin_u
+    lo = np.asarray(lo, dtype=bool) & ~up & fin_l
+    seen: set[bytes] = set()
+    tf = 0.0
+    best, stall = m + 1, 0
+    for it in range(1, max_iter + 1):
+        key = np.packbits(up).tobytes() + np.packbits(lo).tobytes()
+        if key in seen and stall < 3:
+            stall = 3  # a repeated set: switch to single changes (below)
+        elif key in seen:
+            return PDASOutcome(None, None, up, lo, it - 1, False, "cycling (active set repeated)", tf)
+        seen.add(key)
+        W = np.flatnonzero(up | lo)
+        t0 = time.perf_counter()
+        rhs = np.concatenate([-g, np.where(up[W], u[W], l[W])])
+        sol = kkt.solve(W, rhs)
+        tf += time.perf_counter() - t0
+        if sol is None:
+            return PDASOutcome(None, None, up, lo, it, False, "singular KKT system (dependent active rows)", tf)
+        x = sol[:n]
+        y = np.zeros(m)
+        y[W] = sol[n:]
+        Ax = np.asarray(d.A @ x).reshape(-1)
+        tol = rtol * (d.a_row * float(np.max(np.abs(x), initial=0.0)) + bmag) + 1e-300
+        over = fin_u & ~eq & (Ax - u > tol)
+        under = fin_l & ~eq & (l - Ax > tol)
+        ytol = rtol * float(np.max(np.abs(y), initial=0.0)) + 1e-300
+        wrong_up = up & ~eq & (y < -ytol)
+        wrong_lo = lo & (y > ytol)
+        if not (over.any() or under.any() or wrong_up.any() or wrong_lo.any()):
+            why = problem.residuals(x, y).inaccuracy(accept_rtol)
+            if why:
+                return PDASOutcome(None, None, up, lo, it, False, f"KKT solve inaccurate ({why})", tf)
+            return PDASOutcome(x, y, up, lo, it, True, "converged", tf)
+        bad = over | under | wrong_up | wrong_lo
+        count = int(np.count_nonzero(bad))
+        if count < best:
+            best, stall = count, 0
+        else:
+            stall += 1
+        if stall >= 3:
+            # Judice-Pires safeguard: block changes stopped reducing the number of wrong rows,
+            # so change one row only (the last wrong one, Murty's fixed-order rule, which is
+            # finite when H is positive definite on the rows' span)
+            i = int(np.flatnonzero(bad)[-1])
+            keep = np.zeros(m, dtype=bool)
+            keep[i] = True
+            over, under, wrong_up, wrong_lo = over & keep, under & keep, wrong_up & keep, wrong_lo & keep
+        up = (up & ~wrong_up) | over
+        lo = ((lo & ~wrong_lo) | under) & ~up
+    return PDASOutcome(None, None, up, lo, max_iter, False, f"no convergence in {max_iter} iterations", tf)
+
+
+def guess_active(problem: QPProblem, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The active rows an approximate answer (x, y) points at: (up, lo) masks.
+
+    Row i counts as active at the side its multiplier points at when it is closer to that
+    bound, relative to the row's size, than its multiplier is to zero, relative to max |y|
+    (a scale-free form of OSQP's polishing rule u_i - A_i x < y_i, which compares a slack
+    with a multiplier and fails when the multipliers are tiny, as here). Equality rows are
+    always active.
+    """
+    d, l, u = problem.data, problem.l, problem.u
+    Ax = np.asarray(d.A @ x).reshape(-1)
+    fin_u, fin_l = np.isfinite(u), np.isfinite(l)
+    size = d.a_row * float(np.max(np.abs(x), initial=0.0)) + np.where(fin_u, np.abs(np.where(fin_u, u, 0.0)), 0.0) \
+        + np.where(fin_l, np.abs(np.where(fin_l, l, 0.0)), 0.0) + 1e-300
+    yn = float(np.max(np.abs(y), initial=0.0)) + 1e-300
+    w = np.abs(y) / yn
+    slack_up = np.where(fin_u, np.where(fin_u, u, 0.0) - Ax, np.inf) / size
+    slack_lo = np.where(fin_l, Ax - np.where(fin_l, l, 0.0), np.inf) / size
+    up = fin_u & (((y > 0) & (slack_up < w)) | (l == u))
+    lo = ~up & fin_l & (y < 0) & (slack_lo < w)
+    return up, lo
+
+
+def refine_active_set(H: Any, g: np.ndarray, A: Any, l: np.ndarray, u: np.ndarray, x: np.ndarray,
+                      y: np.ndarray, *, max_iter: int = 30, rtol: float = PDAS_RTOL,
+                      accept_rtol: float = ACCEPT_RTOL, kkt: KKTSolver | None = None) -> PDASOutcome:
+    """:func:`pdas` started from the active set of an approximate answer (x, y) (:func:`guess_active`)."""
+    kkt, problem = _prepared(H, g, A, l, u, kkt)
+    up, lo = guess_active(problem, x, y)
+    return _pdas(kkt, problem, up, lo, max_iter=max_iter, rtol=rtol, accept_rtol=accept_rtol)
+
+
+def primal_active_set(H: Any, g: np.ndarray, A: Any, l: np.ndarray, u: np.ndarray, x0: np.ndarray,
+                      up: np.ndarray | None = None, lo: np.ndarray | None = None, *, max_iter: int | None = None,
+                      rtol: float = PDAS_RTOL, accept_rtol: float = ACCEPT_RTOL,
+                      kkt: KKTSolver | None = None) -> PDASOutcome:
+    """The primal active-set method (Nocedal & Wright, Alg. 16.3) from a feasible x0: slow, but sure.
+
+    Each iteration solves the equality-constrained QP of the working set W exactly and
+    moves from x towards its solution as far as the rows outside W allow (ratio test); a
+    row that stops the move joins W. At the solution of W's QP the row with the most
+    wrong-signed multiplier leaves W; when none is wrong, x is the optimum. The objective
+    never increases and W stays linearly independent (a blocking row is not in the span of
+    W's rows, since the move lies in their null space), so unlike :func:`pdas` it cannot
+    cycle among dependent rows; it needs one KKT solve per change of W instead of one per
+    block of changes. Used when :func:`pdas` does not converge.
+
+    Args:
+        x0: a feasible start (rows violated by rounding are accepted: a move further into
+            them is blocked at once). up, lo: rows of W at the start (default: none).
+        max_iter: KKT solves before giving up (default 3 m + 50).
+        Other arguments as :func:`pdas`.
+    """
+    kkt, problem = _prepared(H, g, A, l, u, kkt)
+    m = problem.data.m
+    up = np.zeros(m, dtype=bool) if up is None else up
+    lo = np.zeros(m, dtype=bool) if lo is None else lo
+    return _primal(kkt, problem, np.asarray(x0, dtype=float), up, lo,
+                   max_iter=3 * m + 50 if max_iter is None else max_iter, rtol=rtol, accept_rtol=accept_rtol)
+
+
+def _primal(kkt: KKTSolver, problem: QPProblem, x0: np.ndarray, up: np.ndarray, lo: np.ndarray, *,
+            max_iter: int, rtol: float, accept_rtol: float) -> PDASOutcome:
+    d, g, l, u = problem.data, problem.g, problem.l, problem.u
+    n, m = d.n, d.m
+    fin_u, fin_l = np.isfinite(u), np.isfinite(l)
+    eq = fin_u & (l == u)
+    bmag = np.where(fin_u, np.abs(np.where(fin_u, u, 0.0)), 0.0) + np.where(fin_l, np.abs(np.where(fin_l, l, 0.0)), 0.0)
+    up = (np.asarray(up, dtype=bool) | eq) & fin_u
+    lo = np.asarray(lo, dtype=bool) & ~up & fin_l
+    x = x0.copy()
+    Ax = np.asarray(d.A @ x).reshape(-1)
+    tf = 0.0
+    for it in range(1, max_iter + 1):
+        W = np.flatnonzero(up | lo)
+        t0 = time.perf_counter()
+        sol = kkt.solve(W, np.concatenate([-g, np.where(up[W], u[W], l[W])]))
+        tf += time.perf_counter() - t0
+        if sol is None:
+            return PDASOutcome(None, None, up, lo, it, False, "singular KKT system (dependent working rows)", tf)
+        xW = sol[:n]
+        AxW = np.asarray(d.A @ xW).reshape(-1)
+        tol = rtol * (d.a_row * max(float(np.max(np.abs(x), initial=0.0)), float(np.max(np.abs(xW), initial=0.0)))
+                      + bmag) + 1e-300
+        free = ~(up | lo)
+        over = free & fin_u & (AxW - u > tol)
+        under = free & fin_l & (l - AxW > tol)
+        if not (over.any() or under.any()):
+            x, Ax = xW, AxW
+            y = np.zeros(m)
+            y[W] = sol[n:]
+            ytol = rtol * float(np.max(np.abs(y), initial=0.0)) + 1e-300
+            wrong = np.where(up & ~eq, -y, 0.0) + np.where(lo, y, 0.0)
+            if not np.any(wrong > ytol):
+                why = problem.residuals(x, y).inaccuracy(accept_rtol)
+                if why:
+                    return PDASOutcome(None, None, up, lo, it, False, f"KKT solve inaccurate ({why})", tf)
+                return PDASOutcome(x, y, up, lo, it, True, "converged", tf)
+            i = int(np.argmax(wrong))
+            up[i] = lo[i] = False
+            continue
+        # move towards xW until the first row outside W blocks (a row already violated by
+        # rounding blocks at once)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            a_over = np.where(over, (np.where(fin_u, u, 0.0) - Ax) / (AxW - Ax), np.inf)
+            a_under = np.where(under, (np.where(fin_l, l, 0.0) - Ax) / (AxW - Ax), np.inf)
+        a_over = np.where(np.isnan(a_over), 0.0, a_over)
+        a_under = np.where(np.isnan(a_under), 0.0, a_under)
+        i_o, i_u = int(np.argmin(a_over)), int(np.argmin(a_under))
+        if a_over[i_o] <= a_under[i_u]:
+            alpha, i, side_up = a_over[i_o], i_o, True
+        else:
+            alpha, i, side_up = a_under[i_u], i_u, False
+        alpha = min(max(float(alpha), 0.0), 1.0)
+        x = x + alpha * (xW - x)
+        Ax = Ax + alpha * (AxW - Ax)
+        if side_up:
+            up[i] = True
+        else:
+            lo[i] = True
+    return PDASOutcome(None, None, up, lo, max_iter, False, f"no convergence in {max_iter} working-set changes", tf)
+
+
+@dataclass
+class Verified:
+    """Outcome of :func:`verify`: the accepted (x, y) or None, and how it was obtained."""
+
+    x: np.ndarray | None
+    y: np.ndarray | None
+    refined: bool
+    iterations: int
+    reason: str
+    up: np.ndarray | None = None
+    lo: np.ndarray | None = None
+
+    @property
+    def ok(self) -> bool:
+        return self.x is not None
+
+
+def verify(problem: QPProblem, x: np.ndarray, y: np.ndarray, *, kkt: KKTSolver | None,
+           rtol: float = ACCEPT_RTOL, max_iter: int = 30, primal: bool = True) -> Verified:
+    """Accept (x, y) if it passes the acceptance rule; else refine it; else refuse it.
+
+    Refinement: :func:`pdas` from the active set (x, y) points at; if that does not converge
+    and ``primal``, :func:`primal_active_set` from x (when x is feasible to 1e-9 relative) or
+    from 0 (when that is feasible), keeping the guessed rows x lies on. ``kkt`` None: no
+    refinement (the answer is accepted or refused as it is). A refused answer has
+    x = y = None and ``reason`` says why.
+    """
+    if np.all(np.isfinite(x)) and np.all(np.isfinite(y)):
+        why = problem.residuals(x, y).inaccuracy(rtol)
+        if not why:
+            return Verified(x, y, False, 0, "")
+    else:
+        why = "non-finite answer"
+    if kkt is None:
+        return Verified(None, None, False, 0, why)
+    x0, y0 = np.nan_to_num(x), np.nan_to_num(y)
+    if kkt.data is not problem.data:
+        raise ValueError("verify: kkt was built for another QP than problem")
+    up, lo = guess_active(problem, x0, y0)
+    prtol = PDAS_RTOL  # feasibility and signs stay tight whatever the acceptance tolerance
+    out = _pdas(kkt, problem, up, lo, max_iter=max_iter, rtol=prtol, accept_rtol=rtol)
+    iters = out.iterations
+    if not out.converged and primal:
+        start = _feasible_start(problem, x0)
+        if start is not None:
+            keep = _on_bounds(problem, start, prtol)
+            first = out.reason
+            out = _primal(kkt, problem, start, up & keep[0], lo & keep[1], max_iter=3 * problem.data.m + 50,
+                          rtol=prtol, accept_rtol=rtol)
+            iters += out.iterations
+            if not out.converged:
+                out.reason = f"{first}; primal active-set method: {out.reason}"
+    if out.converged:
+        return Verified(out.x, out.y, True, iters, "", out.up, out.lo)
+    return Verified(None, None, False, iters, f"{why}; active-set refinement: {out.reason}")
+
+
+def _feasible_start(problem: QPProblem, x: np.ndarray, rtol: float = 1e-9) -> np.ndarray | None:
+    """x if it is feasible to ``rtol`` relative (an interior-point or active-set answer), else 0 if
+    that is feasible (delta = 0 from a feasible trial), else None."""
+    d = problem.data
+    for cand in (x, np.zeros(d.n)):
+        Ax = np.asarray(d.A @ cand).reshape(-1)
+        size = d.a_row * float(np.max(np.abs(cand), initial=0.0)) + _bmag(problem) + 1e-300
+        if np.all(np.maximum(problem.l - Ax, Ax - problem.u) <= rtol * size):
+            return cand
+    return None
+
+
+def _on_bounds(problem: QPProblem, x: np.ndarray, rtol: float) -> tuple[np.ndarray, np.ndarray]:
+    """Rows at their upper / lower bound at x (within rtol of the row's size)."""
+    d = problem.data
+    Ax = np.asarray(d.A @ x).reshape(-1)
+    tol = rtol * (d.a_row * float(np.max(np.abs(x), initial=0.0)) + _bmag(problem)) + 1e-300
+    with np.errstate(invalid="ignore"):
+        return np.abs(Ax - problem.u) <= tol, np.abs(Ax - problem.l) <= tol
+
+
+def _bmag(problem: QPProblem) -> np.ndarray:
+    l, u = problem.l, problem.u
+    return np.where(np.isfinite(u), np.abs(np.where(np.isfinite(u), u, 0.0)), 0.0) + \
+        np.where(np.isfinite(l), np.abs(np.where(np.isfinite(l), l, 0.0)), 0.0)
