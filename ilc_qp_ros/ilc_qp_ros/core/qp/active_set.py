@@ -100,8 +100,13 @@ class BandedKKT:
         band = int(np.max(np.abs(pos[coo.row] - pos[coo.col]), initial=0))
         self.usable = band <= max_band
 
-    def solve(self, W: np.ndarray, rhs: np.ndarray) -> np.ndarray | None:
-        """Solve the KKT system of rows W for rhs (n + |W|,), with one refinement step; None if singular."""
+    def solve(self, W: np.ndarray, rhs: np.ndarray, delta: float = 0.0) -> np.ndarray | None:
+        """Solve the KKT system of rows W for rhs (n + |W|,) with iterative refinement; None if singular.
+
+        ``delta`` > 0 factorises the matrix with -delta I in the multiplier block instead (for
+        dependent active rows, where the exact one is singular) and refines against the exact
+        matrix; the result is returned only if it solves the exact system.
+        """
         from scipy.linalg import lapack
 
         n, m = self.n, self.m
@@ -119,6 +124,9 @@ class BandedKKT:
         kl = int(np.max(np.abs(r - c), initial=0))
         ab = np.zeros((3 * kl + 1, N), order="F")
         ab[2 * kl + r - c, c] = v
+        if delta:
+            mult = newpos[n + W]
+            ab[2 * kl, mult] -= delta
         lub, piv, info = lapack.dgbtrf(ab, kl, kl, overwrite_ab=True)
         if info != 0:
             return None
@@ -129,10 +137,15 @@ class BandedKKT:
         if info != 0:
             return None
         Kloc = sp.csr_matrix((v, (r, c)), shape=(N, N))
-        dx, _ = lapack.dgbtrs(lub, kl, kl, b - Kloc @ x, piv)
-        x = x + dx
-        out = x[newpos[idx]]
-        return out if np.all(np.isfinite(out)) else None
+        for _ in range(10 if delta else 1):
+            dx, _ = lapack.dgbtrs(lub, kl, kl, b - Kloc @ x, piv)
+            x = x + dx
+        if not np.all(np.isfinite(x)):
+            return None
+        if delta and np.max(np.abs(Kloc @ x - b)) > 1e-8 * (float(np.max(np.abs(b), initial=0.0)) + 1e-300) \
+                * (1 + float(np.max(np.abs(v), initial=0.0))):
+            return None
+        return x[newpos[idx]]
 
 
 def _regularised(solve_reg, K_apply, rhs: np.ndarray, steps: int = 10) -> np.ndarray | None:
@@ -181,9 +194,14 @@ class KKTSolver:
         if self.dense:
             return self._solve_dense(W, rhs)
         if self._banded is not None and self._banded.usable:
+            # a singular banded LU (dependent active rows) goes straight to the regularised
+            # matrix: SuperLU would only fail on it too, printing BLAS errors on the way
             sol = self._banded.solve(W, rhs)
             if sol is not None:
                 return sol
+            if W.size:
+                sol = self._banded.solve(W, rhs, delta=1e-10 * self._delta_scale)
+                return sol if sol is not None else self._solve_sparse(W, rhs, direct=False)
         return self._solve_sparse(W, rhs)
 
     def _solve_dense(self, W: np.ndarray, rhs: np.ndarray) -> np.ndarray | None:
@@ -212,29 +230,37 @@ class KKTSolver:
             lu = sla.lu_factor(Kd, check_finite=False)
         return _regularised(lambda b: sla.lu_solve(lu, b, check_finite=False), lambda s: K @ s, rhs)
 
-    def _solve_sparse(self, W: np.ndarray, rhs: np.ndarray) -> np.ndarray | None:
+    def _solve_sparse(self, W: np.ndarray, rhs: np.ndarray, direct: bool = True) -> np.ndarray | None:
         Hs, AW = self._Hs, self._As[W]
         K = sp.bmat([[Hs, AW.T], [AW, None]], format="csc") if AW.shape[0] else Hs
         k, n = AW.shape
         rnorm = float(np.max(np.abs(rhs), initial=0.0)) + 1e-300
-        if k <= n:  # more active rows than variables: certainly singular, do not ask SuperLU
-            try:
-                lu = spla.splu(K, permc_spec="COLAMD", diag_pivot_thresh=1.0)
+        if direct and k <= n:  # more active rows than variables: certainly singular, do not ask SuperLU
+            lu = _splu(K)
+            if lu is not None:
                 sol = lu.solve(rhs)
                 sol += lu.solve(rhs - K @ sol)
                 if np.all(np.isfinite(sol)) and np.max(np.abs(K @ sol - rhs)) <= 1e-8 * rnorm * (1 + abs(K).max()):
                     return sol
-            except RuntimeError:  # exactly singular
-                pass
         if k == 0:
             return None
         delta = 1e-10 * self._delta_scale
         Kd = (K - sp.block_diag([sp.csc_matrix(Hs.shape), delta * sp.identity(k)], format="csc")).tocsc()
-        try:
-            lu = spla.splu(Kd, permc_spec="COLAMD", diag_pivot_thresh=1.0)
-        except RuntimeError:
-            return None
-        return _regularised(lu.solve, lambda s: K @ s, rhs)
+        lu = _splu(Kd)
+        return None if lu is None else _regularised(lu.solve, lambda s: K @ s, rhs)
+
+
+def _splu(K: sp.csc_matrix) -> Any:
+    """SuperLU factors of K (COLAMD order, partial pivoting), or None when K is singular.
+
+    SuperLU reports only some singular matrices itself; a factor with a zero on U's diagonal
+    is refused here, before a triangular solve with it (which BLAS reports as an error).
+    """
+    try:
+        lu = spla.splu(K, permc_spec="COLAMD", diag_pivot_thresh=1.0)
+    except RuntimeError:  # exactly singular
+        return None
+    return lu if np.all(lu.U.diagonal() != 0.0) else None
 
 
 # --------------------------------------------------------------------------- the iteration
