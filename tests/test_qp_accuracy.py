@@ -30,7 +30,6 @@ import functools
 import numpy as np
 import pytest
 import scipy.linalg as sla
-
 from ilc_qp_ros.core.laws import Limits, QuadraticCostILC, SparseQuadraticCostILC, project_feasible
 from ilc_qp_ros.core.lifting import lift
 from ilc_qp_ros.core.models import REFERENCE_PARAMS, reference_loop

@@ -16,7 +16,6 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import scipy.sparse as sp
-
 from ilc_qp_ros.core.qp import AutoSolver, ClarabelSolver, DAQPSolver, PDASSolver, QPSetupError, QPSolver, kkt_residual
 from ilc_qp_ros.core.qp.active_set import pdas, refine_active_set
 

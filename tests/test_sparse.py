@@ -1,4 +1,4 @@
-"""The sparse formulation (core/sparse.py, laws.SparseQuadraticCostILC) against the condensed one (laws.QuadraticCostILC).
+"""The sparse formulation (core/sparse.py, laws.SparseQuadraticCostILC) against the condensed law.
 
 Same answer: on the reference loop the sparse step (exact active-set backend, PDAS) equals
 QuadraticCostILC's step (DAQP on the condensed QP) to 1e-7 relative at p = 100 and
@@ -16,7 +16,6 @@ import tracemalloc
 import numpy as np
 import pytest
 import scipy.sparse as sp
-
 from ilc_qp_ros.core.laws import LawInputError, Limits, QuadraticCostILC, SparseQuadraticCostILC
 from ilc_qp_ros.core.lifting import lift
 from ilc_qp_ros.core.models import ClosedLoop, StateSpace, reference_loop
@@ -209,7 +208,6 @@ def test_infeasible_trial_returns_no_step():
 
 def test_banded_kkt_solve_equals_a_sparse_lu_solve():
     import scipy.sparse.linalg as spla
-
     from ilc_qp_ros.core.qp import BandedKKT
 
     p = 300

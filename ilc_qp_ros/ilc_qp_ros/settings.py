@@ -79,7 +79,7 @@ class IlcSettings:
     rate_limit: float = _f(0.0, "limit on |rate of change of the actuator torque|, N m/s; 0 = none", 0.0, 1e9)
     max_trials: int = _i(0, "stop learning after this many trials; 0 = never", 0, runtime=True)
     error_tolerance: float = _f(0.0, "stop learning when the RMS error at the kept samples falls below this, rad; 0 = never", 0.0, 1e3, runtime=True)
-    solver: str = _s(DEFAULT_SOLVER, "QP solver backend; auto chooses by problem (condensed: daqp, sparse: pdas, each with a fallback); daqp is condensed-only", SOLVERS)
+    solver: str = _s(DEFAULT_SOLVER, f"QP solver backend, one of {', '.join(SOLVERS)}; auto chooses by problem (condensed: daqp, sparse: pdas, each with a fallback); daqp is condensed-only", SOLVERS)
     formulation: str = _s("auto", "QP formulation: condensed (dense p x p lifted matrices, Eqs. 16-17, fastest for short trials), sparse (the trajectory's states as variables, banded dynamics: O(p) memory, for long trials; quadratic_cost only), auto = condensed for p <= 2000, sparse above", FORMULATIONS)
     start_delay: float = _f(1.0, "seconds between start-up and the first reference, so that observers in other processes (recorder, monitors) are matched before the first trial; 0 = at once", 0.0, 60.0)
     record_timeout: float = _f(0.0, "seconds to wait for a trial's record before skipping it and republishing; 0 = wait forever", 0.0, 1e6, runtime=True)

@@ -11,15 +11,15 @@
 * ``section_vi``  -- ``ContractionMappingILC`` (Eq. 43), ``PartialIsometryILC`` (Eq. 44).
 """
 
+from .condensed import CondensedLaw
+from .constraints import ConstraintSet, Limits
+from .feasibility import project_feasible
 from .interface import (FeasibleReference, LawInputError, LearningLaw, TrialModel, UpdateResult, UpdateStatus,
                         check_vector, resolve_deletion)
-from .constraints import ConstraintSet, Limits
-from .safety import DEFAULT_SHRINK_MAX, DEFAULT_VIOLATION_RTOL, SafetyCheck
-from .feasibility import project_feasible
-from .condensed import CondensedLaw
 from .quadratic import QuadraticCostILC
-from .sparse_quadratic import SparseQuadraticCostILC
+from .safety import DEFAULT_SHRINK_MAX, DEFAULT_VIOLATION_RTOL, SafetyCheck
 from .section_vi import ContractionMappingILC, PartialIsometryILC, SequentialLaw
+from .sparse_quadratic import SparseQuadraticCostILC
 
 __all__ = [
     "DEFAULT_SHRINK_MAX", "DEFAULT_VIOLATION_RTOL",

@@ -61,8 +61,10 @@ class Limits:
         object.__setattr__(self, "lower", lo)
         object.__setattr__(self, "upper", up)
         if self.rate_lower is not None or self.rate_upper is not None:
-            rl = np.full(lo.shape, -np.inf) if self.rate_lower is None else _limit_vector(self.rate_lower, "Limits.rate_lower")
-            ru = np.full(lo.shape, np.inf) if self.rate_upper is None else _limit_vector(self.rate_upper, "Limits.rate_upper")
+            rl = (np.full(lo.shape, -np.inf) if self.rate_lower is None
+                  else _limit_vector(self.rate_lower, "Limits.rate_lower"))
+            ru = (np.full(lo.shape, np.inf) if self.rate_upper is None
+                  else _limit_vector(self.rate_upper, "Limits.rate_upper"))
             if rl.shape != lo.shape or ru.shape != lo.shape:
                 raise LawInputError(f"Limits: rate limits must have the shape of lower {lo.shape}")
             if np.any(rl > ru):

@@ -107,7 +107,8 @@ class QuadraticCostILC(CondensedLaw):
             Rm = s * np.eye(n)
         else:
             Rm = np.asarray(weight_matrix(R, n, n, None, "R"))
-        Qm = np.eye(nk) if Q is None else np.asarray(weight_matrix(Q, self.p * self.ny, nk, self.deletion.row_mask, "Q"))
+        Qm = (np.eye(nk) if Q is None
+              else np.asarray(weight_matrix(Q, self.p * self.ny, nk, self.deletion.row_mask, "Q")))
         self.s = s
         self.Q, self.R = Qm, Rm
         self.G = self.P_D.T @ Qm                      # g = -G e_D

@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 
 from ..deletion import Deletion
-from ..qp import DEFAULT_SOLVER, QPSolver, make_solver
+from ..qp import DEFAULT_SOLVER, QPResult, QPSolver, make_solver
 from .condensed import CondensedLaw
 from .constraints import Limits
 from .feasibility import check_model
@@ -96,6 +96,7 @@ class SequentialLaw(CondensedLaw):
 
     def _prepare_rows(self, row_rtol: float) -> None:
         """For each row: the time block of its last (relatively) nonzero column; -1 for empty rows."""
+        assert self.constraints is not None
         A = np.abs(self.constraints.A_dense)
         rowmax = A.max(axis=1, initial=0.0)
         big = A > row_rtol * rowmax[:, None]
@@ -128,19 +129,20 @@ class SequentialLaw(CondensedLaw):
                 return self._refused_qp(res, t0)
             return self._finalise(res.x, z, t0, iterations=res.iterations, qp=res, bounds=(l, u),
                                   message=f"one QP {res.status}", resolve=lambda l2, u2: one.solve(-t, l2, u2))
-        res = self._sequential(t, z, l, u, t0, self.path_feasible)
-        if not res.ok and res.status == UpdateStatus.INFEASIBLE and not self.path_feasible:
+        out = self._sequential(t, z, l, u, t0, self.path_feasible)
+        if not out.ok and out.status == UpdateStatus.INFEASIBLE and not self.path_feasible:
             # The final rows of one time step can conflict (e.g. a step bound against a limit
             # that earlier entries pushed out); the path-feasible pass never gets stuck from
             # a feasible trial, so try it before giving up.
             retry = self._sequential(t, z, l, u, t0, True)
-            retry.message = f"{retry.message}; path-feasible pass after: {res.message}"
+            retry.message = f"{retry.message}; path-feasible pass after: {out.message}"
             return retry
-        return res
+        return out
 
     def _sequential(self, t: np.ndarray, z: np.ndarray | None, l: np.ndarray, u: np.ndarray,
                     t0: float, path_feasible: bool) -> UpdateResult:
         cons = self.constraints
+        assert cons is not None
         A = cons.A_dense
         scale = cons.scale
         tol = self.violation_rtol * scale
@@ -149,8 +151,8 @@ class SequentialLaw(CondensedLaw):
                                    (u[self._empty_rows] < -tol[self._empty_rows])]
             if bad.size:
                 return UpdateResult.refused(UpdateStatus.INFEASIBLE,
-                                  f"{bad.size} constraint rows are violated and no reference entry affects them "
-                                  f"(first: row {int(bad[0])})", t0)
+                                            f"{bad.size} constraint rows are violated and no reference entry affects "
+                                            f"them (first: row {int(bad[0])})", t0)
         m = self.m
         delta = np.zeros(self.n_var)
         Ax = np.zeros(cons.n_rows)
@@ -175,8 +177,8 @@ class SequentialLaw(CondensedLaw):
                     gap = (lo - hi) * np.max(np.abs(c[final]), initial=0.0) / np.max(scale[final], initial=1.0)
                     if gap > self.violation_rtol:
                         return UpdateResult.refused(UpdateStatus.INFEASIBLE,
-                                          f"time step {k}: the limits of sample {k + 1} cannot be met "
-                                          f"(empty interval [{lo:.6g}, {hi:.6g}])", t0, iterations=k + 1)
+                                                    f"time step {k}: the limits of sample {k + 1} cannot be met "
+                                                    f"(empty interval [{lo:.6g}, {hi:.6g}])", t0, iterations=k + 1)
                     d = 0.5 * (lo + hi)
                 else:
                     d = min(max(t[k], lo), hi)
@@ -184,12 +186,13 @@ class SequentialLaw(CondensedLaw):
                 if d != 0.0:
                     Ax += c * d
             else:
-                d, ok, why = self._block_qp(k, t[cols], Ax, l, u, path_feasible)
-                if not ok:
-                    return UpdateResult.refused(UpdateStatus.INFEASIBLE if "infeasible" in why else UpdateStatus.SOLVER_FAILED,
-                                      f"time step {k}: {why}", t0, iterations=k + 1)
-                delta[cols] = d
-                Ax += A[:, cols] @ d
+                d_k, res = self._block_qp(k, t[cols], Ax, l, u, path_feasible)
+                if d_k is None:
+                    assert res is not None
+                    return UpdateResult.refused(UpdateStatus.of_failed_qp(res), f"time step {k}: sub-QP {res.status}",
+                                                t0, iterations=k + 1, qp=res)
+                delta[cols] = d_k
+                Ax += A[:, cols] @ d_k
         msg = f"{self.p} sequential sub-problems" + (" (path-feasible)" if path_feasible else "")
         if relaxed:
             msg += f"; {relaxed} relied on final rows only (current trial infeasible there)"
@@ -210,9 +213,12 @@ class SequentialLaw(CondensedLaw):
         return float(np.max(lo)), float(np.min(hi))
 
     def _block_qp(self, k: int, t_k: np.ndarray, Ax: np.ndarray, l: np.ndarray,
-                  u: np.ndarray, path_feasible: bool) -> tuple[np.ndarray, bool, str]:
-        """m-variable sub-problem of time step k (MIMO), via the QP backend, set up on first use."""
+                  u: np.ndarray, path_feasible: bool) -> tuple[np.ndarray | None, QPResult | None]:
+        """m-variable sub-problem of time step k (MIMO), via the QP backend, set up on first use.
+
+        Returns (delta_k, the QPResult) or (None, the failed QPResult)."""
         m = self.m
+        assert self.constraints is not None
         A = self.constraints.A_dense
         if k not in self._block_solvers:
             cols = slice(k * m, (k + 1) * m)
@@ -226,7 +232,7 @@ class SequentialLaw(CondensedLaw):
             self._block_solvers[k] = (solver, rows, final[rows])
         solver, rows, is_final = self._block_solvers[k]
         if rows.size == 0:
-            return t_k.copy(), True, ""
+            return t_k.copy(), None
         a = Ax[rows]
         lk = l[rows] - a
         uk = u[rows] - a
@@ -237,8 +243,8 @@ class SequentialLaw(CondensedLaw):
         if res is None or not res.ok:
             res = solver.solve(-t_k, np.where(is_final, lk, -np.inf), np.where(is_final, uk, np.inf))
         if not res.ok or res.x is None:
-            return t_k, False, f"sub-QP {res.status}"
-        return res.x, True, ""
+            return None, res
+        return res.x, res
 
 
 class ContractionMappingILC(SequentialLaw):

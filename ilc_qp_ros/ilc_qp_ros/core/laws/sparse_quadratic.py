@@ -184,9 +184,9 @@ class SparseQuadraticCostILC:
         """
         mdl = self.model
         r_d = check_vector(np.asarray(r_desired, dtype=float).reshape(-1), mdl.p * mdl.m, "r_desired")
+        solver = self._solver_spec if isinstance(self._solver_spec, str) else DEFAULT_SOLVER
         proj = SparseQuadraticCostILC(mdl, s=1.0, Q=0.0, deletion="none", limits=limits.without_step_bound(),
-                                      dt=dt if dt is not None else self.dt, z_initial=z_initial,
-                                      solver=self._solver_spec if isinstance(self._solver_spec, str) else DEFAULT_SOLVER,
+                                      dt=dt if dt is not None else self.dt, z_initial=z_initial, solver=solver,
                                       violation_rtol=self.violation_rtol)
         _, z_d = mdl.predict(r_d)
         cons = proj.constraints

@@ -11,15 +11,15 @@
 * ``registry``   -- the one name -> backend table (``make_solver``, ``solver_names``).
 """
 
-from .interface import (ACCEPT_RTOL, INFEASIBLE_STATUSES, INVALID_BOUNDS, REFUSED, KKTResidual, QPData, QPProblem,
-                        QPResult, QPSetupError, QPSolver, kkt_residual)
-from .registry import DEFAULT_SOLVER, SOLVERS, make_solver, register_solver, solver_names
 from .active_set import BandedKKT, KKTSolver, PDASOutcome, guess_active, refine_active_set
 from .auto import AUTO_DENSE_MAX_N, AutoSolver
-from .osqp import OSQP_SETTINGS, OSQPSolver
-from .daqp import DAQP_SETTINGS, DAQPSolver
 from .clarabel import CLARABEL_SETTINGS, ClarabelSolver
+from .daqp import DAQP_SETTINGS, DAQPSolver
+from .interface import (ACCEPT_RTOL, INFEASIBLE_STATUSES, INVALID_BOUNDS, REFUSED, KKTResidual, QPData, QPProblem,
+                        QPResult, QPSetupError, QPSolver, kkt_residual)
+from .osqp import OSQP_SETTINGS, OSQPSolver
 from .pdas import PDASSolver
+from .registry import DEFAULT_SOLVER, SOLVERS, make_solver, register_solver, solver_names
 
 __all__ = [
     "ACCEPT_RTOL", "AUTO_DENSE_MAX_N", "CLARABEL_SETTINGS", "DAQP_SETTINGS", "DEFAULT_SOLVER", "INFEASIBLE_STATUSES",

@@ -184,11 +184,6 @@ class KKTSolver:
         self._banded = BandedKKT(self._Hs, self._As) if (banded and not self.dense) else None
         self._delta_scale = max(1.0, float(np.max(data.a_row, initial=0.0))) ** 2
 
-    @property
-    def kind(self) -> str:
-        return "dense LU" if self.dense else ("banded LU" if self._banded is not None and self._banded.usable
-                                              else "sparse LU")
-
     def solve(self, W: np.ndarray, rhs: np.ndarray) -> np.ndarray | None:
         """Solution of the KKT system of rows W (n + |W| unknowns), or None if it cannot be solved."""
         if self.dense:
@@ -495,8 +490,6 @@ class Verified:
     refined: bool
     iterations: int
     reason: str
-    up: np.ndarray | None = None
-    lo: np.ndarray | None = None
 
     @property
     def ok(self) -> bool:
@@ -539,7 +532,7 @@ def verify(problem: QPProblem, x: np.ndarray, y: np.ndarray, *, kkt: KKTSolver |
             if not out.converged:
                 out.reason = f"{first}; primal active-set method: {out.reason}"
     if out.converged:
-        return Verified(out.x, out.y, True, iters, "", out.up, out.lo)
+        return Verified(out.x, out.y, True, iters, "")
     return Verified(None, None, False, iters, f"{why}; active-set refinement: {out.reason}")
 
 

@@ -130,7 +130,7 @@ class ClarabelSolver:
             return problem
         lv, uv = problem.l, problem.u
         t0 = time.perf_counter()
-        same = all(np.array_equal(a, b) for a, b in zip(self._pattern(lv, uv), self._rows))
+        same = all(np.array_equal(a, b) for a, b in zip(self._pattern(lv, uv), self._rows, strict=True))
         if not same:
             self._build(lv, uv)
             self.rebuilds += 1

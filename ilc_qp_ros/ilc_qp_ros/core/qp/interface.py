@@ -32,7 +32,6 @@ norm-wise relative stationarity 1e-4 was 1 % away from the exact step.
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass, field
 from typing import Any, Protocol, runtime_checkable
 
@@ -329,10 +328,6 @@ class QPResult:
         """||H x + g + A' y||_inf (absolute); NaN without an answer."""
         k = self.residuals()
         return float("nan") if k is None else k.stationarity
-
-    def replace(self, **changes: Any) -> "QPResult":
-        """A copy with some fields changed (the cached residuals are dropped)."""
-        return dataclasses.replace(self, **changes)
 
 
 # --------------------------------------------------------------------------- interface

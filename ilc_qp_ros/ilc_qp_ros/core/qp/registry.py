@@ -35,8 +35,8 @@ def register_solver(name: str, factory: Callable[..., QPSolver]) -> None:
 
 
 def solver_names() -> tuple[str, ...]:
-    """The registered backend names, ``DEFAULT_SOLVER`` first."""
-    return tuple(sorted(SOLVERS, key=lambda k: (k != DEFAULT_SOLVER, list(SOLVERS).index(k))))
+    """The registered backend names: ``DEFAULT_SOLVER`` first, then in alphabetical order."""
+    return tuple(sorted(SOLVERS, key=lambda k: (k != DEFAULT_SOLVER, k)))
 
 
 def make_solver(name: str | QPSolver = DEFAULT_SOLVER, **options: Any) -> QPSolver:
