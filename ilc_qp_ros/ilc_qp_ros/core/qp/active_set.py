@@ -28,7 +28,7 @@ from __future__ import annotations
 import time
 import warnings
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 import scipy.linalg as sla
@@ -57,6 +57,10 @@ PDAS_RTOL = 0.1 * ACCEPT_RTOL
 
 #: KKTSolver uses dense LU for dense problems up to this many unknowns (n + |W|).
 DENSE_KKT_MAX = 6000
+
+#: At most this many working-set changes (one KKT solve each) of the primal active-set
+#: method in ``verify``, so that a refinement ends in bounded time (then the answer is refused).
+PRIMAL_MAX_CHANGES = 500
 
 
 @dataclass
@@ -148,7 +152,8 @@ class BandedKKT:
         return x[newpos[idx]]
 
 
-def _regularised(solve_reg, K_apply, rhs: np.ndarray, steps: int = 10) -> np.ndarray | None:
+def _regularised(solve_reg: Callable[[np.ndarray], np.ndarray], K_apply: Callable[[np.ndarray], np.ndarray],
+                 rhs: np.ndarray, steps: int = 10) -> np.ndarray | None:
     """Iterative refinement of a solve with the -delta I regularised matrix against the exact K."""
     sol = solve_reg(rhs)
     for _ in range(steps):
@@ -399,11 +404,14 @@ def primal_active_set(H: Any, g: np.ndarray, A: Any, l: np.ndarray, u: np.ndarra
     Each iteration solves the equality-constrained QP of the working set W exactly and
     moves from x towards its solution as far as the rows outside W allow (ratio test); a
     row that stops the move joins W. At the solution of W's QP the row with the most
-    wrong-signed multiplier leaves W; when none is wrong, x is the optimum. The objective
-    never increases and W stays linearly independent (a blocking row is not in the span of
-    W's rows, since the move lies in their null space), so unlike :func:`pdas` it cannot
-    cycle among dependent rows; it needs one KKT solve per change of W instead of one per
-    block of changes. Used when :func:`pdas` does not converge.
+    wrong-signed multiplier leaves W; when none is wrong, x is the optimum. From an x0 on
+    the rows of its first working set, the objective never increases and W stays linearly
+    independent (a blocking row is not in the span of W's rows, since the move lies in their
+    null space), so unlike :func:`pdas` it does not cycle among dependent rows; it needs one
+    KKT solve per change of W instead of one per block of changes. A first working set that
+    x0 is only near (the rows an interior-point answer points at) is reached along a
+    feasible segment (each such row lies between its value at x0 and its bound) and saves
+    most of the changes. Used when :func:`pdas` does not converge.
 
     Args:
         x0: a feasible start (rows violated by rounding are accepted: a move further into
@@ -501,8 +509,11 @@ def verify(problem: QPProblem, x: np.ndarray, y: np.ndarray, *, kkt: KKTSolver |
     """Accept (x, y) if it passes the acceptance rule; else refine it; else refuse it.
 
     Refinement: :func:`pdas` from the active set (x, y) points at; if that does not converge
-    and ``primal``, :func:`primal_active_set` from x (when x is feasible to 1e-9 relative) or
-    from 0 (when that is feasible), keeping the guessed rows x lies on. ``kkt`` None: no
+    (it can cycle among degenerate rows: a trajectory that rides the limit has many active
+    rows with multipliers near zero) and ``primal``, :func:`primal_active_set` from x (when x
+    is feasible to 1e-9 relative) or from 0 (when that is feasible), with the guessed rows as
+    its first working set, for at most ``PRIMAL_MAX_CHANGES`` working-set changes (measured:
+    2-60 on the reference QP at p = 100, 72 on the p = 400 sparse one). ``kkt`` None: no
     refinement (the answer is accepted or refused as it is). A refused answer has
     x = y = None and ``reason`` says why.
     """
@@ -524,10 +535,8 @@ def verify(problem: QPProblem, x: np.ndarray, y: np.ndarray, *, kkt: KKTSolver |
     if not out.converged and primal:
         start = _feasible_start(problem, x0)
         if start is not None:
-            keep = _on_bounds(problem, start, prtol)
             first = out.reason
-            out = _primal(kkt, problem, start, up & keep[0], lo & keep[1], max_iter=3 * problem.data.m + 50,
-                          rtol=prtol, accept_rtol=rtol)
+            out = _primal(kkt, problem, start, up, lo, max_iter=PRIMAL_MAX_CHANGES, rtol=prtol, accept_rtol=rtol)
             iters += out.iterations
             if not out.converged:
                 out.reason = f"{first}; primal active-set method: {out.reason}"
@@ -546,15 +555,6 @@ def _feasible_start(problem: QPProblem, x: np.ndarray, rtol: float = 1e-9) -> np
         if np.all(np.maximum(problem.l - Ax, Ax - problem.u) <= rtol * size):
             return cand
     return None
-
-
-def _on_bounds(problem: QPProblem, x: np.ndarray, rtol: float) -> tuple[np.ndarray, np.ndarray]:
-    """Rows at their upper / lower bound at x (within rtol of the row's size)."""
-    d = problem.data
-    Ax = np.asarray(d.A @ x).reshape(-1)
-    tol = rtol * (d.a_row * float(np.max(np.abs(x), initial=0.0)) + _bmag(problem)) + 1e-300
-    with np.errstate(invalid="ignore"):
-        return np.abs(Ax - problem.u) <= tol, np.abs(Ax - problem.l) <= tol
 
 
 def _bmag(problem: QPProblem) -> np.ndarray:
