@@ -483,7 +483,7 @@ def test_section_vi_laws_reduce_the_error_on_the_reference_loop(cls, phi, varian
     law = cls(L, phi=phi, deletion="every_other", **kw)
     norms, zmax = _run(L, law, r0, ys, 12)
     assert np.all(np.diff(norms) < 0), norms          # trial by trial
-    # the path-feasible sequential form is slow while the torque rides the limit (see laws.py)
+    # the path-feasible sequential form is slow while the torque rides the limit (see laws/section_vi.py)
     assert norms[-1] < (0.99 if variant == "sequential" else 0.2) * norms[0]
     if variant != "unlimited":
         assert zmax <= 115.0 * (1 + 1e-9)
@@ -575,3 +575,41 @@ def test_bad_inputs_raise_specific_errors():
         QuadraticCostILC(L, s=1.0, deletion=Deletion.every_other(10))
     with pytest.raises(LawInputError, match="model.P has shape"):
         QuadraticCostILC(Lifted(8, 1, 1, 1, np.zeros((7, 8)), L.Pz, L.y_free, L.z_free), s=1.0)
+
+
+def test_every_law_maps_a_failed_qp_by_the_one_infeasibility_rule():
+    """An 'invalid bounds' answer (l > u) is infeasibility for the law and for the projection."""
+    from ilc_qp_ros.core.qp import INVALID_BOUNDS
+
+    class _Crossing:
+        name = "crossing"
+
+        def setup(self, H, A, l, u):
+            pass
+
+        def solve(self, g, l=None, u=None):
+            return QPResult(None, None, INVALID_BOUNDS, False, message="l > u")
+
+    L = reference_model(20)
+    lim = Limits.symmetric(115.0)
+    law = QuadraticCostILC(L, s=1e-3, deletion="every_other", limits=lim, solver=_Crossing())
+    res = law.update(np.ones(20), np.zeros(20))
+    assert not res.ok and res.status == UpdateStatus.INFEASIBLE
+    pf = project_feasible(L, lim, np.full(20, 50.0), solver=_Crossing())
+    assert not pf.ok and pf.status == UpdateStatus.INFEASIBLE
+
+
+def test_the_learner_reaches_every_law_through_the_typed_interface():
+    from ilc_qp_ros.core.laws import LearningLaw, SparseQuadraticCostILC, TrialModel
+    from ilc_qp_ros.core.lifting import lift as core_lift
+    from ilc_qp_ros.core.models import reference_loop as core_loop
+    from ilc_qp_ros.core.sparse import SparseLiftedModel
+
+    lim = Limits.symmetric(115.0)
+    dense, sparse = core_lift(core_loop(), 20), SparseLiftedModel(core_loop(), 20)
+    laws = [QuadraticCostILC(dense, s=1e-3, deletion="every_other", limits=lim),
+            ContractionMappingILC(dense, phi=0.5, deletion="every_other", limits=lim),
+            SparseQuadraticCostILC(sparse, s=1e-3, deletion="every_other", limits=lim)]
+    for law in laws:
+        assert isinstance(law, LearningLaw) and isinstance(law.model, TrialModel)
+    np.testing.assert_allclose(sparse.predict(np.ones(20))[1], dense.predict(np.ones(20))[1], rtol=1e-10)

@@ -154,3 +154,52 @@ def test_make_solver_and_protocol():
     res = s.solve(np.array([-2.0, 0.5, 0.0]))
     assert isinstance(res, QPResult) and res.ok
     np.testing.assert_allclose(res.x, [1.0, -0.5, 0.0], atol=1e-10)
+
+
+def test_acceptance_is_relative_to_each_rows_terms_not_to_the_norm():
+    """H = diag(1, 1e-10): x = (1, 1e-6) has norm-wise relative stationarity 1e-16 but is 1e-6
+    away from the optimum (1, 0); row 2's residual is 1e-6 of its own terms, and is refused."""
+    H = np.diag([1.0, 1e-10])
+    g = np.array([-1.0, 0.0])
+    A = np.eye(2)
+    l, u = np.full(2, -10.0), np.full(2, 10.0)
+    exact = kkt_residual(H, g, A, l, u, np.array([1.0, 0.0]), np.zeros(2))
+    off = kkt_residual(H, g, A, l, u, np.array([1.0, 1e-6]), np.zeros(2))
+    assert exact.inaccuracy() == "" and exact.relative == 0.0
+    assert off.stationarity / off.scale <= 1e-15              # a norm-wise test would accept it
+    assert off.rel_stationarity == pytest.approx(1e-6, rel=1e-9)
+    assert "stationarity" in off.inaccuracy()
+    # primal feasibility is never loosened with the tolerance
+    outside = kkt_residual(H, g, A, l, np.array([10.0, -1e-9]), np.array([1.0, 0.0]), np.zeros(2))
+    assert "primal" in outside.inaccuracy(rtol=1e-3)
+
+
+def test_residuals_are_computed_once_from_the_result():
+    solver = OSQPSolver()
+    H, A = np.eye(2), np.eye(2)
+    solver.setup(H, A, -np.ones(2), np.ones(2))
+    res = solver.solve(np.array([-3.0, 0.5]))
+    k = res.residuals()
+    assert res.ok and k is res.residuals()                    # cached
+    np.testing.assert_allclose(res.x, [1.0, -0.5], atol=1e-12)
+    assert k == kkt_residual(H, np.array([-3.0, 0.5]), A, -np.ones(2), np.ones(2), res.x, res.y)
+    assert res.primal_residual == k.primal and res.dual_residual == k.stationarity
+
+
+def test_one_registry_one_infeasibility_rule():
+    from ilc_qp_ros.core.qp import INFEASIBLE_STATUSES, INVALID_BOUNDS, SOLVERS, register_solver, solver_names
+    from ilc_qp_ros.settings import SOLVERS as SETTINGS_SOLVERS
+    from ilc_qp_ros.settings import IlcSettings
+
+    assert SETTINGS_SOLVERS == solver_names() and solver_names()[0] == "auto"
+    assert set(solver_names()) == {"auto", "clarabel", "daqp", "osqp", "pdas"} == set(SOLVERS)
+    assert IlcSettings().solver == "auto"
+    for name in solver_names():
+        assert make_solver(name).name == name
+    with pytest.raises(QPSetupError, match="already registered"):
+        register_solver("daqp", OSQPSolver)
+    assert QPResult(None, None, INVALID_BOUNDS, False).infeasible
+    assert QPResult(None, None, "primal infeasible", False).infeasible
+    assert not QPResult(None, None, "dual infeasible", False).infeasible   # unbounded, not infeasible
+    assert not QPResult(None, None, "maximum iterations reached", False).infeasible
+    assert INVALID_BOUNDS in INFEASIBLE_STATUSES

@@ -30,6 +30,7 @@ import functools
 import numpy as np
 import pytest
 import scipy.linalg as sla
+
 from ilc_qp_ros.core.laws import Limits, QuadraticCostILC, SparseQuadraticCostILC, project_feasible
 from ilc_qp_ros.core.lifting import lift
 from ilc_qp_ros.core.models import REFERENCE_PARAMS, reference_loop
@@ -183,7 +184,7 @@ def test_condensed_backends_are_exact_or_refuse(case, backend):
     law = QuadraticCostILC(lifted(), s=s, deletion="every_other", limits=Limits.symmetric(LIMIT, step_bound=sb),
                            solver=backend)
     tol = tolerance(kappa)
-    for j, (e, z, g, l, u, x, y) in enumerate(trials):
+    for j, (e, z, g, l, u, x, _y) in enumerate(trials):
         res = law.update(e, z)
         if not res.ok:
             assert res.step is None and res.qp is not None and not res.qp.ok, (j, res.message)
@@ -204,7 +205,7 @@ def test_sparse_backends_are_exact_or_refuse(case, backend):
                                  limits=Limits.symmetric(LIMIT, step_bound=sb), solver=backend)
     tol = tolerance(kappa)
     n_eq = law.n_eq
-    for j, (e, z, g, l, u, x, y) in enumerate(trials):
+    for j, (e, z, g, l, u, x, _y) in enumerate(trials):
         res = law.update(e, z)
         if not res.ok:
             assert res.step is None and res.qp is not None and not res.qp.ok, (j, res.message)
@@ -225,7 +226,7 @@ def test_an_inaccurate_answer_is_detected_and_refined():
     raw = QuadraticCostILC(lifted(), s=s, deletion="every_other", limits=lim, solver=DAQPSolver(refine=False))
     refined = QuadraticCostILC(lifted(), s=s, deletion="every_other", limits=lim, solver=DAQPSolver())
     refused = 0
-    for j, (e, z, g, l, u, x, y) in enumerate(trials):
+    for e, z, _g, _l, _u, x, _y in trials:
         a, b = raw.update(e, z), refined.update(e, z)
         assert b.ok, b.message
         assert np.max(np.abs(b.step - x)) <= tolerance(kappa) * np.max(np.abs(x))

@@ -6,9 +6,11 @@ others. Tolerances, and why:
   answers satisfy the KKT conditions to rounding error and agree with each other to
   ~eps * cond(KKT): we ask 1e-8 relative on well-conditioned random QPs and 1e-7 on the
   reference-loop QP (s = 1e-6, condition number of H ~ 5e5).
-* Clarabel stops at its tolerance (1e-10): its step is accurate to about tol / lambda_min(H),
-  so it is compared on well-conditioned QPs only (1e-6 relative), and on the reference QP
-  through its own KKT residual and feasibility.
+* Clarabel stops at its tolerance: its own step is accurate to about tol / lambda_min(H).
+  The backend refines it on its active set (exact, like DAQP's and PDAS's); the
+  comparisons here ask 1e-6 relative on well-conditioned QPs, and on the reference QP its
+  feasibility and the refinement's step (tests/test_qp_accuracy.py asks more of every
+  backend).
 """
 
 from __future__ import annotations
@@ -16,7 +18,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import scipy.sparse as sp
-from ilc_qp_ros.core.qp import AutoSolver, ClarabelSolver, DAQPSolver, PDASSolver, QPSetupError, QPSolver, kkt_residual
+
+from ilc_qp_ros.core.qp import (AutoSolver, ClarabelSolver, DAQPSolver, PDASSolver, QPSetupError, QPSolver,
+                                kkt_residual)
 from ilc_qp_ros.core.qp.active_set import pdas, refine_active_set
 
 pytest.importorskip("daqp")

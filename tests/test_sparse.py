@@ -16,6 +16,7 @@ import tracemalloc
 import numpy as np
 import pytest
 import scipy.sparse as sp
+
 from ilc_qp_ros.core.laws import LawInputError, Limits, QuadraticCostILC, SparseQuadraticCostILC
 from ilc_qp_ros.core.lifting import lift
 from ilc_qp_ros.core.models import ClosedLoop, StateSpace, reference_loop
@@ -208,6 +209,7 @@ def test_infeasible_trial_returns_no_step():
 
 def test_banded_kkt_solve_equals_a_sparse_lu_solve():
     import scipy.sparse.linalg as spla
+
     from ilc_qp_ros.core.qp import BandedKKT
 
     p = 300

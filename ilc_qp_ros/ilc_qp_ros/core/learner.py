@@ -1,6 +1,6 @@
 """The stateful side of ILC: desired output, current reference, trial index (Eq. 7 over trials).
 
-``IterativeLearner`` wraps a learning law (``laws.py``). Per trial j the user runs the
+``IterativeLearner`` wraps a learning law (``laws``). Per trial j the user runs the
 reference r_j, measures y_j (and the constrained signals z_j), and calls ``update``; the
 learner forms e_j = y* - y_j, asks the law for delta_{j+1} r, and returns
 r_{j+1} = r_j + delta_{j+1} r. On a failed update it keeps r_j (the last good reference)
