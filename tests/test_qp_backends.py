@@ -21,7 +21,7 @@ import scipy.sparse as sp
 
 from ilc_qp_ros.core.qp import (AutoSolver, ClarabelSolver, DAQPSolver, PDASSolver, QPSetupError, QPSolver,
                                 kkt_residual)
-from ilc_qp_ros.core.qp.active_set import pdas, refine_active_set
+from ilc_qp_ros.core.qp.active_set import pdas, primal_active_set, refine_active_set
 
 pytest.importorskip("daqp")
 pytest.importorskip("clarabel")
@@ -175,6 +175,17 @@ def test_pdas_from_empty_set_reaches_the_exact_optimum():
     out = pdas(H, g, A, l, u, np.zeros(m, bool), np.zeros(m, bool))
     assert out.converged and out.iterations >= 2
     assert np.max(np.abs(out.x - ref.x)) <= 1e-7 * np.max(np.abs(ref.x))
+
+
+def test_primal_active_set_method_from_zero_reaches_the_exact_optimum():
+    """The refinement's second stage alone, from the feasible delta = 0 with an empty working set."""
+    for trial in (0, 2):
+        H, g, A, l, u, ref = reference_qp(trial=trial)
+        out = primal_active_set(H, g, A, l, u, np.zeros(H.shape[0]))
+        assert out.converged, out.reason
+        assert out.iterations >= 20                      # one row per KKT solve: about one per active row
+        assert np.max(np.abs(out.x - ref.x)) <= 1e-7 * np.max(np.abs(ref.x))
+        assert kkt_residual(H, g, A, l, u, out.x, out.y).inaccuracy() == ""
 
 
 def test_infeasible_problems_are_reported_not_raised():
