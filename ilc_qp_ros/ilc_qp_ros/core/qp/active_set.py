@@ -309,11 +309,7 @@ def _pdas(kkt: KKTSolver, problem: QPProblem, up: np.ndarray, lo: np.ndarray, *,
           rtol: float, accept_rtol: float) -> PDASOutcome:
     d, g, l, u = problem.data, problem.g, problem.l, problem.u
     n, m = d.n, d.m
-    fin_u, fin_l = np.isfinite(u), np.isfinite(l)
-    eq = fin_u & (l == u)
-    bmag = np.where(fin_u, np.abs(np.where(fin_u, u, 0.0)), 0.0) + np.where(fin_l, np.abs(np.where(fin_l, l, 0.0)), 0.0)
-    up = (np.asarray(up, dtype=bool) | eq) & fin_u
-    lo = np.asarray(lo, dtype=bool) & ~up & fin_l
+    fin_u, fin_l, eq, bmag, up, lo = _rows(problem, up, lo)
     seen: set[bytes] = set()
     tf = 0.0
     best, stall = m + 1, 0
@@ -377,8 +373,7 @@ def guess_active(problem: QPProblem, x: np.ndarray, y: np.ndarray) -> tuple[np.n
     d, l, u = problem.data, problem.l, problem.u
     Ax = np.asarray(d.A @ x).reshape(-1)
     fin_u, fin_l = np.isfinite(u), np.isfinite(l)
-    size = d.a_row * float(np.max(np.abs(x), initial=0.0)) + np.where(fin_u, np.abs(np.where(fin_u, u, 0.0)), 0.0) \
-        + np.where(fin_l, np.abs(np.where(fin_l, l, 0.0)), 0.0) + 1e-300
+    size = d.a_row * float(np.max(np.abs(x), initial=0.0)) + _bmag(problem) + 1e-300
     yn = float(np.max(np.abs(y), initial=0.0)) + 1e-300
     w = np.abs(y) / yn
     slack_up = np.where(fin_u, np.where(fin_u, u, 0.0) - Ax, np.inf) / size
@@ -433,11 +428,7 @@ def _primal(kkt: KKTSolver, problem: QPProblem, x0: np.ndarray, up: np.ndarray, 
             max_iter: int, rtol: float, accept_rtol: float) -> PDASOutcome:
     d, g, l, u = problem.data, problem.g, problem.l, problem.u
     n, m = d.n, d.m
-    fin_u, fin_l = np.isfinite(u), np.isfinite(l)
-    eq = fin_u & (l == u)
-    bmag = np.where(fin_u, np.abs(np.where(fin_u, u, 0.0)), 0.0) + np.where(fin_l, np.abs(np.where(fin_l, l, 0.0)), 0.0)
-    up = (np.asarray(up, dtype=bool) | eq) & fin_u
-    lo = np.asarray(lo, dtype=bool) & ~up & fin_l
+    fin_u, fin_l, eq, bmag, up, lo = _rows(problem, up, lo)
     x = x0.copy()
     Ax = np.asarray(d.A @ x).reshape(-1)
     tf = 0.0
@@ -560,6 +551,18 @@ def _feasible_start(problem: QPProblem, x: np.ndarray, rtol: float = 1e-9) -> np
 
 
 def _bmag(problem: QPProblem) -> np.ndarray:
+    """|l_i| + |u_i| over the finite bounds: the bound part of each row's size."""
     l, u = problem.l, problem.u
     return np.where(np.isfinite(u), np.abs(np.where(np.isfinite(u), u, 0.0)), 0.0) + \
         np.where(np.isfinite(l), np.abs(np.where(np.isfinite(l), l, 0.0)), 0.0)
+
+
+def _rows(problem: QPProblem, up: np.ndarray, lo: np.ndarray) -> tuple[np.ndarray, ...]:
+    """(finite upper, finite lower, equality rows, |l| + |u|, up, lo): a starting working set made
+    consistent (equality rows in it at their upper side, a row on one side only, finite bounds)."""
+    l, u = problem.l, problem.u
+    fin_u, fin_l = np.isfinite(u), np.isfinite(l)
+    eq = fin_u & (l == u)
+    up = (np.asarray(up, dtype=bool) | eq) & fin_u
+    lo = np.asarray(lo, dtype=bool) & ~up & fin_l
+    return fin_u, fin_l, eq, _bmag(problem), up, lo
