@@ -1,4 +1,4 @@
-"""QP backends (core/qp_backends.py): DAQP, Clarabel, the active-set (PDAS) backend, auto.
+"""QP backends (core/qp/): DAQP, Clarabel, the active-set (PDAS) backend, auto.
 
 Every backend is checked against the KKT conditions (qp.kkt_residual) and against the
 others. Tolerances, and why:
@@ -6,9 +6,11 @@ others. Tolerances, and why:
   answers satisfy the KKT conditions to rounding error and agree with each other to
   ~eps * cond(KKT): we ask 1e-8 relative on well-conditioned random QPs and 1e-7 on the
   reference-loop QP (s = 1e-6, condition number of H ~ 5e5).
-* Clarabel stops at its tolerance (1e-10): its step is accurate to about tol / lambda_min(H),
-  so it is compared on well-conditioned QPs only (1e-6 relative), and on the reference QP
-  through its own KKT residual and feasibility.
+* Clarabel stops at its tolerance: its own step is accurate to about tol / lambda_min(H).
+  The backend refines it on its active set (exact, like DAQP's and PDAS's); the
+  comparisons here ask 1e-6 relative on well-conditioned QPs, and on the reference QP its
+  feasibility and the refinement's step (tests/test_qp_accuracy.py asks more of every
+  backend).
 """
 
 from __future__ import annotations
@@ -17,15 +19,9 @@ import numpy as np
 import pytest
 import scipy.sparse as sp
 
-from ilc_qp_ros.core.qp import QPSetupError, QPSolver, kkt_residual
-from ilc_qp_ros.core.qp_backends import (
-    AutoSolver,
-    ClarabelSolver,
-    DAQPSolver,
-    PDASSolver,
-    pdas,
-    refine_active_set,
-)
+from ilc_qp_ros.core.qp import (AutoSolver, ClarabelSolver, DAQPSolver, PDASSolver, QPSetupError, QPSolver,
+                                kkt_residual)
+from ilc_qp_ros.core.qp.active_set import pdas, primal_active_set, refine_active_set
 
 pytest.importorskip("daqp")
 pytest.importorskip("clarabel")
@@ -179,6 +175,17 @@ def test_pdas_from_empty_set_reaches_the_exact_optimum():
     out = pdas(H, g, A, l, u, np.zeros(m, bool), np.zeros(m, bool))
     assert out.converged and out.iterations >= 2
     assert np.max(np.abs(out.x - ref.x)) <= 1e-7 * np.max(np.abs(ref.x))
+
+
+def test_primal_active_set_method_from_zero_reaches_the_exact_optimum():
+    """The refinement's second stage alone, from the feasible delta = 0 with an empty working set."""
+    for trial in (0, 2):
+        H, g, A, l, u, ref = reference_qp(trial=trial)
+        out = primal_active_set(H, g, A, l, u, np.zeros(H.shape[0]))
+        assert out.converged, out.reason
+        assert out.iterations >= 20                      # one row per KKT solve: about one per active row
+        assert np.max(np.abs(out.x - ref.x)) <= 1e-7 * np.max(np.abs(ref.x))
+        assert kkt_residual(H, g, A, l, u, out.x, out.y).inaccuracy() == ""
 
 
 def test_infeasible_problems_are_reported_not_raised():
