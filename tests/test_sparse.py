@@ -99,7 +99,7 @@ def test_sparse_step_equals_condensed_step(p):
         np.testing.assert_allclose(rs.z_predicted, rc.z_predicted, rtol=0, atol=1e-7 * 115.0)
         assert rs.max_violation <= 1e-9
         # the same multipliers make the condensed KKT conditions hold (matrix-free check)
-        stat, scale = sq.condensed_stationarity(e, rs.qp.x[: sq.model.n_r], rs.qp.y[sq.n_eq:])
+        stat, scale = sq.condensed_stationarity(e, rs.step, rs.qp.y[sq.n_eq:])
         assert stat <= 1e-9 * scale
         k = sq.kkt(e, z, rs.qp.x, rs.qp.y)
         assert k.stationarity <= 1e-9 * k.scale and k.primal <= 1e-9 * 115.0
@@ -170,10 +170,13 @@ def test_set_up_builds_no_dense_p_by_p_array():
     tracemalloc.stop()
     dense_pp = 8 * p * p  # one dense p x p float64 array: 3.2 GB
     assert peak < 200e6 and peak < dense_pp / 10
-    for M in (sq.H, sq.A, sq.A_ineq, sq.model.E_dyn, sq.model.S_y, sq.model.S_z):
+    rows = sq.rows
+    for M in (sq.H, sq.A, sq.A_ineq, sq.model.E_dyn, sq.model.S_y, sq.model.S_z, rows.S_y, rows.S_z, rows.S_r):
         assert sp.issparse(M)
         assert M.nnz <= 40 * p  # O(p) nonzeros
-    assert sq.A.shape == (sq.n_eq + 2 * p, p + 4 * p)
+    # the filtered reference: one variable per sample, no equality rows
+    assert rows.kind == "filtered" and rows.n_var == p
+    assert sq.A.shape == (2 * p, p) and sq.n_eq == 0
 
 
 def test_bad_input_raises_specific_errors():

@@ -15,18 +15,38 @@ Eliminating dx gives back exactly the lifted matrices (dy = P dr, dz = Pz dr). E
 here is scipy.sparse with O(p) nonzeros (no dense p x p array is ever formed). The law on
 this formulation is ``laws.SparseQuadraticCostILC``.
 
+The QP's variables (:class:`QPRows`). The states above are the model's own (``response``
+and ``adjoint`` use them); the QP uses a smaller equivalent: the *filtered reference*
+w = a(q)^-1 dr, with a(q) = det(qI - A) the loop's characteristic polynomial. Every
+transfer function of the loop from dr is b(q)/a(q) with the same a, so
+
+    dr(t) = a(q) w(t) = sum_j a_j w(t-j),    dy, dz(t) = b(q) w(t) = sum_j b_j w(t-j)
+
+(b_j = sum_i a_i h_(j-i), h the Markov parameters D, CB, CAB, ...), with w(t) = 0 for
+t < 0 and, after the trial (dr(t) = 0, t = p..K), w(t) = -sum_(j>=1) a_j w(t-j) substituted.
+Every row has at most n + 1 nonzeros: p*m variables and no equality rows instead of
+p*m + K*n variables and K*n dynamics rows, so an exact KKT solve of the QP is about seven
+times smaller for the 4-state reference loop. The map is exact for x(0) = 0 (no ``r0_to_x0``); it is checked
+against the state-space response at set-up and not used (the states are) when it does not
+reproduce it to ``FILTERED_RTOL`` (an ill-conditioned characteristic polynomial). Its rows
+are badly scaled for interior-point and first-order methods (a z row is a high-gain
+difference of w: Clarabel stops with "insufficient progress" on it), so the law uses it for
+the exact active-set backends only and gives the others the states.
+
 Shapes follow lifting.LiftedModel: vectors are time-major (row k*ny + i is output i at
 sample k + d; row k*nz + i is constrained signal i at sample k + o_i).
 
 * :class:`SparseTrialModel` -- the banded structure: ``response`` (= P dr, Pz dr by one
-  banded solve), ``adjoint`` (= P' w, Pz' w), ``free_response``, and the variable's rows
-  (``E_dyn``, ``S_y``, ``S_z``);
+  banded solve), ``adjoint`` (= P' w, Pz' w), ``free_response``, the state rows
+  (``E_dyn``, ``S_y``, ``S_z``) and the QP's rows (``qp_rows``: ``filtered_rows`` or ``state_rows``);
 * :class:`SparseLiftedModel` -- a SparseTrialModel with the free response from x(0): the
   counterpart of ``lifting.LiftedModel`` (``predict(r) = (P r + y_free, Pz r + z_free)``).
 """
 
 from __future__ import annotations
 
+import functools
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -36,11 +56,34 @@ import scipy.sparse.linalg as spla
 from . import lifting
 from .models import ClosedLoop
 
-__all__ = ["SparseFormulationError", "SparseLiftedModel", "SparseTrialModel"]
+__all__ = ["FILTERED_RTOL", "QPRows", "SparseFormulationError", "SparseLiftedModel", "SparseTrialModel"]
+
+#: The filtered-reference rows are used only when they reproduce the state-space response of
+#: a test input to this relative accuracy (measured: 3e-12 on the reference loop, p = 10^3..10^5).
+FILTERED_RTOL = 1e-10
 
 
 class SparseFormulationError(ValueError):
     """Bad input to the sparse formulation's model (loop, p, shapes)."""
+
+
+@dataclass(frozen=True)
+class QPRows:
+    """The rows a sparse QP is built from, in its variable v (see the module docstring).
+
+    kind: "filtered" (v = w, the filtered reference) or "states" (v = [dr; dx]).
+    n_var: variables. E: (n_eq, n_var) equality rows (E v = 0). S_y: (p*ny, n_var),
+    S_z: (p*nz, n_var), S_r: (p*m, n_var): dy = S_y v, dz = S_z v, dr = S_r v.
+    check: relative error of the rows against the state-space response at set-up.
+    """
+
+    kind: str
+    n_var: int
+    E: sp.csr_matrix
+    S_y: sp.csr_matrix
+    S_z: sp.csr_matrix
+    S_r: sp.csr_matrix
+    check: float = 0.0
 
 
 class SparseTrialModel:
@@ -126,6 +169,76 @@ class SparseTrialModel:
             Sr = Sr + sp.kron(_unit(p, p, 0, 0), Co @ self._G, format="csr")
         Sx = sp.kron(sp.eye(p, K, k=o - 1), Co, format="csr") if K else sp.csr_matrix((p * Co.shape[0], 0))
         return sp.hstack([Sr, Sx], format="csr")
+
+    # ---- the QP's rows ----------------------------------------------------------------
+    def qp_rows(self, filtered: bool = True) -> QPRows:
+        """The rows of the sparse QP: the filtered reference when asked for and exact, else the states."""
+        rows = self.filtered_rows if filtered else None
+        return rows if rows is not None else self.state_rows
+
+    @functools.cached_property
+    def state_rows(self) -> QPRows:
+        """The QP's rows in the state variables v = [dr; dx(1..K)]."""
+        step = sp.hstack([sp.identity(self.n_r, format="csr"), sp.csr_matrix((self.n_r, self.n_x))], format="csr")
+        return QPRows("states", self.n_var, self.E_dyn, self.S_y, self.S_z, step)
+
+    @functools.cached_property
+    def filtered_rows(self) -> QPRows | None:
+        """The QP's rows in the filtered reference w = a(q)^-1 dr, or None where they do not apply
+        (a reset that depends on r(0)) or do not reproduce the state-space response."""
+        if self._G is not None or self.n == 0:
+            return None
+        s = self.loop.system
+        p, m, n, K = self.p, self.m, self.n, self.K
+        q = self.ny + self.nz
+        A, B, C, D = s.A, s.B[:, :m], s.C, s.D[:, :m]
+        a = np.real(np.poly(A))                           # a_0 = 1
+        h = [D]
+        M = B
+        for _ in range(n):
+            h.append(C @ M)
+            M = A @ M
+        b = [sum(a[i] * h[j - i] for i in range(j + 1)) for j in range(n + 1)]   # (q, m) each
+        N = K + 1                                          # w(0..K)
+        R = sp.csr_matrix((N * m, N * m))
+        Y = sp.csr_matrix((N * q, N * m))
+        for j in range(n + 1):
+            shift = sp.eye(N, N, k=-j, format="csr")
+            R = R + sp.kron(shift, a[j] * np.eye(m), format="csr")
+            if np.any(b[j]):
+                Y = Y + sp.kron(shift, b[j], format="csr")
+        rows_y = ((np.arange(p)[:, None] + self.y_offset) * q + np.arange(self.ny)[None, :]).reshape(-1)
+        rows_z = ((np.arange(p)[:, None] + np.asarray(self.z_offsets, dtype=int)[None, :]) * q
+                  + self.ny + np.arange(self.nz)[None, :]).reshape(-1)
+        # w(t) for t = p..K follows from a(q) w(t) = 0: substituted, so that the variables are
+        # w(0..p-1) only and the QP has no equality rows
+        sub = sp.identity(p * m, format="lil")
+        sub = sp.vstack([sub, sp.csr_matrix(((N - p) * m, p * m))], format="lil")
+        for t in range(p, N):
+            acc = sp.csr_matrix((m, p * m))
+            for j in range(1, n + 1):
+                if t - j >= 0:
+                    acc = acc - a[j] * sub[(t - j) * m:(t - j + 1) * m]
+            sub[t * m:(t + 1) * m] = acc
+        sub = sub.tocsr()
+        Y = Y.tocsr()
+        R = R.tocsr()
+        rows = QPRows("filtered", p * m, sp.csr_matrix((0, p * m)), (Y[rows_y] @ sub).tocsr(),
+                      (Y[rows_z] @ sub).tocsr() if self.nz else sp.csr_matrix((0, p * m)),
+                      R[: p * m, : p * m].tocsr())
+        # the check: a test input through both maps (w from dr by the recursion a(q) w = dr)
+        dr = np.cos(0.37 * np.arange(p * m)) + np.sin(1.3 * np.arange(p * m) ** 1.1)
+        from scipy.signal import lfilter
+
+        w = lfilter([1.0], a, dr.reshape(p, m), axis=0).reshape(-1)
+        dy, dz = self.response(dr)
+        err = float(np.max(np.abs(rows.S_r @ w - dr))) / float(np.max(np.abs(dr)))
+        for got, ref in ((rows.S_y @ w, dy), (rows.S_z @ w, dz)):
+            if ref.size:
+                err = max(err, float(np.max(np.abs(got - ref))) / max(float(np.max(np.abs(ref))), 1e-300))
+        if not err <= FILTERED_RTOL:
+            return None
+        return QPRows(rows.kind, rows.n_var, rows.E, rows.S_y, rows.S_z, rows.S_r, err)
 
     # ---- maps ------------------------------------------------------------------------
     def states(self, dr: np.ndarray) -> np.ndarray:

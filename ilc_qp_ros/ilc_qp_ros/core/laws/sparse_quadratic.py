@@ -1,19 +1,20 @@
 """The quadratic-cost law on the sparse (non-condensed) formulation, for long trials (Eqs. 14-17, 28-29).
 
 The same law as ``quadratic.QuadraticCostILC`` -- the same interface, statuses, constraint
-rows (``ConstraintSet``) and safety check (``laws.safety``) -- with the trajectory's states
-as QP variables (``sparse.SparseLiftedModel``, banded dynamics):
+rows (``ConstraintSet``) and safety check (``laws.safety``) -- with a banded variable v
+instead of the step alone (``sparse.SparseLiftedModel.qp_rows``: the filtered reference
+w = a(q)^-1 dr, or the trajectory's states):
 
-    variables   v = [dr (p*m); dx(1), ..., dx(K) (K*n)]
     minimise    1/2 (e_D - dy_D)' Q (e_D - dy_D) + 1/2 dr' R dr        (Eqs. 14, 28)
-    subject to  E_dyn v = 0 (the dynamics, banded equality rows) and the ConstraintSet rows
-                on dz = S_z v and dr                                    (Eqs. 17, 29)
+    subject to  E v = 0 (banded equality rows: the dynamics, or dr = 0 after the trial)
+                and the ConstraintSet rows on dz = S_z v and dr = S_r v  (Eqs. 17, 29)
+    with        dy = S_y v
 
-Eliminating dx gives back exactly the condensed QP (dy = P dr, dz = Pz dr), so the step is
-the same; so are the multipliers of the limit, rate and step rows. Every matrix is
-scipy.sparse with O(p) nonzeros; set-up is O(p); per trial only the linear term
+Eliminating v's extra freedom gives back exactly the condensed QP (dy = P dr, dz = Pz dr),
+so the step is the same; so are the multipliers of the limit, rate and step rows. Every
+matrix is scipy.sparse with O(p) nonzeros; set-up is O(p); per trial only the linear term
 g = -S_D' Q e_D and the bounds change. The safety check uses the rows of an independent
-forward solve of the dynamics, not the solver's dx.
+forward solve of the state-space dynamics, not the QP's rows.
 """
 
 from __future__ import annotations
@@ -33,7 +34,11 @@ from .interface import FeasibleReference, LawInputError, UpdateResult, UpdateSta
 from .quadratic import weight_matrix
 from .safety import DEFAULT_SHRINK_MAX, DEFAULT_VIOLATION_RTOL, SafetyCheck
 
-__all__ = ["SparseQuadraticCostILC"]
+__all__ = ["FILTERED_BACKENDS", "SparseQuadraticCostILC"]
+
+#: Backends that get the QP in the filtered reference (``sparse.QPRows``): exact active-set
+#: solves, whose KKT systems it makes about seven times smaller.
+FILTERED_BACKENDS = frozenset({"auto", "pdas"})
 
 
 class SparseQuadraticCostILC:
@@ -94,29 +99,30 @@ class SparseQuadraticCostILC:
         self._solver_options = dict(solver_options or {})
 
         kept = self.deletion.kept_rows
-        self.S_D = mdl.S_y[kept].tocsr()                      # dy_D = S_D v
+        self.solver = make_solver(solver, **self._solver_options)
+        # the filtered reference for the exact active-set backends, the states for the others
+        # (sparse.py: the filtered rows are badly scaled for interior-point and ADMM methods)
+        self.rows = rows = mdl.qp_rows(filtered=self.solver.name in FILTERED_BACKENDS)
+        self.S_r = rows.S_r                                   # dr = S_r v
+        self.S_D = rows.S_y[kept].tocsr()                     # dy_D = S_D v
         self._SDQ_T = (self.Qw @ self.S_D).T.tocsr()          # g = -(Q S_D)' e_D
-        H = self.S_D.T @ self.Qw @ self.S_D
-        Rpad = sp.block_diag([self.Rw, sp.csr_matrix((mdl.n_x, mdl.n_x))], format="csr")
-        H = (H + Rpad).tocsc()
+        H = (self.S_D.T @ self.Qw @ self.S_D + self.S_r.T @ self.Rw @ self.S_r).tocsc()
         self.H = ((H + H.T) * 0.5).tocsc()
 
         self.constraints: ConstraintSet | None = None
         if limits is not None:
             if nz == 0 and limits.step_bound is None:
                 raise LawInputError("limits given but the loop has no constrained signal (nz = 0)")
-            step_rows = sp.hstack([sp.identity(p * m, format="csr"), sp.csr_matrix((p * m, mdl.n_x))], format="csr")
-            self.constraints = ConstraintSet(mdl.S_z, p, nz, m, limits, dt=self.dt, z_initial=z_initial,
-                                             step_rows=step_rows)
+            self.constraints = ConstraintSet(rows.S_z, p, nz, m, limits, dt=self.dt, z_initial=z_initial,
+                                             step_rows=rows.S_r)
         cons = self.constraints
         self.blocks = cons.blocks if cons is not None else {}
         self.n_ineq = cons.n_rows if cons is not None else 0
-        self.A_ineq = cons.A if cons is not None else sp.csr_matrix((0, mdl.n_var))
+        self.A_ineq = cons.A if cons is not None else sp.csr_matrix((0, rows.n_var))
         self.scale = cons.scale if cons is not None else np.zeros(0)
-        self.n_eq = mdl.E_dyn.shape[0]
-        self.A = sp.vstack([mdl.E_dyn, self.A_ineq], format="csc")
+        self.n_eq = rows.E.shape[0]
+        self.A = sp.vstack([rows.E, self.A_ineq], format="csc")
 
-        self.solver = make_solver(solver, **self._solver_options)
         l0, u0 = self.bounds(np.zeros(p * nz))
         ts = time.perf_counter()
         self.solver.setup(self.H, self.A, l0, u0)
@@ -162,14 +168,14 @@ class SparseQuadraticCostILC:
         if not res.ok or res.x is None:
             return UpdateResult.refused(UpdateStatus.of_failed_qp(res), f"QP not solved: {res.status} ({res.message})",
                                         t0, iterations=res.iterations, qp=res)
-        n_r, n_eq = self.model.n_r, self.n_eq
+        n_eq = self.n_eq
         bounds = (l[n_eq:], u[n_eq:]) if self.constraints is not None else None
 
         def resolve(l2: np.ndarray, u2: np.ndarray) -> Any:
             return self.solver.solve(g, np.concatenate([l[:n_eq], l2]), np.concatenate([u[:n_eq], u2]))
 
         return self.safety.result(res.x, started=t0, constraints=self.constraints, bounds=bounds,
-                                  rows=lambda v: self.ineq_values(v[:n_r]), step_of=lambda v: np.array(v[:n_r]),
+                                  rows=lambda v: self.ineq_values(self.S_r @ v), step_of=lambda v: self.S_r @ v,
                                   z=z, z_change=lambda s: self.model.response(s)[1], iterations=res.iterations,
                                   qp=res, message=f"QP {res.status}: {res.message}", resolve=resolve)
 

@@ -77,6 +77,7 @@ class PDASOutcome:
     converged: bool
     reason: str
     factor_time_s: float = 0.0
+    best: tuple[np.ndarray, np.ndarray] | None = None   # the (x, y) iterate with the fewest wrong rows
 
 
 # --------------------------------------------------------------------------- KKT systems
@@ -101,57 +102,88 @@ class BandedKKT:
         pos = np.empty(n + m, dtype=np.int64)
         pos[perm] = np.arange(n + m)
         coo = K.tocoo()
-        self._r, self._c, self._v = coo.row, coo.col, coo.data
         self._pos = pos
         band = int(np.max(np.abs(pos[coo.row] - pos[coo.col]), initial=0))
         self.usable = band <= max_band
+        # the entries of H and of A, kept apart: a subset W of rows takes A's entries of rows W
+        # (and their transposes); the residual of a solve uses H and A themselves
+        self._H = sp.csr_matrix(Hs)
+        self._A = sp.csr_matrix(As)
+        hc = self._H.tocoo()
+        ac = self._A.tocoo()
+        self._hr, self._hc, self._hv = hc.row.astype(np.int64), hc.col.astype(np.int64), hc.data
+        self._ar, self._ac, self._av = ac.row.astype(np.int64), ac.col.astype(np.int64), ac.data
+        self._last: tuple[Any, ...] | None = None
+
+    def _apply(self, W: np.ndarray, s: np.ndarray) -> np.ndarray:
+        """[H A_W'; A_W 0] s, from H and A (no assembled matrix)."""
+        n = self.n
+        x = s[:n]
+        yW = np.zeros(self.m)
+        yW[W] = s[n:]
+        return np.concatenate([self._H @ x + self._A.T @ yW, (self._A @ x)[W]])
 
     def solve(self, W: np.ndarray, rhs: np.ndarray, delta: float = 0.0) -> np.ndarray | None:
         """Solve the KKT system of rows W for rhs (n + |W|,) with iterative refinement; None if singular.
 
         ``delta`` > 0 factorises the matrix with -delta I in the multiplier block instead (for
         dependent active rows, where the exact one is singular) and refines against the exact
-        matrix; the result is returned only if it solves the exact system.
+        matrix; the result is returned only if it solves the exact system. The factors of the
+        last exact matrix are kept: the next trial's first KKT system usually has the same
+        active rows (then it costs no factorisation at all).
         """
         from scipy.linalg import lapack
 
         n, m = self.n, self.m
-        keep = np.zeros(n + m, dtype=bool)
-        keep[:n] = True
-        keep[n + W] = True
-        order_keep = np.zeros(n + m, dtype=bool)
-        order_keep[self._pos[keep]] = True
-        newpos_in_order = np.cumsum(order_keep) - 1
-        newpos = np.full(n + m, -1, dtype=np.int64)
-        newpos[keep] = newpos_in_order[self._pos[keep]]
-        sel = keep[self._r] & keep[self._c]
-        r, c, v = newpos[self._r[sel]], newpos[self._c[sel]], self._v[sel]
-        N = n + W.size
-        kl = int(np.max(np.abs(r - c), initial=0))
-        ab = np.zeros((3 * kl + 1, N), order="F")
-        ab[2 * kl + r - c, c] = v
-        if delta:
-            mult = newpos[n + W]
-            ab[2 * kl, mult] -= delta
-        lub, piv, info = lapack.dgbtrf(ab, kl, kl, overwrite_ab=True)
+        key = W.tobytes()
+        cached = self._last if (not delta and self._last is not None and self._last[0] == key) else None
+        if cached is not None:
+            _, lub, piv, kl, order = cached
+        else:
+            keep = np.zeros(n + m, dtype=bool)
+            keep[:n] = True
+            keep[n + W] = True
+            order_keep = np.zeros(n + m, dtype=bool)
+            order_keep[self._pos[keep]] = True
+            rank = np.cumsum(order_keep) - 1
+            newpos = rank[self._pos]                  # valid where keep
+            inW = np.zeros(m, dtype=bool)
+            inW[W] = True
+            sel = inW[self._ar]
+            ar, ac, av = self._ar[sel], self._ac[sel], self._av[sel]
+            pm, pv = newpos[n + ar], newpos[ac]
+            r = np.concatenate([newpos[self._hr], pm, pv])
+            c = np.concatenate([newpos[self._hc], pv, pm])
+            v = np.concatenate([self._hv, av, av])
+            N = n + W.size
+            kl = int(np.max(np.abs(r - c), initial=0))
+            ab = np.zeros((3 * kl + 1, N), order="F")
+            ab[2 * kl + r - c, c] = v
+            if delta:
+                ab[2 * kl, newpos[n + W]] -= delta
+            lub, piv, info = lapack.dgbtrf(ab, kl, kl, overwrite_ab=True)
+            if info != 0:
+                return None
+            order = newpos[np.concatenate([np.arange(n), n + W])]   # KKT unknown -> band position
+            if not delta:
+                self._last = (key, lub, piv, kl, order)
+        b = np.empty(order.size)
+        b[order] = rhs
+        z, info = lapack.dgbtrs(lub, kl, kl, b, piv)
         if info != 0:
             return None
-        idx = np.concatenate([np.arange(n), n + W])
-        b = np.empty(N)
-        b[newpos[idx]] = rhs
-        x, info = lapack.dgbtrs(lub, kl, kl, b, piv)
-        if info != 0:
-            return None
-        Kloc = sp.csr_matrix((v, (r, c)), shape=(N, N))
+        x = z[order]
         for _ in range(10 if delta else 1):
-            dx, _ = lapack.dgbtrs(lub, kl, kl, b - Kloc @ x, piv)
-            x = x + dx
+            res = np.empty(order.size)
+            res[order] = rhs - self._apply(W, x)
+            dz, _ = lapack.dgbtrs(lub, kl, kl, res, piv)
+            x = x + dz[order]
         if not np.all(np.isfinite(x)):
             return None
-        if delta and np.max(np.abs(Kloc @ x - b)) > 1e-8 * (float(np.max(np.abs(b), initial=0.0)) + 1e-300) \
-                * (1 + float(np.max(np.abs(v), initial=0.0))):
+        if delta and np.max(np.abs(self._apply(W, x) - rhs)) > 1e-8 * (float(np.max(np.abs(rhs), initial=0.0)) + 1e-300) \
+                * (1 + float(np.max(np.abs(self._hv), initial=0.0)) + float(np.max(np.abs(self._av), initial=0.0))):
             return None
-        return x[newpos[idx]]
+        return x
 
 
 def _regularised(solve_reg: Callable[[np.ndarray], np.ndarray], K_apply: Callable[[np.ndarray], np.ndarray],
@@ -190,6 +222,15 @@ class KKTSolver:
             self._As = sp.csr_matrix(data.A)
         self._banded = BandedKKT(self._Hs, self._As) if (banded and not self.dense) else None
         self._delta_scale = max(1.0, float(np.max(data.a_row, initial=0.0))) ** 2
+        self._newton: Any = None
+
+    def newton(self) -> Any:
+        """The design's ``proximal.NewtonMatrix`` (the globalised phase's linear systems), built once."""
+        if self._newton is None:
+            from .proximal import NewtonMatrix
+
+            self._newton = NewtonMatrix(self.data.H, self.data.A)
+        return self._newton
 
     def solve(self, W: np.ndarray, rhs: np.ndarray) -> np.ndarray | None:
         """Solution of the KKT system of rows W (n + |W| unknowns), or None if it cannot be solved."""
@@ -306,19 +347,43 @@ def _prepared(H: Any, g: np.ndarray, A: Any, l: np.ndarray, u: np.ndarray,
 
 
 def _pdas(kkt: KKTSolver, problem: QPProblem, up: np.ndarray, lo: np.ndarray, *, max_iter: int,
-          rtol: float, accept_rtol: float) -> PDASOutcome:
+          rtol: float, accept_rtol: float, globalise: bool = True) -> PDASOutcome:
+    """Block iteration from (up, lo); when it stops making progress, the globalised phase."""
+    out = _block(kkt, problem, up, lo, max_iter=max_iter, rtol=rtol, accept_rtol=accept_rtol)
+    if out.converged or not globalise or out.best is None:
+        return out
+    return _globalised(kkt, problem, out, rtol=rtol, accept_rtol=accept_rtol)
+
+
+#: The block iteration hands over to the globalised phase after this many iterations without
+#: fewer wrong rows than its best (or on a repeated active set).
+BLOCK_PATIENCE = 3
+
+#: Outer iterations of the proximal augmented Lagrangian (each followed by block iterations
+#: from the active set it identifies) before the solve is given up.
+GLOBAL_MAX_OUTER = 60
+
+#: Initial penalty of every row, relative to max ||H_i||_1 / ||A_i||_2^2 (raised per row by 10
+#: when its violation does not fall by a quarter).
+GLOBAL_RHO0 = 1e2
+
+#: Block iterations after each outer iteration of the globalised phase.
+GLOBAL_BLOCK_ITER = 4
+
+
+def _block(kkt: KKTSolver, problem: QPProblem, up: np.ndarray, lo: np.ndarray, *, max_iter: int,
+           rtol: float, accept_rtol: float, patience: int = BLOCK_PATIENCE) -> PDASOutcome:
     d, g, l, u = problem.data, problem.g, problem.l, problem.u
     n, m = d.n, d.m
     fin_u, fin_l, eq, bmag, up, lo = _rows(problem, up, lo)
     seen: set[bytes] = set()
     tf = 0.0
     best, stall = m + 1, 0
+    best_xy: tuple[np.ndarray, np.ndarray] | None = None
     for it in range(1, max_iter + 1):
         key = np.packbits(up).tobytes() + np.packbits(lo).tobytes()
-        if key in seen and stall < 3:
-            stall = 3  # a repeated set: switch to single changes (below)
-        elif key in seen:
-            return PDASOutcome(None, None, up, lo, it - 1, False, "cycling (active set repeated)", tf)
+        if key in seen:
+            return PDASOutcome(None, None, up, lo, it - 1, False, "cycling (active set repeated)", tf, best_xy)
         seen.add(key)
         W = np.flatnonzero(up | lo)
         t0 = time.perf_counter()
@@ -326,7 +391,8 @@ def _pdas(kkt: KKTSolver, problem: QPProblem, up: np.ndarray, lo: np.ndarray, *,
         sol = kkt.solve(W, rhs)
         tf += time.perf_counter() - t0
         if sol is None:
-            return PDASOutcome(None, None, up, lo, it, False, "singular KKT system (dependent active rows)", tf)
+            return PDASOutcome(None, None, up, lo, it, False, "singular KKT system (dependent active rows)", tf,
+                               best_xy)
         x = sol[:n]
         y = np.zeros(m)
         y[W] = sol[n:]
@@ -340,25 +406,66 @@ def _pdas(kkt: KKTSolver, problem: QPProblem, up: np.ndarray, lo: np.ndarray, *,
         if not (over.any() or under.any() or wrong_up.any() or wrong_lo.any()):
             why = problem.residuals(x, y).inaccuracy(accept_rtol)
             if why:
-                return PDASOutcome(None, None, up, lo, it, False, f"KKT solve inaccurate ({why})", tf)
+                return PDASOutcome(None, None, up, lo, it, False, f"KKT solve inaccurate ({why})", tf, (x, y))
             return PDASOutcome(x, y, up, lo, it, True, "converged", tf)
-        bad = over | under | wrong_up | wrong_lo
-        count = int(np.count_nonzero(bad))
+        count = int(np.count_nonzero(over | under | wrong_up | wrong_lo))
         if count < best:
-            best, stall = count, 0
+            best, stall, best_xy = count, 0, (x, y)
         else:
             stall += 1
-        if stall >= 3:
-            # Judice-Pires safeguard: block changes stopped reducing the number of wrong rows,
-            # so change one row only (the last wrong one, Murty's fixed-order rule, which is
-            # finite when H is positive definite on the rows' span)
-            i = int(np.flatnonzero(bad)[-1])
-            keep = np.zeros(m, dtype=bool)
-            keep[i] = True
-            over, under, wrong_up, wrong_lo = over & keep, under & keep, wrong_up & keep, wrong_lo & keep
+            if stall >= patience:
+                return PDASOutcome(None, None, up, lo, it, False,
+                                   f"no progress in {patience} iterations ({best} rows wrong)", tf, best_xy)
         up = (up & ~wrong_up) | over
         lo = ((lo & ~wrong_lo) | under) & ~up
-    return PDASOutcome(None, None, up, lo, max_iter, False, f"no convergence in {max_iter} iterations", tf)
+    return PDASOutcome(None, None, up, lo, max_iter, False, f"no convergence in {max_iter} iterations", tf, best_xy)
+
+
+def _globalised(kkt: KKTSolver, problem: QPProblem, block: PDASOutcome, *, rtol: float,
+                accept_rtol: float) -> PDASOutcome:
+    """The proximal augmented Lagrangian (``proximal``) from the block phase's best iterate; after
+    each outer iteration, block iterations from the active set it identifies (exact answer)."""
+    from .proximal import proximal_step
+
+    d, g, l, u = problem.data, problem.g, problem.l, problem.u
+    assert block.best is not None
+    # from the feasible point x = 0 when there is one (delta = 0 from a feasible trial), else
+    # from the block phase's best iterate; multipliers from 0 (a wrong active set's can be off
+    # by orders of magnitude)
+    start = _feasible_start(problem, np.zeros(d.n))
+    x = start.copy() if start is not None else block.best[0].copy()
+    y = np.zeros(d.m)
+    iters, tf = block.iterations, block.factor_time_s
+    newton = kkt.newton()
+    hmax = max(float(np.max(d.h_row, initial=0.0)), 1e-300)
+    a2 = np.maximum(d.a_row2, 1e-300)
+    rho = GLOBAL_RHO0 * hmax / a2
+    rho_max = 1e12 * hmax / a2
+    sigma = 1e-12 * hmax
+    viol_old: np.ndarray | None = None
+    last = block
+    for outer in range(1, GLOBAL_MAX_OUTER + 1):
+        t0 = time.perf_counter()
+        x, y_new, steps = proximal_step(d.H, g, d.A, l, u, x, y, rho, sigma, newton)
+        tf += time.perf_counter() - t0
+        iters += steps
+        last = _block(kkt, problem, y_new > 0, y_new < 0, max_iter=GLOBAL_BLOCK_ITER, rtol=rtol,
+                      accept_rtol=accept_rtol, patience=1)
+        iters += last.iterations
+        tf += last.factor_time_s
+        if last.converged:
+            last.iterations, last.factor_time_s = iters, tf
+            last.reason = f"converged (globalised: {outer} augmented-Lagrangian iterations)"
+            return last
+        Ax = np.asarray(d.A @ x).reshape(-1)
+        viol = np.abs(Ax - np.clip(Ax, l, u))
+        if viol_old is not None:
+            slow = viol > 0.25 * viol_old
+            rho = np.where(slow, np.minimum(10.0 * rho, rho_max), rho)
+        viol_old = viol
+        y = y_new
+    return PDASOutcome(None, None, last.up, last.lo, iters, False,
+                       f"{block.reason}; globalised phase: no convergence in {GLOBAL_MAX_OUTER} outer iterations", tf)
 
 
 def guess_active(problem: QPProblem, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -523,7 +630,7 @@ def verify(problem: QPProblem, x: np.ndarray, y: np.ndarray, *, kkt: KKTSolver |
         raise ValueError("verify: kkt was built for another QP than problem")
     up, lo = guess_active(problem, x0, y0)
     prtol = PDAS_RTOL  # feasibility and signs stay tight whatever the acceptance tolerance
-    out = _pdas(kkt, problem, up, lo, max_iter=max_iter, rtol=prtol, accept_rtol=rtol)
+    out = _pdas(kkt, problem, up, lo, max_iter=max_iter, rtol=prtol, accept_rtol=rtol, globalise=False)
     iters = out.iterations
     if not out.converged and primal:
         start = _feasible_start(problem, x0)

@@ -116,7 +116,7 @@ class QPData:
 
     Built once at ``setup`` by :meth:`QPData.checked`; H and A are kept in the form the backend
     uses (dense ndarray or scipy.sparse). ``h_row`` = ||H_i||_1, ``a_row`` = ||A_i||_1 and
-    ``a_col`` = ||A_:j||_1 are the row/column sizes of the acceptance rule.
+    ``a_col`` = ||A_:j||_1 are the row/column sizes of the acceptance rule; ``a_row2`` = ||A_i||_2^2.
     """
 
     def __init__(self, H: np.ndarray | sp.spmatrix, A: np.ndarray | sp.spmatrix) -> None:
@@ -125,6 +125,7 @@ class QPData:
         self.h_row = _abs_sum(H, 1)
         self.a_row = _abs_sum(A, 1)
         self.a_col = _abs_sum(A, 0)
+        self.a_row2 = np.asarray((A.multiply(A) if sp.issparse(A) else A * A).sum(axis=1), dtype=float).reshape(-1)
 
     @property
     def dense(self) -> bool:
