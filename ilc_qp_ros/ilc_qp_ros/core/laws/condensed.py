@@ -86,7 +86,7 @@ class CondensedLaw:
         cons = self.constraints
         if cons is not None and bounds is None:
             bounds = cons.bounds(self._z_base(z))
-        A = cons.A if cons is not None else None
+        A = cons.A_dense if cons is not None else None
         return self.safety.result(delta, started=started, constraints=cons, bounds=bounds,
                                   rows=lambda v: A @ v, step_of=lambda v: v, z=z,
                                   z_change=lambda s: self.Pz @ s, iterations=iterations, qp=qp, message=message,

@@ -167,6 +167,7 @@ class ConstraintSet:
         self._lo_abs = np.concatenate(lows) if lows else np.zeros(0)
         self._up_abs = np.concatenate(ups) if ups else np.zeros(0)
         self.scale = np.concatenate(scales) if scales else np.zeros(0)
+        self._inv_scale = 1.0 / self.scale
         self.n_rows = row
 
     @property
@@ -221,6 +222,17 @@ class ConstraintSet:
         if "step" in self.blocks:
             parts.append(step)
         return np.concatenate(parts) if parts else np.zeros(0)
+
+    def check(self, Ax: np.ndarray, l: np.ndarray, u: np.ndarray, rtol: float = 1e-7) -> tuple[float, np.ndarray]:
+        """(largest ``violation``, ``active`` rows) from one pass over the gaps to both bounds.
+
+        ``active`` here marks the rows within ``rtol`` of the limit magnitude of a bound or
+        beyond it, which equals :meth:`active` whenever the violation is below ``rtol``.
+        """
+        up_gap = (u - Ax) * self._inv_scale
+        lo_gap = (Ax - l) * self._inv_scale
+        worst = -min(float(up_gap.min(initial=np.inf)), float(lo_gap.min(initial=np.inf)))
+        return max(worst, 0.0), (up_gap <= rtol) | (lo_gap <= rtol)
 
     def violation(self, Ax: np.ndarray, l: np.ndarray, u: np.ndarray) -> np.ndarray:
         """Per-row violation relative to the limit magnitude (0 where satisfied)."""

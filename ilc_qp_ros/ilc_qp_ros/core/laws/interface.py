@@ -16,6 +16,7 @@ Two formulations implement it: the condensed one (dense lifted matrices P, Pz of
 from __future__ import annotations
 
 import enum
+import math
 import time
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
@@ -35,6 +36,7 @@ __all__ = [
     "TrialModel",
     "UpdateResult",
     "UpdateStatus",
+    "all_finite",
     "check_vector",
     "resolve_deletion",
 ]
@@ -171,9 +173,14 @@ def check_vector(v: Any, n: int, name: str, error: type[ValueError] = LawInputEr
     arr = np.asarray(v, dtype=float)
     if arr.shape != (n,):
         raise error(f"{name} has shape {arr.shape}, expected ({n},)")
-    if not np.all(np.isfinite(arr)):
+    if not all_finite(arr):
         raise error(f"{name} has non-finite entries")
     return arr
+
+
+def all_finite(a: np.ndarray) -> bool:
+    """Every entry finite: one reduction (a finite sum proves it), entry by entry only otherwise."""
+    return math.isfinite(float(np.add.reduce(a, axis=None))) or bool(np.all(np.isfinite(a)))
 
 
 def resolve_deletion(deletion: Deletion | str | None, p: int, ny: int) -> Deletion:

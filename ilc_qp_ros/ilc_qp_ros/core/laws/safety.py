@@ -24,7 +24,7 @@ import numpy as np
 
 from ..qp import QPResult
 from .constraints import ConstraintSet
-from .interface import LawInputError, UpdateResult, UpdateStatus
+from .interface import LawInputError, UpdateResult, UpdateStatus, all_finite
 
 __all__ = ["DEFAULT_SHRINK_MAX", "DEFAULT_VIOLATION_RTOL", "SafetyCheck"]
 
@@ -63,7 +63,7 @@ class SafetyCheck:
         ``rows`` gives the constraint rows' values of a candidate; ``z_change(step)`` the change
         of z (used when there are no constraints); ``bounds`` this trial's (l, u).
         """
-        if not np.all(np.isfinite(v)):
+        if not all_finite(v):
             return UpdateResult.refused(UpdateStatus.SOLVER_FAILED, "non-finite step", started,
                                         iterations=iterations, qp=qp)
         alpha = 1.0
@@ -75,7 +75,7 @@ class SafetyCheck:
             assert bounds is not None
             l, u = bounds
             Ax = rows(v)
-            viol_max = float(np.max(constraints.violation(Ax, l, u), initial=0.0))
+            viol_max, active = constraints.check(Ax, l, u)
             if self.violation_rtol < viol_max <= self.shrink_max_violation and resolve is not None:
                 margin = np.minimum(2.0 * viol_max * constraints.scale, 0.25 * np.maximum(u - l, 0.0))
                 margin = np.where(np.isfinite(margin), margin, 0.0)
@@ -112,7 +112,8 @@ class SafetyCheck:
                     f"scaled by alpha={alpha:.12f} to remove a {viol_max:.1e} relative violation")
                 viol_max = new_viol
                 status = UpdateStatus.OK_SHRUNK
-            active = constraints.active(Ax, l, u)
+            if status != UpdateStatus.OK:
+                active = constraints.active(Ax, l, u)
             if "limit" in constraints.blocks:
                 dz = Ax[constraints.blocks["limit"]]
         step = step_of(v)

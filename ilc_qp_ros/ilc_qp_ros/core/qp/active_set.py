@@ -27,6 +27,7 @@ active set, otherwise refuse it.
 
 from __future__ import annotations
 
+import math
 import time
 import warnings
 from dataclasses import dataclass
@@ -617,7 +618,8 @@ def verify(problem: QPProblem, x: np.ndarray, y: np.ndarray, *, kkt: KKTSolver |
     refinement (the answer is accepted or refused as it is). A refused answer has
     x = y = None and ``reason`` says why.
     """
-    if np.all(np.isfinite(x)) and np.all(np.isfinite(y)):
+    if math.isfinite(float(np.add.reduce(x)) + float(np.add.reduce(y))) or (
+            np.all(np.isfinite(x)) and np.all(np.isfinite(y))):
         why = problem.residuals(x, y).inaccuracy(rtol)
         if not why:
             return Verified(x, y, False, 0, "")
@@ -659,9 +661,7 @@ def _feasible_start(problem: QPProblem, x: np.ndarray, rtol: float = 1e-9) -> np
 
 def _bmag(problem: QPProblem) -> np.ndarray:
     """|l_i| + |u_i| over the finite bounds: the bound part of each row's size."""
-    l, u = problem.l, problem.u
-    return np.where(np.isfinite(u), np.abs(np.where(np.isfinite(u), u, 0.0)), 0.0) + \
-        np.where(np.isfinite(l), np.abs(np.where(np.isfinite(l), l, 0.0)), 0.0)
+    return problem.bound_size
 
 
 def _rows(problem: QPProblem, up: np.ndarray, lo: np.ndarray) -> tuple[np.ndarray, ...]:

@@ -104,6 +104,13 @@ class DAQPSolver:
         self._n, self._m = n, m
         self._bound_row, self._bound_coef = bound_row, bound_coef
         self._general, self._gscale = general, scale
+        has = bound_row >= 0
+        self._has_all = bool(np.all(has))
+        self._has = has
+        self._brows = bound_row[has]
+        self._bc = bound_coef[has]
+        self._bc_pos = bool(np.all(self._bc > 0))
+        self._inv_gscale = 1.0 / scale
         self._Ag = np.ascontiguousarray(Ag / scale[:, None])
         self._l, self._u = lv, uv
         bu, bl, sense = self._bounds(lv, uv)
@@ -121,30 +128,35 @@ class DAQPSolver:
 
     def _bounds(self, l: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """DAQP's (bupper, blower, sense): n simple bounds first, then the scaled general rows."""
-        n = self._n
-        lo_b = np.full(n, -_INF)
-        up_b = np.full(n, _INF)
-        has = self._bound_row >= 0
-        rows = self._bound_row[has]
-        c = self._bound_coef[has]
+        rows, c = self._brows, self._bc
         lo_r, up_r = l[rows] / c, u[rows] / c
-        lo_b[has] = np.where(c > 0, lo_r, up_r)
-        up_b[has] = np.where(c > 0, up_r, lo_r)
-        gl = l[self._general] / self._gscale
-        gu = u[self._general] / self._gscale
-        bl = np.clip(np.concatenate([lo_b, gl]), -_INF, _INF)
-        bu = np.clip(np.concatenate([up_b, gu]), -_INF, _INF)
+        if not self._bc_pos:
+            lo_r, up_r = np.where(c > 0, lo_r, up_r), np.where(c > 0, up_r, lo_r)
+        if self._has_all:
+            lo_b, up_b = lo_r, up_r
+        else:
+            lo_b = np.full(self._n, -_INF)
+            up_b = np.full(self._n, _INF)
+            lo_b[self._has], up_b[self._has] = lo_r, up_r
+        gen = self._general
+        bl = np.concatenate([lo_b, l[gen] * self._inv_gscale])
+        bu = np.concatenate([up_b, u[gen] * self._inv_gscale])
+        np.maximum(bl, -_INF, out=bl)
+        np.minimum(bl, _INF, out=bl)
+        np.maximum(bu, -_INF, out=bu)
+        np.minimum(bu, _INF, out=bu)
         sense = np.zeros(bu.size, dtype=np.int32)
-        sense[(bl == bu) & (np.abs(bu) < _INF)] = 5
+        eq = bl == bu
+        if eq.any():
+            sense[eq & (np.abs(bu) < _INF)] = 5
         return bu, bl, sense
 
     def _duals(self, lam: np.ndarray) -> np.ndarray:
         """Map DAQP's multipliers (bounds, scaled general rows) to the rows of A."""
         n = self._n
         y = np.zeros(self._m)
-        has = self._bound_row >= 0
-        y[self._bound_row[has]] = lam[:n][has] / self._bound_coef[has]
-        y[self._general] = lam[n:] / self._gscale
+        y[self._brows] = (lam[:n] if self._has_all else lam[:n][self._has]) / self._bc
+        y[self._general] = lam[n:] * self._inv_gscale
         return y
 
     def solve(self, g: np.ndarray, l: np.ndarray | None = None, u: np.ndarray | None = None) -> QPResult:
@@ -157,7 +169,7 @@ class DAQPSolver:
         gv = np.ascontiguousarray(problem.g)
         bu, bl, sense = self._bounds(problem.l, problem.u)
         t0 = time.perf_counter()
-        if not np.array_equal(sense == 5, self._sense0 == 5):
+        if not np.array_equal(sense, self._sense0):
             self._sense0 = sense
             self._model.update(f=gv, bupper=bu, blower=bl, sense=sense)
         else:

@@ -32,7 +32,9 @@ norm-wise relative stationarity 1e-4 was 1 % away from the exact step.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
+import functools
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
@@ -91,15 +93,23 @@ def as_matrix(M: Any, name: str, *, dense: bool = False) -> np.ndarray | sp.csc_
 
 def as_vector(v: Any, n: int, name: str, *, allow_inf: bool = False) -> np.ndarray:
     """v as a float vector of shape (n,) (a scalar is broadcast); NaN never, +/-inf only if allowed."""
+    return _vector(v, n, name, allow_inf)[0]
+
+
+def _vector(v: Any, n: int, name: str, allow_inf: bool) -> tuple[np.ndarray, bool]:
+    """(as_vector's vector, whether every entry is finite)."""
     arr = np.asarray(v, dtype=float).reshape(-1) if np.ndim(v) else np.full(n, float(v))
     if arr.shape != (n,):
         raise QPSetupError(f"{name} has shape {arr.shape}, expected ({n},)")
+    # a finite sum proves every entry finite (one reduction); otherwise look entry by entry
+    if math.isfinite(float(np.add.reduce(arr))):
+        return arr, True
     if allow_inf:
         if np.isnan(arr).any():
             raise QPSetupError(f"{name} contains NaN")
     elif not np.all(np.isfinite(arr)):
         raise QPSetupError(f"{name} has non-finite entries")
-    return arr
+    return arr, bool(np.all(np.isfinite(arr)))
 
 
 def _abs_sum(M: Any, axis: int) -> np.ndarray:
@@ -163,13 +173,13 @@ class QPData:
         infeasible by construction and no backend is asked.
         """
         gv = as_vector(g, self.n, "g")
-        lv = l_last if l is None else as_vector(l, self.m, "l", allow_inf=True)
-        uv = u_last if u is None else as_vector(u, self.m, "u", allow_inf=True)
-        if np.any(lv > uv):
+        lv, lfin = (l_last, None) if l is None else _vector(l, self.m, "l", True)
+        uv, ufin = (u_last, None) if u is None else _vector(u, self.m, "u", True)
+        if (lv > uv).any():
             bad = int(np.argmax(lv - uv))
             return QPResult(None, None, INVALID_BOUNDS, False,
                             message=f"l > u at row {bad} ({lv[bad]:.6g} > {uv[bad]:.6g}): infeasible by construction")
-        return QPProblem(self, gv, lv, uv)
+        return QPProblem(self, gv, lv, uv, (lfin and ufin) if lfin is not None and ufin is not None else None)
 
 
 @dataclass(frozen=True)
@@ -180,10 +190,25 @@ class QPProblem:
     g: np.ndarray
     l: np.ndarray
     u: np.ndarray
+    finite: bool | None = None    # every bound finite, when known
+
+    @functools.cached_property
+    def bounds_finite(self) -> bool:
+        """Every bound is finite (then the residuals need no masks)."""
+        if self.finite is not None:
+            return self.finite
+        return math.isfinite(float(np.add.reduce(self.l)) + float(np.add.reduce(self.u)))
+
+    @functools.cached_property
+    def bound_size(self) -> np.ndarray:
+        """|l_i| + |u_i| over the finite bounds: the bound part of each row's size."""
+        if self.bounds_finite:
+            return np.abs(self.l) + np.abs(self.u)
+        return _finite_abs(self.l) + _finite_abs(self.u)
 
     def residuals(self, x: np.ndarray, y: np.ndarray) -> "KKTResidual":
         """The KKT residuals of (x, y) for this QP (the one place they are computed)."""
-        return _residuals(self.data, self.g, self.l, self.u, np.asarray(x, dtype=float), np.asarray(y, dtype=float))
+        return _residuals(self, np.asarray(x, dtype=float), np.asarray(y, dtype=float))
 
 
 # --------------------------------------------------------------------------- residuals
@@ -235,34 +260,43 @@ class KKTResidual:
         return "" if not bad else "relative KKT residuals too large: " + ", ".join(bad)
 
 
-def _residuals(d: QPData, g: np.ndarray, l: np.ndarray, u: np.ndarray, x: np.ndarray, y: np.ndarray) -> KKTResidual:
+def _residuals(problem: QPProblem, x: np.ndarray, y: np.ndarray) -> KKTResidual:
+    d, g, l, u = problem.data, problem.g, problem.l, problem.u
+    A = d.A
     Hx = np.asarray(d.H @ x, dtype=float).reshape(-1)
-    Ax = np.asarray(d.A @ x, dtype=float).reshape(-1)
-    Aty = np.asarray(d.A.T @ y, dtype=float).reshape(-1)
-    xn = float(np.max(np.abs(x), initial=0.0))
-    yn = float(np.max(np.abs(y), initial=0.0))
+    Ax = np.asarray(A @ x, dtype=float).reshape(-1)
+    Aty = np.asarray(A.T @ y, dtype=float).reshape(-1)
+    xn = float(np.abs(x).max(initial=0.0))
+    yn = float(np.abs(y).max(initial=0.0))
+    tiny = 1e-300
     r = np.abs(Hx + g + Aty)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        den_s = d.h_row * xn + np.abs(g) + d.a_col * yn
-        rel_s = np.where(r > 0, r / den_s, 0.0)
-        viol = np.maximum(np.maximum(l - Ax, Ax - u), 0.0)
-        den_p = d.a_row * xn + _finite_abs(l) + _finite_abs(u)
-        rel_p = np.where(viol > 0, viol / den_p, 0.0)
+    # r_i / den_i; a zero row of zero data has r_i = 0 (then 0 / tiny = 0)
+    rel_s = float((r / (d.h_row * xn + np.abs(g) + d.a_col * yn + tiny)).max(initial=0.0))
+    den_p = d.a_row * xn + problem.bound_size
+    if problem.bounds_finite:
+        lo_gap, up_gap = Ax - l, u - Ax
+        viol = np.maximum(np.maximum(-lo_gap, -up_gap), 0.0)
+        comp = np.maximum(np.maximum(y, 0.0) * np.abs(up_gap), np.maximum(-y, 0.0) * np.abs(lo_gap))
+        sign = np.zeros(0)
+    else:
+        with np.errstate(invalid="ignore"):
+            viol = np.maximum(np.maximum(l - Ax, Ax - u), 0.0)
         up_fin, lo_fin = np.isfinite(u), np.isfinite(l)
         y_up, y_lo = np.maximum(y, 0.0), np.maximum(-y, 0.0)
         slack_up = np.where(up_fin, np.abs(np.where(up_fin, u, 0.0) - Ax), 0.0)
         slack_lo = np.where(lo_fin, np.abs(Ax - np.where(lo_fin, l, 0.0)), 0.0)
         comp = np.maximum(np.where(up_fin, y_up * slack_up, 0.0), np.where(lo_fin, y_lo * slack_lo, 0.0))
-        rel_c = np.where(comp > 0, comp / (yn * den_p), 0.0)
         sign = np.maximum(np.where(up_fin, 0.0, y_up), np.where(lo_fin, 0.0, y_lo))
-    scale = max(1.0, float(np.max(np.abs(Hx), initial=0.0)), float(np.max(np.abs(g), initial=0.0)),
-                float(np.max(np.abs(Aty), initial=0.0)))
-    top = float(np.max(sign, initial=0.0))
+    rel_p = float((viol / (den_p + tiny)).max(initial=0.0))
+    rel_c = float((comp / (yn * den_p + tiny)).max(initial=0.0))
+    scale = max(1.0, float(np.abs(Hx).max(initial=0.0)), float(np.abs(g).max(initial=0.0)),
+                float(np.abs(Aty).max(initial=0.0)))
+    top = float(sign.max(initial=0.0))
     return KKTResidual(
-        stationarity=float(np.max(r, initial=0.0)), primal=float(np.max(viol, initial=0.0)),
-        complementarity=float(np.max(comp, initial=0.0)), dual_sign=top, scale=scale,
-        rel_stationarity=float(np.max(rel_s, initial=0.0)), rel_primal=float(np.max(rel_p, initial=0.0)),
-        rel_complementarity=float(np.max(rel_c, initial=0.0)), rel_dual_sign=top / yn if yn > 0 else 0.0)
+        stationarity=float(r.max(initial=0.0)), primal=float(viol.max(initial=0.0)),
+        complementarity=float(comp.max(initial=0.0)), dual_sign=top, scale=scale,
+        rel_stationarity=rel_s, rel_primal=rel_p, rel_complementarity=rel_c,
+        rel_dual_sign=top / yn if yn > 0 else 0.0)
 
 
 def kkt_residual(H: Any, g: np.ndarray, A: Any, l: np.ndarray, u: np.ndarray, x: np.ndarray,

@@ -36,7 +36,6 @@ import scipy.linalg as sla
 import scipy.sparse as sp
 
 __all__ = ["NewtonMatrix", "proximal_step"]
-_TRACE = False
 
 
 class NewtonMatrix:
@@ -171,7 +170,6 @@ def proximal_step(H: Any, g: np.ndarray, A: Any, l: np.ndarray, u: np.ndarray, x
         c1 = float(d @ Hd) + sigma * float(d @ d)
         c0 = float(d @ base)
         tau = _line_search(c0, c1, t, Ad, rho, l, u)
-        if _TRACE: print(f'     newton {steps}: |grad| {np.max(np.abs(grad)):.2e} rel {np.max(np.abs(grad))/scale:.1e} |J| {J.size} tau {tau:.3e} c0 {c0:.2e}')
         if not tau > 0:
             break
         x = x + tau * d
