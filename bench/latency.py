@@ -16,8 +16,6 @@ from __future__ import annotations
 
 import os
 import random
-import signal
-import subprocess
 import sys
 import tempfile
 import time
@@ -26,6 +24,8 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "tools"))
+from procs import Children, guarded  # noqa: E402  (tools/procs.py: the nodes never outlive the benchmark)
 
 
 def _env(domain: int) -> dict[str, str]:
@@ -39,8 +39,11 @@ def _env(domain: int) -> dict[str, str]:
 
 
 def measure(p: int = 100, trials: int = 20, solver: str = "auto", timeout_s: float = 120.0,
-            formulation: str = "auto", trajectory: str = "") -> dict:
+            formulation: str = "auto", trajectory: str = "", children: Children | None = None) -> dict:
     """Run the loop for ``trials`` trials of p samples; returns a results.json record.
+
+    The two nodes are started through ``children`` (tools/procs.py; a fresh one if None) and
+    stopped before this returns, also when the benchmark is stopped by SIGINT or SIGTERM.
 
     For p != 100 the ILC gets a model file with that p (the reference loop otherwise);
     ``formulation`` auto means condensed for p <= 2000 and sparse above (settings.py);
@@ -72,6 +75,8 @@ def measure(p: int = 100, trials: int = 20, solver: str = "auto", timeout_s: flo
     if p != 100:
         (logs / "model.yaml").write_text(f"p: {p}\n")
         ilc_args += ["-p", f"model_file:={logs / 'model.yaml'}"]
+    own = children is None
+    kids = Children() if own else children
     procs = []
     with rclpy.Context() as ctx:
         node = rclpy.create_node("latency_probe", context=ctx)
@@ -104,9 +109,7 @@ def measure(p: int = 100, trials: int = 20, solver: str = "auto", timeout_s: flo
         }
         try:
             for name, cmd in cmds.items():
-                log = open(logs / f"{name}.log", "wb")
-                procs.append(subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env,
-                                              start_new_session=True))
+                procs.append(kids.start(name, cmd, logs / f"{name}.log", env=env))
             start = time.monotonic()
             while time.monotonic() - start < timeout_s:
                 ex.spin_once(timeout_sec=0.05)
@@ -116,15 +119,9 @@ def measure(p: int = 100, trials: int = 20, solver: str = "auto", timeout_s: flo
                 if any(pr.poll() is not None for pr in procs):
                     break
         finally:
-            for pr in procs:
-                if pr.poll() is None:
-                    os.killpg(pr.pid, signal.SIGINT)
-            for pr in procs:
-                try:
-                    pr.wait(timeout=15)
-                except subprocess.TimeoutExpired:
-                    os.killpg(pr.pid, signal.SIGKILL)
-                    pr.wait()
+            for pr in procs:   # SIGINT, then SIGTERM, then SIGKILL, each after a grace period
+                kids.stop(pr)
+            kids.items = [(n, pr) for n, pr in kids.items if pr not in procs]
             ex.shutdown()
             node.destroy_node()
     lat = np.array([t_ref[j + 1] - t_rec[j] for j in sorted(t_rec) if j + 1 in t_ref]) * 1e3
@@ -144,6 +141,13 @@ def measure(p: int = 100, trials: int = 20, solver: str = "auto", timeout_s: flo
     return rec
 
 
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    with Children() as children:
+        print(measure(int(argv[0]) if argv else 100, trials=int(argv[1]) if len(argv) > 1 else 20,
+                      children=children))
+    return 0
+
+
 if __name__ == "__main__":
-    print(measure(int(sys.argv[1]) if len(sys.argv) > 1 else 100,
-                  trials=int(sys.argv[2]) if len(sys.argv) > 2 else 20))
+    sys.exit(guarded(main))

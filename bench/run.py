@@ -47,8 +47,11 @@ import numpy as np
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
 sys.path.insert(0, str(HERE))
+sys.path.insert(0, str(ROOT / "tools"))
 for pkg in ("ilc_qp_ros", "sim_plant", "ilc_qp_ros_msgs_py"):
     sys.path.insert(0, str(ROOT / pkg))
+
+from procs import Children, guarded  # noqa: E402  (tools/procs.py: no child outlives the benchmark)
 
 S_GAIN = 1e-6
 U_MAX = 115.0
@@ -57,6 +60,8 @@ P_VALUES = (100, 1000, 10_000, 100_000)
 TRIALS = {100: 15, 1000: 15, 10_000: 15, 100_000: 5}
 CASE_TIMEOUT_S = {100: 300.0, 1000: 300.0, 10_000: 400.0, 100_000: 600.0}  # hard cap per case (killed)
 CASE_BUDGET_S = {100: 60.0, 1000: 60.0, 10_000: 90.0, 100_000: 240.0}     # no new trial after this
+STRESS_TRIALS = 200
+STRESS_TIMEOUT_S = 1800.0
 
 # (backend, formulation, largest p it is run at, reason when skipped above)
 CASES = [
@@ -372,29 +377,95 @@ def run_case(backend: str, formulation: str, p: int, data_path: Path, write_data
 
 
 # --------------------------------------------------------------------------- driver
-def spawn(backend: str, formulation: str, p: int, data: Path, write: bool) -> dict:
-    cmd = [sys.executable, str(Path(__file__).resolve()), "--case", backend, formulation, str(p), str(data)]
-    if write:
-        cmd.append("--write-data")
+def _child(children: Children, name: str, cmd: list[str], timeout_s: float) -> tuple[str, str, float] | None:
+    """Run one child to its end (stopped with the benchmark); (stdout, stderr, wall s) or None on timeout."""
     env = dict(os.environ, OMP_NUM_THREADS=os.environ.get("OMP_NUM_THREADS", "1"))
     t0 = time.perf_counter()
     try:
-        out = subprocess.run(cmd, capture_output=True, text=True, timeout=CASE_TIMEOUT_S[p], env=env)
+        out = children.run(name, cmd, timeout_s=timeout_s, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                           text=True, env=env)
     except subprocess.TimeoutExpired:
+        return None
+    return out.stdout or "", out.stderr or "", time.perf_counter() - t0
+
+
+def _result_line(stdout: str) -> dict | None:
+    for line in stdout.splitlines()[::-1]:
+        if line.startswith("RESULT "):
+            return json.loads(line[7:])
+    return None
+
+
+def spawn(children: Children, backend: str, formulation: str, p: int, data: Path, write: bool) -> dict:
+    cmd = [sys.executable, str(Path(__file__).resolve()), "--case", backend, formulation, str(p), str(data)]
+    if write:
+        cmd.append("--write-data")
+    got = _child(children, f"case {backend} {formulation} {p}", cmd, CASE_TIMEOUT_S[p])
+    if got is None:
         return {"backend": backend, "formulation": formulation, "p": p, "status": "timeout",
                 "skipped_reason": f"killed after {CASE_TIMEOUT_S[p]:.0f} s"}
-    wall = time.perf_counter() - t0
-    for line in out.stdout.splitlines()[::-1]:
-        if line.startswith("RESULT "):
-            rec = json.loads(line[7:])
-            rec["case_wall_s"] = wall
-            return rec
-    tail = (out.stderr or out.stdout).strip().splitlines()[-3:]
+    stdout, stderr, wall = got
+    rec = _result_line(stdout)
+    if rec is not None:
+        rec["case_wall_s"] = wall
+        return rec
+    tail = (stderr or stdout).strip().splitlines()[-3:]
     return {"backend": backend, "formulation": formulation, "p": p, "status": "crashed",
             "skipped_reason": " | ".join(tail)[:300]}
 
 
-def loop_latency() -> list[dict]:
+def pdas_stress(children: Children, trials: int = STRESS_TRIALS) -> dict:
+    """bench/stress.py in a child: cold, heavily constrained trials of the pdas backend."""
+    got = _child(children, "pdas stress", [sys.executable, str(HERE / "stress.py"), "--trials", str(trials),
+                                           "--json"], STRESS_TIMEOUT_S)
+    rec: dict = {"backend": "pdas-stress", "formulation": "sparse", "p": "100-300",
+                 "what": "cold, heavily constrained trials (bench/stress.py): fallbacks to the seed backend"}
+    if got is None:
+        return {**rec, "status": "timeout", "skipped_reason": f"killed after {STRESS_TIMEOUT_S:.0f} s"}
+    res = _result_line(got[0])
+    if res is None:
+        return {**rec, "status": "crashed", "skipped_reason": " | ".join(got[1].strip().splitlines()[-3:])[:300]}
+    rec.update(res)
+    rec["status"] = "ok" if res["fallbacks"] == 0 and res["kkt_failures"] == 0 and res["ok"] == res["trials"] else \
+        f"{res['trials'] - res['ok']} not solved, {res['fallbacks']} fallbacks, {res['kkt_failures']} KKT failures"
+    return rec
+
+
+def update_profile(children: Children) -> dict:
+    """bench/profile_update.py in a child: the split of the p = 100 update."""
+    got = _child(children, "profile", [sys.executable, str(HERE / "profile_update.py")], 600.0)
+    res = _result_line(got[0]) if got is not None else None
+    if res is None:
+        return {"backend": "profile(auto)", "formulation": "condensed", "p": 100, "status": "failed",
+                "skipped_reason": "" if got is None else " | ".join(got[1].strip().splitlines()[-3:])[:300]}
+    res["status"] = "ok"
+    return res
+
+
+BASELINES = ("cvxpy-default", "osqp-default")
+
+
+def add_ratios(rows: list[dict]) -> None:
+    """Each row's speed-up over the baselines at the same p: baseline median / row median."""
+    for r in rows:
+        for b in BASELINES:
+            base = next((x for x in rows if x.get("backend") == b and x.get("p") == r.get("p")
+                         and x.get("median_ms")), None)
+            if base is not None and r.get("median_ms"):
+                r[f"speedup_vs_{b}"] = base["median_ms"] / r["median_ms"]
+
+
+def ratio_table(rows: list[dict]) -> str:
+    head = f"{'p':>7} {'formulation':<10} {'backend':<20} " + " ".join(f"{'x ' + b:>18}" for b in BASELINES)
+    lines = [head, "-" * len(head)]
+    for r in rows:
+        if any(f"speedup_vs_{b}" in r for b in BASELINES) and r.get("backend") not in BASELINES:
+            cells = " ".join(fmt(r.get(f"speedup_vs_{b}"), "18.1f") for b in BASELINES)
+            lines.append(f"{r['p']:>7} {r['formulation']:<10} {r['backend']:<20} {cells}")
+    return "\n".join(lines)
+
+
+def loop_latency(children: Children) -> list[dict]:
     """Issue 6 point 4: the loop's latency over ROS (bench/latency.py), p = 100 and p = 10,000."""
     out = []
     try:
@@ -404,7 +475,7 @@ def loop_latency() -> list[dict]:
                  "skipped_reason": f"rclpy not importable: {exc}", "median_ms": None, "p90_ms": None,
                  "peak_mb": None, "kkt_residual": None, "max_violation": None}]
     try:
-        rec = latency.measure(100, trials=20)
+        rec = latency.measure(100, trials=20, children=children)
     except Exception as exc:  # noqa: BLE001 - report, do not lose the solver results
         rec = {"backend": "ros-loop(auto)", "formulation": "condensed", "p": 100, "status": "crashed",
                "skipped_reason": repr(exc)[:300], "median_ms": None, "p90_ms": None, "peak_mb": None,
@@ -412,7 +483,7 @@ def loop_latency() -> list[dict]:
     out.append(rec)
     print(table([rec]).splitlines()[-1], flush=True)
     try:  # p = 10,000: ilc_node on the sparse formulation (formulation auto), min_jerk desired trajectory
-        rec = latency.measure(10_000, trials=5, timeout_s=600.0)
+        rec = latency.measure(10_000, trials=5, timeout_s=600.0, children=children)
     except Exception as exc:  # noqa: BLE001
         rec = {"backend": "ros-loop(auto)", "formulation": "sparse", "p": 10_000, "status": "crashed",
                "skipped_reason": repr(exc)[:300], "median_ms": None, "p90_ms": None, "peak_mb": None,
@@ -442,7 +513,7 @@ def table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def main() -> int:
+def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--case", nargs=4, metavar=("BACKEND", "FORMULATION", "P", "DATA"))
     ap.add_argument("--write-data", action="store_true")
@@ -451,11 +522,23 @@ def main() -> int:
     ap.add_argument("--no-latency", action="store_true", help="skip the ROS loop latency (point 4)")
     ap.add_argument("--latency-only", action="store_true",
                     help="run only the ROS loop latency and replace its rows in --out (the solver rows are kept)")
-    args = ap.parse_args()
+    ap.add_argument("--no-stress", action="store_true", help="skip the pdas stress (bench/stress.py)")
+    ap.add_argument("--stress-trials", type=int, default=STRESS_TRIALS)
+    args = ap.parse_args(argv)
+    if args.case:
+        b, f, p, data = args.case
+        rec = run_case(b, f, int(p), Path(data), args.write_data)
+        print("RESULT " + json.dumps(rec))
+        return 0
+    with Children() as children:
+        return _drive(args, children)
+
+
+def _drive(args: argparse.Namespace, children: Children) -> int:
     if args.latency_only:
         out = Path(args.out)
         old = json.loads(out.read_text()) if out.is_file() else []
-        new = loop_latency()
+        new = loop_latency(children)
         mach = machine()
         for r in new:
             r["machine"] = mach
@@ -464,12 +547,6 @@ def main() -> int:
         print(table(new))
         print(f"wrote {out}")
         return 0
-    if args.case:
-        b, f, p, data = args.case
-        rec = run_case(b, f, int(p), Path(data), args.write_data)
-        print("RESULT " + json.dumps(rec))
-        return 0
-
     mach = machine()
     print(f"machine: {mach['cpu']}, {mach['cores']} cores, Python {mach['python']}, numpy BLAS {mach['numpy_blas']}")
     print("versions: " + ", ".join(f"{k} {v}" for k, v in mach["versions"].items()))
@@ -492,17 +569,32 @@ def main() -> int:
                            "median_ms": None, "p90_ms": None, "peak_mb": None, "kkt_residual": None,
                            "max_violation": None}
                 else:
-                    rec = spawn(b, f, p, data, write=(b, f) == ref)
+                    rec = spawn(children, b, f, p, data, write=(b, f) == ref)
                     if (b, f) == ref and rec.get("status") in ("timeout", "crashed"):
                         print(f"reference case failed at p = {p}: {rec.get('skipped_reason')}", file=sys.stderr)
                 for key in ("median_ms", "p90_ms", "peak_mb", "kkt_residual", "max_violation"):
                     rec.setdefault(key, None)
                 rows.append(rec)
                 print(table([rec]).splitlines()[-1], flush=True)
+    if 100 in args.p:
+        prof = update_profile(children)
+        rows.append(prof)
+        if prof.get("split_us"):
+            print("p = 100 update, split of the update of median time (bench/profile_update.py):")
+            for k, v in prof["split_us"].items():
+                print(f"  {k:<20} {v:8.1f} us  {100 * prof['split_share'][k]:5.1f} %")
+    if not args.no_stress:
+        st = pdas_stress(children, args.stress_trials)
+        rows.append(st)
+        print(f"pdas stress: {st.get('trials')} cold trials, {st.get('fallbacks')} fallbacks, "
+              f"{st.get('kkt_failures')} KKT failures, globalised {st.get('globalised')}; {st.get('status')}", flush=True)
     if not args.no_latency:
-        rows.extend(loop_latency())
+        rows.extend(loop_latency(children))
+    add_ratios(rows)
     print(f"\nall cases in {time.perf_counter() - t_all:.0f} s\n")
-    print(table(rows))
+    print(table([r for r in rows if r.get("backend") not in ("pdas-stress",) and "split_us" not in r]))
+    print("\nspeed-up over the baselines measured in this run (baseline median / median):")
+    print(ratio_table(rows))
     for r in rows:
         r["machine"] = mach
     Path(args.out).write_text(json.dumps(rows, indent=1) + "\n")
@@ -511,4 +603,4 @@ def main() -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(guarded(main))

@@ -109,10 +109,14 @@ class Children:
         except subprocess.TimeoutExpired:
             self.stop(proc)
             out, err = proc.communicate()
+            self._forget(proc)
             raise subprocess.TimeoutExpired(cmd, timeout_s, out, err) from None
-        finally:
-            self.items = [(n, p) for n, p in self.items if p is not proc]
+        # (a SIGINT/SIGTERM of the driver leaves the child listed: leaving the context stops it)
+        self._forget(proc)
         return subprocess.CompletedProcess(cmd, proc.returncode, out, err)
+
+    def _forget(self, proc: subprocess.Popen) -> None:
+        self.items = [(n, p) for n, p in self.items if p is not proc]
 
     def dead(self) -> list[tuple[str, int]]:
         """Children that have exited, with their status."""

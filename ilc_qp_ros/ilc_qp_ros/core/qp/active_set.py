@@ -368,6 +368,10 @@ GLOBAL_MAX_OUTER = 60
 #: when its violation does not fall by a quarter).
 GLOBAL_RHO0 = 1e2
 
+#: The globalised phase reduces a degenerate set by nonnegative least squares (dense) up to
+#: this many variables.
+NNLS_MAX_N = 2000
+
 #: Block iterations after each outer iteration of the globalised phase.
 GLOBAL_BLOCK_ITER = 4
 
@@ -445,19 +449,37 @@ def _globalised(kkt: KKTSolver, problem: QPProblem, block: PDASOutcome, *, rtol:
     sigma = 1e-12 * hmax
     viol_old: np.ndarray | None = None
     last = block
+    solved_outer = unsolved = 0
     for outer in range(1, GLOBAL_MAX_OUTER + 1):
         t0 = time.perf_counter()
-        x, y_new, steps = proximal_step(d.H, g, d.A, l, u, x, y, rho, sigma, newton)
+        tol = max(1e-9, 1e-4 * 0.1 ** solved_outer)
+        x, y_new, steps, solved = proximal_step(d.H, g, d.A, l, u, x, y, rho, sigma, newton, grad_rtol=tol)
         tf += time.perf_counter() - t0
         iters += steps
         last = _block(kkt, problem, y_new > 0, y_new < 0, max_iter=GLOBAL_BLOCK_ITER, rtol=rtol,
                       accept_rtol=accept_rtol, patience=1)
         iters += last.iterations
         tf += last.factor_time_s
+        if not last.converged and d.n <= NNLS_MAX_N:
+            # degenerate optimum (more rows at their bounds than the step has freedom, or
+            # dependent ones): the rows near their bounds at x, reduced to a set with
+            # multipliers of the right signs by nonnegative least squares
+            guess = _sign_correct_set(problem, x)
+            if guess is not None:
+                last = _block(kkt, problem, guess[0], guess[1], max_iter=GLOBAL_BLOCK_ITER, rtol=rtol,
+                              accept_rtol=accept_rtol, patience=1)
+                iters += last.iterations
+                tf += last.factor_time_s
         if last.converged:
             last.iterations, last.factor_time_s = iters, tf
             last.reason = f"converged (globalised: {outer} augmented-Lagrangian iterations)"
             return last
+        if not solved:
+            unsolved += 1
+            if unsolved < 2:
+                continue      # the inner problem goes on from x with the same multipliers
+        unsolved = 0          # (after two budgets without reaching the tolerance: update anyway)
+        solved_outer += 1
         Ax = np.asarray(d.A @ x).reshape(-1)
         viol = np.abs(Ax - np.clip(Ax, l, u))
         if viol_old is not None:
@@ -467,6 +489,47 @@ def _globalised(kkt: KKTSolver, problem: QPProblem, block: PDASOutcome, *, rtol:
         y = y_new
     return PDASOutcome(None, None, last.up, last.lo, iters, False,
                        f"{block.reason}; globalised phase: no convergence in {GLOBAL_MAX_OUTER} outer iterations", tf)
+
+
+def _sign_correct_set(problem: QPProblem, x: np.ndarray, near_rtol: float = 1e-7
+                      ) -> tuple[np.ndarray, np.ndarray] | None:
+    """Rows at their bounds at x (to ``near_rtol`` of their size) reduced to a subset whose
+    multipliers have the right signs, by nonnegative least squares on stationarity:
+    min |A_S' y + H x + g| with y_i >= 0 at an upper bound, <= 0 at a lower one. Lawson and
+    Hanson's method returns a solution on linearly independent rows (Caratheodory), which is
+    what an exact KKT solve needs. (up, lo) masks, or None when no row is near a bound."""
+    from scipy.optimize import nnls
+
+    d, g, l, u = problem.data, problem.g, problem.l, problem.u
+    Ax = np.asarray(d.A @ x).reshape(-1)
+    size = d.a_row * float(np.max(np.abs(x), initial=0.0)) + problem.bound_size + 1e-300
+    eq = np.isfinite(u) & (l == u)
+    near_u = np.isfinite(u) & (np.abs(u - Ax) <= near_rtol * size)
+    near_l = np.isfinite(l) & (np.abs(Ax - l) <= near_rtol * size) & ~near_u
+    S = np.flatnonzero(near_u | near_l)
+    if S.size == 0:
+        return None
+    sign = np.where(near_u[S], 1.0, -1.0)
+    AS = d.A[S]
+    AS = AS.toarray() if sp.issparse(AS) else np.asarray(AS)
+    rhs = -(np.asarray(d.H @ x).reshape(-1) + g)
+    eqS = eq[S]
+    # equality rows take either sign: a column for each
+    cols = np.vstack([(AS * sign[:, None]), -AS[eqS]]).T
+    try:
+        coef, _ = nnls(cols, rhs, maxiter=50 * cols.shape[1])
+    except RuntimeError:
+        return None
+    k = S.size
+    yS = coef[:k] * sign
+    yS[np.flatnonzero(eqS)] -= coef[k:]
+    up = np.zeros(d.m, dtype=bool)
+    lo = np.zeros(d.m, dtype=bool)
+    on = yS != 0
+    up[S[on & (yS > 0)]] = True
+    lo[S[on & (yS < 0)]] = True
+    up |= eq
+    return up, lo & ~up
 
 
 def guess_active(problem: QPProblem, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -86,7 +86,8 @@ class PDASSolver:
         self._l, self._u = problem.l, problem.u
         out = pdas(d.H, problem.g, d.A, problem.l, problem.u, self._up, self._lo, max_iter=self.max_iter,
                    rtol=self.rtol, accept_rtol=self.residual_tol, kkt=self._kkt)
-        meta: dict[str, Any] = {"pdas_iterations": out.iterations, "seeded": False, "factor_time_s": out.factor_time_s,
+        meta: dict[str, Any] = {"pdas_iterations": out.iterations, "pdas_reason": out.reason, "seeded": False,
+                                "factor_time_s": out.factor_time_s,
                                 "refined": out.converged}
         if out.converged:
             self._up, self._lo = out.up, out.lo

@@ -9,7 +9,8 @@ proximal method of multipliers with a semismooth Newton inner solver and exact l
 search, the globalisation of QPALM (Hermans, Themelis and Pipeleers, Math. Prog. Comp. 2022).
 
 Outer iteration k, with multipliers y_k (OSQP's sign convention), penalties rho_i > 0 and a
-proximal weight sigma > 0, minimises the convex, piecewise quadratic, C^1 function
+proximal weight sigma > 0, minimises (to a tolerance that falls from 1e-4 to 1e-9 relative
+over the outer iterations) the convex, piecewise quadratic, C^1 function
 
     phi(x) = 1/2 x'Hx + g'x + sigma/2 |x - x_k|^2 + sum_i rho_i/2 dist(A_i x + y_k,i / rho_i, [l_i, u_i])^2
 
@@ -17,7 +18,9 @@ by Newton steps d = -(H + sigma I + A_J' diag(rho_J) A_J)^-1 grad phi(x) (J: the
 their interval) with the exact minimiser of phi along d (phi is piecewise quadratic along a
 line: its derivative is piecewise linear and increasing, found by sorting the break
 points), which ends in finitely many steps; then y_k+1 = rho (A x + y_k / rho - proj) and
-rows whose violation did not fall by a quarter get ten times their penalty. The method
+rows whose violation did not fall by a quarter get ten times their penalty. An inner
+problem not solved within its step budget keeps y_k and x moves on (the multipliers are
+only updated from solved inner problems, which keeps the outer iteration convergent). The method
 converges for every convex QP with a feasible point; the rows with y_k+1 != 0 and their
 sides are handed back to the exact block iteration as its new starting active set, which
 finishes the solve (its answer is exact: the KKT system of that set, solved directly).
@@ -135,18 +138,29 @@ def _line_search(c0: float, c1: float, t: np.ndarray, Ad: np.ndarray, rho: np.nd
     return float(starts[k]) if offs[k] >= 0 else (float(tau_e[-1]) if tau_e.size else 1.0)
 
 
+#: An inner problem whose relative gradient is below this and stopped falling is solved (its
+#: gradient is at the rounding level of an ill-conditioned H).
+STALL_RTOL = 1e-6
+
+
 def proximal_step(H: Any, g: np.ndarray, A: Any, l: np.ndarray, u: np.ndarray, x: np.ndarray, y: np.ndarray,
-                  rho: np.ndarray, sigma: float, newton: NewtonMatrix, *, max_newton: int = 30,
-                  grad_rtol: float = 1e-12) -> tuple[np.ndarray, np.ndarray, int]:
+                  rho: np.ndarray, sigma: float, newton: NewtonMatrix, *, max_newton: int = 10,
+                  grad_rtol: float = 1e-12) -> tuple[np.ndarray, np.ndarray, int, bool]:
     """One outer iteration of the proximal augmented Lagrangian (module docstring) from (x, y).
 
-    Returns (x_new, y_new, Newton steps). ``grad_rtol``: the inner problem is solved until
-    ||grad phi||_inf <= grad_rtol * (||Hx|| + ||g|| + ||A'y||); a piecewise quadratic reaches
-    that in finitely many exact Newton steps (the rows outside their intervals stop changing).
+    Returns (x_new, y_new, Newton steps, inner problem solved). ``grad_rtol``: the inner
+    problem is solved until ||grad phi||_inf <= grad_rtol * (||Hx|| + ||g|| + ||A'y||) (a
+    piecewise quadratic reaches that in finitely many exact Newton steps), or for at most
+    ``max_newton`` steps (then the caller keeps y and continues from x_new).
     """
     xk = x.copy()
     x = x.copy()
     steps = 0
+    solved = False
+    extra = 0.0                      # added to sigma in the Newton matrix only (a safeguard)
+    last_rel = np.inf
+    hscale = max(float(np.max(np.abs(H.diagonal() if hasattr(H, "diagonal") else np.diag(H)), initial=0.0)),
+                 sigma, 1e-300)
     for steps in range(1, max_newton + 1):
         Ax = np.asarray(A @ x).reshape(-1)
         t = Ax + y / rho
@@ -159,21 +173,36 @@ def proximal_step(H: Any, g: np.ndarray, A: Any, l: np.ndarray, u: np.ndarray, x
         grad = base + Aty
         scale = float(np.max(np.abs(Hx), initial=0.0)) + float(np.max(np.abs(g), initial=0.0)) \
             + float(np.max(np.abs(Aty), initial=0.0)) + 1e-300
-        if float(np.max(np.abs(grad), initial=0.0)) <= grad_rtol * scale:
+        rel = float(np.max(np.abs(grad), initial=0.0)) / scale
+        # solved: at the tolerance, or at rounding level and no longer falling (ill-conditioned H)
+        if rel <= grad_rtol or (rel <= STALL_RTOL and rel >= 0.5 * last_rel):
+            solved = True
             break
-        J = np.flatnonzero(viol != 0)
-        d = newton.solve(J, rho[J], sigma, -grad)
-        if d is None or not np.all(np.isfinite(d)):
-            break
+        last_rel = rel
+        # the rows outside their interval, and those on its edge (a line search that stops at a
+        # kink leaves a row there, up to rounding: without it, the same direction again)
+        edge = 1e-12 * (np.abs(t) + 1.0)
+        with np.errstate(invalid="ignore"):
+            J = np.flatnonzero((viol != 0) | (np.abs(t - u) <= edge) | (np.abs(t - l) <= edge))
+        d = newton.solve(J, rho[J], sigma + extra, -grad)
+        if d is None or not np.all(np.isfinite(d)) or not float(d @ grad) < 0:
+            # an inaccurate direction (a nearly singular matrix): more proximal weight
+            extra = max(100.0 * extra, 1e-8 * hscale)
+            if extra > 1e-2 * hscale:
+                break
+            continue
         Ad = np.asarray(A @ d).reshape(-1)
         Hd = np.asarray(H @ d).reshape(-1)
         c1 = float(d @ Hd) + sigma * float(d @ d)
         c0 = float(d @ base)
         tau = _line_search(c0, c1, t, Ad, rho, l, u)
         if not tau > 0:
-            break
+            extra = max(100.0 * extra, 1e-8 * hscale)
+            if extra > 1e-2 * hscale:
+                break
+            continue
         x = x + tau * d
     Ax = np.asarray(A @ x).reshape(-1)
     t = Ax + y / rho
     y_new = rho * (t - np.clip(t, l, u))
-    return x, y_new, steps
+    return x, y_new, steps, solved
