@@ -344,12 +344,16 @@ class IlcNode(Node):
                 peak = float(np.max(np.abs(res.z_predicted))) if res.z_predicted is not None else math.nan
                 message = f"max predicted |u| {peak:.2f} N m"
         lo, hi = d.u_limits
-        extra = {"learning": "stopped" if stop else "on", "law": self.settings.law,
-                 "constrained": str(self.settings.constrained).lower(), "reference_index": str(trial),
-                 "torque_lower": repr(lo), "torque_upper": repr(hi),
-                 "update_ms": f"{1e3 * (time.perf_counter() - t0):.4f}"}
+        update_ms = 1e3 * (time.perf_counter() - t0)
         if self._closing:
             return
+        # The next reference first (the plant waits for it), then the diagnostics and the log
+        # line, which took ~0.3 ms of the loop's latency before it (bench/latency.py).
+        # After a stop the plant keeps the last reference; a divergence stop republishes the best one.
+        self._advance(trial + 1, reference, publish=not stop or self.supervisor.diverged)
+        extra = {"learning": "stopped" if stop else "on", "law": self.settings.law,
+                 "constrained": str(self.settings.constrained).lower(), "reference_index": str(trial),
+                 "torque_lower": repr(lo), "torque_upper": repr(hi), "update_ms": f"{update_ms:.4f}"}
         self._publish_diag(TrialDiagnostics(trial, rms_kept, rms_all, applied, demanded, saturated, status, iters,
                                             ms, int(level), message, extra))
         self.trials_learned += 1
@@ -360,8 +364,6 @@ class IlcNode(Node):
             self.get_logger().warning(message) if level else self.get_logger().info(message)
         elif level:
             self.get_logger().error(message)
-        # After a stop the plant keeps the last reference; a divergence stop republishes the best one.
-        self._advance(trial + 1, reference, publish=not stop or self.supervisor.diverged)
 
     def _report_stall(self, verdict) -> None:
         """One log line and one STALL_STATUS_NAME status: WARN when a stall starts, OK when it ends."""

@@ -26,6 +26,7 @@ per-trial record (``/sim_plant/trial``)
 
 from __future__ import annotations
 
+import array
 import math
 from dataclasses import dataclass, field
 from typing import NamedTuple, Sequence
@@ -160,7 +161,9 @@ def _encode_samples(first: int, values: np.ndarray, channels: int, what: str) ->
     p = arr.size // channels
     msg = Float64MultiArray()
     msg.layout = _layout((("sample", p), ("channel", channels)), 1)
-    msg.data = np.concatenate(([head], arr)).tolist()
+    # an array.array('d') is taken as it is by the message's setter (a list is checked value
+    # by value in Python: 0.7 ms at 10,000 samples, measured)
+    msg.data = array.array("d", np.concatenate(([float(head)], arr)).tobytes())
     return msg
 
 
