@@ -459,8 +459,9 @@ def ratio_table(rows: list[dict]) -> str:
     head = f"{'p':>7} {'formulation':<10} {'backend':<20} " + " ".join(f"{'x ' + b:>18}" for b in BASELINES)
     lines = [head, "-" * len(head)]
     for r in rows:
-        if any(f"speedup_vs_{b}" in r for b in BASELINES) and r.get("backend") not in BASELINES:
-            cells = " ".join(fmt(r.get(f"speedup_vs_{b}"), "18.1f") for b in BASELINES)
+        if any(f"speedup_vs_{b}" in r for b in BASELINES) and r.get("backend") not in BASELINES \
+                and "split_us" not in r:
+            cells = " ".join(fmt(r.get(f"speedup_vs_{b}"), "18.3g") for b in BASELINES)
             lines.append(f"{r['p']:>7} {r['formulation']:<10} {r['backend']:<20} {cells}")
     return "\n".join(lines)
 

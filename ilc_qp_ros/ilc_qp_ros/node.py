@@ -348,7 +348,7 @@ class IlcNode(Node):
         if self._closing:
             return
         # The next reference first (the plant waits for it), then the diagnostics and the log
-        # line, which took ~0.3 ms of the loop's latency before it (bench/latency.py).
+        # line, which otherwise add to the loop's latency (bench/latency.py, bench/results.json).
         # After a stop the plant keeps the last reference; a divergence stop republishes the best one.
         self._advance(trial + 1, reference, publish=not stop or self.supervisor.diverged)
         extra = {"learning": "stopped" if stop else "on", "law": self.settings.law,

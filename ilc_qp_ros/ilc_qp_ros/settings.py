@@ -82,7 +82,7 @@ class IlcSettings:
     max_trials: int = _i(0, "stop learning after this many trials; 0 = never", 0, runtime=True)
     error_tolerance: float = _f(0.0, "stop learning when the RMS error at the kept samples falls below this, rad; 0 = never", 0.0, 1e3, runtime=True)
     solver: str = _s(DEFAULT_SOLVER, f"QP solver backend, one of {', '.join(SOLVERS)}; auto chooses by problem (condensed: daqp, sparse: pdas, each with a fallback); daqp is condensed-only", SOLVERS)
-    formulation: str = _s("auto", "QP formulation: condensed (dense p x p lifted matrices, Eqs. 16-17, fastest for short trials), sparse (the trajectory's states as variables, banded dynamics: O(p) memory, for long trials; quadratic_cost only), auto = condensed for p <= 2000, sparse above", FORMULATIONS)
+    formulation: str = _s("auto", "QP formulation: condensed (dense p x p lifted matrices, Eqs. 16-17, fastest for short trials), sparse (banded rows in the filtered reference, or the trajectory's states, as variables: O(p) memory, for long trials; quadratic_cost only), auto = condensed for p <= 2000, sparse above", FORMULATIONS)
     start_delay: float = _f(1.0, "seconds between start-up and the first reference (at least; see wait_for_observers); 0 = at once", 0.0, 60.0)
     wait_for_observers: int = _i(0, "before the first reference, wait until this many subscribers are matched on /diagnostics (a recorder, a monitor), so that they see every trial; 0 = do not wait", 0, 1000)
     record_timeout: float = _f(-1.0, "seconds to wait for a trial's record (while a plant is matched) before skipping the trial and republishing the reference under the next index; -1 = automatic, 3 trial durations (3 p T) + 2 s; 0 = wait forever", -1.0, 1e6, runtime=True)

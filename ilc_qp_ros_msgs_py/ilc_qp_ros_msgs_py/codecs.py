@@ -162,7 +162,7 @@ def _encode_samples(first: int, values: np.ndarray, channels: int, what: str) ->
     msg = Float64MultiArray()
     msg.layout = _layout((("sample", p), ("channel", channels)), 1)
     # an array.array('d') is taken as it is by the message's setter (a list is checked value
-    # by value in Python: 0.7 ms at 10,000 samples, measured)
+    # by value in Python: interpreted work per sample on the loop's hot path)
     msg.data = array.array("d", np.concatenate(([float(head)], arr)).tobytes())
     return msg
 

@@ -6,7 +6,7 @@ Constraints, all as rows of one fixed matrix A acting on the QP variable:
              i.e. D dz within shifted bounds, D the first difference       (p*nz rows)
   * steps:   |delta r| <= step_bound ("for technical reasons", Sec. VII)   (p*m rows)
 where dz = Pz delta r in the condensed formulation (the variable is delta r) and dz = S_z v
-in the sparse one (the variable v also holds the trajectory's states). Only the bounds
+in the sparse one (v: the filtered reference or the trajectory's states; dr = S_r v). Only the bounds
 change from trial to trial; A is built once per design.
 """
 

@@ -9,7 +9,7 @@ e_{j+1} = e_j - P delta (Eq. 6) and z_{j+1} = z_j + Pz delta (Eqs. 17, 27, 29, 3
 
 Two formulations implement it: the condensed one (dense lifted matrices P, Pz of a
 ``lifting.LiftedModel``; ``QuadraticCostILC`` and the Section VI laws) and the sparse one
-(the trajectory's states as variables, banded dynamics; ``SparseQuadraticCostILC`` on a
+(banded rows: the filtered reference or the trajectory's states as variables; ``SparseQuadraticCostILC`` on a
 ``sparse.SparseLiftedModel``). Both models offer :class:`TrialModel`.
 """
 

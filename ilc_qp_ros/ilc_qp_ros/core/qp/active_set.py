@@ -10,9 +10,13 @@ solved here directly (LU with partial pivoting and iterative refinement). The pr
 active-set method (:func:`pdas`) moves rows the new x violates into W and rows whose
 multiplier has the wrong sign out of it, until neither happens: then x is feasible, every
 multiplier has the right sign and stationarity holds to rounding error -- the optimum,
-whatever the conditioning of H. When it cycles (degenerate rows), the primal active-set
-method (:func:`primal_active_set`: one row in or out per KKT solve, from a feasible point)
-finishes the job. Why it matters here: the ILC Hessian H = sI + P_D'P_D has
+whatever the conditioning of H. When its block changes stop making progress (a cold start
+on a heavily constrained QP, degenerate rows), its globalised phase takes over
+(``proximal``: a proximal augmented Lagrangian whose iterates give the block iteration new
+starting sets; a degenerate optimum is reduced to independent rows with sign-correct
+multipliers by nonnegative least squares). :func:`verify`, the refinement of another
+backend's answer, uses the block iteration alone and then the primal active-set method
+(:func:`primal_active_set`: one row in or out per KKT solve, from a feasible point). Why it matters here: the ILC Hessian H = sI + P_D'P_D has
 lambda_min(H) = s (P_D has only p/2 rows), so a stationarity error e of an iterative
 solver becomes a step error of about e / s; an interior-point answer accurate to 1e-8 is
 1e-2 away from the step at s = 1e-6.

@@ -111,18 +111,19 @@ class DAQPSolver:
         self._bc = bound_coef[has]
         self._bc_pos = bool(np.all(self._bc > 0))
         self._inv_gscale = 1.0 / scale
+        self._no_eq = np.zeros(n + general.size, dtype=np.int32)   # sense without equality rows
         self._Ag = np.ascontiguousarray(Ag / scale[:, None])
         self._l, self._u = lv, uv
         bu, bl, sense = self._bounds(lv, uv)
         t0 = time.perf_counter()
         model = daqp.Model()
         model.settings = dict(self.settings)
-        flag, _ = model.setup(Hd, np.zeros(n), self._Ag, bu, bl, sense)
+        flag, _ = model.setup(Hd, np.zeros(n), self._Ag, bu, bl, sense.copy())
         if flag < 0:
             raise QPSetupError(f"DAQP setup failed with exit flag {flag} (is H positive definite?)")
         self.setup_time_s = time.perf_counter() - t0
         self._model = model
-        self._sense0 = sense
+        self._eq0 = sense == 5          # the equality rows DAQP was given (its sense array is its own)
         self._data = data
         self._kkt = KKTSolver(data) if self.refine else None
 
@@ -145,10 +146,11 @@ class DAQPSolver:
         np.minimum(bl, _INF, out=bl)
         np.maximum(bu, -_INF, out=bu)
         np.minimum(bu, _INF, out=bu)
-        sense = np.zeros(bu.size, dtype=np.int32)
         eq = bl == bu
-        if eq.any():
-            sense[eq & (np.abs(bu) < _INF)] = 5
+        if not eq.any():
+            return bu, bl, self._no_eq
+        sense = np.zeros(bu.size, dtype=np.int32)
+        sense[eq & (np.abs(bu) < _INF)] = 5
         return bu, bl, sense
 
     def _duals(self, lam: np.ndarray) -> np.ndarray:
@@ -169,9 +171,9 @@ class DAQPSolver:
         gv = np.ascontiguousarray(problem.g)
         bu, bl, sense = self._bounds(problem.l, problem.u)
         t0 = time.perf_counter()
-        if not np.array_equal(sense, self._sense0):
-            self._sense0 = sense
-            self._model.update(f=gv, bupper=bu, blower=bl, sense=sense)
+        if (sense is not self._no_eq or self._eq0.any()) and not np.array_equal(sense == 5, self._eq0):
+            self._eq0 = sense == 5
+            self._model.update(f=gv, bupper=bu, blower=bl, sense=sense.copy())
         else:
             self._model.update(f=gv, bupper=bu, blower=bl)
         x, _f, flag, info = self._model.solve()
@@ -179,7 +181,7 @@ class DAQPSolver:
         retried = False
         if flag != 1:
             # once more from an empty active set (the warm start may have been the trouble)
-            self._model.update(f=gv, bupper=bu, blower=bl, sense=sense)
+            self._model.update(f=gv, bupper=bu, blower=bl, sense=sense.copy())
             x, _f, flag, info = self._model.solve()
             iters += int(info["iterations"])
             retried = True

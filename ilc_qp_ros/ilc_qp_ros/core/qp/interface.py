@@ -270,13 +270,15 @@ def _residuals(problem: QPProblem, x: np.ndarray, y: np.ndarray) -> KKTResidual:
     yn = float(np.abs(y).max(initial=0.0))
     tiny = 1e-300
     r = np.abs(Hx + g + Aty)
+    abs_g = np.abs(g)
     # r_i / den_i; a zero row of zero data has r_i = 0 (then 0 / tiny = 0)
-    rel_s = float((r / (d.h_row * xn + np.abs(g) + d.a_col * yn + tiny)).max(initial=0.0))
+    rel_s = float((r / (d.h_row * xn + abs_g + d.a_col * yn + tiny)).max(initial=0.0))
     den_p = d.a_row * xn + problem.bound_size
     if problem.bounds_finite:
         lo_gap, up_gap = Ax - l, u - Ax
-        viol = np.maximum(np.maximum(-lo_gap, -up_gap), 0.0)
-        comp = np.maximum(np.maximum(y, 0.0) * np.abs(up_gap), np.maximum(-y, 0.0) * np.abs(lo_gap))
+        viol = np.maximum(-np.minimum(lo_gap, up_gap), 0.0)
+        # |y_i| times the slack on the side y_i points at (y_i = 0: no term)
+        comp = np.abs(y) * np.abs(np.where(y > 0, up_gap, lo_gap))
         sign = np.zeros(0)
     else:
         with np.errstate(invalid="ignore"):
@@ -289,7 +291,7 @@ def _residuals(problem: QPProblem, x: np.ndarray, y: np.ndarray) -> KKTResidual:
         sign = np.maximum(np.where(up_fin, 0.0, y_up), np.where(lo_fin, 0.0, y_lo))
     rel_p = float((viol / (den_p + tiny)).max(initial=0.0))
     rel_c = float((comp / (yn * den_p + tiny)).max(initial=0.0))
-    scale = max(1.0, float(np.abs(Hx).max(initial=0.0)), float(np.abs(g).max(initial=0.0)),
+    scale = max(1.0, float(np.abs(Hx).max(initial=0.0)), float(abs_g.max(initial=0.0)),
                 float(np.abs(Aty).max(initial=0.0)))
     top = float(sign.max(initial=0.0))
     return KKTResidual(

@@ -2,10 +2,14 @@
 
 Per trial it runs ``active_set.pdas`` from the previous trial's final active set (the first
 trial starts from the equality rows only, i.e. the unconstrained optimum); consecutive ILC
-trials have nearly the same active set, so one or two KKT solves usually suffice. Each
-costs one banded LU of the KKT matrix, O(p) on the sparse formulation. The answer satisfies
-the KKT conditions to rounding error (no solver tolerance), so it agrees with DAQP's on the
-condensed problem to ~1e-9 even when H is badly conditioned.
+trials have nearly the same active set, so one or two KKT solves usually suffice, and the
+first of them reuses the factors of the previous trial's last one when the active rows are
+the same. Each new factorisation is one banded LU of the KKT matrix, O(p) on the sparse
+formulation. When the block iteration stops making progress (a cold, heavily constrained
+trial), its globalised phase (``proximal``: a proximal augmented Lagrangian with semismooth
+Newton steps) leads it to the optimum. The answer satisfies the KKT conditions to rounding
+error (no solver tolerance), so it agrees with DAQP's on the condensed problem to ~1e-9
+even when H is badly conditioned.
 """
 
 from __future__ import annotations
@@ -25,10 +29,11 @@ __all__ = ["PDASSolver"]
 class PDASSolver:
     """Exact warm-started active-set backend (sparse LU or banded LU of the KKT systems).
 
-    If the warm-started iteration does not converge, the ``seed`` backend (default Clarabel,
-    whose answer is itself refined on its active set) solves the trial; its answer is
-    returned only when it passed the acceptance rule, else ok=False (``REFUSED`` or the
-    seed's status). An unrefined answer is never returned.
+    If the iteration (with its globalised phase) does not converge -- on an infeasible QP, or
+    within its iteration limits -- the ``seed`` backend (default Clarabel, whose answer is
+    itself refined on its active set) solves the trial; ``seed_uses`` counts those
+    fallbacks. Its answer is returned only when it passed the acceptance rule, else ok=False
+    (``REFUSED`` or the seed's status). An unrefined answer is never returned.
 
     Args:
         seed: backend name (``registry.solver_names()``) or QPSolver used when the
