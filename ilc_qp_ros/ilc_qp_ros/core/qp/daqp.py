@@ -110,7 +110,6 @@ class DAQPSolver:
         self._brows = bound_row[has]
         self._bc = bound_coef[has]
         self._bc_pos = bool(np.all(self._bc > 0))
-        self._inv_gscale = 1.0 / scale
         self._no_eq = np.zeros(n + general.size, dtype=np.int32)   # sense without equality rows
         self._Ag = np.ascontiguousarray(Ag / scale[:, None])
         self._l, self._u = lv, uv
@@ -140,8 +139,8 @@ class DAQPSolver:
             up_b = np.full(self._n, _INF)
             lo_b[self._has], up_b[self._has] = lo_r, up_r
         gen = self._general
-        bl = np.concatenate([lo_b, l[gen] * self._inv_gscale])
-        bu = np.concatenate([up_b, u[gen] * self._inv_gscale])
+        bl = np.concatenate([lo_b, l[gen] / self._gscale])
+        bu = np.concatenate([up_b, u[gen] / self._gscale])
         np.maximum(bl, -_INF, out=bl)
         np.minimum(bl, _INF, out=bl)
         np.maximum(bu, -_INF, out=bu)
@@ -158,7 +157,7 @@ class DAQPSolver:
         n = self._n
         y = np.zeros(self._m)
         y[self._brows] = (lam[:n] if self._has_all else lam[:n][self._has]) / self._bc
-        y[self._general] = lam[n:] * self._inv_gscale
+        y[self._general] = lam[n:] / self._gscale
         return y
 
     def solve(self, g: np.ndarray, l: np.ndarray | None = None, u: np.ndarray | None = None) -> QPResult:
