@@ -91,8 +91,8 @@ class SparseTrialModel:
 
     The counterpart of ``lifting.lift(cl, p)`` without the dense Toeplitz matrices:
     ``response(dr)`` returns (P dr, Pz dr) and ``adjoint(wy, wz)`` returns P' wy + Pz' wz,
-    both in O(p) by one banded triangular solve (SuperLU of the block-bidiagonal dynamics
-    matrix, factorised once).
+    both in O(p) by one banded triangular solve of the block-bidiagonal dynamics matrix
+    (LAPACK dtbtrs: it is already triangular, nothing to factorise).
 
     Args:
         loop: a ``models.ClosedLoop`` (inputs [r; disturbances], outputs [y; z]).
@@ -147,19 +147,52 @@ class SparseTrialModel:
             Er = Er + sp.kron(_unit(K, p, 0, 0), A @ self._G, format="csr")
         self.Ex = Ex.tocsc()
         self.Er = Er.tocsr()
-        self.E_dyn = sp.hstack([-self.Er, self.Ex], format="csr")
-        self._lu = spla.splu(self.Ex, permc_spec="NATURAL", diag_pivot_thresh=0.0) if K else None
-
-        self.S_y = self._output_rows(C[:ny], D[:ny], d)
+        # Ex is lower triangular with a unit diagonal and 2n-1 subdiagonals: its solves are
+        # LAPACK banded triangular solves (dtbtrs), no factorisation (and none of its memory)
+        self._band = self._lower_band(self.Ex, 2 * n - 1) if K else None
+        # the output rows, split into their dr and dx parts (S_y, S_z, E_dyn are built from
+        # them when asked for: the QP in the states needs them, the filtered one does not)
+        Sy = self._output_rows(C[:ny], D[:ny], d)
         if nz:
             per = [self._output_rows(C[ny + i:ny + i + 1], D[ny + i:ny + i + 1], offs[i]) for i in range(nz)]
             stacked = sp.vstack(per, format="csr")            # channel-major rows i*p + k
             perm = (np.arange(p)[:, None] + p * np.arange(nz)[None, :]).reshape(-1)
-            self.S_z = stacked[perm]                           # time-major rows k*nz + i
+            Sz = stacked[perm]                                 # time-major rows k*nz + i
         else:
-            self.S_z = sp.csr_matrix((0, self.n_var))
-        self._Syr, self._Syx = self.S_y[:, :self.n_r].tocsr(), self.S_y[:, self.n_r:].tocsr()
-        self._Szr, self._Szx = self.S_z[:, :self.n_r].tocsr(), self.S_z[:, self.n_r:].tocsr()
+            Sz = sp.csr_matrix((0, self.n_var))
+        self._Syr, self._Syx = Sy[:, :self.n_r].tocsr(), Sy[:, self.n_r:].tocsr()
+        self._Szr, self._Szx = Sz[:, :self.n_r].tocsr(), Sz[:, self.n_r:].tocsr()
+
+    @functools.cached_property
+    def E_dyn(self) -> sp.csr_matrix:
+        """(K*n, n_var) the dynamics rows [-Er, Ex] (E_dyn v = 0)."""
+        return sp.hstack([-self.Er, self.Ex], format="csr")
+
+    @functools.cached_property
+    def S_y(self) -> sp.csr_matrix:
+        """(p*ny, n_var) output rows: dy = S_y v."""
+        return sp.hstack([self._Syr, self._Syx], format="csr")
+
+    @functools.cached_property
+    def S_z(self) -> sp.csr_matrix:
+        """(p*nz, n_var) constrained-signal rows: dz = S_z v."""
+        return sp.hstack([self._Szr, self._Szx], format="csr")
+
+    @staticmethod
+    def _lower_band(M: sp.spmatrix, kd: int) -> np.ndarray:
+        """M (lower triangular, bandwidth kd) in LAPACK's lower band storage: ab[i - j, j] = M[i, j]."""
+        coo = M.tocoo()
+        ab = np.zeros((kd + 1, M.shape[0]), order="F")
+        ab[coo.row - coo.col, coo.col] = coo.data
+        return ab
+
+    def _solve_ex(self, rhs: np.ndarray, transpose: bool = False) -> np.ndarray:
+        from scipy.linalg import lapack
+
+        x, info = lapack.dtbtrs(self._band, rhs.reshape(-1, 1), uplo="L", trans="T" if transpose else "N")
+        if info != 0:
+            raise SparseFormulationError(f"dynamics solve failed (LAPACK dtbtrs info {info})")
+        return x.reshape(-1)
 
     def _output_rows(self, Co: np.ndarray, Do: np.ndarray, o: int) -> sp.csr_matrix:
         """Rows k = 0..p-1 of C_o x(k+o) + D_o r(k+o) as a (p*q, n_var) sparse matrix."""
@@ -212,15 +245,17 @@ class SparseTrialModel:
                   + self.ny + np.arange(self.nz)[None, :]).reshape(-1)
         # w(t) for t = p..K follows from a(q) w(t) = 0: substituted, so that the variables are
         # w(0..p-1) only and the QP has no equality rows
-        sub = sp.identity(p * m, format="lil")
-        sub = sp.vstack([sub, sp.csr_matrix(((N - p) * m, p * m))], format="lil")
+        # (the rows after the trial only involve the last n samples: a small dense recursion)
+        tail = max(0, p - n)
+        last = np.zeros((N * m, (p - tail) * m))          # w(t) in terms of w(tail..p-1)
+        last[tail * m: p * m] = np.eye((p - tail) * m)
         for t in range(p, N):
-            acc = sp.csr_matrix((m, p * m))
             for j in range(1, n + 1):
-                if t - j >= 0:
-                    acc = acc - a[j] * sub[(t - j) * m:(t - j + 1) * m]
-            sub[t * m:(t + 1) * m] = acc
-        sub = sub.tocsr()
+                if t - j >= tail:
+                    last[t * m:(t + 1) * m] -= a[j] * last[(t - j) * m:(t - j + 1) * m]
+        extra = sp.csr_matrix(last[p * m:])
+        extra = sp.hstack([sp.csr_matrix(((N - p) * m, tail * m)), extra], format="csr")
+        sub = sp.vstack([sp.identity(p * m, format="csr"), extra], format="csr")
         Y = Y.tocsr()
         R = R.tocsr()
         rows = QPRows("filtered", p * m, sp.csr_matrix((0, p * m)), (Y[rows_y] @ sub).tocsr(),
@@ -244,9 +279,9 @@ class SparseTrialModel:
     def states(self, dr: np.ndarray) -> np.ndarray:
         """dx(1..K) stacked (K*n,) for a reference change dr (p*m,): one banded solve."""
         dr = self._vec(dr, self.n_r, "dr")
-        if self._lu is None:
+        if self._band is None:
             return np.zeros(0)
-        return self._lu.solve(self.Er @ dr)
+        return self._solve_ex(self.Er @ dr)
 
     def response(self, dr: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(P dr (p*ny,), Pz dr (p*nz,)), the changes of y and z (Eqs. 6, 27/31/40), O(p)."""
@@ -266,8 +301,8 @@ class SparseTrialModel:
             wz = self._vec(wz, self.p * self.nz, "wz")
             out += self._Szr.T @ wz
             ux += self._Szx.T @ wz
-        if self._lu is not None and np.any(ux):
-            out += self.Er.T @ self._lu.solve(ux, trans="T")
+        if self._band is not None and np.any(ux):
+            out += self.Er.T @ self._solve_ex(ux, transpose=True)
         return out
 
     def free_response(self, x0: np.ndarray | None = None, disturbance: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:

@@ -116,8 +116,8 @@ class BandedKKT:
         self._A = sp.csr_matrix(As)
         hc = self._H.tocoo()
         ac = self._A.tocoo()
-        self._hr, self._hc, self._hv = hc.row.astype(np.int64), hc.col.astype(np.int64), hc.data
-        self._ar, self._ac, self._av = ac.row.astype(np.int64), ac.col.astype(np.int64), ac.data
+        self._hr, self._hc, self._hv = hc.row.astype(np.int32), hc.col.astype(np.int32), hc.data
+        self._ar, self._ac, self._av = ac.row.astype(np.int32), ac.col.astype(np.int32), ac.data
         self._last: tuple[Any, ...] | None = None
 
     def _apply(self, W: np.ndarray, s: np.ndarray) -> np.ndarray:
@@ -354,7 +354,8 @@ def _prepared(H: Any, g: np.ndarray, A: Any, l: np.ndarray, u: np.ndarray,
 def _pdas(kkt: KKTSolver, problem: QPProblem, up: np.ndarray, lo: np.ndarray, *, max_iter: int,
           rtol: float, accept_rtol: float, globalise: bool = True) -> PDASOutcome:
     """Block iteration from (up, lo); when it stops making progress, the globalised phase."""
-    out = _block(kkt, problem, up, lo, max_iter=max_iter, rtol=rtol, accept_rtol=accept_rtol)
+    out = _block(kkt, problem, up, lo, max_iter=max_iter, rtol=rtol, accept_rtol=accept_rtol,
+                 single_changes=not globalise)
     if out.converged or not globalise or out.best is None:
         return out
     return _globalised(kkt, problem, out, rtol=rtol, accept_rtol=accept_rtol)
@@ -381,7 +382,11 @@ GLOBAL_BLOCK_ITER = 4
 
 
 def _block(kkt: KKTSolver, problem: QPProblem, up: np.ndarray, lo: np.ndarray, *, max_iter: int,
-           rtol: float, accept_rtol: float, patience: int = BLOCK_PATIENCE) -> PDASOutcome:
+           rtol: float, accept_rtol: float, patience: int = BLOCK_PATIENCE,
+           single_changes: bool = False) -> PDASOutcome:
+    """The block iteration; after ``patience`` iterations without progress it stops, or with
+    ``single_changes`` goes on changing one row per iteration (the Judice-Pires safeguard:
+    Murty's fixed-order rule, finite when H is positive definite on the rows' span)."""
     d, g, l, u = problem.data, problem.g, problem.l, problem.u
     n, m = d.n, d.m
     fin_u, fin_l, eq, bmag, up, lo = _rows(problem, up, lo)
@@ -391,7 +396,9 @@ def _block(kkt: KKTSolver, problem: QPProblem, up: np.ndarray, lo: np.ndarray, *
     best_xy: tuple[np.ndarray, np.ndarray] | None = None
     for it in range(1, max_iter + 1):
         key = np.packbits(up).tobytes() + np.packbits(lo).tobytes()
-        if key in seen:
+        if key in seen and single_changes and stall < patience:
+            stall = patience  # a repeated set: switch to single changes (below)
+        elif key in seen:
             return PDASOutcome(None, None, up, lo, it - 1, False, "cycling (active set repeated)", tf, best_xy)
         seen.add(key)
         W = np.flatnonzero(up | lo)
@@ -417,14 +424,20 @@ def _block(kkt: KKTSolver, problem: QPProblem, up: np.ndarray, lo: np.ndarray, *
             if why:
                 return PDASOutcome(None, None, up, lo, it, False, f"KKT solve inaccurate ({why})", tf, (x, y))
             return PDASOutcome(x, y, up, lo, it, True, "converged", tf)
-        count = int(np.count_nonzero(over | under | wrong_up | wrong_lo))
+        bad = over | under | wrong_up | wrong_lo
+        count = int(np.count_nonzero(bad))
         if count < best:
             best, stall, best_xy = count, 0, (x, y)
         else:
             stall += 1
-            if stall >= patience:
+            if stall >= patience and not single_changes:
                 return PDASOutcome(None, None, up, lo, it, False,
                                    f"no progress in {patience} iterations ({best} rows wrong)", tf, best_xy)
+        if stall >= patience:
+            i = int(np.flatnonzero(bad)[-1])
+            keep = np.zeros(m, dtype=bool)
+            keep[i] = True
+            over, under, wrong_up, wrong_lo = over & keep, under & keep, wrong_up & keep, wrong_lo & keep
         up = (up & ~wrong_up) | over
         lo = ((lo & ~wrong_lo) | under) & ~up
     return PDASOutcome(None, None, up, lo, max_iter, False, f"no convergence in {max_iter} iterations", tf, best_xy)
