@@ -120,7 +120,9 @@ def test_plant_inertia_08_stalls_flat_is_not_stopped_and_the_stall_is_put_down_t
 
 
 def test_exact_model_at_round_off_is_neither_stopped_nor_stalled(tmp_path):
-    run = run_loop(40, tmp_path, s=1e-8)
+    # 200 trials: with exact steps the round-off floor wanders for a while before it happens to
+    # rise three trials in a row (trial 156 here), which the former rule took for divergence
+    run = run_loop(200, tmp_path, s=1e-8)
     h = run.history
     y_scale = 2.353   # max|y*| of the reference scenario, rad
     assert run.supervisor.atol == pytest.approx(ROUNDOFF_ULPS * EPS * y_scale, rel=1e-3)

@@ -108,18 +108,45 @@ def count_bag(bag: Path) -> dict[str, int]:
     return out
 
 
+def valid_counts(bag: Path) -> dict[str, int]:
+    """Messages per topic that follow the topic contract (a flood's garbage, recorded too, not counted)."""
+    import ilc_qp_ros_msgs_py as c
+    from diagnostic_msgs.msg import DiagnosticArray
+    from rclpy.serialization import deserialize_message
+    from sensor_msgs.msg import JointState
+    from std_msgs.msg import Float64MultiArray
+
+    from ilc_qp_ros.bag.reader import BagReader
+
+    decoders = {c.TRIAL_RECORD_TOPIC: (Float64MultiArray, c.decode_trial_record),
+                c.JOINT_STATES_TOPIC: (JointState, c.decode_joint_state),
+                c.DIAGNOSTICS_TOPIC: (DiagnosticArray, c.decode_diagnostics)}
+    out: dict[str, int] = {}
+    for item in BagReader(bag):
+        topic = item.channel.topic
+        if topic not in decoders:
+            continue
+        cls, decode = decoders[topic]
+        try:
+            decode(deserialize_message(item.message.data, cls))
+        except Exception:  # noqa: BLE001 - not a message of the contract
+            continue
+        out[topic] = out.get(topic, 0) + 1
+    return out
+
+
 def check_bag(bag: Path, trials: int, samples: int) -> list[str]:
     """What is missing from the bag of a run of ``trials`` trials of ``samples`` samples (empty: nothing)."""
     import ilc_qp_ros_msgs_py as c
 
-    counts = count_bag(bag)
+    counts = valid_counts(bag)
     problems = []
     if counts.get(c.TRIAL_RECORD_TOPIC, 0) < trials:
         problems.append(f"{counts.get(c.TRIAL_RECORD_TOPIC, 0)} trial records, expected {trials}")
     if counts.get(c.JOINT_STATES_TOPIC, 0) < trials * samples:
         problems.append(f"{counts.get(c.JOINT_STATES_TOPIC, 0)} joint states, expected {trials} x {samples}")
     if counts.get(c.DIAGNOSTICS_TOPIC, 0) < trials:
-        problems.append(f"{counts.get(c.DIAGNOSTICS_TOPIC, 0)} diagnostics, expected at least {trials}")
+        problems.append(f"{counts.get(c.DIAGNOSTICS_TOPIC, 0)} learning diagnostics, expected {trials}")
     return problems
 
 
@@ -197,9 +224,11 @@ def run(scenario: str, trials: int, timeout_s: float, out_root: Path, plant_para
         print(f"error: no bag at {bag}")
         return 1
     problems = check_bag(bag, trials, samples)
-    counts = count_bag(bag)
-    print(f"bag: {counts.get(JOINT_STATES_TOPIC, 0)} joint states, " +
-          ", ".join(f"{n} on {t}" for t, n in sorted(counts.items()) if t != JOINT_STATES_TOPIC))
+    counts, valid = count_bag(bag), valid_counts(bag)
+    garbage = sum(counts.get(t, 0) - n for t, n in valid.items())
+    print(f"bag: {valid.get(JOINT_STATES_TOPIC, 0)} joint states, "
+          + ", ".join(f"{valid.get(t, n)} on {t}" for t, n in sorted(counts.items()) if t != JOINT_STATES_TOPIC)
+          + (f"; and {garbage} messages that do not follow the topic contract" if garbage else ""))
     for p in problems:
         print(f"error: the bag is incomplete: {p}")
         status = 1

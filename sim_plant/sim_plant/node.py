@@ -96,8 +96,11 @@ TICK_S = 0.005
 #: Joint-state messages published in one callback at the most, so that the executor stays
 #: responsive during long trials.
 PUBLISH_BURST = 1000
-#: Longest wait for the subscribers' acknowledgement of a trial's joint states, s.
-ACK_TIMEOUT_S = 0.5
+#: Longest wait for the subscribers' acknowledgement of a trial's joint states, s; after
+#: ACK_GIVE_UP unanswered waits in a row the plant does not wait for ACK_SUSPEND_S.
+ACK_TIMEOUT_S = 1.0
+ACK_GIVE_UP = 3
+ACK_SUSPEND_S = 10.0
 
 
 @dataclass
@@ -140,7 +143,8 @@ class SimPlantNode(Node):
         self._waiting_logged = False
         #: trials whose joint states some subscriber had not acknowledged within ACK_TIMEOUT_S
         self.unacked_trials = 0
-        self._ack_suspended: int | None = None  # subscriber count at the last unanswered wait
+        self._ack_misses = 0                  # unanswered acknowledgement waits in a row
+        self._ack_suspended_until = 0.0       # monotonic time before which the plant does not wait
 
         self._pub_js = self.create_publisher(JointState, JOINT_STATES_TOPIC, joint_states_qos(p + 1))
         self._pub_rec = self.create_publisher(Float64MultiArray, TRIAL_RECORD_TOPIC, trial_record_qos())
@@ -336,18 +340,26 @@ class SimPlantNode(Node):
             self._tokens -= max(0, last_k + 1 - a.next_k)
         a.next_k = max(a.next_k, last_k + 1)
         if a.next_k > res.p:
-            if subscribers and P.joint_states_rate > 0.0 and subscribers != self._ack_suspended:
+            if subscribers and P.joint_states_rate > 0.0 and time.monotonic() >= self._ack_suspended_until:
                 # The writer keeps one trial: wait until every reader has this one before the next.
-                # A reader that does not answer (a process killed without a goodbye stays matched
-                # until its lease runs out) is not waited for again until the subscribers change.
-                self._ack_suspended = None
-                if not self._pub_js.wait_for_all_acked(Duration(seconds=ACK_TIMEOUT_S)):
+                # A reader that does not answer ACK_GIVE_UP times in a row (a process killed without
+                # a goodbye stays matched until its lease runs out) is not waited for during
+                # ACK_SUSPEND_S; then the plant waits again.
+                if self._pub_js.wait_for_all_acked(Duration(seconds=ACK_TIMEOUT_S)):
+                    self._ack_misses = 0
+                else:
                     self.unacked_trials += 1
-                    self._ack_suspended = subscribers
-                    self.get_logger().warning(
-                        f"a {self._pub_js.topic_name} subscriber did not acknowledge trial {a.seq} within "
-                        f"{ACK_TIMEOUT_S:g} s; not waiting for acknowledgements until the subscribers change "
-                        f"({self.unacked_trials} time(s)); a slow subscriber may miss samples")
+                    self._ack_misses += 1
+                    give_up = self._ack_misses >= ACK_GIVE_UP
+                    if give_up:
+                        self._ack_suspended_until = time.monotonic() + ACK_SUSPEND_S
+                        self._ack_misses = 0
+                    if give_up or self.unacked_trials == 1:
+                        self.get_logger().warning(
+                            f"a {self._pub_js.topic_name} subscriber did not acknowledge trial {a.seq} within "
+                            f"{ACK_TIMEOUT_S:g} s ({self.unacked_trials} time(s) in all)"
+                            + (f"; not waiting for acknowledgements for {ACK_SUSPEND_S:g} s" if give_up else "")
+                            + "; a subscriber that cannot keep up may miss samples")
             self._pub_rec.publish(encode_trial_record(TrialRecord(
                 reference_index=a.reference_index, trial_seq=a.seq, position=res.measured,
                 velocity=res.velocity, applied_torque=res.applied_torque,
