@@ -12,16 +12,18 @@ and writes what arrives, byte for byte as received, with :class:`~.bag.BagWriter
   ``output`` ending in ``.mcap`` writes just that file.
 - A topic's channel is created with its first message, so the channel records the QoS
   that the topic's publishers offer (as ``ros2 bag record`` does).
-- Every message on a per-trial topic (trial record, diagnostics, reference, desired)
-  closes the open chunk and hands it to the operating system, and so does a pause of
-  0.2 s in the traffic. A recorder killed outright (SIGKILL) so leaves a file holding
+- Every valid trial record closes the open chunk and hands it to the operating system
+  (with the reference and the joint states of the trial before it), and so does a pause of
+  0.2 s in the traffic; other messages, a flood's garbage included, do not (a chunk per
+  message would make a flooded recorder fall behind and lose samples). A recorder killed outright (SIGKILL) so leaves a file holding
   every trial record that arrived (the record carries the whole trial: outputs,
   applied and demanded torque, saturation), readable by a streaming reader
   (:class:`~.bag.BagReader`, and ``ilc_report``);
   :func:`~.bag.recover` turns it into a finished file. Joint-state samples
   taken after a trial's record (the executor interleaves topics) go into the next chunk.
-- Ctrl-C (SIGINT) and SIGTERM end the recording cleanly: the summary section and
-  ``metadata.yaml`` are written and the process exits with status 0.
+- Ctrl-C (SIGINT) and SIGTERM end the recording cleanly: the recorder first takes what is
+  still queued (until the topics have been quiet for 0.3 s, at most 2 s), then writes the
+  summary section and ``metadata.yaml``, and exits with status 0.
 """
 
 from __future__ import annotations
@@ -47,16 +49,19 @@ __all__ = ["TrialRecorder", "main", "resolve_output"]
 
 #: A chunk left open this long without new messages is closed (seconds).
 _IDLE_FLUSH_S = 0.2
+#: Asked to stop, the recorder takes queued messages until none came for DRAIN_IDLE_S, at most DRAIN_MAX_S.
+DRAIN_IDLE_S = 0.3
+DRAIN_MAX_S = 2.0
 #: Queue depth of the per-trial topics' subscriptions (reference, desired, trial record,
 #: diagnostics): room for a flood of other messages on the same topic.
 _PER_TRIAL_DEPTH = contract.SUBSCRIBER_DEPTH
-#: (parameter, default topic, message type, QoS factory, closes a trial step)
+#: (parameter, default topic, message type, QoS factory)
 _TOPICS = (
-    ("reference_topic", contract.REFERENCE_TOPIC, "std_msgs.msg:Float64MultiArray", "reference", True),
-    ("desired_topic", contract.DESIRED_TOPIC, "std_msgs.msg:Float64MultiArray", "desired", True),
-    ("joint_states_topic", contract.JOINT_STATES_TOPIC, "sensor_msgs.msg:JointState", "joint_states", False),
-    ("trial_record_topic", contract.TRIAL_RECORD_TOPIC, "std_msgs.msg:Float64MultiArray", "trial_record", True),
-    ("diagnostics_topic", contract.DIAGNOSTICS_TOPIC, "diagnostic_msgs.msg:DiagnosticArray", "diagnostics", True),
+    ("reference_topic", contract.REFERENCE_TOPIC, "std_msgs.msg:Float64MultiArray", "reference"),
+    ("desired_topic", contract.DESIRED_TOPIC, "std_msgs.msg:Float64MultiArray", "desired"),
+    ("joint_states_topic", contract.JOINT_STATES_TOPIC, "sensor_msgs.msg:JointState", "joint_states"),
+    ("trial_record_topic", contract.TRIAL_RECORD_TOPIC, "std_msgs.msg:Float64MultiArray", "trial_record"),
+    ("diagnostics_topic", contract.DIAGNOSTICS_TOPIC, "diagnostic_msgs.msg:DiagnosticArray", "diagnostics"),
 )
 
 
@@ -145,6 +150,7 @@ class TrialRecorder(Node):
             overwrite=bool(self.get_parameter("overwrite").value),
         )
         self.trials_recorded = 0
+        self.drained = 0
         #: messages on the trial-record topic that are not valid trial records (recorded all the same)
         self.malformed_records = 0
         self._malformed_logged = -LOG_PERIOD_S
@@ -158,11 +164,11 @@ class TrialRecorder(Node):
         }
         self._subscriptions_by_topic = {}
         names = []
-        for param, _, type_spec, qos_key, per_trial in _TOPICS:
+        for param, _, type_spec, qos_key in _TOPICS:
             topic = self.resolve_topic_name(str(self.get_parameter(param).value))
             msg_type = _import_type(type_spec)
             qos = qos_of[qos_key]()
-            callback = self._make_callback(topic, type_name_of(msg_type), qos, per_trial, qos_key == "trial_record")
+            callback = self._make_callback(topic, type_name_of(msg_type), qos, qos_key == "trial_record")
             self._subscriptions_by_topic[topic] = self.create_subscription(msg_type, topic, callback, qos, raw=True)
             names.append(topic)
         self._last_message = time.monotonic()
@@ -175,7 +181,7 @@ class TrialRecorder(Node):
         if bag is not None and bag.pending_messages and time.monotonic() - self._last_message > _IDLE_FLUSH_S:
             bag.flush()
 
-    def _make_callback(self, topic: str, type_name: str, own_qos: Any, per_trial: bool, is_trial: bool):
+    def _make_callback(self, topic: str, type_name: str, own_qos: Any, is_trial: bool):
         def on_message(data: bytes, info: dict[str, Any]) -> None:
             bag = self.bag
             if bag is None:
@@ -191,8 +197,6 @@ class TrialRecorder(Node):
                     bag.add_topic(topic, type_name, qos, type_hash=type_hash, message_definition="")
             bag.write(topic, data, received, source)
             self._last_message = time.monotonic()
-            if per_trial:
-                bag.flush()
             if is_trial:
                 try:
                     rec = decode_trial_record(deserialize_message(data, Float64MultiArray))
@@ -204,6 +208,7 @@ class TrialRecorder(Node):
                         self.get_logger().warning(f"recorded a message on {topic} that is not a trial record "
                                                   f"({self.malformed_records} so far): {exc}")
                     return
+                bag.flush()  # the trial is on disk before it is reported written
                 self.trials_recorded += 1
                 self.get_logger().info(
                     f"trial record {self.trials_recorded} written (reference {rec.reference_index}, "
@@ -233,11 +238,27 @@ class TrialRecorder(Node):
         counts = ", ".join(f"{k}: {v}" for k, v in bag.message_counts.items()) or "no messages"
         self.get_logger().info(f"closed {self.path} ({counts}; {self.trials_recorded} trials)")
 
+    def drain(self, spin_once: Callable[[float], None]) -> None:
+        """Before closing, take the messages still queued: until none came for DRAIN_IDLE_S
+        (at most DRAIN_MAX_S), so that a recording stopped right after the last trial holds it all."""
+        bag = self.bag
+        if bag is None:
+            return
+        start, before = time.monotonic(), bag.message_count
+        idle_since = time.monotonic()
+        while time.monotonic() - start < DRAIN_MAX_S and time.monotonic() - idle_since < DRAIN_IDLE_S:
+            count = bag.message_count
+            spin_once(0.02)
+            if bag.message_count != count:
+                idle_since = time.monotonic()
+        self.drained = bag.message_count - before
+
     def shutdown(self) -> None:
         self.close()
 
     def stop_summary(self) -> str:
-        return f"{self.trials_recorded} trial record(s) recorded to {self.path}"
+        return (f"{self.trials_recorded} trial record(s) recorded to {self.path}"
+                + (f" ({self.drained} message(s) taken from the queues after the signal)" if self.drained else ""))
 
     def destroy_node(self) -> None:
         self.close()

@@ -178,6 +178,8 @@ def run_node(make_node: Callable[[Any], Any], *, prog: str, summary: str,
 
     Args:
         make_node: builds the node on the given ``rclpy.Context``. The node may define
+            ``drain(spin_once)`` (called first when it is asked to stop: it may spin the
+            executor, ``spin_once(timeout_s)``, to take messages still queued),
             ``shutdown()`` (called once, before it is destroyed) and ``stop_summary()``
             (text added to the "stopped" log line).
         prog, summary, options: what ``--help`` prints (options: name, default, text).
@@ -217,6 +219,8 @@ def run_node(make_node: Callable[[Any], Any], *, prog: str, summary: str,
         if node is not None:
             why = signal.Signals(stop.signal).name if stop.signal is not None else "shutdown"
             try:
+                if hasattr(node, "drain"):  # take what is still queued (a recorder's last messages)
+                    node.drain(lambda timeout: executor.spin_once(timeout_sec=timeout))
                 if hasattr(node, "shutdown"):
                     node.shutdown()
             except Exception as exc:  # noqa: BLE001 - report and still exit cleanly

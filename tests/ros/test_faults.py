@@ -19,9 +19,10 @@ import numpy as np
 from rclpy.parameter import Parameter
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 
-import ros_helpers
 from ilc_qp_ros_msgs_py import TRIAL_RECORD_TOPIC, decode_trial_record
-from test_bad_input import CONVERGED, assert_healthy, loop_factory  # noqa: F401  (fixture)
+
+import ros_helpers
+from harness import CONVERGED, LIMIT, assert_healthy, predicted_peak
 
 
 def _slow_trial(loop, rtf: float = 1.0) -> None:
@@ -144,7 +145,6 @@ def test_the_ilc_process_killed_at_a_random_moment_resumes_from_its_state(loop_f
 
 def assert_healthy_process(loop) -> None:
     """assert_healthy for a loop whose ILC runs in another process (learning counted on the wire)."""
-    from test_bad_input import LIMIT, predicted_peak
 
     n = len({r.reference_index for r in loop.obs.records})
     loop.spin(lambda: len({r.reference_index for r in loop.obs.records}) >= n + 2, "two more trials on the wire")

@@ -10,7 +10,7 @@ import ros_helpers
 
 
 def test_two_processes_exchange_a_reference(processes):
-    peer = str(ros_helpers.REPO / "tests" / "dds_peer.py")
+    peer = str(ros_helpers.REPO / "tests" / "ros" / "dds_peer.py")
     processes.start("talker", [sys.executable, peer, "talk"])
     listener = subprocess.run(
         [sys.executable, peer, "listen"], capture_output=True, text=True, timeout=60, env=ros_helpers.ros_env()

@@ -92,7 +92,7 @@ def test_node_learns_at_p_2500_over_ros(ros_context, tmp_path):
     """ilc_node (sparse) and sim_plant at p = 2,500 in one process: 3 trials, error falls, limits hold."""
     from rclpy.parameter import Parameter
 
-    from test_ilc_loop import run_loop
+    from harness import run_loop
 
     p = 2500
     ilc, plant, wire, result = run_loop(

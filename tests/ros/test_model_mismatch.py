@@ -21,7 +21,7 @@ import numpy as np
 import pytest
 import yaml
 
-from test_bad_input import LIMIT, CONVERGED, loop_factory, predicted_peak  # noqa: F401  (fixture)
+from harness import CONVERGED, LIMIT, predicted_peak
 
 
 def _model_file(tmp_path: Path, params: dict) -> str:

@@ -32,10 +32,10 @@ import pytest
 import scipy.linalg as sla
 
 from ilc_qp_ros.core.laws import Limits, QuadraticCostILC, SparseQuadraticCostILC, project_feasible
-from ilc_qp_ros.core.lifting import lift
 from ilc_qp_ros.core.models import REFERENCE_PARAMS, reference_loop
 from ilc_qp_ros.core.qp import REFUSED, DAQPSolver
-from ilc_qp_ros.core.trajectory import optimal_rotation
+
+import scenario as shared
 
 pytest.importorskip("daqp")
 pytest.importorskip("clarabel")
@@ -130,7 +130,7 @@ def kkt_holds(H, g, A, l, u, x, y) -> str:
 # --------------------------------------------------------------------------- the scenario
 @functools.lru_cache(maxsize=None)
 def lifted():
-    return lift(reference_loop(REFERENCE_PARAMS), P_SAMPLES)
+    return shared.core_model(P_SAMPLES)
 
 
 @functools.lru_cache(maxsize=None)
@@ -138,7 +138,7 @@ def scenario(s: float, step_bound: float | None):
     """The reference QP's data and the exact trials: (H, A, kappa, [(e, z, g, l, u, x*, y*)])."""
     lm = lifted()
     p = P_SAMPLES
-    ystar = optimal_rotation(10.0, 1.0, 0.02, 0.01, p, LIMIT).y_desired()
+    ystar = shared.desired(p, LIMIT).y_desired()
     PD = lm.P[1::2]                                         # every-other deletion: y(2), y(4), ...
     H = PD.T @ PD + s * np.eye(p)
     A = np.vstack([lm.Pz] + ([np.eye(p)] if step_bound else []))

@@ -19,8 +19,7 @@ import numpy as np
 import pytest
 import scipy.sparse as sp
 
-from ilc_qp_ros.core.qp import (AutoSolver, ClarabelSolver, DAQPSolver, PDASSolver, QPSetupError, QPSolver,
-                                kkt_residual)
+from ilc_qp_ros.core.qp import AutoSolver, ClarabelSolver, DAQPSolver, PDASSolver, QPSetupError, QPSolver, kkt_residual
 from ilc_qp_ros.core.qp.active_set import pdas, primal_active_set, refine_active_set
 
 pytest.importorskip("daqp")
@@ -117,12 +116,11 @@ def test_per_trial_updates_match_fresh_solves_and_warm_start_helps():
 def reference_qp(p: int = 100, s: float = 1e-6, trial: int = 1):
     """The condensed QP of the reference loop (Eqs. 28-29 with Eq. 31) at a learning trial."""
     from ilc_qp_ros.core.deletion import Deletion
-    from ilc_qp_ros.core.lifting import lift
-    from ilc_qp_ros.core.models import reference_loop
-    from ilc_qp_ros.core.trajectory import optimal_rotation
 
-    lm = lift(reference_loop(), p)
-    ystar = optimal_rotation(10.0, 1.0, 0.02, 0.01, p, 115.0).q[1:]
+    import scenario
+
+    lm = scenario.core_model(p)
+    ystar = scenario.desired(p).q[1:]
     dl = Deletion.every_other(p)
     PD = dl.rows(lm.P)
     H = PD.T @ PD + s * np.eye(p)

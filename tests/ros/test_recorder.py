@@ -20,7 +20,6 @@ import yaml
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-import ros_helpers
 from ilc_qp_ros.bag import (
     BagError,
     BagReader,
@@ -35,6 +34,8 @@ from ilc_qp_ros.bag import (
     recover,
 )
 from ilc_qp_ros.bag.definitions import FROM_INSTALLED_FILES, FROM_TYPESTORE
+
+import ros_helpers
 
 P = 20  # samples per trial in these tests (the plant sends P + 1 joint states)
 
@@ -552,9 +553,9 @@ def test_reader_refuses_a_message_on_a_channel_never_defined(tmp_path):
 
 
 def test_recorder_in_process_records_every_message_as_published(ros_context, executor, tmp_path):
-    import ilc_qp_ros_msgs_py as c
     from rclpy.parameter import Parameter
 
+    import ilc_qp_ros_msgs_py as c
     from ilc_qp_ros.recorder import TrialRecorder
 
     talker = __import__("rclpy").create_node("test_talker", context=ros_context)
@@ -647,8 +648,9 @@ def test_recorder_process_stopped_by_sigterm_mid_trial_keeps_every_trial(ros_con
 
 
 def test_recorder_process_killed_leaves_every_trial_for_a_tolerant_reader(ros_context, executor, processes, tmp_path):
-    import ilc_qp_ros_msgs_py as c
     from mcap.records import Channel, Message
+
+    import ilc_qp_ros_msgs_py as c
 
     out = tmp_path / "kill"
     proc = _start_recorder(processes, out)

@@ -1,20 +1,18 @@
 """Learning laws, deletion and feasibility: closed forms, KKT, a second solver, the safety invariant.
 
-The lifted models here are built independently of core/models.py and core/lifting.py: the
-reference loop of DESIGN.md section 4 discretised with scipy, and small random systems,
-lifted by a plain loop over Markov parameters (the time-major convention of TEAM.md).
+The lifted models here are built independently of core/models and core/lifting: the
+reference loop discretised with scipy and small random systems (``tests/scenario.py``),
+lifted by a plain loop over Markov parameters (time-major: sample k's outputs in a block).
 """
 
 from __future__ import annotations
 
 import warnings
-from dataclasses import dataclass
 
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-from scipy.signal import cont2discrete
 
 from ilc_qp_ros.core.deletion import Deletion, SampledZeroWarning, check_sampled_zero
 from ilc_qp_ros.core.laws import (
@@ -29,69 +27,12 @@ from ilc_qp_ros.core.laws import (
 )
 from ilc_qp_ros.core.qp import OSQPSolver, QPResult, kkt_residual
 
+from scenario import Lifted, lift, reference_model
+
 daqp = pytest.importorskip("daqp")
 
 
 # --------------------------------------------------------------------------- fixtures
-@dataclass(frozen=True)
-class Lifted:
-    """LiftedModel-like container (the attributes the laws use)."""
-
-    p: int
-    m: int
-    ny: int
-    nz: int
-    P: np.ndarray
-    Pz: np.ndarray
-    y_free: np.ndarray
-    z_free: np.ndarray
-    z_names: tuple = ("u",)
-
-
-def lift(A, B, C, p, x0=None) -> tuple[np.ndarray, np.ndarray]:
-    """Toeplitz of Markov parameters C A^i B (rows: output at samples 1..p) and the free response."""
-    n, m = B.shape
-    q = C.shape[0]
-    P = np.zeros((p * q, p * m))
-    Ak = np.eye(n)
-    for i in range(p):
-        blk = C @ Ak @ B
-        for j in range(p - i):
-            P[(i + j) * q:(i + j + 1) * q, j * m:(j + 1) * m] = blk
-        Ak = A @ Ak
-    free = np.zeros(p * q)
-    if x0 is not None:
-        x = np.asarray(x0, float)
-        for k in range(p):
-            x = A @ x
-            free[k * q:(k + 1) * q] = C @ x
-    return P, free
-
-
-def reference_loop(T=0.01, I=10.0, b=1.0, tau=0.02, Kp=1000.0, Kv=0.14):
-    """DESIGN.md section 4: one-link robot, actuator lag, P control with rate feedback, ZOH.
-
-    Closed-loop state [q, q', u, q(k-1)]; y = q, z = u (the lagged actuator torque).
-    """
-    Ac = np.array([[0, 1, 0], [0, -b / I, 1 / I], [0, 0, -1 / tau]])
-    Bc = np.array([[0], [0], [1 / tau]])
-    Ad, Bd, *_ = cont2discrete((Ac, Bc, np.eye(3), np.zeros((3, 1))), T, method="zoh")
-    K = np.array([-Kp * (1 + Kv / T), 0, 0, Kp * Kv / T])     # w = Kp r + K x
-    A = np.zeros((4, 4))
-    A[:3, :3] = Ad
-    A[3, 0] = 1.0
-    Bw = np.zeros((4, 1))
-    Bw[:3] = Bd
-    return A + Bw @ K[None, :], Bw * Kp, np.array([[1.0, 0, 0, 0]]), np.array([[0, 0, 1.0, 0]])
-
-
-def reference_model(p: int = 100) -> Lifted:
-    A, B, Cy, Cz = reference_loop()
-    P, yf = lift(A, B, Cy, p, np.zeros(4))
-    Pz, zf = lift(A, B, Cz, p, np.zeros(4))
-    return Lifted(p, 1, 1, 1, P, Pz, yf, zf)
-
-
 def small_model(p: int = 16, seed: int = 0, m: int = 1, x0_scale: float = 0.0) -> Lifted:
     """A random stable discrete system with m inputs, m tracked outputs and m constrained ones."""
     rng = np.random.default_rng(seed)
@@ -112,9 +53,9 @@ def small_model(p: int = 16, seed: int = 0, m: int = 1, x0_scale: float = 0.0) -
 
 def desired_reference_trajectory() -> tuple[np.ndarray, np.ndarray]:
     """(y*, r0) for the reference loop: a smooth rotation whose torque rides the limit."""
-    from ilc_qp_ros.core.trajectory import optimal_rotation
+    import scenario
 
-    tr = optimal_rotation(10.0, 1.0, 0.02, 0.01, 100, 115.0)
+    tr = scenario.desired(100)
     return tr.y_desired(), tr.q[:-1].copy()
 
 

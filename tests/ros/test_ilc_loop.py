@@ -20,84 +20,16 @@ from rclpy.executors import MultiThreadedExecutor
 from rclpy.parameter import Parameter
 from std_msgs.msg import Float64MultiArray
 
-import ros_helpers
-from ilc_qp_ros.core.lifting import lift
-from ilc_qp_ros.core.models import reference_loop
 from ilc_qp_ros.node import IlcNode
 from ilc_qp_ros_msgs_py import (
-    DESIRED_TOPIC,
-    REFERENCE_TOPIC,
     TRIAL_RECORD_TOPIC,
-    decode_desired,
-    decode_reference,
-    decode_trial_record,
-    desired_qos,
     encode_trial_record,
-    reference_qos,
     trial_record_qos,
 )
 from sim_plant.node import SimPlantNode
 
-LIMIT = 115.0
-
-
-class Wire:
-    """Listens to the contract topics like an outside observer."""
-
-    def __init__(self, context, name="wire"):
-        self.node = ros_helpers.track(context, rclpy.create_node(name, context=context))
-        self.references: dict[int, np.ndarray] = {}
-        self.reference_msgs = 0
-        self.records = []
-        self.desired = None
-        self.node.create_subscription(Float64MultiArray, REFERENCE_TOPIC, self._ref, reference_qos())
-        self.node.create_subscription(Float64MultiArray, DESIRED_TOPIC, self._des, desired_qos())
-        self.record_sub = self.node.create_subscription(Float64MultiArray, TRIAL_RECORD_TOPIC, self._rec,
-                                                        trial_record_qos(100))
-
-    def _ref(self, m):
-        r = decode_reference(m)
-        self.reference_msgs += 1
-        self.references[r.trial_index] = r.values
-
-    def _des(self, m):
-        self.desired = decode_desired(m).values
-
-    def _rec(self, m):
-        self.records.append(decode_trial_record(m))
-
-    def rms_kept(self):
-        """Kept-sample (y(2), y(4), ...) RMS error of each distinct trial, in trial order."""
-        seen, out = set(), []
-        for rec in self.records:
-            if rec.reference_index in seen:
-                continue
-            seen.add(rec.reference_index)
-            e = self.desired - rec.position[1:, 0]
-            out.append(float(np.sqrt(np.mean(e[1::2] ** 2))))
-        return out
-
-
-def predicted_peak(references: dict[int, np.ndarray], params: dict | None = None) -> float:
-    """Largest |u| an independent lifting of the model predicts for any published reference."""
-    params = params or {}
-    model = lift(reference_loop(params), len(next(iter(references.values()))))
-    return max(float(np.max(np.abs(model.Pz @ r + model.z_free))) for r in references.values())
-
-
-def run_loop(ctx, trials, ilc_params=(), plant_params=(), extra_nodes=(), timeout_s=60.0):
-    ilc = ros_helpers.track(ctx, IlcNode(context=ctx, parameter_overrides=[Parameter("max_trials", value=trials),
-                                                                             *ilc_params]))
-    plant = ros_helpers.track(ctx, SimPlantNode(context=ctx, parameter_overrides=list(plant_params)))
-    wire = Wire(ctx)
-    ex = MultiThreadedExecutor(num_threads=4, context=ctx)
-    for n in (ilc, plant, wire.node, *extra_nodes):
-        ex.add_node(n)
-    result = ros_helpers.spin_until(
-        ex, lambda: len({r.reference_index for r in wire.records}) >= trials and wire.desired is not None,
-        timeout_s, f"{trials} trials on the wire")
-    ex.shutdown()
-    return ilc, plant, wire, result
+import ros_helpers
+from harness import LIMIT, Wire, predicted_peak, run_loop
 
 
 def test_in_process_loop_converges_within_limits(ros_context):

@@ -30,7 +30,7 @@ from sim_plant import (
     simulate_trial,
 )
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 DEFAULT_YAML = REPO / "sim_plant" / "config" / "default.yaml"
 METHODS = ("exact", "rk4")
 #: relative tolerance against closed forms: rounding for exact, O(h^4) for rk4 (h = T/10)

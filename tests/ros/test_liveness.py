@@ -14,7 +14,6 @@
 from __future__ import annotations
 
 import sys
-import threading
 import time
 from pathlib import Path
 
@@ -24,7 +23,6 @@ from rclpy.parameter import Parameter
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
-import ros_helpers
 from ilc_qp_ros.node import IlcNode, auto_record_timeout
 from ilc_qp_ros_msgs_py import (
     JOINT_STATES_TOPIC,
@@ -40,6 +38,8 @@ from ilc_qp_ros_msgs_py import (
 from sim_plant.node import SimPlantNode
 from sim_plant.params import PlantParams
 from sim_plant.physics import Plant
+
+import ros_helpers
 
 
 def _spin(ex, cond, what, timeout=60.0):

@@ -19,22 +19,20 @@ from ilc_qp_ros.core.laws import (
     UpdateStatus,
 )
 from ilc_qp_ros.core.learner import IterativeLearner
-from ilc_qp_ros.core.lifting import lift
-from ilc_qp_ros.core.models import reference_loop
 from ilc_qp_ros.core.qp import QPResult
-from ilc_qp_ros.core.trajectory import optimal_rotation, scaled
+from ilc_qp_ros.core.trajectory import scaled
 
 U_MAX = 115.0
 
 
 @pytest.fixture(scope="module")
-def model():
-    return lift(reference_loop(), 100)
+def model(reference_lifted):
+    return reference_lifted
 
 
 @pytest.fixture(scope="module")
-def feasible():
-    return optimal_rotation(10.0, 1.0, 0.02, 0.01, 100, U_MAX)
+def feasible(reference_trajectory):
+    return reference_trajectory
 
 
 def run(learner: IterativeLearner, trials: int, allow_failures: bool = False):
@@ -55,7 +53,7 @@ def run(learner: IterativeLearner, trials: int, allow_failures: bool = False):
 
 
 def test_independent_lifting_agrees_with_core_lifting(model):
-    from test_laws import reference_model
+    from scenario import reference_model
 
     mine = reference_model(100)
     np.testing.assert_allclose(model.P, mine.P, rtol=1e-10, atol=1e-12 * np.abs(mine.P).max())

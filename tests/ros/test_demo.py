@@ -30,7 +30,13 @@ def _demo(scenario: str, out, *extra: str, timeout: float = 240.0) -> dict:
     proc = subprocess.run([sys.executable, str(REPO / "tools" / "demo.py"), "--scenario", scenario, "--out", str(out),
                            *extra], capture_output=True, text=True, timeout=timeout, env=ros_helpers.ros_env(), cwd=REPO)
     elapsed = time.monotonic() - t0
-    assert proc.returncode == 0, f"demo {scenario} exited {proc.returncode}:\n{proc.stdout[-4000:]}\n{proc.stderr[-2000:]}"
+    if proc.returncode != 0:
+        errors = [line for line in proc.stdout.splitlines() if line.startswith(("error", "bag:"))]
+        logs = out / scenario / "logs"
+        warnings = [line for f in sorted(logs.glob("*.log")) for line in f.read_text(errors="replace").splitlines()
+                    if "WARN" in line or "ERROR" in line][:20] if logs.is_dir() else []
+        pytest.fail(f"demo {scenario} exited {proc.returncode}:\n" + "\n".join(errors + warnings) +
+                    f"\n{proc.stderr[-2000:]}")
     summary = json.loads((out / scenario / "report" / "summary.json").read_text())
     return {"stdout": proc.stdout, "summary": summary, "elapsed": elapsed, "logs": out / scenario / "logs"}
 

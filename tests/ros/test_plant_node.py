@@ -14,7 +14,6 @@ from rclpy.parameter import Parameter
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
-import ros_helpers
 from ilc_qp_ros_msgs_py import (
     JOINT_STATES_TOPIC,
     REFERENCE_TOPIC,
@@ -28,6 +27,8 @@ from ilc_qp_ros_msgs_py import (
 )
 from sim_plant import PlantParams, simulate_trial
 from sim_plant.node import SimPlantNode
+
+import ros_helpers
 
 P_TEST = 30
 DEFAULT_YAML = ros_helpers.REPO / "sim_plant" / "config" / "default.yaml"

@@ -9,6 +9,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
+from rclpy.qos import DurabilityPolicy, ReliabilityPolicy
 from std_msgs.msg import Float64MultiArray
 
 from ilc_qp_ros_msgs_py import (
@@ -29,7 +30,6 @@ from ilc_qp_ros_msgs_py import (
     joint_states_qos,
     reference_qos,
 )
-from rclpy.qos import DurabilityPolicy, ReliabilityPolicy
 
 finite = st.floats(allow_nan=False, allow_infinity=False, width=64)
 index = st.integers(min_value=0, max_value=2**53 - 1)

@@ -22,14 +22,15 @@ from ilc_qp_ros.core.lifting import lift
 from ilc_qp_ros.core.models import ClosedLoop, StateSpace, reference_loop
 from ilc_qp_ros.core.qp import DAQPSolver
 from ilc_qp_ros.core.sparse import SparseFormulationError, SparseTrialModel
-from ilc_qp_ros.core.trajectory import optimal_rotation
+
+import scenario
 
 pytest.importorskip("daqp")
 
 
 def chained_rotation(p: int) -> np.ndarray:
     """y*(1..p): the Section VII optimal rotation (1 s, 100 samples) forward, back, forward, ..."""
-    q = optimal_rotation(10.0, 1.0, 0.02, 0.01, 100, 115.0).q
+    q = scenario.desired(100).q
     return np.concatenate([q[1:] if j % 2 == 0 else q[-1] - q[1:] for j in range(p // 100)])
 
 
