@@ -66,6 +66,7 @@ def main(argv: list[str] | None = None) -> int:
             out = res.stdout or ""
             bag = re.search(r"^bag: (.*)$", out, re.M)
             results.append({"run": i, "scenario": scenario, "exit": res.returncode, "seconds": round(elapsed, 2),
+                            "load_average_1min": round(os.getloadavg()[0], 2),
                             "bag": bag.group(1) if bag else None,
                             "errors": [line for line in out.splitlines() if line.startswith("error")]})
             print(f"run {i:>3} {scenario:<24} exit {res.returncode} {elapsed:6.1f} s  {results[-1]['bag']}",
@@ -75,8 +76,10 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{ok} of {len(results)} runs succeeded ({a.busy} load beside), {total:.0f} s")
     path = Path(a.out)
     doc = json.loads(path.read_text()) if path.is_file() else {}
+    loads = [r["load_average_1min"] for r in results]
     doc[a.busy] = {"runs": len(results), "succeeded": ok, "seconds": round(total, 1),
-                   "machine": {"cpus": os.cpu_count()}, "results": results}
+                   "machine": {"cpus": os.cpu_count(), "load_average_1min_min_max": [min(loads), max(loads)]},
+                   "results": results}
     path.write_text(json.dumps(doc, indent=1))
     return 0 if ok == len(results) else 1
 

@@ -287,7 +287,7 @@ def test_hashes_are_what_rclpy_publishers_announce(ros_context, executor):
 
     from ilc_qp_ros.recorder import _TOPICS
 
-    recorded = {spec.replace(".msg:", "/msg/") for _, _, spec, _, _ in _TOPICS}
+    recorded = {spec.replace(".msg:", "/msg/") for _, _, spec, _ in _TOPICS}
     assert recorded == set(RECORDED_TYPES)
     node = rclpy.create_node("hash_announcer", context=ros_context)
     executor.add_node(node)
@@ -590,8 +590,10 @@ def test_recorder_in_process_records_every_message_as_published(ros_context, exe
     assert [q["durability"] for q in qos[c.JOINT_STATES_TOPIC]] == ["volatile"]
     hashes = {ch.topic: ch.metadata["topic_type_hash"] for ch in summary.channels.values()}
     assert hashes[c.JOINT_STATES_TOPIC] == find_definition("sensor_msgs/msg/JointState").type_hash
-    # one chunk at least per per-trial message: the trial boundaries are chunk boundaries
-    assert summary.statistics.chunk_count >= 3 * 3
+    # every trial record closes its chunk: the trial boundaries are chunk boundaries
+    chunk_ends = {ci.message_end_time for ci in summary.chunk_indexes}
+    record_times = [m.log_time for m, _ in got[c.TRIAL_RECORD_TOPIC]]
+    assert len(record_times) == 3 and set(record_times) <= chunk_ends, (record_times, sorted(chunk_ends))
 
 
 # --------------------------------------------------------------------------- the process
