@@ -128,7 +128,11 @@ def valid_counts(bag: Path) -> dict[str, int]:
             continue
         cls, decode = decoders[topic]
         try:
-            decode(deserialize_message(item.message.data, cls))
+            msg = deserialize_message(item.message.data, cls)
+            if topic == c.DIAGNOSTICS_TOPIC and msg.status and all(s.name != c.DIAGNOSTIC_NAME for s in msg.status):
+                out["other_statuses"] = out.get("other_statuses", 0) + 1  # input, stall: not per-trial
+                continue
+            decode(msg)
         except Exception:  # noqa: BLE001 - not a message of the contract
             continue
         out[topic] = out.get(topic, 0) + 1
@@ -225,9 +229,10 @@ def run(scenario: str, trials: int, timeout_s: float, out_root: Path, plant_para
         return 1
     problems = check_bag(bag, trials, samples)
     counts, valid = count_bag(bag), valid_counts(bag)
-    garbage = sum(counts.get(t, 0) - n for t, n in valid.items())
+    garbage = sum(counts.get(t, 0) - n for t, n in valid.items() if t != "other_statuses") - valid.get("other_statuses", 0)
     print(f"bag: {valid.get(JOINT_STATES_TOPIC, 0)} joint states, "
           + ", ".join(f"{valid.get(t, n)} on {t}" for t, n in sorted(counts.items()) if t != JOINT_STATES_TOPIC)
+          + (f" (and {valid['other_statuses']} other statuses)" if valid.get("other_statuses") else "")
           + (f"; and {garbage} messages that do not follow the topic contract" if garbage else ""))
     for p in problems:
         print(f"error: the bag is incomplete: {p}")
