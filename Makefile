@@ -1,5 +1,6 @@
 # ilc_qp_ros: one command for the main job, one for the tests. Each sets itself up.
 #   make demo [SCENARIO=feasible|feasible-unconstrained|infeasible|contraction|isometry] [DEMO_OUT=dir]
+#             [PLANT_PARAMS=plant.yaml] [ILC_PARAMS=ilc.yaml]   (params files; default: the scenario's)
 #   make test
 #   make paper   (Figs. 2-4 of the paper through the ROS nodes)
 #   make bench   (solver benchmarks -> bench/results.json)
@@ -39,7 +40,8 @@ test: $(VENV)/.pkgs
 	$(RUN) $(VENV)/bin/python -m pytest tests
 
 demo: $(VENV)/.pkgs
-	$(RUN) $(VENV)/bin/python tools/demo.py --scenario $(SCENARIO) $(if $(DEMO_OUT),--out $(DEMO_OUT))
+	$(RUN) $(VENV)/bin/python tools/demo.py --scenario $(SCENARIO) $(if $(DEMO_OUT),--out $(DEMO_OUT)) \
+		$(if $(PLANT_PARAMS),--plant-params $(PLANT_PARAMS)) $(if $(ILC_PARAMS),--ilc-params $(ILC_PARAMS))
 
 paper: $(VENV)/.pkgs
 	$(RUN) $(VENV)/bin/python tools/paper.py --docs docs/figures

@@ -354,9 +354,9 @@ def test_invariant_no_returned_step_breaks_a_limit(case):
     if kind == "quadratic":
         law = QuadraticCostILC(L, s=1e-3, deletion="every_other", limits=lim)
     elif kind == "contraction":
-        law = ContractionMappingILC(L, phi=0.05, deletion="every_other", limits=lim)
+        law = ContractionMappingILC(L, phi=0.05, deletion="every_other", limits=lim, form="sequential")
     elif kind == "isometry":
-        law = PartialIsometryILC(L, phi=0.1, deletion="every_other", limits=lim)
+        law = PartialIsometryILC(L, phi=0.1, deletion="every_other", limits=lim, form="sequential")
     else:
         law = ContractionMappingILC(L, phi=0.05, deletion="every_other", limits=lim, form="one_qp")
     res = law.update(e, z)
@@ -404,7 +404,7 @@ def test_sequential_and_one_qp_agree_when_no_limit_is_active(cls):
     e = 5.0 * np.random.default_rng(15).standard_normal(16)
     z = np.zeros(16)
     wide = Limits.symmetric(1e5, step_bound=1e5)
-    seq = cls(L, phi=phi, deletion="every_other", limits=wide).update(e, z)
+    seq = cls(L, phi=phi, deletion="every_other", limits=wide, form="sequential").update(e, z)
     one = cls(L, phi=phi, deletion="every_other", limits=wide, form="one_qp").update(e, z)
     target = cls(L, phi=phi, deletion="every_other").target(e)
     assert seq.ok and one.ok and not seq.active.any() and not one.active.any()
@@ -412,7 +412,7 @@ def test_sequential_and_one_qp_agree_when_no_limit_is_active(cls):
     np.testing.assert_allclose(one.step, target, rtol=1e-7, atol=1e-9)
     # with binding limits the two forms differ, and both respect them
     tight = Limits.symmetric(0.2)
-    seq = cls(L, phi=phi, deletion="every_other", limits=tight).update(e, z)
+    seq = cls(L, phi=phi, deletion="every_other", limits=tight, form="sequential").update(e, z)
     one = cls(L, phi=phi, deletion="every_other", limits=tight, form="one_qp").update(e, z)
     assert seq.ok and one.ok and seq.active.any()
     assert z_within(seq.z_predicted, tight) and z_within(one.z_predicted, tight)
@@ -424,7 +424,8 @@ def test_each_sequential_subproblem_is_the_exact_one_variable_qp(path_feasible):
     """Rebuild the p one-variable QPs with DAQP, row set as documented, and compare."""
     L = small_model(14, seed=16)
     lim = Limits.symmetric(0.5, step_bound=0.4 if path_feasible else None)
-    law = ContractionMappingILC(L, phi=0.1, deletion="every_other", limits=lim, path_feasible=path_feasible)
+    law = ContractionMappingILC(L, phi=0.1, deletion="every_other", limits=lim, form="sequential",
+                                path_feasible=path_feasible)
     rng = np.random.default_rng(17)
     e = 20.0 * rng.standard_normal(14)
     z = rng.uniform(-0.45, 0.45, 14)                    # a feasible trial
@@ -477,8 +478,8 @@ def test_section_vi_laws_reduce_the_error_on_the_reference_loop(cls, phi, varian
     ys, r0 = desired_reference_trajectory()
     lim = Limits.symmetric(115.0)
     r0 = project_feasible(L, lim, r0).r
-    kw = {"unlimited": {}, "sequential": {"limits": lim},
-          "sequential_final_rows": {"limits": lim, "path_feasible": False},
+    kw = {"unlimited": {}, "sequential": {"limits": lim, "form": "sequential"},
+          "sequential_final_rows": {"limits": lim, "form": "sequential", "path_feasible": False},
           "one_qp": {"limits": lim, "form": "one_qp"}}[variant]
     law = cls(L, phi=phi, deletion="every_other", **kw)
     norms, zmax = _run(L, law, r0, ys, 12)
@@ -499,7 +500,7 @@ def test_section_vi_laws_reduce_the_error_on_a_small_system_with_active_limits(c
     _n, zmax_free = _run(L, cls(L, phi=phi, deletion="every_other"), np.zeros(16), ys, 40)
     bound = 0.8 * zmax_free                              # so the limits are active
     lim = Limits.symmetric(bound)
-    law = cls(L, phi=phi, deletion="every_other", limits=lim)
+    law = cls(L, phi=phi, deletion="every_other", limits=lim, form="sequential")
     norms, zmax = _run(L, law, np.zeros(16), ys, 40)
     assert np.all(np.diff(norms) <= 1e-12 * norms[0]) and norms[-1] < 0.7 * norms[0]
     assert zmax <= bound * (1 + 1e-9)
@@ -520,9 +521,10 @@ def test_mimo_laws_respect_limits_and_match_daqp():
     zp = res.z_predicted.reshape(8, 2)
     assert np.all(np.abs(zp) <= np.array([1.0, 2.0]) * (1 + 1e-9))
     for cls in (ContractionMappingILC, PartialIsometryILC):
-        r = cls(L, phi=safe_phi(cls, L), deletion="every_other", limits=lim).update(50 * e, z)
-        assert r.ok, r.message
-        assert np.all(np.abs(r.z_predicted.reshape(8, 2)) <= np.array([1.0, 2.0]) * (1 + 1e-9))
+        for form in ("sequential", "sequential_checked"):      # m = 2: one 2-variable sub-QP per time step
+            r = cls(L, phi=safe_phi(cls, L), deletion="every_other", limits=lim, form=form).update(50 * e, z)
+            assert r.ok, r.message
+            assert np.all(np.abs(r.z_predicted.reshape(8, 2)) <= np.array([1.0, 2.0]) * (1 + 1e-9))
 
 
 # --------------------------------------------------------------------------- feasibility

@@ -1,13 +1,21 @@
 #!/usr/bin/env python3
 """The main job: the plant and the ILC node learn a scenario, recorded to MCAP, with figures.
 
-    make demo [SCENARIO=feasible]      (runs this with the project's ROS environment)
+    make demo [SCENARIO=feasible] [PLANT_PARAMS=plant.yaml] [ILC_PARAMS=ilc.yaml]
+                                       (runs this with the project's ROS environment)
 
 Starts ``trial_recorder``, ``sim_plant_node`` and ``ilc_node`` as three processes, exactly
 as ``ros2 run PKG EXE --ros-args --params-file FILE`` would (the executables under
 ``<prefix>/lib/<pkg>/``), prints one table row per trial from the ILC's diagnostics,
 stops everything cleanly after the last trial and turns the bag into a report:
 ``bags/<scenario>/<scenario>.mcap`` and ``bags/<scenario>/report/``.
+
+Parameter files: the scenario's (``ilc_qp_ros/config/<scenario>.yaml`` and sim_plant's
+``default.yaml``) unless ``--ilc-params`` / ``--plant-params`` name others (either, both or
+neither); the outputs are named after the scenario all the same. Both files are checked
+before any process starts, as the nodes would check them (the ILC's through its whole
+design, model file included): a bad one ends the driver with one line naming the file and
+the parameter, exit status 2.
 
 Nothing is left to timing: the ILC holds its first reference until this driver's monitor
 and the recorder are matched on ``/diagnostics`` (``wait_for_observers``), and the plant its
@@ -52,6 +60,71 @@ def config(pkg: str, name: str) -> str:
     if not path.is_file():
         raise SystemExit(f"no parameter file {path}")
     return str(path)
+
+
+class ParamsFileError(Exception):
+    """A parameter file the nodes would refuse: the message names the file and the parameter."""
+
+
+def node_parameters(path: str, node: str, what: str) -> dict:
+    """The ``ros__parameters`` a params file gives node ``node`` (entries ``/**``, then ``node``, merged).
+
+    Raises ParamsFileError naming the file (and the key) when the file is missing, is not
+    YAML, is not in the params-file form ``<node>: {ros__parameters: {...}}``, or gives the
+    node nothing (ROS would start it with the defaults, silently).
+    """
+    import yaml
+
+    file = Path(path)
+    if not file.is_file():
+        raise ParamsFileError(f"{what} parameter file {path}: no such file")
+    try:
+        doc = yaml.safe_load(file.read_text())
+    except yaml.YAMLError as exc:
+        raise ParamsFileError(f"{what} parameter file {path}: not valid YAML: {exc}".replace("\n", " ")) from None
+    if not isinstance(doc, dict) or not doc:
+        raise ParamsFileError(f"{what} parameter file {path}: expected '{node}: {{ros__parameters: {{...}}}}', "
+                              f"got {type(doc).__name__ if not isinstance(doc, dict) else 'an empty mapping'}")
+    values: dict = {}
+    found = False
+    for key in ("/**", node, f"/{node}"):
+        if key not in doc:
+            continue
+        body = doc[key]
+        if not isinstance(body, dict) or not isinstance(body.get("ros__parameters"), dict):
+            raise ParamsFileError(f"{what} parameter file {path}: parameter '{key}.ros__parameters': "
+                                  "must be a mapping of parameters")
+        values.update(body["ros__parameters"])
+        found = True
+    if not found:
+        raise ParamsFileError(f"{what} parameter file {path}: no 'ros__parameters' for node '{node}' "
+                              f"(top-level keys: {', '.join(map(str, doc))}); ROS would start the node "
+                              "with its defaults")
+    return values
+
+
+def check_params_files(ilc_yaml: str, plant_yaml: str) -> tuple[int, str]:
+    """Check both parameter files as the nodes would; returns (the plant's samples per trial p + 1,
+    the ILC's model_file)."""
+    from ilc_qp_ros_msgs_py import ILC_NODE_NAME, PLANT_NODE_NAME
+    from ilc_qp_ros.design import build_design
+    from ilc_qp_ros.settings import IlcSettings, SettingsError
+    from sim_plant.params import ParameterError, PlantParams
+
+    plant_values = node_parameters(plant_yaml, PLANT_NODE_NAME, "plant")
+    try:
+        plant = PlantParams.from_dict(plant_values)
+    except ParameterError as exc:
+        raise ParamsFileError(f"plant parameter file {plant_yaml}: {exc}") from None
+    ilc_values = node_parameters(ilc_yaml, ILC_NODE_NAME, "ILC")
+    try:
+        settings = IlcSettings.from_mapping(ilc_values)
+        build_design(settings, search=(Path(config("ilc_qp_ros", f"{SCENARIOS[0]}.yaml")).parent,))
+    except SettingsError as exc:
+        raise ParamsFileError(f"ILC parameter file {ilc_yaml}: {exc}") from None
+    except ValueError as exc:  # a law or model error that names no parameter
+        raise ParamsFileError(f"ILC parameter file {ilc_yaml}: the design cannot be built: {exc}") from None
+    return plant.p + 1, settings.model_file
 
 
 class Monitor:
@@ -124,27 +197,29 @@ def check_bag(bag: Path, trials: int, samples: int) -> list[str]:
 
 
 def run(scenario: str, trials: int, timeout_s: float, out_root: Path, plant_params: str | None,
-        extra_ilc_args: list[str]) -> int:
+        extra_ilc_args: list[str], ilc_params: str | None = None) -> int:
     import shutil
 
     import rclpy
-    import yaml
 
     from ilc_qp_ros_msgs_py import JOINT_STATES_TOPIC
 
+    ilc_yaml = str(Path(ilc_params).resolve()) if ilc_params else config("ilc_qp_ros", f"{scenario}.yaml")
+    plant_yaml = str(Path(plant_params).resolve()) if plant_params else config("sim_plant", "default.yaml")
+    try:
+        samples, model_file = check_params_files(ilc_yaml, plant_yaml)
+    except ParamsFileError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    if plant_params and not model_file:
+        print(f"note: the ILC's model_file is '' (the reference scenario's model), the plant runs {plant_yaml}; "
+              "set model_file in the ILC file to model that plant")
     out = out_root / scenario
     if out.exists():
         shutil.rmtree(out)
     out.mkdir(parents=True)
     logs = out / "logs"
     logs.mkdir()
-    ilc_yaml = config("ilc_qp_ros", f"{scenario}.yaml")
-    plant_yaml = plant_params or config("sim_plant", "default.yaml")
-    from ilc_qp_ros_msgs_py.fields import unwrap_params_file
-
-    plant_values = unwrap_params_file(yaml.safe_load(Path(plant_yaml).read_text()), lambda k, why: SystemExit(
-        f"{plant_yaml}: {k}: {why}"))
-    samples = int(plant_values.get("p", 100)) + 1
     commands = {
         "trial_recorder": executable("ilc_qp_ros", "trial_recorder") + ["--output", str(out)],
         "sim_plant_node": executable("sim_plant", "sim_plant_node")
@@ -218,11 +293,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--trials", type=int, default=15, help="trials to run (default 15)")
     ap.add_argument("--timeout", type=float, default=180.0, help="seconds before giving up (default 180)")
     ap.add_argument("--out", type=Path, default=REPO / "bags", help="output root (default bags/)")
-    ap.add_argument("--plant-params", default=None, help="plant YAML (default sim_plant's default.yaml)")
+    ap.add_argument("--plant-params", default=None, help="plant params file (default sim_plant's default.yaml)")
+    ap.add_argument("--ilc-params", default=None, help="ILC params file (default the scenario's, "
+                                                       "ilc_qp_ros/config/<scenario>.yaml)")
     ap.add_argument("--ilc-arg", action="append", default=[], help="extra -p NAME:=VALUE for ilc_node")
     a = ap.parse_args(argv)
     extra = [x for kv in a.ilc_arg for x in ("-p", kv)]
-    return run(a.scenario, a.trials, a.timeout, a.out, a.plant_params, extra)
+    return run(a.scenario, a.trials, a.timeout, a.out, a.plant_params, extra, a.ilc_params)
 
 
 if __name__ == "__main__":

@@ -5,17 +5,17 @@
 # YAML 1.1 reads 1e-4 as a string.
 ilc:
   ros__parameters:
-    model_file: ""            # plant-format YAML; "" = the reference scenario (DESIGN.md section 4)
+    model_file: ""            # plant-format YAML; "" = the reference scenario (sim_plant/config/default.yaml)
     law: isometry
-    form: one_qp              # one_qp, or sequential (Sec. VI: one small QP per time step)
+    form: one_qp              # one_qp; sequential or sequential_checked (Sec. VI: one small QP per time step)
     gain: 0.0                 # phi; 0 = 1/sigma_max(P_D)
     constrained: true
-    s: 1.0e-4                 # R = s I (Eq. 14)
-    deletion: every_other     # keep y(2), y(4), ..., y(p) (Sec. II.D: sampled zero near -3.31)
+    deletion: every_other     # keep y(2), y(4), ..., y(p) (Sec. II.D; this scenario's sampled zero: -3.31)
     solver: auto
     max_trials: 0             # 0 = learn until stopped
     record_timeout: 0.0
     trajectory:
-      kind: optimal_rotation  # Sec. VII: rotate as far as possible in 1 s, torque within +/-115 N m
+      kind: optimal_rotation  # Sec. VII: rotate as far as possible in 1 s, torque within +/-115 N m;
+                              # smoothing penalises torque changes: the torque ramps 0 -> limit over 12 samples
       smoothing: 1.3e-4
       peak_torque: 0.0        # 0 = as designed (rides the limit)

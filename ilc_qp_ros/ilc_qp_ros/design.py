@@ -3,7 +3,7 @@
 ``build_design`` runs once at start-up: it reads the model of the loop (a plant-format
 YAML), builds the closed loop and lifts it (``core.models``, ``core.lifting``), makes the
 desired trajectory (``core.trajectory``), the law (``core.laws``) and the learner
-(``core.learner``), projecting an infeasible first command onto the limits (Fig. 3).
+(``core.learner``), adjusting an infeasible first command to the limits (Fig. 3, ``initial_command``).
 ``plausibility`` gives the bounds beyond which a trial record is refused.
 ``build_supervisor`` makes the design's ``supervisor.Supervisor`` (stops, divergence,
 stalls, the best reference so far); ``save_state`` / ``load_state`` persist the learning
@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from .core.laws import (ContractionMappingILC, LearningLaw, Limits, PartialIsometryILC, QuadraticCostILC,
+from .core.laws import (ContractionMappingILC, LawInputError, LearningLaw, Limits, PartialIsometryILC, QuadraticCostILC,
                         SparseQuadraticCostILC)
 from .core.learner import IterativeLearner
 from .core.lifting import LiftedModel, lift
@@ -37,7 +37,7 @@ from .supervisor import Supervisor
 #: trajectory.kind optimal_rotation builds dense (p, 3, p) matrices: refused above this p.
 OPTIMAL_ROTATION_MAX_P = 2000
 
-#: The reference scenario (DESIGN.md section 4) where the model file says nothing.
+#: The reference scenario (sim_plant's defaults) where the model file says nothing.
 MODEL_DEFAULTS: dict[str, Any] = {**REFERENCE_PARAMS, "p": 100, "u_max": 115.0, "u_min": -115.0}
 
 
@@ -171,7 +171,12 @@ def build_design(settings: IlcSettings, search: tuple[Path, ...] = ()) -> Design
                 smax = float(np.linalg.norm(P_D, 2))
                 phi = 1.0 / smax**2 if settings.law == "contraction" else 1.0 / smax
             law = cls(model, phi=phi, form=settings.form, solver=solver, **common)
-        learner = IterativeLearner(law, y_desired, dt=float(params["T"]))
+        try:
+            learner = IterativeLearner(law, y_desired, dt=float(params["T"]), initial_command=settings.initial_command)
+        except LawInputError as exc:
+            if settings.initial_command != "paper":
+                raise
+            raise SettingsError("initial_command", f"paper: {exc}") from None
     notes += [str(w.message) for w in caught]
     h = hashlib.sha256()
     if formulation == "sparse":  # no dense P: the loop's matrices, x(0), p and y* determine the lifting

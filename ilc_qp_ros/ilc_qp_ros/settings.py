@@ -24,6 +24,7 @@ import yaml
 
 from ilc_qp_ros_msgs_py.fields import FieldSpec, check_value, flatten, param, ros_name, specs_of, unwrap_params_file
 
+from .core.laws import FORMS, INITIAL_COMMANDS
 from .core.qp import DEFAULT_SOLVER, solver_names
 from .supervisor import DEFAULT_RTOL, DEFAULT_STALL_TRIALS
 
@@ -37,6 +38,8 @@ CONDENSED_MAX_P = 2000
 TRAJECTORY_KINDS = ("optimal_rotation", "min_jerk", "file")
 TORQUE_BASES = ("model", "measured")
 _BIG = 1e12
+#: Default weight s of R = sI (README, "Choices made, and why"; tests/test_defaults.py).
+DEFAULT_S = 1e-6
 
 
 class SettingsError(ValueError):
@@ -70,13 +73,17 @@ class IlcSettings:
     model_file: str = _s("", "plant-format YAML with the ILC's model of the loop; '' = the reference scenario")
     law: str = _s("quadratic_cost", "learning law: quadratic_cost (Eqs. 11, 28-29), contraction (Eq. 43), isometry (Eq. 44)", LAWS)
     constrained: bool = _b(True, "respect the actuator limits (QP); false reproduces the paper's unconstrained baseline and may overdrive the actuator")
-    s: float = _f(1e-4, "quadratic-cost weight on the step, R = s I (Eq. 14), rad^2 per rad^2", 0.0, 1e6)
+    s: float = _f(DEFAULT_S, "quadratic-cost weight on the step, R = s I (Eq. 14), rad^2 per rad^2; the default is "
+                  "about sigma_min(P_D)^2 of the reference scenario (1.14e-6): its slowest direction then learns by "
+                  "a factor 0.47 a trial; smaller s learns faster but makes H = sI + P_D'P_D worse conditioned "
+                  "(README, Choices)", 0.0, 1e6)
     q_weight: float = _f(1.0, "weight on the kept errors, Q = q_weight I (Eq. 10)", 1e-12, 1e12)
     deletion: str = _s("every_other", "error deletion (Sec. II.D): every_other keeps y(2), y(4), ..., y(p); none keeps all", DELETIONS)
-    form: str = _s("one_qp", "contraction/isometry with limits: one_qp (the unconstrained step projected onto the limits) or sequential (Sec. VI: p one-variable QPs in time order)", ("one_qp", "sequential"))
-    gain: float = _f(0.0, "learning gain phi of contraction/isometry (Eqs. 43-44); 0 = automatic (1/sigma_max^2, or 1)", 0.0, 1e6)
+    form: str = _s(FORMS[0], "contraction/isometry with limits: one_qp (the unconstrained step projected onto the limits in one QP), sequential (Sec. VI: p one-variable QPs in time order, each keeping every later sample no worse than now: safe, slow while the torque rides a limit) or sequential_checked (the one-variable QPs keeping only the current sample's limit, a step kept only when the model predicts every limit held and no growth of the kept error, else the sequential step)", FORMS)
+    gain: float = _f(0.0, "learning gain phi of contraction/isometry (Eqs. 43-44); 0 = automatic: 1/sigma_max(P_D)^2 for contraction, 1/sigma_max(P_D) for isometry (half of each law's contraction bound)", 0.0, 1e6)
     u_max: float = _f(math.nan, "upper actuator limit, N m; NaN = u_max of the model file")
     u_min: float = _f(math.nan, "lower actuator limit, N m; NaN = u_min of the model file")
+    initial_command: str = _s(INITIAL_COMMANDS[0], "how an infeasible first command (the desired trajectory) is made feasible (Fig. 3): closest = the reference nearest to it in the 2-norm whose predicted torque meets the limits (one QP); paper = its predicted torque clipped to the limits and the command producing that torque (Eq. 31 solved for the command, Sec. VII; no rate limits)", INITIAL_COMMANDS)
     step_bound: float = _f(0.0, "bound on |change of the reference| per trial, rad; 0 = none ('for technical reasons', Sec. VII)", 0.0, 1e6)
     rate_limit: float = _f(0.0, "limit on |rate of change of the actuator torque|, N m/s; 0 = none", 0.0, 1e9)
     max_trials: int = _i(0, "stop learning after this many trials; 0 = never", 0, runtime=True)

@@ -13,7 +13,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from .laws import FeasibleReference, LawInputError, LearningLaw, UpdateResult, check_vector
+from .laws import (DEFAULT_VIOLATION_RTOL, INITIAL_COMMANDS, FeasibleReference, LawInputError, LearningLaw, UpdateResult, check_vector,
+                   clipped_torque_reference)
 
 __all__ = ["IterativeLearner"]
 
@@ -30,14 +31,17 @@ class IterativeLearner:
         r_initial: the first reference, (p*m,). Default: the desired output history itself
             (r(k) = y*(k+1), needs m == ny), as the paper does ("one first applies some input
             history, perhaps equal to the desired output history").
-        project_initial: adjust an infeasible initial reference to the closest feasible one
-            (``LearningLaw.project_feasible``, Fig. 3) when the law has limits.
-        dt, z_initial: passed to ``project_feasible`` (rate limits).
+        project_initial: adjust an infeasible initial reference (Fig. 3) when the law has limits.
+        initial_command: how (``laws.INITIAL_COMMANDS``): "closest" (default) = the feasible
+            reference closest to it in the 2-norm (``LearningLaw.project_feasible``, one QP in
+            the law's formulation); "paper" = its torque clipped to the limits and the command
+            producing that torque (``laws.clipped_torque_reference``, Eq. 31; Sec. VII).
+        dt, z_initial: passed to the adjustment (rate limits).
     """
 
     def __init__(self, law: LearningLaw, y_desired: np.ndarray, *, r_initial: np.ndarray | None = None,
-                 project_initial: bool = True, dt: float | None = None,
-                 z_initial: np.ndarray | None = None) -> None:
+                 project_initial: bool = True, initial_command: str = INITIAL_COMMANDS[0],
+                 dt: float | None = None, z_initial: np.ndarray | None = None) -> None:
         self.law = law
         self.model = law.model
         self.deletion = law.deletion
@@ -53,9 +57,16 @@ class IterativeLearner:
         else:
             r0 = check_vector(r_initial, p * m, "r_initial").copy()
         self._r_desired_initial = r0
+        if initial_command not in INITIAL_COMMANDS:
+            raise LawInputError(f"initial_command must be one of {', '.join(INITIAL_COMMANDS)}, got {initial_command!r}")
+        self.initial_command = initial_command
         self.projection: FeasibleReference | None = None
         if project_initial and self.limits is not None and nz > 0:
-            self.projection = law.project_feasible(self.limits, r0, dt=dt, z_initial=z_initial)
+            if initial_command == "paper":
+                self.projection = clipped_torque_reference(self.model, self.limits, r0, dt=dt, z_initial=z_initial,
+                                                           violation_rtol=getattr(law, "violation_rtol", DEFAULT_VIOLATION_RTOL))
+            else:
+                self.projection = law.project_feasible(self.limits, r0, dt=dt, z_initial=z_initial)
             if not self.projection.ok or self.projection.r is None:
                 raise LawInputError(f"no feasible initial reference: {self.projection.message}")
             r0 = self.projection.r

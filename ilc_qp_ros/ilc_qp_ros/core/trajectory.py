@@ -12,10 +12,15 @@ Trajectories are sampled at ``k = 0..p``; the ILC tracks ``q(1..p)``
 
 Kinds:
 
-* :func:`optimal_rotation` -- the optimal-control problem of Section VII (the feasible
-  desired trajectory of the paper's Fig. 2), solved as one QP in ``w(0..p-1)``;
-* :func:`scaled` -- the same shape scaled, e.g. to a torque peak of 140 N m (the
-  infeasible desired trajectory of the paper's Figs. 3-4);
+* :func:`optimal_rotation` -- Section VII's optimal-control problem (maximise the rotation
+  in the given time, from rest, ending with zero velocity and torque; the feasible desired
+  trajectory of the paper's Fig. 2) with this project's penalty on torque changes, which
+  the paper does not have: with the default the torque ramps from 0 to the limit over the
+  first 12 samples and back to 0 over the last 12 (:data:`DEFAULT_SMOOTHING`); solved as
+  one QP in ``w(0..p-1)``;
+* :func:`scaled` -- the same shape scaled, e.g. to a torque peak of 140 N m (the paper's
+  Figs. 3-4 use an infeasible trajectory "similar in shape" that "would require a maximum
+  torque of about 140");
 * :func:`min_jerk` -- a smooth point-to-point move; :func:`from_file` -- samples from a
   CSV or NPY file; :func:`from_config` -- any of these from a YAML-able dict.
 """
@@ -50,12 +55,16 @@ __all__ = [
 ]
 
 DEFAULT_SMOOTHING: float = 1.3e-4
-"""Default torque-change penalty of :func:`optimal_rotation`, rad/(N m)^2.
+"""Default torque-change penalty of :func:`optimal_rotation`, rad/(N m)^2 (this project's;
+the paper's Section VII problem has none and states no numbers).
 
-With the reference scenario (I = 10, b = 1, tau = 0.02, T = 0.01, p = 100,
+With this project's reference scenario (I = 10, b = 1, tau = 0.02, T = 0.01, p = 100,
 u_max = 115 N m) it gives a rotation of 2.353 rad with the sample torque within 0.5 %
 of the limit at 38 of the 100 samples (36 of them exactly at the limit, in two plateaus:
-+115 N m over samples 12-30, -115 N m over samples 72-88)."""
++115 N m over samples 12-30, -115 N m over samples 72-88). The torque ramps from 0 to the
+limit over samples 0-12 (114.4 N m at sample 11) and back to 0 over samples 88-100.
+Without the penalty (0) the optimum is bang-bang: the torque at the limit from sample 1
+on, switching sign in one sample, a rotation of 2.816 rad."""
 
 AT_LIMIT_REL_TOL: float = 0.005
 """A sample torque counts as "at the limit" when ``|u(k)| >= (1 - AT_LIMIT_REL_TOL) u_max``."""
@@ -222,7 +231,8 @@ class DesiredTrajectory:
     def ideal_reference(self, Kp: float, Kv: float) -> np.ndarray:
         """Reference r(0..p-1), rad, shape (p,), that reproduces this trajectory exactly.
 
-        Inverts the reference controller (the paper's Fig. 1),
+        Inverts this project's reference controller (proportional control with rate
+        feedback, the structure of the paper's Fig. 1),
         ``w(k) = Kp (r(k) - f(k))``, ``f(k) = q(k) + Kv (q(k) - q(k-1)) / T`` with
         ``q(-1) = q(0)``:  ``r(k) = w(k) / Kp + f(k)``.  Since every w sequence is then
         reachable by the closed loop, the trajectory is feasible for it.
@@ -278,13 +288,18 @@ def optimal_rotation(
     smoothing: float = DEFAULT_SMOOTHING,
     margin: float = 0.0,
 ) -> DesiredTrajectory:
-    """The optimal-control problem of Section VII (feasible desired trajectory, Fig. 2).
+    """Section VII's optimal-control problem with a torque-change penalty (feasible desired trajectory, Fig. 2).
 
     Over w(0..p-1) (N m), from rest ``x(0) = [0, 0, 0]`` and with the model of Eq. (46)
     plus the actuator lag (:func:`~ilc_qp_ros.core.models.link_plant`)::
 
         maximise   q(p) - smoothing * sum_{k=0}^{p-1} (u(k+1) - u(k))^2
         subject to qd(p) = 0,  u(p) = 0,  |u(k)| <= u_max - margin,  k = 1..p
+
+    The paper's problem is the one with smoothing = 0 ("maximizing rotation angle in a
+    given time, fixing initial angle, velocity and torque, and final velocity and torque
+    to zero"); its optimum is bang-bang. The penalty is this project's: it makes the
+    torque ramp in and out (:data:`DEFAULT_SMOOTHING`) instead of jumping to the limit.
 
     Every sampled quantity is linear in w (the lifted state map, Eq. 5), so this is a convex
     QP with a positive-definite Hessian (unique optimum).  It is solved with Clarabel
@@ -360,8 +375,9 @@ def scaled(traj: DesiredTrajectory, factor: float) -> DesiredTrajectory:
     """The same shape times ``factor`` (q, qd, u, w all scaled; the model is linear and
     starts from zero, so the scaled w still generates the scaled q exactly).
 
-    With factor = 140/115 the optimal rotation's torque peaks at 140 N m: the infeasible
-    desired trajectory of the paper's Figs. 3-4.  info["scale"] accumulates the factor.
+    With factor = 140/115 the optimal rotation's torque peaks at 140 N m: this project's
+    infeasible desired trajectory for the paper's Figs. 3-4 (the paper's is "similar in
+    shape" and "would require a maximum torque of about 140").  info["scale"] accumulates the factor.
     """
     factor = _finite("factor", factor)
 

@@ -1,8 +1,22 @@
-"""Feasibility of a reference: the closest reference whose predicted torque meets the limits (Fig. 3).
+"""Feasibility of a first reference: two ways of adjusting an infeasible initial command (Fig. 3).
 
 An infeasible initial command (e.g. the desired trajectory of Fig. 3, whose torque exceeds
-the limit) is adjusted before learning starts. This is the condensed formulation's
-projection; the sparse law has its own (``SparseQuadraticCostILC.project_feasible``).
+the limit) is adjusted before learning starts (``learner.IterativeLearner``,
+``initial_command``):
+
+* ``clipped_torque_reference`` -- the paper's (Sec. VII, Fig. 3): the torque the command
+  would produce is clipped to the limits, and "using equation (31), the adjusted command
+  producing these torques" is computed: the command -> torque map Pz = Pc(I - Pf P_CL) is
+  causal (lower triangular), so this is one triangular solve (condensed formulation) or one
+  banded solve of the dynamics (sparse formulation).
+* ``project_feasible`` -- this project's: the reference closest to the desired one in the
+  2-norm whose predicted torque meets the limits (one QP). This is the condensed
+  formulation's projection; the sparse law has its own
+  (``SparseQuadraticCostILC.project_feasible``).
+
+On this project's infeasible scenario (torque 140 N m wanted, +/-115 N m allowed) the
+paper's way changes the command by 0.171 rad RMS, the closest one by 0.022 rad; learning
+from either settles at the same floor (``tests/test_initial_command.py``).
 """
 
 from __future__ import annotations
@@ -10,13 +24,19 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
+import scipy.linalg as sla
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
 
 from ..qp import DEFAULT_SOLVER, QPSolver, make_solver
 from .constraints import ConstraintSet, Limits
 from .interface import FeasibleReference, LawInputError, UpdateStatus, check_vector
 from .safety import DEFAULT_VIOLATION_RTOL
 
-__all__ = ["check_model", "project_feasible"]
+__all__ = ["INITIAL_COMMANDS", "check_model", "clipped_torque_reference", "project_feasible"]
+
+#: How an infeasible first command is adjusted (``learner.IterativeLearner``): the first is the default.
+INITIAL_COMMANDS = ("closest", "paper")
 
 
 def check_model(model: Any) -> tuple[int, int, int, int]:
@@ -76,3 +96,79 @@ def project_feasible(model: Any, limits: Limits, r_desired: np.ndarray, *, dt: f
                                  f"projected reference still breaks a limit by {viol:.2e} (relative)", res)
     return FeasibleReference(True, UpdateStatus.OK, r, z_free + Pz @ r, True, desired_viol, viol,
                              f"adjusted: desired reference broke a limit by {desired_viol:.3g} (relative)", res)
+
+
+def clipped_torque_reference(model: Any, limits: Limits, r_desired: np.ndarray, *, dt: float | None = None,
+                             z_initial: np.ndarray | None = None,
+                             violation_rtol: float = DEFAULT_VIOLATION_RTOL) -> FeasibleReference:
+    """The paper's adjusted initial command (Sec. VII, Fig. 3): clip the torque, solve Eq. (31) for r.
+
+    z_d = Pz r_desired + z_free is the torque r_desired would produce; z_c = z_d clipped to
+    [lower, upper] sample by sample; r solves Pz r = z_c - z_free. Pz is square and lower
+    (block) triangular with nonsingular diagonal blocks when the constrained signals are as
+    many as the reference channels (nz = m) and respond to r(k) at their first sample, as
+    the actuator torque of every loop of Sec. V does. If r_desired is feasible it is
+    returned unchanged. Rate limits are not what the paper clips: a result that breaks one
+    is returned with ok=False (use ``project_feasible``). ``limits.step_bound`` does not
+    apply to an absolute reference.
+
+    Model: a ``lifting.LiftedModel`` (dense Pz: a triangular solve) or a
+    ``sparse.SparseLiftedModel`` (the banded dynamics and the torque rows as one square
+    sparse system). Shapes: r_desired (p*m,).
+    """
+    p, m, nz = int(model.p), int(model.m), int(model.nz)
+    if not isinstance(limits, Limits):
+        raise LawInputError(f"clipped_torque_reference: limits must be a Limits, got {type(limits).__name__}")
+    if nz != m:
+        raise LawInputError(f"clipped_torque_reference: needs as many constrained signals as reference channels "
+                            f"(Pz square), got nz = {nz}, m = {m}")
+    r_d = check_vector(r_desired, p * m, "r_desired")
+    z_free = check_vector(model.z_free, p * nz, "model.z_free")
+    dt = dt if dt is not None else getattr(model, "dt", None)
+    # the rows act on z itself (identity): the same limit and rate rows as the laws', for any formulation
+    cons = ConstraintSet(sp.identity(p * nz, format="csr"), p, nz, m, limits, dt=dt, z_initial=z_initial,
+                         include_step=False)
+    zeros = np.zeros(cons.n_rows)
+
+    def violation(z: np.ndarray) -> float:
+        return float(np.max(cons.violation(zeros, *cons.bounds(z)), initial=0.0))
+
+    z_d = model.predict(r_d)[1]
+    desired_viol = violation(z_d)
+    if desired_viol <= violation_rtol:
+        return FeasibleReference(True, UpdateStatus.OK, r_d.copy(), z_d, False, desired_viol, desired_viol,
+                                 "desired reference is feasible")
+    lo, up = (b[cons.blocks["limit"]] for b in cons.bounds(np.zeros(p * nz)))
+    rhs = np.clip(z_d, lo, up) - z_free
+    try:
+        r = _solve_torque_map(model, rhs)
+    except (np.linalg.LinAlgError, ValueError, RuntimeError) as exc:
+        return FeasibleReference(False, UpdateStatus.SOLVER_FAILED, None, None, True, desired_viol, float("nan"),
+                                 f"the command -> torque map cannot be solved for the command: {exc}")
+    z = model.predict(r)[1]
+    viol = violation(z)
+    if not np.all(np.isfinite(r)) or viol > violation_rtol:
+        return FeasibleReference(False, UpdateStatus.LIMIT_VIOLATION, None, None, True, desired_viol, viol,
+                                 f"the command producing the clipped torque still breaks a limit by {viol:.2e} "
+                                 "(relative; a rate limit is not clipped): use the closest feasible reference")
+    return FeasibleReference(True, UpdateStatus.OK, r, z, True, desired_viol, viol,
+                             f"adjusted: the torque, {desired_viol:.3g} (relative) past a limit, clipped to the "
+                             "limits and the command producing it solved for (Eq. 31)")
+
+
+def _solve_torque_map(model: Any, rhs: np.ndarray) -> np.ndarray:
+    """r with Pz r = rhs: a triangular solve (dense, lower triangular Pz), a block-triangular LU
+    (dense MIMO), or one sparse solve of [dynamics; torque rows] [r; states] = [0; rhs]."""
+    if hasattr(model, "E_dyn"):
+        M = sp.vstack([model.E_dyn, model.S_z], format="csc")
+        if M.shape[0] != M.shape[1]:
+            raise ValueError(f"the dynamics and torque rows form a {M.shape} system, not a square one")
+        b = np.concatenate([np.zeros(model.E_dyn.shape[0]), rhs])
+        return np.asarray(spla.spsolve(M, b), dtype=float)[: model.p * model.m]
+    Pz = np.asarray(model.Pz, dtype=float)
+    if not np.any(np.triu(Pz, 1)):
+        if not np.all(np.diag(Pz) != 0):
+            raise np.linalg.LinAlgError("Pz has a zero on its diagonal: the torque does not respond to r(k) "
+                                        "at its first sample")
+        return sla.solve_triangular(Pz, rhs, lower=True, check_finite=False)
+    return sla.solve(Pz, rhs, check_finite=False)

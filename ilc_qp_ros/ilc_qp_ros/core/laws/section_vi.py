@@ -1,14 +1,20 @@
 """The Section VI laws with limits: contraction mapping (Eq. 43) and partial isometry (Eq. 44).
 
-Steepest-descent-type laws delta = phi L e_D, with the limits imposed either by p small QPs
-in time order (``form="sequential"``, the paper's) or by one projection QP
-(``form="one_qp"``); see :class:`SequentialLaw`.
+Steepest-descent-type laws delta = phi L e_D. Section VI of the paper imposes the limits by
+"multiple QP problems for each iteration": one QP per time step k, in time order, each
+starting from the result of the previous ones, its cost a function of the one variable
+delta_k. The paper does not say which constraints each of these small QPs carries; two
+readings are implemented (``form="sequential"`` and the core-only ``path_feasible=False``),
+a third form keeps the fast one's step when the model says it is safe
+(``form="sequential_checked"``), and ``form="one_qp"`` (this project's, not the paper's)
+projects the unconstrained step onto the limits in one QP. See :class:`SequentialLaw`.
 """
 
 from __future__ import annotations
 
 import time
 import warnings
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -21,51 +27,80 @@ from .feasibility import check_model
 from .interface import LawInputError, UpdateResult, UpdateStatus, check_vector, resolve_deletion
 from .safety import DEFAULT_SHRINK_MAX, DEFAULT_VIOLATION_RTOL
 
-__all__ = ["ContractionMappingILC", "PartialIsometryILC", "SequentialLaw"]
+__all__ = ["FORMS", "ContractionMappingILC", "PartialIsometryILC", "SequentialLaw"]
+
+#: The ways of imposing the limits (``SequentialLaw``); the first is the default, as in the node.
+FORMS = ("one_qp", "sequential", "sequential_checked")
+
+
+@dataclass
+class _Pass:
+    """One pass of p one-variable QPs: the step, or the refusal that ended it."""
+
+    delta: np.ndarray | None
+    message: str
+    refusal: UpdateResult | None = None
 
 
 class SequentialLaw(CondensedLaw):
-    """Steepest-descent-type laws delta = phi L e_D with limits by p small QPs (Section VI).
+    """Steepest-descent-type laws delta = phi L e_D with limits (Section VI).
 
     Unconstrained, the step is the target t = phi * L e_D (Eq. 43: L = P_D'; Eq. 44:
-    L = V U'). With limits, ``form="sequential"`` (the paper's) solves one small QP per time
-    step k = 0..p-1, in order, each starting from the result of the previous ones:
+    L = V U'). With limits, the sequential forms solve one small QP per time step
+    k = 0..p-1, in order, each starting from the result of the previous ones:
 
         minimise 1/2 |delta_k - t_k|^2 over delta_k (the m entries of time step k),
         the earlier entries fixed at their new values, the later ones still 0.
 
     For m = 1 this QP has one variable, and each constraint row i with a nonzero entry
     c_i = A[i, k] bounds it to an interval; the exact solution is t_k clipped to the
-    intersection of the intervals (``_interval``). Which rows take part:
+    intersection of the intervals (``_interval``). Which rows take part is what the paper
+    leaves open:
 
       * always: the rows whose last nonzero entry is in column k. For the lower-triangular
         Pz these are the rows of sample k+1 -- the rows where column k has its first
         nonzero entry -- plus the rate row of sample k+1 and the step bound of delta_k. No
         later entry of delta changes them, so enforcing them exactly here makes every row
         hold at the end, whether or not the current trial was feasible.
-      * with ``path_feasible=True`` (the default, and the literal reading of Section VI: the
-        one-variable QP carries every constraint its variable appears in, the other
-        entries at their current values) also the later rows in which column k appears, as
-        "no worse than now": a row the current partial update satisfies must stay
-        satisfied, one it violates may not get worse (if that empties the interval, only
-        the first kind is used). Then, from a feasible trial, every partial update is
-        feasible and each delta_k lies between 0 and t_k, so delta = D t with D diagonal in
-        [0, 1]: a descent direction for |e_D|^2, which decreases whenever
-        phi < 2 / sigma_max(P_D)^2 (Eq. 43; for Eq. 44 with phi < 1 / sigma_max(P_D) the
-        same argument bounds |P D t|). The price: slow learning while the trajectory rides
-        a limit (reference loop: 0.94 of the initial error after 30 trials).
-      * ``path_feasible=False`` enforces only the final rows. On the reference loop it
-        learns as fast as the one-QP form (1e-3 after 30 trials), but it is unsafe in
-        general: keeping sample k+1 at a limit makes delta_{k+1} undo delta_k's effect on
-        the later samples, i.e. it inverts the r -> z dynamics along an active stretch, and
-        when those have a zero outside the unit circle the step grows exponentially along
-        the trial (seen on random systems). If its final rows conflict (e.g. a step bound
-        against a limit that earlier entries pushed out) the pass is redone path-feasibly.
+      * the cautious reading (``form="sequential"``, ``path_feasible=True``, the default):
+        also every later row in which column k appears, as "no worse than now": a row the
+        current partial update satisfies must stay satisfied, one it violates may not get
+        worse (if that empties the interval, only the first kind is used). Then, from a
+        feasible trial, every partial update is feasible and each delta_k lies between 0
+        and t_k, so delta = D t with D diagonal in [0, 1]: for Eq. 43 a descent direction
+        for |e_D|^2, which decreases whenever phi < 2 / sigma_max(P_D)^2. The price: on
+        the torque map every column has entries of both signs, so while the trajectory
+        rides a limit any single-sample step pushes some later limited sample outward and
+        is clipped to (nearly) zero. This project's reference scenario: 0.94 of the
+        initial kept error after 30 trials. For Eq. 44, D t need not be a descent
+        direction: on random systems the kept error grew in some trials.
+      * the current-sample reading (``path_feasible=False``, core only): only the rows
+        above. On this project's reference scenario it learns as fast as ``one_qp``
+        (kept error 9.5e-4 of ... after 30 trials, ``tests/test_section_vi.py``), but it is
+        unsafe in general: keeping sample k+1 at a limit makes delta_{k+1} undo delta_k's
+        effect on the later samples, i.e. it inverts the r -> z dynamics along an active
+        stretch, and the step can grow along the trial; on random stable systems the error
+        grows and diverges (numbers in ``tests/test_section_vi.py``). If its rows of one
+        time step conflict (a step bound against a limit that earlier entries pushed out)
+        the pass is redone cautiously.
+      * ``form="sequential_checked"`` (this project's): the current-sample pass's step is
+        kept when the model predicts that it keeps every limit (the safety check, as for
+        every law) and does not increase the kept error, |e_D - P_D delta| <= |e_D|;
+        otherwise the cautious pass's step, shortened by an exact line search on the same
+        prediction (alpha = e_D'P_D delta / |P_D delta|^2 clipped to [0, 1]) when it
+        would increase it, and only when the shortened step still keeps every limit (it
+        does from a feasible trial: z_j + alpha dz lies between two feasible points). So
+        on the exact model the kept error never grows and no limit is broken, and where
+        the fast step is safe (this project's reference scenario) it learns as fast.
+        Checking each one-variable step of the fast pass against the later samples'
+        limits instead, falling back to the cautious value when it fails, gives the
+        cautious step exactly: the fast value t_k clipped to the interval of sample k+1,
+        when it lies in the later rows' interval too, is t_k clipped to the intersection.
 
     For m > 1 the same rows define an m-variable QP per time step, solved by the QP backend.
 
     ``form="one_qp"`` instead projects t onto the whole feasible set in one QP
-    (minimise 1/2 |delta - t|^2 subject to all rows). Both equal t when no limit is active.
+    (minimise 1/2 |delta - t|^2 subject to all rows). All forms equal t when no limit is active.
     """
 
     law_name = "SequentialLaw"
@@ -79,8 +114,11 @@ class SequentialLaw(CondensedLaw):
         phi = float(phi)
         if not np.isfinite(phi) or phi <= 0:
             raise LawInputError(f"{self.law_name}: phi must be positive and finite, got {phi}")
-        if form not in ("sequential", "one_qp"):
-            raise LawInputError(f"{self.law_name}: form must be 'sequential' or 'one_qp', got {form!r}")
+        if form not in FORMS:
+            raise LawInputError(f"{self.law_name}: form must be one of {', '.join(FORMS)}, got {form!r}")
+        if not path_feasible and form != "sequential":
+            raise LawInputError(f"{self.law_name}: path_feasible=False is a reading of form 'sequential', "
+                                f"got form {form!r}")
         self.phi = phi
         self.L = L
         self.form = form
@@ -129,30 +167,75 @@ class SequentialLaw(CondensedLaw):
                 return self._refused_qp(res, t0)
             return self._finalise(res.x, z, t0, iterations=res.iterations, qp=res, bounds=(l, u),
                                   message=f"one QP {res.status}", resolve=lambda l2, u2: one.solve(-t, l2, u2))
-        out = self._sequential(t, z, l, u, t0, self.path_feasible)
-        if not out.ok and out.status == UpdateStatus.INFEASIBLE and not self.path_feasible:
+        if self.form == "sequential_checked":
+            return self._checked(e, t, z, l, u, t0)
+        out = self._pass(t, l, u, self.path_feasible)
+        if out.delta is None and not self.path_feasible:
             # The final rows of one time step can conflict (e.g. a step bound against a limit
             # that earlier entries pushed out); the path-feasible pass never gets stuck from
             # a feasible trial, so try it before giving up.
-            retry = self._sequential(t, z, l, u, t0, True)
-            retry.message = f"{retry.message}; path-feasible pass after: {out.message}"
-            return retry
-        return out
+            first = out
+            out = self._pass(t, l, u, True)
+            out.message = f"{out.message}; path-feasible pass after: {first.message}"
+        return self._result(out, z, l, u, t0, self.p)
 
-    def _sequential(self, t: np.ndarray, z: np.ndarray | None, l: np.ndarray, u: np.ndarray,
-                    t0: float, path_feasible: bool) -> UpdateResult:
+    def _result(self, out: _Pass, z: np.ndarray | None, l: np.ndarray, u: np.ndarray, t0: float,
+                iterations: int) -> UpdateResult:
+        if out.delta is None:
+            assert out.refusal is not None
+            out.refusal.message = out.message
+            out.refusal.solve_time_s = time.perf_counter() - t0
+            return out.refusal
+        return self._finalise(out.delta, z, t0, iterations=iterations, bounds=(l, u), message=out.message)
+
+    def _checked(self, e: np.ndarray, t: np.ndarray, z: np.ndarray | None, l: np.ndarray, u: np.ndarray,
+                 t0: float) -> UpdateResult:
+        """``form="sequential_checked"``: the fast pass's step if the model says it is safe, else the cautious one."""
+        cons = self.constraints
+        assert cons is not None
+        e_D = self.deletion.apply(e)
+        now = float(np.linalg.norm(e_D))
+        fast = self._pass(t, l, u, False)
+        why = fast.message
+        if fast.delta is not None:
+            viol = float(np.max(cons.violation(cons.A @ fast.delta, l, u), initial=0.0))
+            after = float(np.linalg.norm(e_D - self.P_D @ fast.delta))
+            if viol <= self.violation_rtol and after <= now:
+                fast.message = (f"{fast.message}; fast pass kept (predicted kept error {after:.3g}, "
+                                f"now {now:.3g})")
+                return self._result(fast, z, l, u, t0, self.p)
+            why = (f"breaks a limit by {viol:.1e} (relative)" if viol > self.violation_rtol else
+                   f"would raise the kept error from {now:.3g} to {after:.3g} (model)")
+        safe = self._pass(t, l, u, True)
+        if safe.delta is not None:
+            d = safe.delta
+            Pd = self.P_D @ d
+            after = float(np.linalg.norm(e_D - Pd))
+            note = ""
+            if after > now:
+                alpha = float(np.clip(e_D @ Pd / (Pd @ Pd), 0.0, 1.0)) if Pd @ Pd > 0 else 0.0
+                short = alpha * d
+                if float(np.max(cons.violation(cons.A @ short, l, u), initial=0.0)) <= self.violation_rtol:
+                    safe.delta = short
+                    note = f"; shortened by alpha = {alpha:.6g} (exact line search on the predicted kept error)"
+            safe.message = f"{safe.message}{note}; fast pass not kept: {why}"
+        return self._result(safe, z, l, u, t0, 2 * self.p)
+
+    def _pass(self, t: np.ndarray, l: np.ndarray, u: np.ndarray, path_feasible: bool) -> _Pass:
+        """p one-variable (m-variable) QPs in time order (class docstring); the step or the refusal."""
         cons = self.constraints
         assert cons is not None
         A = cons.A_dense
         scale = cons.scale
         tol = self.violation_rtol * scale
+        t0 = time.perf_counter()
         if self._empty_rows.size:
             bad = self._empty_rows[(l[self._empty_rows] > tol[self._empty_rows]) |
                                    (u[self._empty_rows] < -tol[self._empty_rows])]
             if bad.size:
-                return UpdateResult.refused(UpdateStatus.INFEASIBLE,
-                                            f"{bad.size} constraint rows are violated and no reference entry affects "
-                                            f"them (first: row {int(bad[0])})", t0)
+                msg = (f"{bad.size} constraint rows are violated and no reference entry affects them "
+                       f"(first: row {int(bad[0])})")
+                return _Pass(None, msg, UpdateResult.refused(UpdateStatus.INFEASIBLE, msg, t0))
         m = self.m
         delta = np.zeros(self.n_var)
         Ax = np.zeros(cons.n_rows)
@@ -176,9 +259,9 @@ class SequentialLaw(CondensedLaw):
                 if lo > hi:
                     gap = (lo - hi) * np.max(np.abs(c[final]), initial=0.0) / np.max(scale[final], initial=1.0)
                     if gap > self.violation_rtol:
-                        return UpdateResult.refused(UpdateStatus.INFEASIBLE,
-                                                    f"time step {k}: the limits of sample {k + 1} cannot be met "
-                                                    f"(empty interval [{lo:.6g}, {hi:.6g}])", t0, iterations=k + 1)
+                        msg = f"time step {k}: the limits of sample {k + 1} cannot be met (empty interval [{lo:.6g}, {hi:.6g}])"
+                        return _Pass(None, msg, UpdateResult.refused(UpdateStatus.INFEASIBLE, msg, t0,
+                                                                     iterations=k + 1))
                     d = 0.5 * (lo + hi)
                 else:
                     d = min(max(t[k], lo), hi)
@@ -189,14 +272,15 @@ class SequentialLaw(CondensedLaw):
                 d_k, res = self._block_qp(k, t[cols], Ax, l, u, path_feasible)
                 if d_k is None:
                     assert res is not None
-                    return UpdateResult.refused(UpdateStatus.of_failed_qp(res), f"time step {k}: sub-QP {res.status}",
-                                                t0, iterations=k + 1, qp=res)
+                    msg = f"time step {k}: sub-QP {res.status}"
+                    return _Pass(None, msg, UpdateResult.refused(UpdateStatus.of_failed_qp(res), msg, t0,
+                                                                 iterations=k + 1, qp=res))
                 delta[cols] = d_k
                 Ax += A[:, cols] @ d_k
-        msg = f"{self.p} sequential sub-problems" + (" (path-feasible)" if path_feasible else "")
+        msg = f"{self.p} sequential sub-problems" + (" (path-feasible)" if path_feasible else " (current sample)")
         if relaxed:
             msg += f"; {relaxed} relied on final rows only (current trial infeasible there)"
-        return self._finalise(delta, z, t0, iterations=self.p, bounds=(l, u), message=msg)
+        return _Pass(delta, msg)
 
     @staticmethod
     def _interval(c: np.ndarray, a: np.ndarray, l: np.ndarray, u: np.ndarray) -> tuple[float, float]:
@@ -251,14 +335,16 @@ class ContractionMappingILC(SequentialLaw):
     """Euclidean-norm contraction mapping ILC, Eq. (43): delta = phi P_D' e_D, limits per Section VI.
 
     With deletion (Section II.D) P and e are replaced by P_D and e_D. The error norm
-    contracts (unconstrained) for 0 < phi < 2 / sigma_max(P_D)^2.
+    contracts (unconstrained) for 0 < phi < 2 / sigma_max(P_D)^2. ``form``: one of
+    :data:`FORMS` (default ``one_qp``, as the node's ``form`` parameter); ``path_feasible``:
+    the reading of ``form="sequential"`` (see :class:`SequentialLaw`).
     """
 
     law_name = "ContractionMappingILC"
 
     def __init__(self, model: Any, *, phi: float, deletion: Deletion | str | None = None,
                  limits: Limits | None = None, dt: float | None = None, z_initial: np.ndarray | None = None,
-                 form: str = "sequential", solver: str | QPSolver = DEFAULT_SOLVER, path_feasible: bool = True,
+                 form: str = FORMS[0], solver: str | QPSolver = DEFAULT_SOLVER, path_feasible: bool = True,
                  violation_rtol: float = DEFAULT_VIOLATION_RTOL,
                  shrink_max_violation: float = DEFAULT_SHRINK_MAX) -> None:
         check_model(model)
@@ -280,14 +366,15 @@ class PartialIsometryILC(SequentialLaw):
     max(shape) * eps) are left out: their input directions would be pushed every trial at
     full rate while reducing the error by ~sigma, i.e. the command would drift without
     bound along the unstable-inverse direction of a sampled zero. The error contracts for
-    0 < phi < 2 / sigma_max(P_D), the same in every retained direction.
+    0 < phi < 2 / sigma_max(P_D), the same in every retained direction. ``form`` and
+    ``path_feasible`` as for :class:`ContractionMappingILC`.
     """
 
     law_name = "PartialIsometryILC"
 
     def __init__(self, model: Any, *, phi: float, deletion: Deletion | str | None = None,
                  limits: Limits | None = None, dt: float | None = None, z_initial: np.ndarray | None = None,
-                 form: str = "sequential", solver: str | QPSolver = DEFAULT_SOLVER, path_feasible: bool = True,
+                 form: str = FORMS[0], solver: str | QPSolver = DEFAULT_SOLVER, path_feasible: bool = True,
                  rank_rtol: float | None = None,
                  violation_rtol: float = DEFAULT_VIOLATION_RTOL,
                  shrink_max_violation: float = DEFAULT_SHRINK_MAX) -> None:
