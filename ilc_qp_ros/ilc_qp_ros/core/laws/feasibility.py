@@ -133,7 +133,13 @@ def clipped_torque_reference(model: Any, limits: Limits, r_desired: np.ndarray, 
     def violation(z: np.ndarray) -> float:
         return float(np.max(cons.violation(zeros, *cons.bounds(z)), initial=0.0))
 
-    z_d = model.predict(r_d)[1]
+    sparse_model = hasattr(model, "E_dyn")
+    Pz = None if sparse_model else np.asarray(model.Pz, dtype=float)
+
+    def torque(r: np.ndarray) -> np.ndarray:
+        return model.predict(r)[1] if Pz is None else Pz @ r + z_free
+
+    z_d = torque(r_d)
     desired_viol = violation(z_d)
     if desired_viol <= violation_rtol:
         return FeasibleReference(True, UpdateStatus.OK, r_d.copy(), z_d, False, desired_viol, desired_viol,
@@ -145,20 +151,22 @@ def clipped_torque_reference(model: Any, limits: Limits, r_desired: np.ndarray, 
     except (np.linalg.LinAlgError, ValueError, RuntimeError) as exc:
         return FeasibleReference(False, UpdateStatus.SOLVER_FAILED, None, None, True, desired_viol, float("nan"),
                                  f"the command -> torque map cannot be solved for the command: {exc}")
-    z = model.predict(r)[1]
+    z = torque(r)
     viol = violation(z)
     if not np.all(np.isfinite(r)) or viol > violation_rtol:
         return FeasibleReference(False, UpdateStatus.LIMIT_VIOLATION, None, None, True, desired_viol, viol,
                                  f"the command producing the clipped torque still breaks a limit by {viol:.2e} "
-                                 "(relative; a rate limit is not clipped): use the closest feasible reference")
+                                 "(relative; a rate limit is not clipped; the closest feasible reference, "
+                                 "project_feasible, keeps rate limits)")
     return FeasibleReference(True, UpdateStatus.OK, r, z, True, desired_viol, viol,
                              f"adjusted: the torque, {desired_viol:.3g} (relative) past a limit, clipped to the "
                              "limits and the command producing it solved for (Eq. 31)")
 
 
 def _solve_torque_map(model: Any, rhs: np.ndarray) -> np.ndarray:
-    """r with Pz r = rhs: a triangular solve (dense, lower triangular Pz), a block-triangular LU
-    (dense MIMO), or one sparse solve of [dynamics; torque rows] [r; states] = [0; rhs]."""
+    """r with Pz r = rhs: a triangular solve (dense, lower triangular Pz), an LU solve (dense,
+    block lower triangular: MIMO), or one sparse solve of [dynamics; torque rows] [r; states] =
+    [0; rhs] (sparse formulation)."""
     if hasattr(model, "E_dyn"):
         M = sp.vstack([model.E_dyn, model.S_z], format="csc")
         if M.shape[0] != M.shape[1]:

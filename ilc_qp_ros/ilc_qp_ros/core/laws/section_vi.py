@@ -72,17 +72,20 @@ class SequentialLaw(CondensedLaw):
         the torque map every column has entries of both signs, so while the trajectory
         rides a limit any single-sample step pushes some later limited sample outward and
         is clipped to (nearly) zero. This project's reference scenario: 0.94 of the
-        initial kept error after 30 trials. For Eq. 44, D t need not be a descent
-        direction: on random systems the kept error grew in some trials.
+        initial kept error after 15 and after 30 trials. For Eq. 44, D t need not be a
+        descent direction: on 36 of 100 random stable systems the kept error grew in
+        some trial (``tests/test_section_vi.py``).
       * the current-sample reading (``path_feasible=False``, core only): only the rows
         above. On this project's reference scenario it learns as fast as ``one_qp``
-        (kept error 9.5e-4 of ... after 30 trials, ``tests/test_section_vi.py``), but it is
-        unsafe in general: keeping sample k+1 at a limit makes delta_{k+1} undo delta_k's
-        effect on the later samples, i.e. it inverts the r -> z dynamics along an active
-        stretch, and the step can grow along the trial; on random stable systems the error
-        grows and diverges (numbers in ``tests/test_section_vi.py``). If its rows of one
-        time step conflict (a step bound against a limit that earlier entries pushed out)
-        the pass is redone cautiously.
+        (kept error after 30 trials 9.5e-4 (Eq. 43) and 5.2e-5 (Eq. 44) of the initial
+        one; ``one_qp``: 1.1e-3 and 4.7e-5), but it is unsafe in general: keeping sample
+        k+1 at a limit makes delta_{k+1} undo delta_k's effect on the later samples, i.e.
+        it inverts the r -> z dynamics along an active stretch, and the step can grow
+        exponentially along the trial. On 100 random stable systems the kept error grew
+        on 58 (Eq. 43) and 62 (Eq. 44) of them and ended above its start on 21 and 22,
+        by up to 1e13 (``tests/test_section_vi.py``). If its rows of one time step
+        conflict (a step bound against a limit that earlier entries pushed out) the pass
+        is redone cautiously.
       * ``form="sequential_checked"`` (this project's): the current-sample pass's step is
         kept when the model predicts that it keeps every limit (the safety check, as for
         every law) and does not increase the kept error, |e_D - P_D delta| <= |e_D|;
@@ -90,8 +93,12 @@ class SequentialLaw(CondensedLaw):
         prediction (alpha = e_D'P_D delta / |P_D delta|^2 clipped to [0, 1]) when it
         would increase it, and only when the shortened step still keeps every limit (it
         does from a feasible trial: z_j + alpha dz lies between two feasible points). So
-        on the exact model the kept error never grows and no limit is broken, and where
-        the fast step is safe (this project's reference scenario) it learns as fast.
+        on the exact model the kept error never grows and no limit is broken (100 random
+        stable systems, both laws; the fast step kept in 55 % and 46 % of the trials),
+        and where the fast step is safe it learns as fast (this project's reference
+        scenario: kept every trial, the same numbers as the current-sample reading).
+        Cost at p = 100: 2-7 ms per update (at most two passes), against 0.5 ms for
+        ``one_qp``.
         Checking each one-variable step of the fast pass against the later samples'
         limits instead, falling back to the cautious value when it fails, gives the
         cautious step exactly: the fast value t_k clipped to the interval of sample k+1,
