@@ -59,7 +59,11 @@ def _model_file(tmp_path: Path, params: dict) -> str:
 
 def run_loop(trials: int, tmp_path: Path, *, model: dict | None = None, plant: dict | None = None,
              **settings) -> Run:
-    """The node's loop without ROS: run, observe (with the update that produced the reference), update."""
+    """The node's loop without ROS: run, observe (with the update that produced the reference), update.
+
+    The measured sequences of this module were taken at s = 1e-4 (the default weight until issue 13;
+    the default is now 1e-6, ``settings.DEFAULT_S``), so that is the weight unless a case gives one."""
+    settings.setdefault("s", 1e-4)
     if model:
         settings["model_file"] = _model_file(tmp_path, model)
     design = build_design(IlcSettings.from_mapping(settings))
