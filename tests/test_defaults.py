@@ -62,7 +62,7 @@ def learn(settings: IlcSettings, trials: int, exact: bool = False) -> list[dict]
         e = learner.error(y)
         row = dict(rms=learner.rms_kept(e), rms_all=float(np.sqrt(np.mean(e ** 2))), applied=res.peak_applied,
                    demanded=res.peak_demanded, saturated=res.saturated_samples)
-        r_next, result = learner.update(y, z)
+        r_next, result = learner.update(y, None)          # torque_base model, the node's default
         row.update(ok=result.ok, status=str(result.status), refined=bool(result.qp and result.qp.info.get("refined")))
         if exact and result.ok:
             l = np.concatenate([-LIMIT - z] + ([np.full(p, -sb)] if sb else []))
