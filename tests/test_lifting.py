@@ -301,7 +301,7 @@ def test_reference_loop_zero_and_tiny_singular_value():
     L = Lf.lift(cl, 100)
     smin = Lf.smallest_singular_value(L.P)
     smax = float(np.linalg.norm(L.P, 2))
-    assert smin < 1e-12 * smax  # the paper: near 1e-20 (measured ~3e-21 with sigma_max ~ 1)
+    assert smin < 1e-12 * smax  # numerically singular (the computed ~3e-21 is rounding noise)
     P_D = L.P[1::2]  # keep y(2), y(4), ..., y(100): delete the odd-numbered samples
     smin_D = Lf.smallest_singular_value(P_D)
     assert smin_D > 1e-5 * smax and smin_D > 1e6 * smin
