@@ -82,7 +82,8 @@ def row(s: float) -> dict:
     return dict(s=s, cut_1=r[1] / r[0], cut_3=r[3] / r[0], rms_14=r[14], rms_all_14=f["rms_all"][14],
                 refined_feasible=f["refined"], refined_infeasible=i["refined"], refused=f["refused"] + i["refused"],
                 ms_median=median(f["ms"]), ms_max=max(f["ms"]), floor_infeasible=i["rms"][-1],
-                lag_rms_14=lag["rms"][14], lag_grew=bool(np.any(np.diff(lag["rms"]) > 0)), heavy_model_stop=heavy["stop"])
+                lag_rms_14=lag["rms"][14], lag_grew=bool(np.any(np.diff(lag["rms"]) > 0)),
+                heavy_model_stop=heavy["stop"])
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -50,8 +50,8 @@ def test_make_demo_runs_a_plant_and_ilc_parameter_file_pair(tmp_path):
 def test_only_a_plant_file_falls_back_to_the_scenarios_ilc_file_and_notes_the_model(tmp_path):
     plant = write(tmp_path / "plant.yaml", "sim_plant", {"I": 11.0})
     out = tmp_path / "bags"
-    proc = subprocess.run([sys.executable, str(REPO / "tools" / "demo.py"), "--scenario", "contraction", "--trials", "2",
-                           "--out", str(out), "--plant-params", str(plant)],
+    proc = subprocess.run([sys.executable, str(REPO / "tools" / "demo.py"), "--scenario", "contraction",
+                           "--trials", "2", "--out", str(out), "--plant-params", str(plant)],
                           capture_output=True, text=True, timeout=180, env=ros_helpers.ros_env(), cwd=REPO)
     assert proc.returncode == 0, proc.stdout[-4000:] + proc.stderr[-2000:]
     ilc_line = next(line for line in proc.stdout.splitlines() if line.startswith("  ILC parameters"))

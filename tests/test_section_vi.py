@@ -219,7 +219,8 @@ def learn_scenario(trials: int, **settings) -> list[float]:
         res = plant.run_trial(r)
         y, z = res.measured[1:], res.demanded_torque[1:]
         rms.append(learner.rms_kept(learner.error(y)))
-        assert res.peak_applied <= LIMIT * (1 + 1e-9) and res.peak_demanded <= LIMIT * (1 + 1e-9), (j, res.peak_demanded)
+        assert res.peak_applied <= LIMIT * (1 + 1e-9), (j, res.peak_applied)
+        assert res.peak_demanded <= LIMIT * (1 + 1e-9), (j, res.peak_demanded)
         r_next, result = learner.update(y, z)
         assert result.ok, (j, result.message)
         r = r_next

@@ -13,8 +13,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from .laws import (DEFAULT_VIOLATION_RTOL, INITIAL_COMMANDS, FeasibleReference, LawInputError, LearningLaw, UpdateResult, check_vector,
-                   clipped_torque_reference)
+from .laws import (DEFAULT_VIOLATION_RTOL, INITIAL_COMMANDS, FeasibleReference, LawInputError, LearningLaw, UpdateResult,
+                   check_vector, clipped_torque_reference)
 
 __all__ = ["IterativeLearner"]
 
@@ -58,13 +58,15 @@ class IterativeLearner:
             r0 = check_vector(r_initial, p * m, "r_initial").copy()
         self._r_desired_initial = r0
         if initial_command not in INITIAL_COMMANDS:
-            raise LawInputError(f"initial_command must be one of {', '.join(INITIAL_COMMANDS)}, got {initial_command!r}")
+            raise LawInputError(f"initial_command must be one of {', '.join(INITIAL_COMMANDS)}, "
+                                f"got {initial_command!r}")
         self.initial_command = initial_command
         self.projection: FeasibleReference | None = None
         if project_initial and self.limits is not None and nz > 0:
             if initial_command == "paper":
+                rtol = getattr(law, "violation_rtol", DEFAULT_VIOLATION_RTOL)
                 self.projection = clipped_torque_reference(self.model, self.limits, r0, dt=dt, z_initial=z_initial,
-                                                           violation_rtol=getattr(law, "violation_rtol", DEFAULT_VIOLATION_RTOL))
+                                                           violation_rtol=rtol)
             else:
                 self.projection = law.project_feasible(self.limits, r0, dt=dt, z_initial=z_initial)
             if not self.projection.ok or self.projection.r is None:

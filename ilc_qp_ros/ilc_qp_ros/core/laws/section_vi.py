@@ -266,7 +266,8 @@ class SequentialLaw(CondensedLaw):
                 if lo > hi:
                     gap = (lo - hi) * np.max(np.abs(c[final]), initial=0.0) / np.max(scale[final], initial=1.0)
                     if gap > self.violation_rtol:
-                        msg = f"time step {k}: the limits of sample {k + 1} cannot be met (empty interval [{lo:.6g}, {hi:.6g}])"
+                        msg = (f"time step {k}: the limits of sample {k + 1} cannot be met "
+                               f"(empty interval [{lo:.6g}, {hi:.6g}])")
                         return _Pass(None, msg, UpdateResult.refused(UpdateStatus.INFEASIBLE, msg, t0,
                                                                      iterations=k + 1))
                     d = 0.5 * (lo + hi)
