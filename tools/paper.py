@@ -214,8 +214,8 @@ def table(n: dict) -> str:
         f"{ic['rms_first']:.3g} -> {ic['rms_last']:.4g} rad |",
         f"| Sec. VII: the QP has {q['variables']} variables and 400 constraints (200 torque limits, 200 bounds on "
         f"the steps), solved by a NAG QP solver | {q['variables']} variables, {q['torque_inequalities']} torque "
-        f"limits and {q['step_inequalities']} step bounds (|delta r| <= {q['step_bound']:g} rad; largest step "
-        f"taken {step:.2f} rad: {'never active' if step < q['step_bound'] else 'active'}), "
+        f"limits and {q['step_inequalities']} step bounds ({q['step_bound']:g} rad on each entry of delta r; "
+        f"largest step taken {step:.2f} rad: {'never active' if step < q['step_bound'] else 'active'}), "
         f"{q['inequalities']} inequalities; s = {q['s']:g}; DAQP (auto): median {c['qp_ms_median']:.2f} ms per "
         f"update, at most {c['qp_ms_max']:.2f} ms (feasible); {i['qp_ms_median']:.2f} ms, at most "
         f"{i['qp_ms_max']:.2f} ms (infeasible) |",

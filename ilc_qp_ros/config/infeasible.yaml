@@ -11,8 +11,8 @@ ilc:
     s: 1.0e-6                 # R = s I (Eq. 14); about sigma_min(P_D)^2 here (README, Choices)
     deletion: every_other     # keep y(2), y(4), ..., y(p) (Sec. II.D; this scenario's sampled zero: -3.31)
     step_bound: 1.0           # rad: Sec. VII's bounds on the steps ("for technical reasons"; the paper gives
-                              # no value): above every step taken here (0.58 rad feasible, 0.81 rad
-                              # infeasible, both the first), so never active; the QP is the paper's size
+                              # no value): above every step taken here (the first ones: 0.58 rad
+                              # feasible, 0.93 rad infeasible), so never active; the QP is the paper's size
     solver: auto
     initial_command: paper    # Fig. 3 as the paper makes it: clip the torque, solve Eq. (31) for the command
     max_trials: 0             # 0 = learn until stopped
