@@ -102,7 +102,7 @@ class IlcSettings:
     plausible_position: float = _f(0.0, "trial records with any |position| above this are refused as implausible, rad; 0 = 10 max(1 rad, max|y*|)", 0.0, 1e9, runtime=True)
     plausible_torque: float = _f(0.0, "trial records with any |applied torque| above this, or |demanded torque| above 100 times this, are refused as implausible, N m; 0 = 10 times the larger limit magnitude", 0.0, 1e12, runtime=True)
     trajectory__kind: str = _s("optimal_rotation", "desired trajectory: optimal_rotation (Sec. VII), min_jerk, or file", TRAJECTORY_KINDS)
-    trajectory__smoothing: float = _f(1.3e-4, "optimal_rotation: penalty on torque changes, rad/(N m)^2", 0.0, 1.0)
+    trajectory__smoothing: float = _f(1.3e-4, "optimal_rotation: penalty on torque changes, rad/(N m)^2 (this project's; the paper's problem has none): the default makes the torque ramp from 0 to the limit over 12 samples instead of jumping to it (bang-bang, at 0)", 0.0, 1.0)
     trajectory__peak_torque: float = _f(0.0, "scale the trajectory so its torque peaks here, N m (140 = the infeasible case); 0 = as designed", 0.0, 1e6)
     trajectory__amplitude: float = _f(2.35, "min_jerk: rotation, rad", -1e3, 1e3)
     trajectory__file: str = _s("", "file: CSV or .npy of q(0..p), rad")
