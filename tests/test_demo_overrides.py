@@ -47,19 +47,6 @@ def test_make_demo_runs_a_plant_and_ilc_parameter_file_pair(tmp_path):
     assert (out / "feasible" / "feasible.mcap").is_file()
 
 
-def test_only_a_plant_file_falls_back_to_the_scenarios_ilc_file_and_notes_the_model(tmp_path):
-    plant = write(tmp_path / "plant.yaml", "sim_plant", {"I": 11.0})
-    out = tmp_path / "bags"
-    proc = subprocess.run([sys.executable, str(REPO / "tools" / "demo.py"), "--scenario", "contraction",
-                           "--trials", "2", "--out", str(out), "--plant-params", str(plant)],
-                          capture_output=True, text=True, timeout=180, env=ros_helpers.ros_env(), cwd=REPO)
-    assert proc.returncode == 0, proc.stdout[-4000:] + proc.stderr[-2000:]
-    ilc_line = next(line for line in proc.stdout.splitlines() if line.startswith("  ILC parameters"))
-    assert ilc_line.endswith("/config/contraction.yaml") and f"plant parameters {plant}" in proc.stdout
-    assert "note: the ILC's model_file is ''" in proc.stdout
-    assert "bag: 202 joint states" in proc.stdout and (out / "contraction" / "report" / "summary.json").is_file()
-
-
 BAD = [
     ("ilc", {"ilc": {"ros__parameters": {"s": "1e-6"}}}, "parameter 's'"),             # YAML 1.1 reads a string
     ("ilc", {"ilc": {"ros__parameters": {"sigma": 1.0}}}, "parameter 'sigma'"),         # unknown
@@ -93,6 +80,25 @@ def test_a_bad_file_is_one_error_naming_the_file_and_the_parameter_before_any_pr
     what = "ILC" if which == "ilc" else "plant"
     assert lines[0].startswith(f"error: {what} parameter file {bad}: ") and expect in lines[0], lines[0]
     assert captured.out == "" and not out.exists()            # nothing started, nothing written
+
+
+def test_only_a_plant_file_falls_back_to_the_scenarios_ilc_file_and_notes_the_model(tmp_path, capsys, demo):
+    plant = write(tmp_path / "plant.yaml", "sim_plant", {"I": 11.0})
+    ilc_yaml, plant_yaml, samples = demo.params_files("contraction", str(plant), None)
+    assert Path(ilc_yaml) == Path(demo.config("ilc_qp_ros", "contraction.yaml")) and plant_yaml == str(plant)
+    assert samples == 101
+    assert "note: the ILC's model_file is ''" in capsys.readouterr().out
+    ilc_yaml, plant_yaml, _ = demo.params_files("isometry", None, None)    # neither: the scenario's pair
+    assert ilc_yaml.endswith("/config/isometry.yaml") and plant_yaml.endswith("/config/default.yaml")
+    assert capsys.readouterr().out == ""
+
+
+def test_a_plant_whose_trial_length_the_ilc_model_does_not_share_is_refused(tmp_path, capsys, demo):
+    plant = write(tmp_path / "plant.yaml", "sim_plant", {"p": 80})
+    assert demo.main(["--scenario", "feasible", "--out", str(tmp_path / "bags"), "--plant-params", str(plant)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error: ILC parameter file ") and "parameter 'model_file'" in err and "p = 80" in err, err
+    assert len(err.splitlines()) == 1 and not (tmp_path / "bags").exists()
 
 
 def test_a_missing_or_broken_file_names_the_file(tmp_path, capsys, demo):

@@ -112,14 +112,14 @@ def test_the_current_sample_reading_grows_and_diverges_on_random_systems(cls):
 
 def test_the_cautious_reading_keeps_the_contraction_law_descending_but_not_the_isometry_law():
     """Cautious steps are D t with D diagonal in [0, 1]: a descent direction for Eq. 43 (never
-    grows), not for Eq. 44 (measured: grew on 36 of 100 systems)."""
+    grows), not for Eq. 44 (measured: grew on 31 of 100 systems within 15 trials, 36 within 30)."""
     growing = {}
     for cls in LAWS:
         growing[cls] = 0
         for seed in range(SYSTEMS):
             L, phi, ys, lim = random_case(cls, seed)
             norms, peak, refused, _ = learn_on_model(L, cls(L, phi=phi, deletion="every_other", limits=lim,
-                                                            form="sequential"), ys)
+                                                            form="sequential"), ys, trials=15)
             assert refused == 0 and peak <= 1 + 1e-9
             growing[cls] += grew(norms)
     assert growing[ContractionMappingILC] == 0

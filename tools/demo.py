@@ -119,12 +119,29 @@ def check_params_files(ilc_yaml: str, plant_yaml: str) -> tuple[int, str]:
     ilc_values = node_parameters(ilc_yaml, ILC_NODE_NAME, "ILC")
     try:
         settings = IlcSettings.from_mapping(ilc_values)
-        build_design(settings, search=(Path(config("ilc_qp_ros", f"{SCENARIOS[0]}.yaml")).parent,))
+        design = build_design(settings, search=(Path(config("ilc_qp_ros", f"{SCENARIOS[0]}.yaml")).parent,))
     except SettingsError as exc:
         raise ParamsFileError(f"ILC parameter file {ilc_yaml}: {exc}") from None
     except ValueError as exc:  # a law or model error that names no parameter
         raise ParamsFileError(f"ILC parameter file {ilc_yaml}: the design cannot be built: {exc}") from None
+    if design.p != plant.p:
+        raise ParamsFileError(f"ILC parameter file {ilc_yaml}: parameter 'model_file': the ILC's model has "
+                              f"p = {design.p} samples per trial, the plant (file {plant_yaml}) p = {plant.p}; "
+                              "the ILC would refuse every trial record")
     return plant.p + 1, settings.model_file
+
+
+def params_files(scenario: str, plant_params: str | None, ilc_params: str | None) -> tuple[str, str, int]:
+    """(ILC file, plant file, samples per trial): the given files or the scenario's, checked
+    (``check_params_files``; raises ParamsFileError). Prints a note when only the plant file is
+    given and the ILC's model is still the reference scenario's."""
+    ilc_yaml = str(Path(ilc_params).resolve()) if ilc_params else config("ilc_qp_ros", f"{scenario}.yaml")
+    plant_yaml = str(Path(plant_params).resolve()) if plant_params else config("sim_plant", "default.yaml")
+    samples, model_file = check_params_files(ilc_yaml, plant_yaml)
+    if plant_params and not model_file:
+        print(f"note: the ILC's model_file is '' (the reference scenario's model), the plant runs {plant_yaml}; "
+              "set model_file in the ILC file to model that plant")
+    return ilc_yaml, plant_yaml, samples
 
 
 class Monitor:
@@ -204,16 +221,11 @@ def run(scenario: str, trials: int, timeout_s: float, out_root: Path, plant_para
 
     from ilc_qp_ros_msgs_py import JOINT_STATES_TOPIC
 
-    ilc_yaml = str(Path(ilc_params).resolve()) if ilc_params else config("ilc_qp_ros", f"{scenario}.yaml")
-    plant_yaml = str(Path(plant_params).resolve()) if plant_params else config("sim_plant", "default.yaml")
     try:
-        samples, model_file = check_params_files(ilc_yaml, plant_yaml)
+        ilc_yaml, plant_yaml, samples = params_files(scenario, plant_params, ilc_params)
     except ParamsFileError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    if plant_params and not model_file:
-        print(f"note: the ILC's model_file is '' (the reference scenario's model), the plant runs {plant_yaml}; "
-              "set model_file in the ILC file to model that plant")
     out = out_root / scenario
     if out.exists():
         shutil.rmtree(out)

@@ -74,7 +74,7 @@ class SequentialLaw(CondensedLaw):
         is clipped to (nearly) zero. This project's reference scenario: 0.94 of the
         initial kept error after 15 and after 30 trials. For Eq. 44, D t need not be a
         descent direction: on 36 of 100 random stable systems the kept error grew in
-        some trial (``tests/test_section_vi.py``).
+        some trial of 30 (``tests/test_section_vi.py``).
       * the current-sample reading (``path_feasible=False``, core only): only the rows
         above. On this project's reference scenario it learns as fast as ``one_qp``
         (kept error after 30 trials 9.5e-4 (Eq. 43) and 5.2e-5 (Eq. 44) of the initial
