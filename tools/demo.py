@@ -14,8 +14,8 @@ Parameter files: the scenario's (``ilc_qp_ros/config/<scenario>.yaml`` and sim_p
 ``default.yaml``) unless ``--ilc-params`` / ``--plant-params`` name others (either, both or
 neither); the outputs are named after the scenario all the same. Both files are checked
 before any process starts, as the nodes would check them (the ILC's through its whole
-design, model file included): a bad one ends the driver with one line naming the file and
-the parameter, exit status 2.
+design, model file included), and the ILC's model must have the plant's samples per trial:
+a bad file ends the driver with one line naming the file and the parameter, exit status 2.
 
 Nothing is left to timing: the ILC holds its first reference until this driver's monitor
 and the recorder are matched on ``/diagnostics`` (``wait_for_observers``), and the plant its
