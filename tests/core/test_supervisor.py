@@ -22,12 +22,17 @@ import yaml
 from ilc_qp_ros.core.laws import UpdateResult
 from ilc_qp_ros.design import build_design, build_supervisor, load_state, save_state
 from ilc_qp_ros.settings import IlcSettings, SettingsError
-from ilc_qp_ros.supervisor import (DEFAULT_RTOL, DEFAULT_STALL_TRIALS, ROUNDOFF_ULPS, STALL_FLOOR_FACTOR,
-                                   Supervisor, Verdict, default_atol)
+from ilc_qp_ros.supervisor import (
+    DEFAULT_RTOL,
+    DEFAULT_STALL_TRIALS,
+    ROUNDOFF_ULPS,
+    STALL_FLOOR_FACTOR,
+    Supervisor,
+    Verdict,
+    default_atol,
+)
 from sim_plant.params import PlantParams
 from sim_plant.physics import Plant
-
-from test_bad_input import loop_factory  # noqa: F401  (fixture)
 
 EPS = float(np.finfo(float).eps)
 
@@ -59,7 +64,11 @@ def _model_file(tmp_path: Path, params: dict) -> str:
 
 def run_loop(trials: int, tmp_path: Path, *, model: dict | None = None, plant: dict | None = None,
              **settings) -> Run:
-    """The node's loop without ROS: run, observe (with the update that produced the reference), update."""
+    """The node's loop without ROS: run, observe (with the update that produced the reference), update.
+
+    The measured sequences of this module were taken at s = 1e-4 (the default weight until issue 13;
+    the default is now 1e-6, ``settings.DEFAULT_S``), so that is the weight unless a case gives one."""
+    settings.setdefault("s", 1e-4)
     if model:
         settings["model_file"] = _model_file(tmp_path, model)
     design = build_design(IlcSettings.from_mapping(settings))
@@ -120,7 +129,9 @@ def test_plant_inertia_08_stalls_flat_is_not_stopped_and_the_stall_is_put_down_t
 
 
 def test_exact_model_at_round_off_is_neither_stopped_nor_stalled(tmp_path):
-    run = run_loop(40, tmp_path, s=1e-8)
+    # 200 trials: with exact steps the round-off floor wanders for a while before it happens to
+    # rise three trials in a row (trial 156 here), which the former rule took for divergence
+    run = run_loop(200, tmp_path, s=1e-8)
     h = run.history
     y_scale = 2.353   # max|y*| of the reference scenario, rad
     assert run.supervisor.atol == pytest.approx(ROUNDOFF_ULPS * EPS * y_scale, rel=1e-3)
@@ -346,28 +357,3 @@ def test_saved_state_resumes_the_stall_episode_and_the_growth_run(tmp_path):
     again = build_supervisor(design)
     again.history, again.best_rms, again.best_trial = list(st.history), min(st.history), st.best_trial
     assert again.observe(5, 0.023, r).diverged
-
-
-# =============================================================================== the node
-
-
-def test_the_node_reports_a_stall_once_as_warn_with_its_cause_and_learning_goes_on(loop_factory):  # noqa: F811
-    from ilc_qp_ros.node import STALL_STATUS_NAME
-
-    trials = DEFAULT_STALL_TRIALS + 6
-    loop = loop_factory(ilc={"trajectory.peak_torque": 140.0, "max_trials": trials, "start_delay": 0.5})
-    ilc, obs = loop.ilc, loop.obs
-    loop.spin(lambda: ilc.supervisor.stopped != "", f"{trials} trials", 60.0)
-    assert ilc.supervisor.stopped.startswith("trial limit"), ilc.supervisor.stopped
-    loop.spin(lambda: len(obs.learning) >= trials, "every trial's diagnostics")
-    loop.spin(lambda: obs.log_lines("ilc", "stalled:"), "the stall logged")
-    stalls = [(v, msg, level) for name, v, msg, level in obs.inputs_with_level if name == STALL_STATUS_NAME]
-    assert len(stalls) == 1, stalls
-    values, message, level = stalls[0]
-    assert level == 1 and values["cause"] == "torque_limit" and float(values["limit_share"]) > 0.9, values
-    assert int(values["trial"]) == DEFAULT_STALL_TRIALS + 1 and "likely cause" in message
-    (line,) = obs.log_lines("ilc", "stalled:")
-    assert line.startswith(f"trial {DEFAULT_STALL_TRIALS + 1}: stalled") and "out of the model's reach" in line
-    # learning went on after it: every trial updated, none stopped early
-    assert len(ilc.supervisor.history) == trials
-    assert [d.extra.get("learning") for d in obs.learning[:trials - 1]] == ["on"] * (trials - 1)

@@ -20,7 +20,6 @@ import yaml
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-import ros_helpers
 from ilc_qp_ros.bag import (
     BagError,
     BagReader,
@@ -35,6 +34,8 @@ from ilc_qp_ros.bag import (
     recover,
 )
 from ilc_qp_ros.bag.definitions import FROM_INSTALLED_FILES, FROM_TYPESTORE
+
+import ros_helpers
 
 P = 20  # samples per trial in these tests (the plant sends P + 1 joint states)
 
@@ -286,7 +287,7 @@ def test_hashes_are_what_rclpy_publishers_announce(ros_context, executor):
 
     from ilc_qp_ros.recorder import _TOPICS
 
-    recorded = {spec.replace(".msg:", "/msg/") for _, _, spec, _, _ in _TOPICS}
+    recorded = {spec.replace(".msg:", "/msg/") for _, _, spec, _ in _TOPICS}
     assert recorded == set(RECORDED_TYPES)
     node = rclpy.create_node("hash_announcer", context=ros_context)
     executor.add_node(node)
@@ -552,9 +553,9 @@ def test_reader_refuses_a_message_on_a_channel_never_defined(tmp_path):
 
 
 def test_recorder_in_process_records_every_message_as_published(ros_context, executor, tmp_path):
-    import ilc_qp_ros_msgs_py as c
     from rclpy.parameter import Parameter
 
+    import ilc_qp_ros_msgs_py as c
     from ilc_qp_ros.recorder import TrialRecorder
 
     talker = __import__("rclpy").create_node("test_talker", context=ros_context)
@@ -589,8 +590,10 @@ def test_recorder_in_process_records_every_message_as_published(ros_context, exe
     assert [q["durability"] for q in qos[c.JOINT_STATES_TOPIC]] == ["volatile"]
     hashes = {ch.topic: ch.metadata["topic_type_hash"] for ch in summary.channels.values()}
     assert hashes[c.JOINT_STATES_TOPIC] == find_definition("sensor_msgs/msg/JointState").type_hash
-    # one chunk at least per per-trial message: the trial boundaries are chunk boundaries
-    assert summary.statistics.chunk_count >= 3 * 3
+    # every trial record closes its chunk: the trial boundaries are chunk boundaries
+    chunk_ends = {ci.message_end_time for ci in summary.chunk_indexes}
+    record_times = [m.log_time for m, _ in got[c.TRIAL_RECORD_TOPIC]]
+    assert len(record_times) == 3 and set(record_times) <= chunk_ends, (record_times, sorted(chunk_ends))
 
 
 # --------------------------------------------------------------------------- the process
@@ -647,8 +650,9 @@ def test_recorder_process_stopped_by_sigterm_mid_trial_keeps_every_trial(ros_con
 
 
 def test_recorder_process_killed_leaves_every_trial_for_a_tolerant_reader(ros_context, executor, processes, tmp_path):
-    import ilc_qp_ros_msgs_py as c
     from mcap.records import Channel, Message
+
+    import ilc_qp_ros_msgs_py as c
 
     out = tmp_path / "kill"
     proc = _start_recorder(processes, out)

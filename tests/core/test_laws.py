@@ -1,20 +1,18 @@
 """Learning laws, deletion and feasibility: closed forms, KKT, a second solver, the safety invariant.
 
-The lifted models here are built independently of core/models.py and core/lifting.py: the
-reference loop of DESIGN.md section 4 discretised with scipy, and small random systems,
-lifted by a plain loop over Markov parameters (the time-major convention of TEAM.md).
+The lifted models here are built independently of core/models and core/lifting: the
+reference loop discretised with scipy and small random systems (``tests/scenario.py``),
+lifted by a plain loop over Markov parameters (time-major: sample k's outputs in a block).
 """
 
 from __future__ import annotations
 
 import warnings
-from dataclasses import dataclass
 
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-from scipy.signal import cont2discrete
 
 from ilc_qp_ros.core.deletion import Deletion, SampledZeroWarning, check_sampled_zero
 from ilc_qp_ros.core.laws import (
@@ -29,92 +27,17 @@ from ilc_qp_ros.core.laws import (
 )
 from ilc_qp_ros.core.qp import OSQPSolver, QPResult, kkt_residual
 
+from scenario import Lifted, reference_model, safe_phi, small_model
+
 daqp = pytest.importorskip("daqp")
 
 
 # --------------------------------------------------------------------------- fixtures
-@dataclass(frozen=True)
-class Lifted:
-    """LiftedModel-like container (the attributes the laws use)."""
-
-    p: int
-    m: int
-    ny: int
-    nz: int
-    P: np.ndarray
-    Pz: np.ndarray
-    y_free: np.ndarray
-    z_free: np.ndarray
-    z_names: tuple = ("u",)
-
-
-def lift(A, B, C, p, x0=None) -> tuple[np.ndarray, np.ndarray]:
-    """Toeplitz of Markov parameters C A^i B (rows: output at samples 1..p) and the free response."""
-    n, m = B.shape
-    q = C.shape[0]
-    P = np.zeros((p * q, p * m))
-    Ak = np.eye(n)
-    for i in range(p):
-        blk = C @ Ak @ B
-        for j in range(p - i):
-            P[(i + j) * q:(i + j + 1) * q, j * m:(j + 1) * m] = blk
-        Ak = A @ Ak
-    free = np.zeros(p * q)
-    if x0 is not None:
-        x = np.asarray(x0, float)
-        for k in range(p):
-            x = A @ x
-            free[k * q:(k + 1) * q] = C @ x
-    return P, free
-
-
-def reference_loop(T=0.01, I=10.0, b=1.0, tau=0.02, Kp=1000.0, Kv=0.14):
-    """DESIGN.md section 4: one-link robot, actuator lag, P control with rate feedback, ZOH.
-
-    Closed-loop state [q, q', u, q(k-1)]; y = q, z = u (the lagged actuator torque).
-    """
-    Ac = np.array([[0, 1, 0], [0, -b / I, 1 / I], [0, 0, -1 / tau]])
-    Bc = np.array([[0], [0], [1 / tau]])
-    Ad, Bd, *_ = cont2discrete((Ac, Bc, np.eye(3), np.zeros((3, 1))), T, method="zoh")
-    K = np.array([-Kp * (1 + Kv / T), 0, 0, Kp * Kv / T])     # w = Kp r + K x
-    A = np.zeros((4, 4))
-    A[:3, :3] = Ad
-    A[3, 0] = 1.0
-    Bw = np.zeros((4, 1))
-    Bw[:3] = Bd
-    return A + Bw @ K[None, :], Bw * Kp, np.array([[1.0, 0, 0, 0]]), np.array([[0, 0, 1.0, 0]])
-
-
-def reference_model(p: int = 100) -> Lifted:
-    A, B, Cy, Cz = reference_loop()
-    P, yf = lift(A, B, Cy, p, np.zeros(4))
-    Pz, zf = lift(A, B, Cz, p, np.zeros(4))
-    return Lifted(p, 1, 1, 1, P, Pz, yf, zf)
-
-
-def small_model(p: int = 16, seed: int = 0, m: int = 1, x0_scale: float = 0.0) -> Lifted:
-    """A random stable discrete system with m inputs, m tracked outputs and m constrained ones."""
-    rng = np.random.default_rng(seed)
-    n = 3 * m
-    A = rng.standard_normal((n, n))
-    A *= 0.8 / max(abs(np.linalg.eigvals(A)))
-    B = rng.standard_normal((n, m))
-    Cy = rng.standard_normal((m, n))
-    Cz = rng.standard_normal((m, n)) * 3.0
-    x0 = x0_scale * rng.standard_normal(n)
-    P, yf = lift(A, B, Cy, p, x0)
-    Pz, zf = lift(A, B, Cz, p, x0)
-    # make the first Markov parameter well away from zero (CB != 0)
-    P += np.kron(np.eye(p), 0.5 * np.eye(m))
-    Pz += np.kron(np.eye(p), 1.0 * np.eye(m))
-    return Lifted(p, m, m, m, P, Pz, yf, zf, tuple(f"z{i}" for i in range(m)))
-
-
 def desired_reference_trajectory() -> tuple[np.ndarray, np.ndarray]:
     """(y*, r0) for the reference loop: a smooth rotation whose torque rides the limit."""
-    from ilc_qp_ros.core.trajectory import optimal_rotation
+    import scenario
 
-    tr = optimal_rotation(10.0, 1.0, 0.02, 0.01, 100, 115.0)
+    tr = scenario.desired(100)
     return tr.y_desired(), tr.q[:-1].copy()
 
 
@@ -354,9 +277,9 @@ def test_invariant_no_returned_step_breaks_a_limit(case):
     if kind == "quadratic":
         law = QuadraticCostILC(L, s=1e-3, deletion="every_other", limits=lim)
     elif kind == "contraction":
-        law = ContractionMappingILC(L, phi=0.05, deletion="every_other", limits=lim)
+        law = ContractionMappingILC(L, phi=0.05, deletion="every_other", limits=lim, form="sequential")
     elif kind == "isometry":
-        law = PartialIsometryILC(L, phi=0.1, deletion="every_other", limits=lim)
+        law = PartialIsometryILC(L, phi=0.1, deletion="every_other", limits=lim, form="sequential")
     else:
         law = ContractionMappingILC(L, phi=0.05, deletion="every_other", limits=lim, form="one_qp")
     res = law.update(e, z)
@@ -376,12 +299,6 @@ _INV_MODEL = small_model(16, seed=11)
 
 
 # --------------------------------------------------------------------------- Section VI laws
-def safe_phi(cls, L, fraction=0.5) -> float:
-    """fraction of the contraction bound: 2/sigma_max^2 (Eq. 43) or 2/sigma_max (Eq. 44) of P_D."""
-    smax = np.linalg.norm(Deletion.every_other(L.p, L.ny).rows(L.P), 2)
-    return fraction * (2 / smax**2 if cls is ContractionMappingILC else 2 / smax)
-
-
 @pytest.mark.parametrize("cls,phi", [(ContractionMappingILC, 0.01), (PartialIsometryILC, 0.05)])
 def test_section_vi_laws_without_limits_are_eqs_43_44(cls, phi):
     L = small_model(16, seed=12)
@@ -404,7 +321,7 @@ def test_sequential_and_one_qp_agree_when_no_limit_is_active(cls):
     e = 5.0 * np.random.default_rng(15).standard_normal(16)
     z = np.zeros(16)
     wide = Limits.symmetric(1e5, step_bound=1e5)
-    seq = cls(L, phi=phi, deletion="every_other", limits=wide).update(e, z)
+    seq = cls(L, phi=phi, deletion="every_other", limits=wide, form="sequential").update(e, z)
     one = cls(L, phi=phi, deletion="every_other", limits=wide, form="one_qp").update(e, z)
     target = cls(L, phi=phi, deletion="every_other").target(e)
     assert seq.ok and one.ok and not seq.active.any() and not one.active.any()
@@ -412,7 +329,7 @@ def test_sequential_and_one_qp_agree_when_no_limit_is_active(cls):
     np.testing.assert_allclose(one.step, target, rtol=1e-7, atol=1e-9)
     # with binding limits the two forms differ, and both respect them
     tight = Limits.symmetric(0.2)
-    seq = cls(L, phi=phi, deletion="every_other", limits=tight).update(e, z)
+    seq = cls(L, phi=phi, deletion="every_other", limits=tight, form="sequential").update(e, z)
     one = cls(L, phi=phi, deletion="every_other", limits=tight, form="one_qp").update(e, z)
     assert seq.ok and one.ok and seq.active.any()
     assert z_within(seq.z_predicted, tight) and z_within(one.z_predicted, tight)
@@ -424,7 +341,8 @@ def test_each_sequential_subproblem_is_the_exact_one_variable_qp(path_feasible):
     """Rebuild the p one-variable QPs with DAQP, row set as documented, and compare."""
     L = small_model(14, seed=16)
     lim = Limits.symmetric(0.5, step_bound=0.4 if path_feasible else None)
-    law = ContractionMappingILC(L, phi=0.1, deletion="every_other", limits=lim, path_feasible=path_feasible)
+    law = ContractionMappingILC(L, phi=0.1, deletion="every_other", limits=lim, form="sequential",
+                                path_feasible=path_feasible)
     rng = np.random.default_rng(17)
     e = 20.0 * rng.standard_normal(14)
     z = rng.uniform(-0.45, 0.45, 14)                    # a feasible trial
@@ -477,8 +395,8 @@ def test_section_vi_laws_reduce_the_error_on_the_reference_loop(cls, phi, varian
     ys, r0 = desired_reference_trajectory()
     lim = Limits.symmetric(115.0)
     r0 = project_feasible(L, lim, r0).r
-    kw = {"unlimited": {}, "sequential": {"limits": lim},
-          "sequential_final_rows": {"limits": lim, "path_feasible": False},
+    kw = {"unlimited": {}, "sequential": {"limits": lim, "form": "sequential"},
+          "sequential_final_rows": {"limits": lim, "form": "sequential", "path_feasible": False},
           "one_qp": {"limits": lim, "form": "one_qp"}}[variant]
     law = cls(L, phi=phi, deletion="every_other", **kw)
     norms, zmax = _run(L, law, r0, ys, 12)
@@ -499,7 +417,7 @@ def test_section_vi_laws_reduce_the_error_on_a_small_system_with_active_limits(c
     _n, zmax_free = _run(L, cls(L, phi=phi, deletion="every_other"), np.zeros(16), ys, 40)
     bound = 0.8 * zmax_free                              # so the limits are active
     lim = Limits.symmetric(bound)
-    law = cls(L, phi=phi, deletion="every_other", limits=lim)
+    law = cls(L, phi=phi, deletion="every_other", limits=lim, form="sequential")
     norms, zmax = _run(L, law, np.zeros(16), ys, 40)
     assert np.all(np.diff(norms) <= 1e-12 * norms[0]) and norms[-1] < 0.7 * norms[0]
     assert zmax <= bound * (1 + 1e-9)
@@ -520,9 +438,10 @@ def test_mimo_laws_respect_limits_and_match_daqp():
     zp = res.z_predicted.reshape(8, 2)
     assert np.all(np.abs(zp) <= np.array([1.0, 2.0]) * (1 + 1e-9))
     for cls in (ContractionMappingILC, PartialIsometryILC):
-        r = cls(L, phi=safe_phi(cls, L), deletion="every_other", limits=lim).update(50 * e, z)
-        assert r.ok, r.message
-        assert np.all(np.abs(r.z_predicted.reshape(8, 2)) <= np.array([1.0, 2.0]) * (1 + 1e-9))
+        for form in ("sequential", "sequential_checked"):      # m = 2: one 2-variable sub-QP per time step
+            r = cls(L, phi=safe_phi(cls, L), deletion="every_other", limits=lim, form=form).update(50 * e, z)
+            assert r.ok, r.message
+            assert np.all(np.abs(r.z_predicted.reshape(8, 2)) <= np.array([1.0, 2.0]) * (1 + 1e-9))
 
 
 # --------------------------------------------------------------------------- feasibility
