@@ -9,7 +9,8 @@ what the plant waits between two trials -- DDS delivery, decoding, the ILC's upd
 QP), encoding and delivery back. The observer sits on the same host as both nodes, so it
 sees each message when they do, to within DDS fan-out (tens of microseconds).
 
-Every process runs with ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST and its own ROS_DOMAIN_ID.
+Every process runs with ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST and its own ROS_DOMAIN_ID
+(``ILC_BENCH_DOMAIN_ID`` when set, else a random one in 120-220).
 """
 
 from __future__ import annotations
@@ -54,7 +55,9 @@ def measure(p: int = 100, trials: int = 20, solver: str = "auto", timeout_s: flo
 
     form = formulation if formulation != "auto" else ("condensed" if p <= CONDENSED_MAX_P else "sparse")
     kind = trajectory or ("optimal_rotation" if p <= CONDENSED_MAX_P else "min_jerk")
-    domain = random.randint(120, 220)
+    # a domain of its own, so that a demo running beside it is not observed: ILC_BENCH_DOMAIN_ID
+    # when set (the tests pass theirs), else a random one
+    domain = int(os.environ.get("ILC_BENCH_DOMAIN_ID") or random.randint(120, 220))
     env = _env(domain)
     os.environ.update({k: env[k] for k in ("ROS_AUTOMATIC_DISCOVERY_RANGE", "ROS_DOMAIN_ID")})
     os.environ.pop("ROS_LOCALHOST_ONLY", None)

@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Benchmark of the constrained-ILC update at p = 100 ... 100,000 (`make bench`).
 
-Scenario (DESIGN.md section 4, the paper's Section VII): the reference loop at the same
+Scenario (the paper's Section VII): the reference loop at the same
 sample time T = 0.01 s over a longer time (p samples = p/100 s). Desired trajectory: the
 Section VII optimal rotation (1 s, 100 samples, rides the 115 N m limit for ~38 % of the
 time) played forward and back alternately, p/100 times -- at p = 100 it is the paper's.
@@ -25,7 +25,11 @@ Each case runs in its own process (clean peak memory, and a hard time cap):
                of a limit by the returned step, relative to the limit, from an independent
                forward solve; step_err: max |step - reference step| / max |reference step|.
 
-Writes bench/results.json (a list of objects) and prints a table.
+The machine is shared (2 cores): each row records the 1-, 5- and 15-minute load averages
+before and after its case (``load_average``), the run its first and last (``machine``).
+
+Writes bench/results.json (a list of objects) and prints a table; bench/summary.py prints
+the README's tables from it.
 """
 
 from __future__ import annotations
@@ -400,18 +404,26 @@ def spawn(children: Children, backend: str, formulation: str, p: int, data: Path
     cmd = [sys.executable, str(Path(__file__).resolve()), "--case", backend, formulation, str(p), str(data)]
     if write:
         cmd.append("--write-data")
+    load0 = load_average()
     got = _child(children, f"case {backend} {formulation} {p}", cmd, CASE_TIMEOUT_S[p])
+    load = {"before": load0, "after": load_average()}
     if got is None:
         return {"backend": backend, "formulation": formulation, "p": p, "status": "timeout",
-                "skipped_reason": f"killed after {CASE_TIMEOUT_S[p]:.0f} s"}
+                "skipped_reason": f"killed after {CASE_TIMEOUT_S[p]:.0f} s", "load_average": load}
     stdout, stderr, wall = got
     rec = _result_line(stdout)
     if rec is not None:
         rec["case_wall_s"] = wall
+        rec["load_average"] = load
         return rec
     tail = (stderr or stdout).strip().splitlines()[-3:]
     return {"backend": backend, "formulation": formulation, "p": p, "status": "crashed",
-            "skipped_reason": " | ".join(tail)[:300]}
+            "skipped_reason": " | ".join(tail)[:300], "load_average": load}
+
+
+def load_average() -> list[float]:
+    """The machine's 1-, 5- and 15-minute load averages (other users' work included)."""
+    return [round(v, 2) for v in os.getloadavg()]
 
 
 def pdas_stress(children: Children, trials: int = STRESS_TRIALS) -> dict:
@@ -475,20 +487,24 @@ def loop_latency(children: Children) -> list[dict]:
         return [{"backend": "ros-loop", "formulation": "condensed", "p": 100, "status": "skipped",
                  "skipped_reason": f"rclpy not importable: {exc}", "median_ms": None, "p90_ms": None,
                  "peak_mb": None, "kkt_residual": None, "max_violation": None}]
+    load0 = load_average()
     try:
         rec = latency.measure(100, trials=20, children=children)
     except Exception as exc:  # noqa: BLE001 - report, do not lose the solver results
         rec = {"backend": "ros-loop(auto)", "formulation": "condensed", "p": 100, "status": "crashed",
                "skipped_reason": repr(exc)[:300], "median_ms": None, "p90_ms": None, "peak_mb": None,
                "kkt_residual": None, "max_violation": None}
+    rec["load_average"] = {"before": load0, "after": load_average()}
     out.append(rec)
     print(table([rec]).splitlines()[-1], flush=True)
+    load0 = load_average()
     try:  # p = 10,000: ilc_node on the sparse formulation (formulation auto), min_jerk desired trajectory
         rec = latency.measure(10_000, trials=5, timeout_s=600.0, children=children)
     except Exception as exc:  # noqa: BLE001
         rec = {"backend": "ros-loop(auto)", "formulation": "sparse", "p": 10_000, "status": "crashed",
                "skipped_reason": repr(exc)[:300], "median_ms": None, "p90_ms": None, "peak_mb": None,
                "kkt_residual": None, "max_violation": None}
+    rec["load_average"] = {"before": load0, "after": load_average()}
     out.append(rec)
     print(table([rec]).splitlines()[-1], flush=True)
     return out
@@ -521,8 +537,6 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--p", type=int, nargs="*", default=list(P_VALUES), help="trial lengths to run")
     ap.add_argument("--out", default=str(HERE / "results.json"))
     ap.add_argument("--no-latency", action="store_true", help="skip the ROS loop latency (point 4)")
-    ap.add_argument("--latency-only", action="store_true",
-                    help="run only the ROS loop latency and replace its rows in --out (the solver rows are kept)")
     ap.add_argument("--no-stress", action="store_true", help="skip the pdas stress (bench/stress.py)")
     ap.add_argument("--stress-trials", type=int, default=STRESS_TRIALS)
     args = ap.parse_args(argv)
@@ -536,19 +550,9 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _drive(args: argparse.Namespace, children: Children) -> int:
-    if args.latency_only:
-        out = Path(args.out)
-        old = json.loads(out.read_text()) if out.is_file() else []
-        new = loop_latency(children)
-        mach = machine()
-        for r in new:
-            r["machine"] = mach
-        rows = [r for r in old if not str(r.get("backend", "")).startswith("ros-loop")] + new
-        out.write_text(json.dumps(rows, indent=1) + "\n")
-        print(table(new))
-        print(f"wrote {out}")
-        return 0
     mach = machine()
+    mach["load_average_start"] = load_average()
+    print(f"load average at the start: {mach['load_average_start']} (1, 5, 15 min; {mach['cores']} cores)")
     print(f"machine: {mach['cpu']}, {mach['cores']} cores, Python {mach['python']}, numpy BLAS {mach['numpy_blas']}")
     print("versions: " + ", ".join(f"{k} {v}" for k, v in mach["versions"].items()))
     print(f"scenario: reference loop, T = 0.01 s over p/100 s; desired = Section VII optimal rotation forward/back; "
@@ -578,14 +582,18 @@ def _drive(args: argparse.Namespace, children: Children) -> int:
                 rows.append(rec)
                 print(table([rec]).splitlines()[-1], flush=True)
     if 100 in args.p:
+        load0 = load_average()
         prof = update_profile(children)
+        prof["load_average"] = {"before": load0, "after": load_average()}
         rows.append(prof)
         if prof.get("split_us"):
             print("p = 100 update, split of the update of median time (bench/profile_update.py):")
             for k, v in prof["split_us"].items():
                 print(f"  {k:<20} {v:8.1f} us  {100 * prof['split_share'][k]:5.1f} %")
     if not args.no_stress:
+        load0 = load_average()
         st = pdas_stress(children, args.stress_trials)
+        st["load_average"] = {"before": load0, "after": load_average()}
         rows.append(st)
         print(f"pdas stress: {st.get('trials')} cold trials, {st.get('fallbacks')} fallbacks, "
               f"{st.get('kkt_failures')} KKT failures, globalised {st.get('globalised')}; {st.get('status')}", flush=True)
@@ -596,6 +604,9 @@ def _drive(args: argparse.Namespace, children: Children) -> int:
     print(table([r for r in rows if r.get("backend") not in ("pdas-stress",) and "split_us" not in r]))
     print("\nspeed-up over the baselines measured in this run (baseline median / median):")
     print(ratio_table(rows))
+    mach["load_average_end"] = load_average()
+    mach["wall_s"] = time.perf_counter() - t_all
+    print(f"load average at the end: {mach['load_average_end']}")
     for r in rows:
         r["machine"] = mach
     Path(args.out).write_text(json.dumps(rows, indent=1) + "\n")

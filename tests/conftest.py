@@ -6,9 +6,19 @@ environment and holds the ROS fixtures.
 
 from __future__ import annotations
 
-import pytest
+import os
 
-import scenario
+import pytest
+from threadpoolctl import threadpool_limits
+
+# BLAS/LAPACK on one thread, here and in every process a test starts: with OpenBLAS's two
+# threads on two cores that other work keeps busy, a dense LU of 150-300 unknowns took
+# 25-330 ms instead of 0.2-1 ms (the threads wait for each other), which made the exact
+# solves of tests/oracle_qp.py alone take 40 s per scenario. The tests pass either way.
+os.environ["OPENBLAS_NUM_THREADS"] = "1"
+threadpool_limits(1, user_api="blas")
+
+import scenario  # noqa: E402
 
 
 @pytest.fixture(scope="session")

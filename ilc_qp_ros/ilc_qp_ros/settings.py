@@ -38,7 +38,7 @@ CONDENSED_MAX_P = 2000
 TRAJECTORY_KINDS = ("optimal_rotation", "min_jerk", "file")
 TORQUE_BASES = ("model", "measured")
 _BIG = 1e12
-#: Default weight s of R = sI (README, "Choices made, and why"; tests/test_defaults.py).
+#: Default weight s of R = sI (README, "Choices made, and why"; tests/core/test_defaults.py).
 DEFAULT_S = 1e-6
 
 

@@ -15,7 +15,7 @@ are noise: they count neither as growth (divergence) nor as improvement (stall).
 
 - ``rtol = 2e-3`` (``DEFAULT_RTOL``). A mismatched loop at its floor still moves a little
   from trial to trial. Measured in-process on the reference scenario (sim_plant physics,
-  quadratic-cost law, p = 100; ``tests/test_supervisor.py``), the largest one-trial growth
+  quadratic-cost law, p = 100; ``tests/core/test_supervisor.py``), the largest one-trial growth
   of a stalled error is 4.2e-4 of the error (plant inertia 0.8x the model's, s = 1e-4) and
   9.5e-4 (the same at s = 1e-6, where the error sits 1.26e-3 above its best for good);
   the model inertia 2x the plant's bounces by up to 8 % a trial before it settles, but never

@@ -18,7 +18,9 @@ exact step (max-norm, relative to the exact step's max-norm) -- the accuracy an 
 solve in double precision can promise (forward error ~ eps x condition number; measured
 errors are 1/100 to 1/2 of this bound) -- and satisfies the KKT conditions at a tight
 relative tolerance (checked here, independently of ``core.qp``). A backend may instead
-refuse (ok False, no step); the exact backends (daqp, pdas, auto) must not.
+refuse (ok False, no step); the exact backends (daqp, pdas, auto) must not, and pdas must
+answer by its own iteration (never by its seed backend: these cold, bound-limited trials
+are where its globalised phase is needed).
 Trials stop once the kept-sample RMS error is below 1e-13 rad: the error is then rounding
 noise of the model's prediction and the step is determined by noise.
 """
@@ -116,6 +118,8 @@ def test_condensed_backends_are_exact_or_refuse(case, backend):
         err = np.max(np.abs(res.step - x)) / np.max(np.abs(x))
         assert err <= tol, f"trial {j}: step error {err:.2e} > {tol:.1e} ({res.message})"
         assert kkt_holds(H, g, A, l, u, res.qp.x, res.qp.y) == "", f"trial {j}"
+        if backend == "pdas":   # its own iteration, not its seed backend
+            assert not res.qp.info["seeded"], f"trial {j}: {res.qp.message}"
 
 
 @pytest.mark.parametrize("case", CASES, ids=_id)
@@ -138,6 +142,8 @@ def test_sparse_backends_are_exact_or_refuse(case, backend):
         assert err <= tol, f"trial {j}: step error {err:.2e} > {tol:.1e} ({res.message})"
         # the inequality rows' multipliers are the condensed QP's (same rows, same order)
         assert kkt_holds(H, g, A, l, u, res.step, res.qp.y[n_eq:]) == "", f"trial {j}"
+        if backend == "pdas":   # its own iteration, not its seed backend
+            assert not res.qp.info["seeded"], f"trial {j}: {res.qp.message}"
 
 
 def test_an_inaccurate_answer_is_detected_and_refined():

@@ -4,6 +4,8 @@ Each driver is started with a marker in its environment, which every process it 
 inherits; it is stopped in the middle of its run (its nodes learning) by SIGINT, by SIGTERM
 (what ``timeout``, systemd and docker send) or by SIGKILL (no clean-up possible: the kernel's
 parent-death signal stops the children). Afterwards no process carrying the marker may be left.
+The benchmarks (bench/run.py, a case running in its child; bench/latency.py, its nodes up) are
+stopped the same way and must exit with 130 / 143 saying so.
 """
 
 from __future__ import annotations
@@ -40,8 +42,10 @@ def _marked(marker: str) -> list[int]:
 
 
 def _start(cmd: list[str], marker: str, log: Path) -> subprocess.Popen:
+    env = ros_helpers.ros_env(ILC_DRIVER_MARKER=marker)
+    env["ILC_BENCH_DOMAIN_ID"] = env["ROS_DOMAIN_ID"]   # bench/latency.py: the test run's domain
     return subprocess.Popen(cmd, stdout=open(log, "wb"), stderr=subprocess.STDOUT, cwd=REPO,
-                            env=ros_helpers.ros_env(ILC_DRIVER_MARKER=marker), start_new_session=True)
+                            env=env, start_new_session=True)
 
 
 def _wait_for_learning(logs: Path, what: str, timeout: float = 120.0) -> None:
@@ -90,3 +94,36 @@ def test_the_paper_driver_stopped_by_sigint_leaves_nothing_running(tmp_path):
     _wait_for_learning(tmp_path / "feasible-unconstrained" / "logs", "paper")
     _stop_and_check(proc, signal.SIGINT, marker, tmp_path / "driver.log")
     time.sleep(0.1)
+
+
+def _stop_bench(proc, sig: int, marker: str, log) -> None:
+    os.kill(proc.pid, sig)
+    code = proc.wait(timeout=90)
+    text = log.read_text(errors="replace")
+    assert code == 128 + sig, f"exit {code}:\n{text[-3000:]}"
+    assert f"stopped by {signal.Signals(sig).name}" in text, text[-3000:]
+    left = ros_helpers.wait_for(lambda: not _marked(marker), 30.0)
+    assert left, f"processes left running after {signal.Signals(sig).name}: {_marked(marker)}"
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+def test_the_benchmark_stopped_during_a_case_leaves_nothing_running(tmp_path, sig):
+    marker = uuid.uuid4().hex
+    log = tmp_path / "bench.log"
+    proc = _start([sys.executable, str(REPO / "bench" / "run.py"), "--p", "1000", "--no-latency", "--no-stress",
+                   "--out", str(tmp_path / "results.json")], marker, log)
+    # a case runs in a child process of its own
+    assert ros_helpers.wait_for(lambda: len([p for p in _marked(marker) if p != proc.pid]) >= 1, 60.0), \
+        log.read_text(errors="replace")
+    _stop_bench(proc, sig, marker, log)
+    assert not (tmp_path / "results.json").exists()
+
+
+def test_the_latency_benchmark_stopped_mid_run_leaves_nothing_running(tmp_path):
+    marker = uuid.uuid4().hex
+    log = tmp_path / "latency.log"
+    proc = _start([sys.executable, str(REPO / "bench" / "latency.py"), "100", "100000"], marker, log)
+    # both nodes up (the plant and the ILC), the loop running
+    assert ros_helpers.wait_for(lambda: len([p for p in _marked(marker) if p != proc.pid]) >= 2, 60.0), \
+        log.read_text(errors="replace")
+    _stop_bench(proc, signal.SIGINT, marker, log)

@@ -310,7 +310,7 @@ def optimal_rotation(
     Between samples the torque also stays within the limit: over [kT, (k+1)T) the lag
     with a held w gives ``u(t) = w(k) + (u(k) - w(k)) exp(-(t - kT)/tau)``, monotone from
     u(k) towards w(k) and passing through u(k+1), so |u(t)| <= max(|u(k)|, |u(k+1)|)
-    (checked by fine-grid simulation in tests/test_trajectory.py).
+    (checked by fine-grid simulation in tests/core/test_trajectory.py).
 
     Args:
         I: inertia, kg m^2.  b: viscous damping, N m s/rad.  tau: actuator lag, s.

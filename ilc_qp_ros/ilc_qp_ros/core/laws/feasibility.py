@@ -16,7 +16,7 @@ the limit) is adjusted before learning starts (``learner.IterativeLearner``,
 
 On this project's infeasible scenario (torque 140 N m wanted, +/-115 N m allowed) the
 paper's way changes the command by 0.171 rad RMS, the closest one by 0.022 rad; learning
-from either settles at the same floor (``tests/test_initial_command.py``).
+from either settles at the same floor (``tests/core/test_initial_command.py``).
 """
 
 from __future__ import annotations

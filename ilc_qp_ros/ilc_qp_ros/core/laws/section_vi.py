@@ -74,7 +74,7 @@ class SequentialLaw(CondensedLaw):
         is clipped to (nearly) zero. This project's reference scenario: 0.94 of the
         initial kept error after 15 and after 30 trials. For Eq. 44, D t need not be a
         descent direction: on 36 of 100 random stable systems the kept error grew in
-        some trial of 30 (``tests/test_section_vi.py``).
+        some trial of 30 (``tests/core/test_section_vi.py``).
       * the current-sample reading (``path_feasible=False``, core only): only the rows
         above. On this project's reference scenario it learns as fast as ``one_qp``
         (kept error after 30 trials 9.5e-4 (Eq. 43) and 5.2e-5 (Eq. 44) of the initial
@@ -83,7 +83,7 @@ class SequentialLaw(CondensedLaw):
         it inverts the r -> z dynamics along an active stretch, and the step can grow
         exponentially along the trial. On 100 random stable systems the kept error grew
         on 58 (Eq. 43) and 62 (Eq. 44) of them and ended above its start on 21 and 22,
-        by up to 1e13 (``tests/test_section_vi.py``). If its rows of one time step
+        by up to 1e13 (``tests/core/test_section_vi.py``). If its rows of one time step
         conflict (a step bound against a limit that earlier entries pushed out) the pass
         is redone cautiously.
       * ``form="sequential_checked"`` (this project's): the current-sample pass's step is

@@ -45,7 +45,7 @@ class SparseQuadraticCostILC:
     """Quadratic-cost ILC with limits in the non-condensed form: a ``LearningLaw``.
 
     Set up once per design (the loop, p, weights, deletion, limits); ``update`` once per
-    trial. The step equals ``QuadraticCostILC``'s on the same loop (tests/test_sparse.py).
+    trial. The step equals ``QuadraticCostILC``'s on the same loop (tests/core/test_sparse.py).
 
     Args:
         model: a SparseLiftedModel, or a ClosedLoop together with ``p`` (free response from 0).

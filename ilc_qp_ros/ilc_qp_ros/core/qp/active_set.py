@@ -14,7 +14,9 @@ whatever the conditioning of H. When its block changes stop making progress (a c
 on a heavily constrained QP, degenerate rows), its globalised phase takes over
 (``proximal``: a proximal augmented Lagrangian whose iterates give the block iteration new
 starting sets; a degenerate optimum is reduced to independent rows with sign-correct
-multipliers by nonnegative least squares). :func:`verify`, the refinement of another
+multipliers by nonnegative least squares; if that has not converged after
+``GLOBAL_PRIMAL_AFTER`` outer iterations, the primal active-set method finishes from the
+feasible point nearest its iterate on the segment from a feasible start). :func:`verify`, the refinement of another
 backend's answer, uses the block iteration alone and then the primal active-set method
 (:func:`primal_active_set`: one row in or out per KKT solve, from a feasible point). Why it matters here: the ILC Hessian H = sI + P_D'P_D has
 lambda_min(H) = s (P_D has only p/2 rows), so a stationarity error e of an iterative
@@ -230,11 +232,15 @@ class KKTSolver:
         self._newton: Any = None
 
     def newton(self) -> Any:
-        """The design's ``proximal.NewtonMatrix`` (the globalised phase's linear systems), built once."""
+        """The design's ``proximal.NewtonMatrix`` (the globalised phase's linear systems), built once.
+
+        Dense (a dense Cholesky) whenever the KKT systems are (a mostly full design handed over
+        as sparse, e.g. the condensed QP with its ``ConstraintSet`` rows), else banded.
+        """
         if self._newton is None:
             from .proximal import NewtonMatrix
 
-            self._newton = NewtonMatrix(self.data.H, self.data.A)
+            self._newton = NewtonMatrix(self._H, self._A) if self.dense else NewtonMatrix(self.data.H, self.data.A)
         return self._newton
 
     def solve(self, W: np.ndarray, rhs: np.ndarray) -> np.ndarray | None:
@@ -370,8 +376,10 @@ BLOCK_PATIENCE = 3
 GLOBAL_MAX_OUTER = 60
 
 #: Initial penalty of every row, relative to max ||H_i||_1 / ||A_i||_2^2 (raised per row by 10
-#: when its violation does not fall by a quarter).
-GLOBAL_RHO0 = 1e2
+#: when its violation does not fall by a quarter). On 200 cold trials of bench/stress.py: with
+#: 1e2, 2 trials ended in the seed backend (the outer iteration too slow to identify the
+#: active set in 60 iterations); with 1e3 none; 1e4 and 1e6 were worse (harder inner problems).
+GLOBAL_RHO0 = 1e3
 
 #: The globalised phase reduces a degenerate set by nonnegative least squares (dense) up to
 #: this many variables.
@@ -379,6 +387,17 @@ NNLS_MAX_N = 2000
 
 #: Block iterations after each outer iteration of the globalised phase.
 GLOBAL_BLOCK_ITER = 4
+
+#: Inner-problem budgets (``proximal_step``'s Newton steps) without reaching the tolerance
+#: before the multipliers are updated anyway.
+GLOBAL_UNSOLVED_BUDGETS = 2
+
+#: The globalised phase tries the primal active-set method (once, for at most 3 m + 50
+#: working-set changes) after this many outer iterations without convergence. Measured on
+#: the first 40 cold trials of bench/stress.py: 5-47 outer iterations, 35 of 40 within 20; on
+#: the reference QP with a 0.1 rad step bound (tests/core/test_qp_accuracy.py), condensed, the
+#: outer iteration did not converge in 60 at s <= 1e-6 while the primal method from there did.
+GLOBAL_PRIMAL_AFTER = 20
 
 
 def _block(kkt: KKTSolver, problem: QPProblem, up: np.ndarray, lo: np.ndarray, *, max_iter: int,
@@ -446,7 +465,8 @@ def _block(kkt: KKTSolver, problem: QPProblem, up: np.ndarray, lo: np.ndarray, *
 def _globalised(kkt: KKTSolver, problem: QPProblem, block: PDASOutcome, *, rtol: float,
                 accept_rtol: float) -> PDASOutcome:
     """The proximal augmented Lagrangian (``proximal``) from the block phase's best iterate; after
-    each outer iteration, block iterations from the active set it identifies (exact answer)."""
+    each outer iteration, block iterations from the active set it identifies (exact answer);
+    after ``GLOBAL_PRIMAL_AFTER`` of them, once, the primal active-set method."""
     from .proximal import proximal_step
 
     d, g, l, u = problem.data, problem.g, problem.l, problem.u
@@ -487,13 +507,26 @@ def _globalised(kkt: KKTSolver, problem: QPProblem, block: PDASOutcome, *, rtol:
                               accept_rtol=accept_rtol, patience=1)
                 iters += last.iterations
                 tf += last.factor_time_s
+        if not last.converged and outer == GLOBAL_PRIMAL_AFTER:
+            # slow progress (the inner problems of a dense, degenerate QP can stay unsolved; the
+            # block iteration cycles among rows at their bounds with multipliers near zero): the
+            # primal active-set method (its working set stays independent: no cycling among
+            # dependent rows) from the feasible point nearest x on the segment from a feasible
+            # start, with the rows the multipliers point at as its first working set
+            start = _feasible_start(problem, x)
+            if start is not None:
+                start = _toward(problem, start, x)
+                last = _primal(kkt, problem, start, y_new > 0, y_new < 0, max_iter=3 * d.m + 50,
+                               rtol=rtol, accept_rtol=accept_rtol)
+                iters += last.iterations
+                tf += last.factor_time_s
         if last.converged:
             last.iterations, last.factor_time_s = iters, tf
             last.reason = f"converged (globalised: {outer} augmented-Lagrangian iterations)"
             return last
         if not solved:
             unsolved += 1
-            if unsolved < 2:
+            if unsolved < GLOBAL_UNSOLVED_BUDGETS:
                 continue      # the inner problem goes on from x with the same multipliers
         unsolved = 0          # (after two budgets without reaching the tolerance: update anyway)
         solved_outer += 1
@@ -737,6 +770,18 @@ def _feasible_start(problem: QPProblem, x: np.ndarray, rtol: float = 1e-9) -> np
         if np.all(np.maximum(problem.l - Ax, Ax - problem.u) <= rtol * size):
             return cand
     return None
+
+
+def _toward(problem: QPProblem, x0: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """The point of the segment from the feasible x0 towards x farthest from x0 that is still
+    feasible (x itself when it is feasible): the feasible set is convex."""
+    d, l, u = problem.data, problem.l, problem.u
+    a0 = np.asarray(d.A @ x0).reshape(-1)
+    da = np.asarray(d.A @ (x - x0)).reshape(-1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        room = np.where(da > 0, (u - a0) / da, np.where(da < 0, (l - a0) / da, np.inf))
+    alpha = float(np.clip(np.min(np.where(np.isnan(room), np.inf, room), initial=1.0), 0.0, 1.0))
+    return x0 + alpha * (x - x0)
 
 
 def _bmag(problem: QPProblem) -> np.ndarray:

@@ -17,10 +17,9 @@ bound active in most of them).
 from __future__ import annotations
 
 import sys
+from pathlib import Path
 
-import ros_helpers
-
-sys.path.insert(0, str(ros_helpers.REPO / "bench"))
+sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "bench"))
 import stress  # noqa: E402
 
 TRIALS = 12
