@@ -8,8 +8,8 @@ time) played forward and back alternately, p/100 times -- at p = 100 it is the p
 Law: quadratic cost with s = 1e-6, every-other-sample deletion, |u| <= 115 N m at every
 sample and |delta r| <= 1 rad (the paper's step bounds): 2p two-sided rows on p variables.
 
-Learning on the model: r_0 = y*, y_j = P r_j + y_free, z_j = Pz r_j + z_free (by the banded
-forward solve of core/sparse.py, identical to the lifted matrices). The sequence of trials
+Learning on the model: r_0 = y*, y_j = P r_j + y_free, z_j = Pz r_j + z_free (by stepping
+the loop's difference equation, identical to the lifted matrices; O(p) memory). The sequence of trials
 (e_j, z_j) is produced once per p by the exact reference backend (DAQP on the condensed QP
 for p <= 1000, the active-set backend on the sparse QP above) and every case replays the
 same trials, so steps can be compared with the reference step.
@@ -35,6 +35,7 @@ the README's tables from it.
 from __future__ import annotations
 
 import argparse
+import functools
 import importlib.util
 import json
 import os
@@ -291,6 +292,41 @@ def make_case(backend: str, formulation: str, p: int):
     return Condensed(backend, p)
 
 
+class Forward:
+    """The trial's outputs by stepping the loop's difference equation (models.StateSpace.simulate):
+    independent of the QP's matrices, and O(p) memory (no banded model beside the law's own)."""
+
+    def __init__(self, p: int):
+        from ilc_qp_ros.core.lifting import relative_degree
+        from ilc_qp_ros.core.models import reference_loop
+
+        self.loop = reference_loop()
+        self.p, self.m, self.ny = p, self.loop.m, self.loop.ny
+        self.d = relative_degree(self.loop.y_system)
+        self.offs = tuple(self.loop.z_offsets)
+        self.N = max((p + self.d,) + tuple(p + o for o in self.offs))
+
+    def _outputs(self, dr: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+        w = np.zeros((self.N, self.m + self.loop.n_disturbances))
+        if dr is not None:
+            w[:self.p, :self.m] = np.asarray(dr, dtype=float).reshape(self.p, self.m)
+        yall, _ = self.loop.system.simulate(w)
+        p, d, ny = self.p, self.d, self.ny
+        z = np.stack([yall[o:o + p, ny + i] for i, o in enumerate(self.offs)], axis=1)
+        return yall[d:d + p, :ny].reshape(-1), z.reshape(-1)
+
+    @functools.cache
+    def free_response(self) -> tuple[np.ndarray, np.ndarray]:
+        """(y_free, z_free): the outputs with r = 0."""
+        return self._outputs(None)
+
+    def response(self, dr: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(P dr, Pz dr): the outputs' changes."""
+        y, z = self._outputs(dr)
+        y0, z0 = self.free_response()
+        return y - y0, z - z0
+
+
 def violation(step: np.ndarray, z: np.ndarray, model) -> float:
     """Largest limit violation of z + Pz step and of the step bound, relative to the limit."""
     _, dz = model.response(step)
@@ -301,11 +337,8 @@ def violation(step: np.ndarray, z: np.ndarray, model) -> float:
 
 def run_case(backend: str, formulation: str, p: int, data_path: Path, write_data: bool) -> dict:
     """One (backend, formulation, p): set up, then the trials; returns the result record."""
-    from ilc_qp_ros.core.models import reference_loop
-    from ilc_qp_ros.core.sparse import SparseTrialModel
-
     rss0 = rss_mb()
-    model = SparseTrialModel(reference_loop(), p)
+    model = Forward(p)
     y_free, z_free = model.free_response()
     ystar = desired(p)
     n_trials = TRIALS[p]
@@ -374,6 +407,9 @@ def run_case(backend: str, formulation: str, p: int, data_path: Path, write_data
     })
     if "budget" in statuses:
         rec["status"] += f"; stopped after {len(times)} trials (time budget {CASE_BUDGET_S[p]:.0f} s)"
+    solver = getattr(getattr(case, "q", None), "solver", None)
+    if solver is not None and hasattr(solver, "seed_uses"):
+        rec["seed_uses"] = int(solver.seed_uses)     # pdas: trials handed to its seed backend
     chosen = getattr(case, "chosen", "")
     if chosen:
         rec["chosen"] = chosen

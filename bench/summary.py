@@ -1,13 +1,14 @@
 #!/usr/bin/env python3
-"""The README's speed tables, printed from one bench/results.json (every figure from one run).
+"""The README's speed tables, printed as Markdown from one bench/results.json (every figure from one run).
 
     bench/summary.py [bench/results.json]
 
-Prints: the cases table (as bench/run.py does), the speed-up over the two baselines measured
-in the same run (cvxpy's default, OSQP's default: baseline median / case median, same p),
-the split of the p = 100 update (bench/profile_update.py), the pdas stress counts
-(bench/stress.py), the growth of the sparse pdas median per decade of p, and the issue's
-targets next to the measured values.
+Prints: the machine and its load averages during the run; the cases (median, p90, set-up,
+peak memory, accuracy); the speed-up over the two baselines measured in the same run
+(cvxpy's default and OSQP's default on the condensed QP: baseline median / case median, same
+p); the split of the p = 100 update (bench/profile_update.py); the pdas stress counts
+(bench/stress.py); the growth of the sparse pdas median per decade of p; and issue 17's
+targets next to the measured values. Exits 1 if the rows are not all from one run.
 """
 
 from __future__ import annotations
@@ -17,8 +18,8 @@ import sys
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
-sys.path.insert(0, str(HERE))
-sys.path.insert(0, str(HERE.parent / "tools"))
+
+BASELINES = ("cvxpy-default", "osqp-default")
 
 
 def find(rows: list[dict], backend: str, formulation: str, p) -> dict:
@@ -26,55 +27,142 @@ def find(rows: list[dict], backend: str, formulation: str, p) -> dict:
                  and r.get("p") == p), {})
 
 
-def main(argv: list[str] | None = None) -> int:
-    import run as bench_run
+def fmt(v, spec: str = ".3g") -> str:
+    return "-" if v is None else format(v, spec)
 
+
+def ms(v) -> str:
+    """A time in ms with 3 significant digits (no exponent below 1e6)."""
+    if v is None:
+        return "-"
+    return f"{v:,.0f}" if v >= 100 else f"{v:.3g}"
+
+
+def is_case(r: dict) -> bool:
+    return r.get("backend") != "pdas-stress" and "split_us" not in r
+
+
+def name(r: dict) -> str:
+    b = r["backend"]
+    if r.get("chosen") and b in ("auto", "cvxpy-default"):
+        b += f" ({r['chosen']})"
+    return b
+
+
+def cases_table(rows: list[dict]) -> str:
+    out = ["| p | formulation | backend | median ms | p90 ms | set-up ms | peak MB | KKT rel | viol rel | step err "
+           "| status |", "|---:|---|---|---:|---:|---:|---:|---:|---:|---:|---|"]
+    for r in rows:
+        if not is_case(r):
+            continue
+        if r.get("median_ms") is None:
+            out.append(f"| {r['p']:,} | {r['formulation']} | {name(r)} | skipped | | | | | | | "
+                       f"{(r.get('skipped_reason') or r.get('status', ''))[:80]} |")
+            continue
+        out.append(f"| {r['p']:,} | {r['formulation']} | {name(r)} | {ms(r['median_ms'])} | {ms(r.get('p90_ms'))} "
+                   f"| {ms(r.get('setup_ms'))} | {fmt(r.get('peak_mb'), '.0f')} | {fmt(r.get('kkt_residual'), '.1e')} "
+                   f"| {fmt(r.get('max_violation'), '.1e')} | {fmt(r.get('step_err'), '.1e')} "
+                   f"| {r.get('status', '')[:60]} |")
+    return "\n".join(out)
+
+
+def ratio_table(rows: list[dict]) -> str:
+    out = ["| p | formulation | backend | " + " | ".join(f"x {b}" for b in BASELINES) + " |",
+           "|---:|---|---|" + "---:|" * len(BASELINES)]
+    for r in rows:
+        if not is_case(r) or r.get("backend") in BASELINES or not r.get("median_ms"):
+            continue
+        base = [find(rows, b, "condensed", r["p"]).get("median_ms") for b in BASELINES]
+        if not any(base):
+            continue
+        cells = " | ".join(fmt(b / r["median_ms"] if b else None) for b in base)
+        out.append(f"| {r['p']:,} | {r['formulation']} | {name(r)} | {cells} |")
+    return "\n".join(out)
+
+
+def split_table(prof: dict) -> str:
+    out = ["| part | update of median time, us | share | median over updates, us | mean, us |",
+           "|---|---:|---:|---:|---:|"]
+    for k, v in prof["split_us"].items():
+        out.append(f"| {k} | {v:.1f} | {100 * prof['split_share'][k]:.0f} % | {prof['split_median_us'][k]:.1f} "
+                   f"| {prof['split_mean_us'][k]:.1f} |")
+    return "\n".join(out)
+
+
+def targets(rows: list[dict]) -> list[tuple[str, float | None, float]]:
+    med = {p: find(rows, "pdas", "sparse", p).get("median_ms") for p in (1000, 10_000, 100_000)}
+    a100, a1000 = find(rows, "auto", "condensed", 100), find(rows, "auto", "condensed", 1000)
+    s10k, s100k = find(rows, "pdas", "sparse", 10_000), find(rows, "pdas", "sparse", 100_000)
+    ros100, ros10k = find(rows, "ros-loop(auto)", "condensed", 100), find(rows, "ros-loop(auto)", "sparse", 10_000)
+    st = next((r for r in rows if r.get("backend") == "pdas-stress"), {})
+    bench_fallbacks = sum(int(r.get("seed_uses") or 0) for r in rows if r.get("backend") == "pdas")
+    out = [
+        ("p = 100, condensed auto: median <= 0.1 ms", a100.get("median_ms"), 0.1),
+        ("p = 100, condensed auto: p90 <= 0.2 ms", a100.get("p90_ms"), 0.2),
+        ("p = 1,000, condensed auto: p90 / median <= 3",
+         a1000["p90_ms"] / a1000["median_ms"] if a1000.get("median_ms") else None, 3.0),
+        ("p = 10,000, sparse pdas: median <= 50 ms", s10k.get("median_ms"), 50.0),
+        ("p = 10,000, sparse pdas: p90 <= 150 ms", s10k.get("p90_ms"), 150.0),
+        ("p = 100,000, sparse pdas: median <= 2,000 ms", s100k.get("median_ms"), 2000.0),
+        ("p = 100,000, sparse pdas: peak <= 400 MB", s100k.get("peak_mb"), 400.0),
+        ("pdas on the benchmark's trials: fallbacks = 0", float(bench_fallbacks), 0.0),
+        (f"pdas stress ({st.get('trials', '-')} cold trials): fallbacks = 0",
+         None if st.get("fallbacks") is None else float(st["fallbacks"]), 0.0),
+        ("ROS loop p = 100: median <= 1.5 ms", ros100.get("median_ms"), 1.5),
+        ("ROS loop p = 100: p90 <= 3 ms", ros100.get("p90_ms"), 3.0),
+        ("ROS loop p = 10,000: median <= 60 ms", ros10k.get("median_ms"), 60.0),
+    ]
+    if med[1000] and med[10_000]:
+        out.append(("growth of the sparse pdas median, 1,000 -> 10,000: <= 12x", med[10_000] / med[1000], 12.0))
+    if med[10_000] and med[100_000]:
+        out.append(("growth of the sparse pdas median, 10,000 -> 100,000: <= 12x", med[100_000] / med[10_000], 12.0))
+    return out
+
+
+def targets_table(rows: list[dict]) -> str:
+    out = ["| target (issue 17) | measured | |", "|---|---:|---|"]
+    for what, value, bound in targets(rows):
+        verdict = "-" if value is None else ("met" if value <= bound else "**not met**")
+        out.append(f"| {what} | {fmt(value)} | {verdict} |")
+    return "\n".join(out)
+
+
+def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     path = Path(argv[0]) if argv else HERE / "results.json"
     rows = json.loads(path.read_text())
-    cases = [r for r in rows if r.get("backend") != "pdas-stress" and "split_us" not in r
-             and not (r.get("skipped_reason") and r.get("median_ms") is None)]
-    print(bench_run.table(cases))
-    print("\nspeed-up over the baselines of the same run (baseline median / median):")
-    print(bench_run.ratio_table(rows))
+    runs = {json.dumps(r.get("machine"), sort_keys=True) for r in rows}
+    mach = rows[0].get("machine", {}) if rows else {}
+    loads = [v for r in rows for k in ("before", "after") for v in [(r.get("load_average") or {}).get(k)] if v]
+    one_min = [v[0] for v in loads]
+    print(f"Machine: {mach.get('cpu')}, {mach.get('cores')} cores, Python {mach.get('python')}, "
+          f"numpy BLAS {mach.get('numpy_blas')}; " + ", ".join(f"{k} {v}" for k, v in (mach.get('versions') or {}).items())
+          + ".")
+    if one_min:
+        print(f"Load average (1 min) during the run: {min(one_min):.1f}-{max(one_min):.1f} "
+              f"(start {mach.get('load_average_start')}, end {mach.get('load_average_end')}; 1, 5, 15 min); "
+              f"the run took {fmt((mach.get('wall_s') or 0) / 60, '.0f')} min.")
+    print("\n" + cases_table(rows))
+    print("\nSpeed-up over the baselines of the same run (baseline median / median):\n")
+    print(ratio_table(rows))
     prof = next((r for r in rows if "split_us" in r), None)
     if prof:
-        print(f"\np = 100 update split (bench/profile_update.py; unwrapped median {prof['median_ms'] * 1e3:.1f} us, "
-              f"p90 {prof['p90_ms'] * 1e3:.1f} us):")
-        for k, v in prof["split_us"].items():
-            print(f"  {k:<20} {v:7.1f} us  {100 * prof['split_share'][k]:5.1f} %   "
-                  f"(median {prof['split_median_us'][k]:6.1f} us, mean {prof['split_mean_us'][k]:6.1f} us)")
+        print(f"\nThe p = 100 update, split (bench/profile_update.py, {prof['updates']} updates; unwrapped median "
+              f"{prof['median_ms'] * 1e3:.0f} us, p90 {prof['p90_ms'] * 1e3:.0f} us; the wrappers add "
+              f"{prof['overhead_us']:.0f} us per update):\n")
+        print(split_table(prof))
     st = next((r for r in rows if r.get("backend") == "pdas-stress"), None)
     if st:
-        print(f"\npdas stress: {st.get('trials')} cold trials, {st.get('ok')} solved, {st.get('fallbacks')} fallbacks "
-              f"(trials {st.get('fallback_trials')}), {st.get('kkt_failures')} KKT failures, "
-              f"{st.get('trials_with_every_kind_active')} with both torque limits, the rate and the step bound active; "
-              f"median {st.get('median_ms', 0):.0f} ms, max {st.get('max_ms', 0):.0f} ms")
-    med = {p: find(rows, "pdas", "sparse", p).get("median_ms") for p in (1000, 10_000, 100_000)}
-    if all(med.values()):
-        print(f"\ngrowth of the sparse pdas median: 1,000 -> 10,000 x{med[10_000] / med[1000]:.1f}, "
-              f"10,000 -> 100,000 x{med[100_000] / med[10_000]:.1f}")
-    targets = [
-        ("p = 100 condensed auto median <= 0.1 ms", find(rows, "auto", "condensed", 100).get("median_ms"), 0.1),
-        ("p = 100 condensed auto p90 <= 0.2 ms", find(rows, "auto", "condensed", 100).get("p90_ms"), 0.2),
-        ("p = 10,000 sparse pdas median <= 50 ms", find(rows, "pdas", "sparse", 10_000).get("median_ms"), 50.0),
-        ("p = 10,000 sparse pdas p90 <= 150 ms", find(rows, "pdas", "sparse", 10_000).get("p90_ms"), 150.0),
-        ("p = 100,000 sparse pdas median <= 2000 ms", find(rows, "pdas", "sparse", 100_000).get("median_ms"), 2000.0),
-        ("p = 100,000 sparse pdas peak <= 400 MB", find(rows, "pdas", "sparse", 100_000).get("peak_mb"), 400.0),
-        ("ROS loop p = 100 median <= 1.5 ms", find(rows, "ros-loop(auto)", "condensed", 100).get("median_ms"), 1.5),
-        ("ROS loop p = 100 p90 <= 3 ms", find(rows, "ros-loop(auto)", "condensed", 100).get("p90_ms"), 3.0),
-        ("ROS loop p = 10,000 median <= 60 ms", find(rows, "ros-loop(auto)", "sparse", 10_000).get("median_ms"), 60.0),
-    ]
-    a1000 = find(rows, "auto", "condensed", 1000)
-    if a1000.get("median_ms"):
-        targets.append(("p = 1,000 condensed auto p90 / median <= 3", a1000["p90_ms"] / a1000["median_ms"], 3.0))
-    if all(med.values()):
-        targets.append(("growth 1,000 -> 10,000 <= 12x", med[10_000] / med[1000], 12.0))
-        targets.append(("growth 10,000 -> 100,000 <= 12x", med[100_000] / med[10_000], 12.0))
-    print("\ntargets (issue 17):")
-    for name, value, bound in targets:
-        verdict = "-" if value is None else ("met" if value <= bound else "NOT met")
-        print(f"  {name:<46} {'-' if value is None else format(value, '.3g'):>8}  {verdict}")
+        print(f"\npdas stress (bench/stress.py, seed {st.get('seed')}): {st.get('trials')} cold trials, "
+              f"{st.get('ok')} solved, {st.get('fallbacks')} fallbacks to the seed backend, {st.get('kkt_failures')} "
+              f"failures of the independent condensed KKT check; {st.get('trials_with_every_kind_active')} with both "
+              f"torque limits, the rate limit and the step bound active; {st.get('globalised')} needed the globalised "
+              f"phase; time per trial median {fmt(st.get('median_ms'), '.0f')} ms, p90 {fmt(st.get('p90_ms'), '.0f')} "
+              f"ms, max {fmt(st.get('max_ms'), '.0f')} ms.")
+    print("\n" + targets_table(rows))
+    if len(runs) != 1:
+        print(f"\nthe rows come from {len(runs)} different runs", file=sys.stderr)
+        return 1
     return 0
 
 

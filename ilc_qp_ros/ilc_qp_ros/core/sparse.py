@@ -141,14 +141,13 @@ class SparseTrialModel:
         self._G = None if G is None or not np.any(G) else np.asarray(G, dtype=float)
 
         # dynamics: x(t) - A x(t-1) - B r(t-1) = 0 for t = 1..K; x(0) = G r(0)
-        Ex = (sp.identity(K * n, format="csr") - sp.kron(sp.eye(K, k=-1), A, format="csr")) if K else sp.csr_matrix((0, 0))
         Er = sp.kron(sp.eye(K, p), B, format="csr") if K else sp.csr_matrix((0, p * m))
         if self._G is not None and K:
             Er = Er + sp.kron(_unit(K, p, 0, 0), A @ self._G, format="csr")
-        self.Ex = Ex.tocsc()
         self.Er = Er.tocsr()
         # Ex is lower triangular with a unit diagonal and 2n-1 subdiagonals: its solves are
-        # LAPACK banded triangular solves (dtbtrs), no factorisation (and none of its memory)
+        # LAPACK banded triangular solves (dtbtrs), no factorisation (and none of its memory);
+        # only its band is kept (Ex itself is rebuilt for E_dyn, which the filtered QP does not use)
         self._band = self._lower_band(self.Ex, 2 * n - 1) if K else None
         # the output rows, split into their dr and dx parts (S_y, S_z, E_dyn are built from
         # them when asked for: the QP in the states needs them, the filtered one does not)
@@ -162,6 +161,15 @@ class SparseTrialModel:
             Sz = sp.csr_matrix((0, self.n_var))
         self._Syr, self._Syx = Sy[:, :self.n_r].tocsr(), Sy[:, self.n_r:].tocsr()
         self._Szr, self._Szx = Sz[:, :self.n_r].tocsr(), Sz[:, self.n_r:].tocsr()
+
+    @property
+    def Ex(self) -> sp.csc_matrix:
+        """(K*n, K*n) the state part of the dynamics rows: x(t) - A x(t-1) (built when asked for)."""
+        K, n = self.K, self.n
+        if not K:
+            return sp.csc_matrix((0, 0))
+        A = self.loop.system.A
+        return (sp.identity(K * n, format="csr") - sp.kron(sp.eye(K, k=-1), A, format="csr")).tocsc()
 
     @functools.cached_property
     def E_dyn(self) -> sp.csr_matrix:

@@ -121,7 +121,7 @@ class SparseQuadraticCostILC:
         self.A_ineq = cons.A if cons is not None else sp.csr_matrix((0, rows.n_var))
         self.scale = cons.scale if cons is not None else np.zeros(0)
         self.n_eq = rows.E.shape[0]
-        self.A = sp.vstack([rows.E, self.A_ineq], format="csc")
+        self.A = sp.vstack([rows.E, self.A_ineq], format="csc") if self.n_eq else self.A_ineq.tocsc()
 
         l0, u0 = self.bounds(np.zeros(p * nz))
         ts = time.perf_counter()

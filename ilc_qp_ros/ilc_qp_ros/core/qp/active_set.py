@@ -106,16 +106,17 @@ class BandedKKT:
         K = sp.bmat([[Hs, As.T], [As, None]], format="csr")
         self.n, self.m = n, m
         perm = reverse_cuthill_mckee(K, symmetric_mode=True)
-        pos = np.empty(n + m, dtype=np.int64)
-        pos[perm] = np.arange(n + m)
+        pos = np.empty(n + m, dtype=np.int32)
+        pos[perm] = np.arange(n + m, dtype=np.int32)
         coo = K.tocoo()
         self._pos = pos
         band = int(np.max(np.abs(pos[coo.row] - pos[coo.col]), initial=0))
         self.usable = band <= max_band
         # the entries of H and of A, kept apart: a subset W of rows takes A's entries of rows W
-        # (and their transposes); the residual of a solve uses H and A themselves
-        self._H = sp.csr_matrix(Hs)
-        self._A = sp.csr_matrix(As)
+        # (and their transposes); the residual of a solve uses H and A themselves (as given:
+        # no copies of them)
+        self._H = Hs
+        self._A = As if As.format == "csr" else sp.csr_matrix(As)
         hc = self._H.tocoo()
         ac = self._A.tocoo()
         self._hr, self._hc, self._hv = hc.row.astype(np.int32), hc.col.astype(np.int32), hc.data
@@ -147,12 +148,13 @@ class BandedKKT:
         if cached is not None:
             _, lub, piv, kl, order = cached
         else:
+            self._last = None     # (its factors are not kept beside the new ones)
             keep = np.zeros(n + m, dtype=bool)
             keep[:n] = True
             keep[n + W] = True
             order_keep = np.zeros(n + m, dtype=bool)
             order_keep[self._pos[keep]] = True
-            rank = np.cumsum(order_keep) - 1
+            rank = np.cumsum(order_keep, dtype=np.int32) - 1
             newpos = rank[self._pos]                  # valid where keep
             inW = np.zeros(m, dtype=bool)
             inW[W] = True
@@ -240,7 +242,7 @@ class KKTSolver:
         if self._newton is None:
             from .proximal import NewtonMatrix
 
-            self._newton = NewtonMatrix(self._H, self._A) if self.dense else NewtonMatrix(self.data.H, self.data.A)
+            self._newton = NewtonMatrix(self._H, self._A) if self.dense else NewtonMatrix(self._Hs, self._As)
         return self._newton
 
     def solve(self, W: np.ndarray, rhs: np.ndarray) -> np.ndarray | None:

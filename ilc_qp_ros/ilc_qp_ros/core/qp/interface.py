@@ -152,7 +152,8 @@ class QPData:
         asym = abs(Hm - Hm.T).max() if n else 0.0
         if asym > 1e-10 * max(1.0, float(abs(Hm).max()) if n else 1.0):
             raise QPSetupError("H is not symmetric")
-        Hm = 0.5 * (Hm + Hm.T)
+        if asym:   # (an exactly symmetric H is kept as given: no copy of a large sparse H)
+            Hm = 0.5 * (Hm + Hm.T)
         Am = as_matrix(A, "A", dense=dense)
         if Am.shape[1] != n:
             raise QPSetupError(f"A has {Am.shape[1]} columns, H is {n} x {n}")

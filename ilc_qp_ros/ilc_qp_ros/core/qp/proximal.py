@@ -57,8 +57,9 @@ class NewtonMatrix:
             return
         from scipy.sparse.csgraph import reverse_cuthill_mckee
 
-        self._H = sp.csr_matrix(H, dtype=float)
-        self._A = sp.csr_matrix(A, dtype=float)
+        # H as given (any sparse format), A as CSR (rows are taken): no copy of either when so
+        self._H = H if sp.issparse(H) and H.dtype == float else sp.csr_matrix(H, dtype=float)
+        self._A = A if sp.issparse(A) and A.format == "csr" and A.dtype == float else sp.csr_matrix(A, dtype=float)
         pattern = (abs(self._H) + abs(self._A.T) @ abs(self._A) + sp.identity(self.n)).tocsr()
         perm = reverse_cuthill_mckee(pattern, symmetric_mode=True)
         self._perm = perm
