@@ -496,6 +496,8 @@ BASELINES = ("cvxpy-default", "osqp-default")
 def add_ratios(rows: list[dict]) -> None:
     """Each row's speed-up over the baselines at the same p: baseline median / row median."""
     for r in rows:
+        if str(r.get("backend", "")).startswith("ros-loop"):
+            continue      # a loop latency, not an update: no ratio to a solver
         for b in BASELINES:
             base = next((x for x in rows if x.get("backend") == b and x.get("p") == r.get("p")
                          and x.get("median_ms")), None)

@@ -70,7 +70,8 @@ def ratio_table(rows: list[dict]) -> str:
     out = ["| p | formulation | backend | " + " | ".join(f"x {b}" for b in BASELINES) + " |",
            "|---:|---|---|" + "---:|" * len(BASELINES)]
     for r in rows:
-        if not is_case(r) or r.get("backend") in BASELINES or not r.get("median_ms"):
+        if not is_case(r) or r.get("backend") in BASELINES or not r.get("median_ms") \
+                or r["backend"].startswith("ros-loop"):
             continue
         base = [find(rows, b, "condensed", r["p"]).get("median_ms") for b in BASELINES]
         if not any(base):
