@@ -55,6 +55,7 @@ from ilc_qp_ros_msgs_py import (
     encode_reference,
     encode_trial_record,
     joint_states_qos,
+    qualified,
     reference_qos,
     trial_record_qos,
 )
@@ -456,7 +457,7 @@ def test_every_kind_of_bad_trial_record_is_refused_logged_reported_and_never_lea
     assert levels.pop("stale") == 0 and set(levels.values()) == {1}, levels  # OK for stale (plant repeats), else WARN
     for kind, needle in first.items():
         (values, message), *_ = obs.statuses(ILC_INPUT, kind)
-        assert values["topic"] == TRIAL_RECORD_TOPIC and values["waiting_for_reference"] == str(waiting), values
+        assert values["topic"] == qualified(TRIAL_RECORD_TOPIC) and values["waiting_for_reference"] == str(waiting), values
         assert message.startswith("refused trial record") and needle in message, (kind, message)
         assert any(kind in line for line in obs.log_lines("ilc", needle)), (kind, obs.log_lines("ilc", needle))
     for kind in first:
@@ -603,7 +604,7 @@ def test_every_kind_of_bad_reference_is_rejected_by_the_plant_and_learning_goes_
     loop.spin(lambda: all(obs.log_lines("sim_plant", n) for n in first.values()), "a plant log line per kind")
     for kind, needle in first.items():
         (values, message), *_ = obs.statuses(PLANT_INPUT, kind)
-        assert values["topic"] == REFERENCE_TOPIC and message.startswith("rejected reference") and needle in message
+        assert values["topic"] == qualified(REFERENCE_TOPIC) and message.startswith("rejected reference") and needle in message
         assert values["last_accepted_index"] == str(last)
     for kind in first:
         assert len(obs.statuses(PLANT_INPUT, kind)) <= sum(1 for k, _, _ in cases if k == kind)
@@ -692,13 +693,13 @@ def test_the_recorder_records_bad_input_verbatim_and_survives_a_flood(ros_contex
         reader = make_reader(f, decoder_factories=[DecoderFactory()])
         for _, channel, _, decoded in reader.iter_decoded_messages(log_time_order=False):
             got[channel.topic] = got.get(channel.topic, 0) + 1
-            if channel.topic == REFERENCE_TOPIC:
+            if channel.topic == qualified(REFERENCE_TOPIC):
                 assert decoded.layout.data_offset == 7 and all(math.isnan(x) for x in decoded.data)
     with AnyReader([out]) as reader:
         rb = sum(1 for _ in reader.messages())
     assert rb == sum(got.values())
     for topic, n in sent.items():
-        assert 1 <= got.get(topic, 0) <= n, (topic, got, sent)  # reliable, but depth-limited under a flood
+        assert 1 <= got.get(qualified(topic), 0) <= n, (topic, got, sent)  # reliable, but depth-limited under a flood
 
 
 # =============================================================================== parameters

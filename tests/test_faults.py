@@ -20,7 +20,7 @@ from rclpy.parameter import Parameter
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 
 import ros_helpers
-from ilc_qp_ros_msgs_py import TRIAL_RECORD_TOPIC, decode_trial_record
+from ilc_qp_ros_msgs_py import TRIAL_RECORD_TOPIC, decode_trial_record, qualified
 from test_bad_input import CONVERGED, assert_healthy, loop_factory  # noqa: F401  (fixture)
 
 
@@ -192,7 +192,7 @@ def _read_bag(path: Path, complete: bool, tmp: Path) -> tuple[list, int]:
                 if type(record).__name__ == "Channel":
                     channels[record.id] = record.topic
                 elif type(record).__name__ == "Message":
-                    raw += channels.get(record.channel_id) == TRIAL_RECORD_TOPIC
+                    raw += channels.get(record.channel_id) == qualified(TRIAL_RECORD_TOPIC)
         except Exception:  # noqa: BLE001 - a cut file ends in the middle of a record
             assert not complete
     if not complete:
@@ -203,9 +203,9 @@ def _read_bag(path: Path, complete: bool, tmp: Path) -> tuple[list, int]:
         reader = make_reader(f, decoder_factories=[DecoderFactory()])
         assert reader.get_summary() is not None
         ours = [(tuple(m.data), decoded) for _, ch, m, decoded in reader.iter_decoded_messages(log_time_order=False)
-                if ch.topic == TRIAL_RECORD_TOPIC]
+                if ch.topic == qualified(TRIAL_RECORD_TOPIC)]
     with AnyReader([path]) as rb:
-        conns = [c for c in rb.connections if c.topic == TRIAL_RECORD_TOPIC]
+        conns = [c for c in rb.connections if c.topic == qualified(TRIAL_RECORD_TOPIC)]
         # (rosbags reads every connection for an empty list: a bag cut before the first record has none)
         theirs = [rb.deserialize(data, c.msgtype) for c, _, data in rb.messages(connections=conns)] if conns else []
     assert len(ours) == len(theirs)

@@ -102,22 +102,22 @@ class TrialSource:
         self.sent.setdefault(topic, []).append(plain(topic, msg))
 
     def desired(self):
-        self.publish(self.c.DESIRED_TOPIC, self.c.encode_desired(np.sin(np.linspace(0, 3, P))))
+        self.publish(self.c.qualified(self.c.DESIRED_TOPIC), self.c.encode_desired(np.sin(np.linspace(0, 3, P))))
 
     def reference(self, j):
-        self.publish(self.c.REFERENCE_TOPIC, self.c.encode_reference(j, self.rng.normal(size=P)))
+        self.publish(self.c.qualified(self.c.REFERENCE_TOPIC), self.c.encode_reference(j, self.rng.normal(size=P)))
 
     def joint_states(self, j, samples=range(P + 1)):
         for k in samples:
             q, v, u = self.rng.normal(size=3)
-            self.publish(self.c.JOINT_STATES_TOPIC,
+            self.publish(self.c.qualified(self.c.JOINT_STATES_TOPIC),
                          self.c.encode_joint_state(j * 10**9 + k * 10**7, ["joint1"], [q], [v], [u]))
 
     def record_and_diagnostics(self, j):
         sig = self.rng.normal(size=(4, P + 1))
         sat = (self.rng.random(P + 1) < 0.2).astype(float)
         rec = self.c.TrialRecord(j, j, sig[0], sig[1], sig[2], sig[3], sat)
-        self.publish(self.c.TRIAL_RECORD_TOPIC, self.c.encode_trial_record(rec))
+        self.publish(self.c.qualified(self.c.TRIAL_RECORD_TOPIC), self.c.encode_trial_record(rec))
         diag = self.c.TrialDiagnostics(j, 0.1 / (j + 1), 0.2 / (j + 1), 110.0, 130.0, int(sat.sum()),
                                        "solved", 12, 1.25, extra={"torque_upper": "115.0"})
         self.publish(self.c.DIAGNOSTICS_TOPIC, self.c.encode_diagnostics(diag, time.time_ns()))
@@ -134,13 +134,11 @@ def ros_source(node, c) -> tuple[TrialSource, object]:
     from sensor_msgs.msg import JointState
     from std_msgs.msg import Float64MultiArray
 
-    pubs = {
-        c.REFERENCE_TOPIC: node.create_publisher(Float64MultiArray, c.REFERENCE_TOPIC, c.reference_qos()),
-        c.DESIRED_TOPIC: node.create_publisher(Float64MultiArray, c.DESIRED_TOPIC, c.desired_qos()),
-        c.JOINT_STATES_TOPIC: node.create_publisher(JointState, c.JOINT_STATES_TOPIC, c.joint_states_qos(P + 1)),
-        c.TRIAL_RECORD_TOPIC: node.create_publisher(Float64MultiArray, c.TRIAL_RECORD_TOPIC, c.trial_record_qos()),
-        c.DIAGNOSTICS_TOPIC: node.create_publisher(DiagnosticArray, c.DIAGNOSTICS_TOPIC, c.diagnostics_qos()),
-    }
+    kinds = ((c.REFERENCE_TOPIC, Float64MultiArray, c.reference_qos()), (c.DESIRED_TOPIC, Float64MultiArray, c.desired_qos()),
+             (c.JOINT_STATES_TOPIC, JointState, c.joint_states_qos(P + 1)),
+             (c.TRIAL_RECORD_TOPIC, Float64MultiArray, c.trial_record_qos()),
+             (c.DIAGNOSTICS_TOPIC, DiagnosticArray, c.diagnostics_qos()))
+    pubs = {c.qualified(name): node.create_publisher(kind, c.qualified(name), qos) for name, kind, qos in kinds}
     source = TrialSource(c, lambda topic, msg: pubs[topic].publish(msg))
     return source, lambda: all(p.get_subscription_count() > 0 for p in pubs.values())
 
@@ -434,7 +432,7 @@ def _write_synthetic(path: Path, trials: int = 3, **kw) -> tuple[dict[str, list]
         def send(topic, msg):
             clock[0] += 1000
             bag.write_message(topic, msg, clock[0], clock[0] - 10)
-            if topic != c.JOINT_STATES_TOPIC:
+            if topic != c.qualified(c.JOINT_STATES_TOPIC):
                 bag.flush()
                 ends.append(bag.path.stat().st_size)
 
@@ -585,10 +583,11 @@ def test_recorder_in_process_records_every_message_as_published(ros_context, exe
         for message, _ in msgs:  # publish time = the publisher's source stamp, before receipt
             assert 0 < message.publish_time <= message.log_time
     qos = {ch.topic: yaml.safe_load(ch.metadata["offered_qos_profiles"]) for ch in summary.channels.values()}
-    assert [(q["reliability"], q["durability"]) for q in qos[c.REFERENCE_TOPIC]] == [("reliable", "transient_local")]
-    assert [q["durability"] for q in qos[c.JOINT_STATES_TOPIC]] == ["volatile"]
+    reference_qos = [(q["reliability"], q["durability"]) for q in qos[c.qualified(c.REFERENCE_TOPIC)]]
+    assert reference_qos == [("reliable", "transient_local")]
+    assert [q["durability"] for q in qos[c.qualified(c.JOINT_STATES_TOPIC)]] == ["volatile"]
     hashes = {ch.topic: ch.metadata["topic_type_hash"] for ch in summary.channels.values()}
-    assert hashes[c.JOINT_STATES_TOPIC] == find_definition("sensor_msgs/msg/JointState").type_hash
+    assert hashes[c.qualified(c.JOINT_STATES_TOPIC)] == find_definition("sensor_msgs/msg/JointState").type_hash
     # one chunk at least per per-trial message: the trial boundaries are chunk boundaries
     assert summary.statistics.chunk_count >= 3 * 3
 
@@ -635,13 +634,13 @@ def test_recorder_process_stopped_by_sigterm_mid_trial_keeps_every_trial(ros_con
     got, summary = read_mcap_ros2(path)  # the summary is there: a complete file
     assert summary is not None and summary.statistics.message_count == sum(len(v) for v in got.values())
     rb = read_rosbags(out)
-    for topic in (c.DESIRED_TOPIC, c.TRIAL_RECORD_TOPIC, c.DIAGNOSTICS_TOPIC):
+    for topic in (c.qualified(c.DESIRED_TOPIC), c.qualified(c.TRIAL_RECORD_TOPIC), c.DIAGNOSTICS_TOPIC):
         assert [v for _, v in got[topic]] == pub.sent[topic], topic
         assert [v for _, v in rb[topic]] == pub.sent[topic], topic
-    assert [v for _, v in got[c.REFERENCE_TOPIC]] == pub.sent[c.REFERENCE_TOPIC]
-    joint = [v for _, v in got[c.JOINT_STATES_TOPIC]]
-    assert 3 * (P + 1) <= len(joint) <= len(pub.sent[c.JOINT_STATES_TOPIC])
-    assert joint == pub.sent[c.JOINT_STATES_TOPIC][: len(joint)]
+    assert [v for _, v in got[c.qualified(c.REFERENCE_TOPIC)]] == pub.sent[c.qualified(c.REFERENCE_TOPIC)]
+    joint = [v for _, v in got[c.qualified(c.JOINT_STATES_TOPIC)]]
+    assert 3 * (P + 1) <= len(joint) <= len(pub.sent[c.qualified(c.JOINT_STATES_TOPIC)])
+    assert joint == pub.sent[c.qualified(c.JOINT_STATES_TOPIC)][: len(joint)]
     meta = yaml.safe_load((out / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
     assert meta["message_count"] == summary.statistics.message_count
 
@@ -665,13 +664,14 @@ def test_recorder_process_killed_leaves_every_trial_for_a_tolerant_reader(ros_co
     path = out / "kill.mcap"
     records = list(iter_records(path))
     topics = {r.id: r.topic for r in records if isinstance(r, Channel)}
-    trials = [r for r in records if isinstance(r, Message) and topics[r.channel_id] == c.TRIAL_RECORD_TOPIC]
+    record_topic = c.qualified(c.TRIAL_RECORD_TOPIC)
+    trials = [r for r in records if isinstance(r, Message) and topics[r.channel_id] == record_topic]
     assert len(trials) == 2
     with pytest.raises(BagError, match="ends early"):
         list(iter_records(path, strict=True))
     fixed = tmp_path / "fixed.mcap"
     report = recover(path, fixed)
-    assert not report.source_complete and report.messages[c.TRIAL_RECORD_TOPIC] == 2
+    assert not report.source_complete and report.messages[c.qualified(c.TRIAL_RECORD_TOPIC)] == 2
     rb = read_rosbags(fixed)
-    assert [v for _, v in rb[c.TRIAL_RECORD_TOPIC]] == pub.sent[c.TRIAL_RECORD_TOPIC]
+    assert [v for _, v in rb[c.qualified(c.TRIAL_RECORD_TOPIC)]] == pub.sent[c.qualified(c.TRIAL_RECORD_TOPIC)]
     assert [v for _, v in rb[c.DIAGNOSTICS_TOPIC]] == pub.sent[c.DIAGNOSTICS_TOPIC][: len(rb[c.DIAGNOSTICS_TOPIC])]

@@ -43,19 +43,19 @@ def write_bag(folder: Path, *, diagnostics_limits: bool = True, cut: bool = Fals
     t = 1_700_000_000 * 10**9
     path = folder / f"{folder.name}.mcap"
     bag = BagWriter(path, write_metadata_yaml=not cut)
-    bag.write_message(c.DESIRED_TOPIC, c.encode_desired(ystar, first_sample=1), t)
+    bag.write_message(c.qualified(c.DESIRED_TOPIC), c.encode_desired(ystar, first_sample=1), t)
     for j in range(TRIALS):
         r = ystar + 0.1 * rng.normal(size=P)
-        bag.write_message(c.REFERENCE_TOPIC, c.encode_reference(j, r), t + 1)
+        bag.write_message(c.qualified(c.REFERENCE_TOPIC), c.encode_reference(j, r), t + 1)
         y, v, applied, demanded, sat = _trial_arrays(j, ystar)
         stamp0 = j * 2 * 10**9
         for k in range(P + 1):
-            bag.write_message(c.JOINT_STATES_TOPIC, c.encode_joint_state(
+            bag.write_message(c.qualified(c.JOINT_STATES_TOPIC), c.encode_joint_state(
                 stamp0 + k * int(T * 1e9), ["joint1"], [y[k]], [v[k]], [applied[k]]), t + 2 + k)
         repeats = 2 if j == 1 else 1  # the plant repeats trial 1; the second record counts
         for rep in range(repeats):
             yy = y + (0.0 if rep == repeats - 1 else 0.3)
-            bag.write_message(c.TRIAL_RECORD_TOPIC, c.encode_trial_record(
+            bag.write_message(c.qualified(c.TRIAL_RECORD_TOPIC), c.encode_trial_record(
                 c.TrialRecord(j, j + rep, yy, v, applied, demanded, sat.astype(float))), t + 100 + rep)
         e = ystar - y[1:]
         kept = e[1::2]
@@ -85,9 +85,9 @@ def write_bag(folder: Path, *, diagnostics_limits: bool = True, cut: bool = Fals
     # one message that breaks the contract (a reference without its layout): skipped, reported
     from std_msgs.msg import Float64MultiArray
 
-    bag.write_message(c.TRIAL_RECORD_TOPIC, Float64MultiArray(data=[1.0, 2.0]), t)
+    bag.write_message(c.qualified(c.TRIAL_RECORD_TOPIC), Float64MultiArray(data=[1.0, 2.0]), t)
     bag.flush()
-    bag.write_message(c.REFERENCE_TOPIC, c.encode_reference(TRIALS, ystar), t + 1)
+    bag.write_message(c.qualified(c.REFERENCE_TOPIC), c.encode_reference(TRIALS, ystar), t + 1)
     bag.flush()
     flushed = path.stat().st_size
     bag.close()
@@ -206,7 +206,7 @@ def test_clear_errors(tmp_path, capsys):
     assert "does not exist" in capsys.readouterr().err
     empty = tmp_path / "empty" / "empty.mcap"
     with BagWriter(empty) as b:
-        b.write_message(c.DESIRED_TOPIC, c.encode_desired(np.zeros(3)), 1)
+        b.write_message(c.qualified(c.DESIRED_TOPIC), c.encode_desired(np.zeros(3)), 1)
     assert main([str(empty), "--out", str(tmp_path / "o")]) == 1
     assert "no valid per-trial record" in capsys.readouterr().err
     (tmp_path / "two").mkdir()

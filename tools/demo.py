@@ -114,10 +114,10 @@ def check_bag(bag: Path, trials: int, samples: int) -> list[str]:
 
     counts = count_bag(bag)
     problems = []
-    if counts.get(c.TRIAL_RECORD_TOPIC, 0) < trials:
-        problems.append(f"{counts.get(c.TRIAL_RECORD_TOPIC, 0)} trial records, expected {trials}")
-    if counts.get(c.JOINT_STATES_TOPIC, 0) < trials * samples:
-        problems.append(f"{counts.get(c.JOINT_STATES_TOPIC, 0)} joint states, expected {trials} x {samples}")
+    if counts.get(c.qualified(c.TRIAL_RECORD_TOPIC), 0) < trials:
+        problems.append(f"{counts.get(c.qualified(c.TRIAL_RECORD_TOPIC), 0)} trial records, expected {trials}")
+    if counts.get(c.qualified(c.JOINT_STATES_TOPIC), 0) < trials * samples:
+        problems.append(f"{counts.get(c.qualified(c.JOINT_STATES_TOPIC), 0)} joint states, expected {trials} x {samples}")
     if counts.get(c.DIAGNOSTICS_TOPIC, 0) < trials:
         problems.append(f"{counts.get(c.DIAGNOSTICS_TOPIC, 0)} diagnostics, expected at least {trials}")
     return problems
@@ -130,7 +130,7 @@ def run(scenario: str, trials: int, timeout_s: float, out_root: Path, plant_para
     import rclpy
     import yaml
 
-    from ilc_qp_ros_msgs_py import JOINT_STATES_TOPIC
+    from ilc_qp_ros_msgs_py import JOINT_STATES_TOPIC, qualified
 
     out = out_root / scenario
     if out.exists():
@@ -198,8 +198,9 @@ def run(scenario: str, trials: int, timeout_s: float, out_root: Path, plant_para
         return 1
     problems = check_bag(bag, trials, samples)
     counts = count_bag(bag)
-    print(f"bag: {counts.get(JOINT_STATES_TOPIC, 0)} joint states, " +
-          ", ".join(f"{n} on {t}" for t, n in sorted(counts.items()) if t != JOINT_STATES_TOPIC))
+    js = qualified(JOINT_STATES_TOPIC)
+    print(f"bag: {counts.get(js, 0)} joint states, " +
+          ", ".join(f"{n} on {t}" for t, n in sorted(counts.items()) if t != js))
     for p in problems:
         print(f"error: the bag is incomplete: {p}")
         status = 1

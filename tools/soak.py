@@ -219,7 +219,7 @@ def run_soak(trials: int = 10_000, every: int = 500, noise_std: float = 1e-5, st
 
 def findings(result: SoakResult, rss_growth_mb: float = 20.0, time_factor: float = 2.0) -> list[str]:
     """What is wrong with a run (empty if nothing): growth, incomplete traffic or bag, unclean exits."""
-    from ilc_qp_ros_msgs_py import JOINT_STATES_TOPIC, TRIAL_RECORD_TOPIC
+    from ilc_qp_ros_msgs_py import JOINT_STATES_TOPIC, TRIAL_RECORD_TOPIC, qualified
 
     out = []
     cps = result.checkpoints
@@ -240,10 +240,10 @@ def findings(result: SoakResult, rss_growth_mb: float = 20.0, time_factor: float
     learned = len(result.rms)
     if result.counts.get("records", 0) < learned or result.counts.get("diagnostics", 0) != learned:
         out.append(f"the observer saw {result.counts} for {learned} trials learned")
-    if result.bag_counts.get(TRIAL_RECORD_TOPIC, 0) < learned:
-        out.append(f"the bag holds {result.bag_counts.get(TRIAL_RECORD_TOPIC, 0)} trial records, {learned} learned")
-    if result.bag_counts.get(JOINT_STATES_TOPIC, 0) < 101 * learned:
-        out.append(f"the bag holds {result.bag_counts.get(JOINT_STATES_TOPIC, 0)} joint states, "
+    if result.bag_counts.get(qualified(TRIAL_RECORD_TOPIC), 0) < learned:
+        out.append(f"the bag holds {result.bag_counts.get(qualified(TRIAL_RECORD_TOPIC), 0)} trial records, {learned} learned")
+    if result.bag_counts.get(qualified(JOINT_STATES_TOPIC), 0) < 101 * learned:
+        out.append(f"the bag holds {result.bag_counts.get(qualified(JOINT_STATES_TOPIC), 0)} joint states, "
                    f"expected {101 * learned}")
     bad = {k: v for k, v in result.exit_codes.items() if v != 0}
     if bad:

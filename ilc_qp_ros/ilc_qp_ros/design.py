@@ -37,7 +37,7 @@ from .supervisor import Supervisor
 #: trajectory.kind optimal_rotation builds dense (p, 3, p) matrices: refused above this p.
 OPTIMAL_ROTATION_MAX_P = 2000
 
-#: The reference scenario (DESIGN.md section 4) where the model file says nothing.
+#: The reference scenario (the paper's Section VII robot, as sim_plant's defaults) where the model file says nothing.
 MODEL_DEFAULTS: dict[str, Any] = {**REFERENCE_PARAMS, "p": 100, "u_max": 115.0, "u_min": -115.0}
 
 
@@ -218,10 +218,15 @@ class Plausibility:
     position: float
     torque: float
 
-    def check(self, position: np.ndarray, applied: np.ndarray, demanded: np.ndarray) -> str:
-        """'' if plausible, else the reason naming the signal, its largest magnitude and sample."""
+    def check(self, position: np.ndarray, applied: np.ndarray, demanded: np.ndarray | None = None) -> str:
+        """'' if plausible, else the reason naming the signal, its largest magnitude and sample.
+
+        ``demanded`` None: the record carries no demanded torque (a robot's), nothing to check.
+        """
         for name, values, bound in (("position", position, self.position), ("applied torque", applied, self.torque),
                                     ("demanded torque", demanded, DEMANDED_FACTOR * self.torque)):
+            if values is None:
+                continue
             a = np.abs(np.asarray(values, dtype=float)).ravel()
             if a.size and a.max() > bound:
                 k = int(np.argmax(a))

@@ -268,6 +268,10 @@ class IlcNode(Node):
                                    f"of reference {self.index}: {why}", level)
                 return
             reason = self.plausible.check(rec.position, rec.applied_torque, rec.demanded_torque)
+            if not reason and rec.demanded_torque is None and self.settings.torque_base == "measured":
+                self._refuse("incomplete", f"record for reference {idx} carries no demanded torque (a robot's "
+                                           f"record), which torque_base measured needs; use torque_base model")
+                return
             if reason:
                 self._refuse("implausible", f"record for reference {idx}: {reason} "
                                             f"(parameters plausible_position, plausible_torque)")
@@ -320,8 +324,9 @@ class IlcNode(Node):
         trial = self.index
         reference = self.reference
         applied = float(np.max(np.abs(rec.applied_torque)))
-        demanded = float(np.max(np.abs(rec.demanded_torque)))
-        saturated = int(np.count_nonzero(rec.saturated))
+        # a robot's record carries neither (MEASURED_SIGNALS): NaN and -1 say "unknown"
+        demanded = math.nan if rec.demanded_torque is None else float(np.max(np.abs(rec.demanded_torque)))
+        saturated = -1 if rec.saturated is None else int(np.count_nonzero(rec.saturated))
         verdict = self.supervisor.observe(trial, rms_kept, reference, self.learner.last_result, e)
         stop = verdict.stop
         if verdict.new_stall or verdict.stall_over:
@@ -347,15 +352,17 @@ class IlcNode(Node):
         extra = {"learning": "stopped" if stop else "on", "law": self.settings.law,
                  "constrained": str(self.settings.constrained).lower(), "reference_index": str(trial),
                  "torque_lower": repr(lo), "torque_upper": repr(hi),
+                 "sample_time": repr(float(d.model_params["T"])), "namespace": self.get_namespace(),
                  "update_ms": f"{1e3 * (time.perf_counter() - t0):.4f}"}
         if self._closing:
             return
         self._publish_diag(TrialDiagnostics(trial, rms_kept, rms_all, applied, demanded, saturated, status, iters,
                                             ms, int(level), message, extra))
         self.trials_learned += 1
-        self.get_logger().info(
-            f"trial {trial}: rms error {rms_kept:.3e} rad (kept), {rms_all:.3e} rad (all); max |u| {applied:.2f} N m "
-            f"(demanded {demanded:.2f}), {saturated} saturated samples; QP {status}, {iters} it, {ms:.2f} ms")
+        torque = (f"max |u| {applied:.2f} N m (demanded {demanded:.2f}), {saturated} saturated samples"
+                  if saturated >= 0 else f"max |u| {applied:.2f} N m (measured; demand and saturation unknown)")
+        self.get_logger().info(f"trial {trial}: rms error {rms_kept:.3e} rad (kept), {rms_all:.3e} rad (all); "
+                               f"{torque}; QP {status}, {iters} it, {ms:.2f} ms")
         if stop:
             self.get_logger().warning(message) if level else self.get_logger().info(message)
         elif level:

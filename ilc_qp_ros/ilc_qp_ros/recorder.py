@@ -1,11 +1,22 @@
 """``trial_recorder``: record the ILC topics of every trial to an MCAP bag.
 
-Run it as ``ros2 run ilc_qp_ros trial_recorder --ros-args -p output:=bags/demo`` (or the
-console script ``trial_recorder``). It subscribes, with the QoS of the topic contract,
-to the reference and the desired trajectory (both latched, so a late start still gets
-the latest), the joint states, the per-trial record of the plant and the diagnostics,
-and writes what arrives, byte for byte as received, with :class:`~.bag.BagWriter`
-(the layout rosbag2's MCAP storage plugin writes; see :mod:`ilc_qp_ros.bag`).
+Run it as ``ros2 run ilc_qp_ros trial_recorder --output bags/demo`` (the same as
+``--ros-args -p output:=bags/demo``; or the console script ``trial_recorder``). Start it
+first: it records what arrives from the moment its subscriptions are matched, so a
+recorder started during a run records from the next trial on (the reference and the
+desired trajectory are latched, so it also gets the latest of each). It subscribes, with
+the QoS of the topic contract, to the reference and the desired trajectory, the joint
+states, the per-trial record and the diagnostics, and writes what arrives, byte for byte
+as received, with :class:`~.bag.BagWriter` (the layout rosbag2's MCAP storage plugin
+writes; see :mod:`ilc_qp_ros.bag`).
+
+- Which loop: the loop topics are relative, so the recorder records the loop of its own
+  namespace (``--ros-args -r __ns:=/robot1`` records robot 1's), or, with
+  ``namespaces`` (``-p "namespaces:=[/robot1, /robot2]"``), the loops of each of those
+  namespaces in one bag; ``/diagnostics`` (shared by all) once. Remappings apply as usual.
+- Message times: each message is logged at its DDS receipt time (system clock, ns); the
+  messages' own header stamps are whatever their publishers put there (simulated time
+  for a plant on ``/clock``).
 
 - ``output`` naming a folder (``bags/demo``) writes ``bags/demo/demo.mcap`` and, on
   exit, ``bags/demo/metadata.yaml`` (``ros2 bag info bags/demo`` then works);
@@ -29,21 +40,22 @@ from __future__ import annotations
 import os
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
-from rcl_interfaces.msg import IntegerRange, ParameterDescriptor
 from rclpy.node import Node
 from rclpy.serialization import deserialize_message
 from std_msgs.msg import Float64MultiArray
 
 from ilc_qp_ros_msgs_py import decode_trial_record
 from ilc_qp_ros_msgs_py import topics as contract
-from ilc_qp_ros_msgs_py.scaffold import LOG_PERIOD_S, run_node
+from ilc_qp_ros_msgs_py.fields import param, specs_of
+from ilc_qp_ros_msgs_py.scaffold import LOG_PERIOD_S, declare_all, run_node
 
 from .bag import BagError, BagWriter, DefinitionNotFoundError, QosPolicy, compressions_available, type_name_of
 
-__all__ = ["TrialRecorder", "main", "resolve_output"]
+__all__ = ["RecorderSettings", "TrialRecorder", "main", "resolve_output"]
 
 #: A chunk left open this long without new messages is closed (seconds).
 _IDLE_FLUSH_S = 0.2
@@ -82,73 +94,54 @@ def resolve_output(output: str) -> tuple[Path, bool]:
     return path / f"{path.name}.mcap", True
 
 
+@dataclass(frozen=True)
+class RecorderSettings:
+    """The recorder's parameters (all fixed once it has started)."""
+
+    output: str = param("", "bag folder (DIR/DIR.mcap + metadata.yaml) or a .mcap file; '' = "
+                            "bags/recording_<date>_<time>")
+    overwrite: bool = param(False, "replace an existing .mcap file instead of refusing to start")
+    compression: str = param("zstd", "chunk compression (falls back to what is installed)", choices=("zstd", "lz4", "none"))
+    chunk_size: int = param(1024 * 1024, "uncompressed bytes after which a chunk is closed (chunks also close "
+                                         "at every trial)", "B", 1024, 1 << 30)
+    samples_per_trial: int = param(5000, "joint-state subscription depth: at least the samples of one trial", "",
+                                   1, 1_000_000)
+    namespaces: tuple[str, ...] = param((), "record the loops of these namespaces (e.g. [/robot1, /robot2]); "
+                                            "empty = the recorder's own namespace")
+    reference_topic: str = param(contract.REFERENCE_TOPIC, "reference topic (relative: in each namespace)")
+    desired_topic: str = param(contract.DESIRED_TOPIC, "desired-trajectory topic (relative: in each namespace)")
+    joint_states_topic: str = param(contract.JOINT_STATES_TOPIC, "joint-states topic (relative: in each namespace)")
+    trial_record_topic: str = param(contract.TRIAL_RECORD_TOPIC, "per-trial record topic (relative: in each namespace)")
+    diagnostics_topic: str = param(contract.DIAGNOSTICS_TOPIC, "diagnostics topic (absolute: recorded once)")
+
+
 class TrialRecorder(Node):
     """Node ``trial_recorder``: writes the ILC topics to an MCAP bag until :meth:`close`.
 
-    Parameters (all read-only after start):
-        output (str): bag folder or ``.mcap`` file (default ``bags/recording_<date>_<time>``).
-        overwrite (bool): replace an existing ``.mcap`` file (default False: refuse).
-        compression (str): chunk compression, ``zstd`` | ``lz4`` | ``none``.
-        chunk_size (int): bytes after which a chunk is closed even inside a trial (1 MiB).
-        samples_per_trial (int): joint-state queue depth, at least one trial's samples.
-        reference_topic, desired_topic, joint_states_topic, trial_record_topic,
-        diagnostics_topic (str): topic names (defaults from the topic contract).
+    Parameters: :class:`RecorderSettings` (``trial_recorder --help`` lists them).
 
     Attributes:
         trials_recorded: per-trial records written so far.
+        topics: the fully qualified topics recorded.
         bag: the :class:`BagWriter` (None after :meth:`close`).
     """
 
     def __init__(self, **kwargs: Any) -> None:
         super().__init__(contract.RECORDER_NODE_NAME, **kwargs)
-        stamp = time.strftime("%Y%m%d_%H%M%S")
-        self.declare_parameter(
-            "output", f"bags/recording_{stamp}",
-            ParameterDescriptor(description="Bag folder (DIR/DIR.mcap + metadata.yaml) or a .mcap file path.", read_only=True),
-        )
-        self.declare_parameter(
-            "overwrite", False,
-            ParameterDescriptor(description="Replace an existing .mcap file instead of refusing to start.", read_only=True),
-        )
-        self.declare_parameter(
-            "compression", compressions_available()[0],
-            ParameterDescriptor(
-                description=f"Chunk compression: one of {compressions_available()}.", read_only=True
-            ),
-        )
-        self.declare_parameter(
-            "chunk_size", 1024 * 1024,
-            ParameterDescriptor(
-                description="Uncompressed bytes after which a chunk is closed (chunks also close at every trial).",
-                read_only=True, integer_range=[IntegerRange(from_value=1024, to_value=1 << 30, step=1)],
-            ),
-        )
-        self.declare_parameter(
-            "samples_per_trial", 5000,
-            ParameterDescriptor(
-                description="Joint-state subscription depth: at least the samples of one trial.",
-                read_only=True, integer_range=[IntegerRange(from_value=1, to_value=1_000_000, step=1)],
-            ),
-        )
-        for param, default, *_ in _TOPICS:
-            self.declare_parameter(
-                param, default, ParameterDescriptor(description=f"Topic recorded ({default} by default).", read_only=True)
-            )
-
-        output = self.get_parameter("output").value
+        values = declare_all(self, specs_of(RecorderSettings), lambda name, why: BagError(f"parameter '{name}': {why}"))
+        settings = RecorderSettings(**{specs_of(RecorderSettings)[k].field: v for k, v in values.items()})
+        output = settings.output or f"bags/recording_{time.strftime('%Y%m%d_%H%M%S')}"
+        compression = settings.compression if settings.compression in compressions_available() else \
+            compressions_available()[0]
         self.path, write_yaml = resolve_output(str(output))
         self.bag: BagWriter | None = BagWriter(
-            self.path,
-            chunk_size=int(self.get_parameter("chunk_size").value),
-            compression=str(self.get_parameter("compression").value),
-            write_metadata_yaml=write_yaml,
-            overwrite=bool(self.get_parameter("overwrite").value),
-        )
+            self.path, chunk_size=settings.chunk_size, compression=compression,
+            write_metadata_yaml=write_yaml, overwrite=settings.overwrite)
         self.trials_recorded = 0
         #: messages on the trial-record topic that are not valid trial records (recorded all the same)
         self.malformed_records = 0
         self._malformed_logged = -LOG_PERIOD_S
-        depth = int(self.get_parameter("samples_per_trial").value)
+        depth = settings.samples_per_trial
         qos_of: dict[str, Callable[[], Any]] = {
             "reference": lambda: contract.reference_qos(_PER_TRIAL_DEPTH),
             "desired": lambda: contract.desired_qos(_PER_TRIAL_DEPTH),
@@ -156,18 +149,22 @@ class TrialRecorder(Node):
             "trial_record": lambda: contract.trial_record_qos(_PER_TRIAL_DEPTH),
             "diagnostics": lambda: contract.diagnostics_qos(_PER_TRIAL_DEPTH),
         }
+        namespaces = [contract.normalize_namespace(ns) for ns in settings.namespaces]
         self._subscriptions_by_topic = {}
-        names = []
-        for param, _, type_spec, qos_key, per_trial in _TOPICS:
-            topic = self.resolve_topic_name(str(self.get_parameter(param).value))
+        for param_name, _, type_spec, qos_key, per_trial in _TOPICS:
+            name = str(getattr(settings, param_name))
+            # own namespace: resolve as ROS does (remappings apply); named namespaces: each loop there
+            full = [self.resolve_topic_name(name)] if not namespaces or name.startswith("/") else \
+                [contract.qualified(name, ns) for ns in namespaces]
             msg_type = _import_type(type_spec)
-            qos = qos_of[qos_key]()
-            callback = self._make_callback(topic, type_name_of(msg_type), qos, per_trial, qos_key == "trial_record")
-            self._subscriptions_by_topic[topic] = self.create_subscription(msg_type, topic, callback, qos, raw=True)
-            names.append(topic)
+            for topic in dict.fromkeys(full):
+                qos = qos_of[qos_key]()
+                callback = self._make_callback(topic, type_name_of(msg_type), qos, per_trial, qos_key == "trial_record")
+                self._subscriptions_by_topic[topic] = self.create_subscription(msg_type, topic, callback, qos, raw=True)
+        self.topics = list(self._subscriptions_by_topic)
         self._last_message = time.monotonic()
         self._idle_flush_timer = self.create_timer(_IDLE_FLUSH_S / 2, self._flush_if_idle)
-        self.get_logger().info(f"recording {', '.join(names)} to {self.path}")
+        self.get_logger().info(f"recording {', '.join(self.topics)} to {self.path}")
 
     def _flush_if_idle(self) -> None:
         """Close the open chunk once the topics have been quiet for a moment."""
@@ -276,7 +273,7 @@ def main(argv: list[str] | None = None) -> int:
                     summary="Record the ILC topics of every trial to an MCAP bag (rosbag2 layout); "
                             "Ctrl-C or SIGTERM finishes the file.\n\n"
                             "  -o, --output PATH   bag folder (writes PATH/<name>.mcap + metadata.yaml) or a .mcap file",
-                    options=[("output", "bags/recording_<time>", "the same as --output")],
+                    options=[(s.name, s.default, s.text) for s in specs_of(RecorderSettings).values()],
                     argv=args, startup_errors=(BagError, FileExistsError, OSError))
 
 

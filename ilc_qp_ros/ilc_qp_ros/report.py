@@ -20,14 +20,22 @@ rclpy's own deserialiser and the topic contract's codecs, and writes into ``DIR`
 
 Where the values come from: the RMS errors and the QP figures are the ILC node's
 diagnostics (``/diagnostics``); the torques and saturation counts are measured, from the
-plant's per-trial record (``/sim_plant/trial``). A trial without diagnostics (the last
+plant's per-trial record (``sim_plant/trial``). A trial without diagnostics (the last
 one, or a run without the ILC) gets ``rms_error_all`` computed from its record and the
-desired trajectory, and ``null`` for what only the ILC knows.
+desired trajectory, and ``null`` for what only the ILC knows. A robot's record
+(``trial_runner``) carries no demanded torque and no saturation flags: those keys are
+``null`` (unknown) and the torque figure draws the applied torque only.
+
+Namespaces: a bag may hold the loops of several robots (``/robot1/ilc/reference``, ...;
+``trial_recorder`` with ``namespaces``). ``--namespace NS`` picks one; a bag with a single
+loop needs none. The diagnostics used are those whose ``namespace`` key names that loop
+(a status without the key counts for every loop).
 
 Torque limits are taken from ``--torque-limits LO HI``, else from diagnostics keys
 ``torque_lower``/``torque_upper`` (N m), else inferred from the samples flagged saturated
 (where the clamp holds the applied torque exactly at a limit), else not drawn.
-The sample time comes from the joint-state stamps (``--sample-time`` overrides).
+The sample time comes from ``--sample-time``, else from the diagnostics (key ``sample_time``),
+else from the joint-state stamps.
 """
 
 from __future__ import annotations
@@ -70,8 +78,9 @@ class Trial:
 
     Attributes:
         index: trial index (the reference index the plant echoed).
-        position, applied, demanded: ``(S, n)`` rad / N m / N m at samples k = 0..p.
-        saturated: ``(S, n)`` bool.
+        position, applied, demanded: ``(S, n)`` rad / N m / N m at samples k = 0..p
+            (demanded None: unknown, a robot's record).
+        saturated: ``(S, n)`` bool, or None (unknown).
         reference: the command r(0..p-1) that produced it, ``(p, m)``, if recorded.
         diagnostics: the ILC's :class:`TrialDiagnostics` for this trial, if recorded.
         records: how many records carried this index (a plant may repeat a trial; the
@@ -81,8 +90,8 @@ class Trial:
     index: int
     position: np.ndarray
     applied: np.ndarray
-    demanded: np.ndarray
-    saturated: np.ndarray
+    demanded: np.ndarray | None
+    saturated: np.ndarray | None
     reference: np.ndarray | None = None
     diagnostics: Any = None
     records: int = 1
@@ -93,7 +102,7 @@ class BagContents:
     """What :func:`read_bag` found.
 
     Attributes:
-        path: the ``.mcap`` file read.
+        path: the ``.mcap`` file read. namespace: the loop's namespace (``/`` for the root).
         trials: in trial order.
         desired: y*, ``(rows, ny)``, and ``desired_first``: the sample index of row 0.
         sample_time_s: T from the joint-state stamps, or None.
@@ -105,6 +114,7 @@ class BagContents:
     """
 
     path: Path
+    namespace: str = "/"
     trials: list[Trial] = field(default_factory=list)
     desired: np.ndarray | None = None
     desired_first: int = 1
@@ -166,11 +176,15 @@ def _learning_diagnostics(msg: Any) -> Any:
 
 
 def read_bag(bag: str | Path, *, torque_limits: tuple[float, float] | None = None,
-             sample_time_s: float | None = None) -> BagContents:
-    """Read and decode the ILC topics of a bag (see the module doc for what is used).
+             sample_time_s: float | None = None, namespace: str | None = None) -> BagContents:
+    """Read and decode the ILC topics of one loop of a bag (see the module doc for what is used).
+
+    Args:
+        namespace: the loop to read (``/robot1``); None: the bag's only loop.
 
     Raises:
-        BagError: no such bag, not MCAP, or no per-trial record in it.
+        BagError: no such bag, not MCAP, no per-trial record in it, or several loops and
+            no (or an absent) ``namespace``.
     """
     import ilc_qp_ros_msgs_py as c
     from rclpy.serialization import deserialize_message
@@ -178,22 +192,24 @@ def read_bag(bag: str | Path, *, torque_limits: tuple[float, float] | None = Non
     path = find_bag_file(bag)
     out = BagContents(path=path, complete=False)
     classes: dict[int, type | None] = {}
-    references: dict[int, np.ndarray] = {}
-    diagnostics: dict[int, Any] = {}
-    records: dict[int, Trial] = {}
-    stamps: list[int] = []
     decoders = {
         c.TRIAL_RECORD_TOPIC: c.decode_trial_record,
         c.REFERENCE_TOPIC: c.decode_reference,
         c.DESIRED_TOPIC: c.decode_desired,
-        c.DIAGNOSTICS_TOPIC: _learning_diagnostics,
         c.JOINT_STATES_TOPIC: c.decode_joint_state,
     }
+    loops: dict[str, _Loop] = {}
+    diagnostics: list[Any] = []
     reader = BagReader(path)
     for item in reader:
         topic, record = item.topic, item.message
-        if topic not in decoders:
-            continue
+        if topic == c.DIAGNOSTICS_TOPIC:
+            name, decode = topic, _learning_diagnostics
+        else:
+            where = c.split_loop_topic(topic)
+            if where is None:
+                continue
+            name, decode = where[1], decoders[where[1]]
         out.message_counts[topic] = out.message_counts.get(topic, 0) + 1
         if record.channel_id not in classes:
             schema = item.schema
@@ -206,7 +222,7 @@ def read_bag(bag: str | Path, *, torque_limits: tuple[float, float] | None = Non
         if cls is None:
             continue
         try:
-            decoded = decoders[topic](deserialize_message(record.data, cls))
+            decoded = decode(deserialize_message(record.data, cls))
         except (c.ContractError, TypeError) as exc:
             out.skipped[topic] = out.skipped.get(topic, 0) + 1
             if len(out.warnings) < 50:
@@ -214,34 +230,72 @@ def read_bag(bag: str | Path, *, torque_limits: tuple[float, float] | None = Non
             continue
         if decoded is None:  # another status on /diagnostics (input refusals, other nodes)
             continue
-        if topic == c.TRIAL_RECORD_TOPIC:
-            previous = records.get(decoded.reference_index)
-            records[decoded.reference_index] = Trial(
+        if name == c.DIAGNOSTICS_TOPIC:
+            diagnostics.append(decoded)
+            continue
+        loop = loops.setdefault(where[0], _Loop())
+        if name == c.TRIAL_RECORD_TOPIC:
+            previous = loop.records.get(decoded.reference_index)
+            loop.records[decoded.reference_index] = Trial(
                 decoded.reference_index, decoded.position, decoded.applied_torque,
                 decoded.demanded_torque, decoded.saturated,
                 records=1 + (previous.records if previous else 0),
             )
-        elif topic == c.REFERENCE_TOPIC:
-            references[decoded.trial_index] = decoded.values.reshape(-1, decoded.channels)
-        elif topic == c.DESIRED_TOPIC:
-            out.desired = decoded.values.reshape(-1, decoded.channels)
-            out.desired_first = decoded.trial_index
-        elif topic == c.DIAGNOSTICS_TOPIC:
-            diagnostics[decoded.trial] = decoded
+        elif name == c.REFERENCE_TOPIC:
+            loop.references[decoded.trial_index] = decoded.values.reshape(-1, decoded.channels)
+        elif name == c.DESIRED_TOPIC:
+            loop.desired = decoded.values.reshape(-1, decoded.channels)
+            loop.desired_first = decoded.trial_index
         else:
-            stamps.append(decoded.stamp_ns)
+            loop.stamps.append(decoded.stamp_ns)
     out.complete = reader.complete
-    if not records:
+    with_records = sorted(ns for ns, loop in loops.items() if loop.records)
+    if namespace is not None:
+        out.namespace = c.normalize_namespace(namespace)
+        if out.namespace not in with_records:
+            raise BagError(f"{path}: no valid per-trial record of the loop in {out.namespace} "
+                           f"(loops with records: {', '.join(with_records) or 'none'})")
+    elif len(with_records) > 1:
+        raise BagError(f"{path} holds the loops of {', '.join(with_records)}: name one with --namespace")
+    elif with_records:
+        out.namespace = with_records[0]
+    else:
         raise BagError(f"{path}: no valid per-trial record on {c.TRIAL_RECORD_TOPIC}"
                        + (f" ({out.warnings[0]})" if out.warnings else ""))
-    for index in sorted(records):
-        trial = records[index]
-        trial.reference = references.get(index)
-        trial.diagnostics = diagnostics.get(index)
+    loop = loops[out.namespace]
+    mine = {d.trial: d for d in diagnostics if d.extra.get("namespace", out.namespace) == out.namespace}
+    out.desired, out.desired_first = loop.desired, loop.desired_first
+    for index in sorted(loop.records):
+        trial = loop.records[index]
+        trial.reference = loop.references.get(index)
+        trial.diagnostics = mine.get(index)
         out.trials.append(trial)
-    out.sample_time_s = sample_time_s if sample_time_s else _sample_time(stamps)
+    out.sample_time_s = sample_time_s or _diagnosed_sample_time(mine.values()) or _sample_time(loop.stamps)
     out.torque_limits, out.limits_source = _torque_limits(out.trials, torque_limits)
     return out
+
+
+@dataclass
+class _Loop:
+    """What one namespace's loop topics held."""
+
+    records: dict[int, Trial] = field(default_factory=dict)
+    references: dict[int, np.ndarray] = field(default_factory=dict)
+    desired: np.ndarray | None = None
+    desired_first: int = 1
+    stamps: list[int] = field(default_factory=list)
+
+
+def _diagnosed_sample_time(diagnostics: Iterable[Any]) -> float | None:
+    """T from the ILC's diagnostics (key ``sample_time``, s), if any says it."""
+    for d in diagnostics:
+        try:
+            value = float(d.extra["sample_time"])
+        except (KeyError, ValueError):
+            continue
+        if math.isfinite(value) and value > 0:
+            return value
+    return None
 
 
 def _sample_time(stamps: Sequence[int]) -> float | None:
@@ -272,8 +326,9 @@ def _torque_limits(trials: Sequence[Trial], given: tuple[float, float] | None):
                 return (-hi, hi), "diagnostics"
         except ValueError:
             pass
-    hi = [float(t.applied[t.saturated & (t.applied > 0)].max()) for t in trials if (t.saturated & (t.applied > 0)).any()]
-    lo = [float(t.applied[t.saturated & (t.applied < 0)].min()) for t in trials if (t.saturated & (t.applied < 0)).any()]
+    known = [t for t in trials if t.saturated is not None]
+    hi = [float(t.applied[t.saturated & (t.applied > 0)].max()) for t in known if (t.saturated & (t.applied > 0)).any()]
+    lo = [float(t.applied[t.saturated & (t.applied < 0)].min()) for t in known if (t.saturated & (t.applied < 0)).any()]
     if hi or lo:
         upper = max(hi) if hi else -min(lo)
         lower = min(lo) if lo else -max(hi)
@@ -314,15 +369,16 @@ def summarize(contents: BagContents) -> list[dict[str, Any]]:
             "rms_error": _finite_or_none(d.rms_error) if d else None,
             "rms_error_all": _finite_or_none(d.rms_error_all) if d else _finite_or_none(_error_all(t, contents)),
             "max_abs_torque": float(np.max(np.abs(t.applied))),
-            "max_abs_torque_demand": float(np.max(np.abs(t.demanded))),
-            "saturated_samples": int(np.count_nonzero(t.saturated)),
+            "max_abs_torque_demand": None if t.demanded is None else float(np.max(np.abs(t.demanded))),
+            "saturated_samples": None if t.saturated is None else int(np.count_nonzero(t.saturated)),
             "qp_status": d.qp_status if d else None,
             "qp_solve_ms": _finite_or_none(d.qp_solve_ms) if d else None,
             "qp_iterations": int(d.qp_iterations) if d else None,
             "source": {
                 "rms_error": "diagnostics" if d else None,
                 "rms_error_all": "diagnostics" if d else ("trial record and desired" if contents.desired is not None else None),
-                "torque": "trial record",
+                "torque": "trial record" + (" (applied only: demand and saturation unknown)"
+                                            if t.demanded is None else ""),
                 "qp": "diagnostics" if d else None,
             },
         }
@@ -427,11 +483,13 @@ def draw_torque(ax, contents: BagContents, joint: int = 0) -> None:
     colours = _shades("viridis_r", len(shown))
     for t, col in zip(shown, colours):
         time_s = _time(contents, t.applied.shape[0])
-        ax.plot(time_s, t.demanded[:, joint], color=col, lw=0.9, ls="--", alpha=0.8)
+        if t.demanded is not None:
+            ax.plot(time_s, t.demanded[:, joint], color=col, lw=0.9, ls="--", alpha=0.8)
         ax.plot(time_s, t.applied[:, joint], color=col, lw=1.3)
     handles = [Line2D([], [], color=colours[0], lw=1.3, label=f"applied u, trial {shown[0].index}"),
-               Line2D([], [], color=colours[-1], lw=1.3, label=f"applied u, trial {shown[-1].index}"),
-               Line2D([], [], color="0.4", lw=0.9, ls="--", label="demanded (unsaturated)")]
+               Line2D([], [], color=colours[-1], lw=1.3, label=f"applied u, trial {shown[-1].index}")]
+    if any(t.demanded is not None for t in shown):
+        handles.append(Line2D([], [], color="0.4", lw=0.9, ls="--", label="demanded (unsaturated)"))
     if contents.torque_limits is not None:
         lo, hi = contents.torque_limits
         for v in (lo, hi):
@@ -539,6 +597,7 @@ def main(argv: list[str] | None = None) -> int:
                         help="torque limits to draw, N m (default: from the bag)")
     parser.add_argument("--sample-time", type=float, metavar="T",
                         help="sample time in s (default: from the joint-state stamps)")
+    parser.add_argument("--namespace", help="the loop to report on, for a bag of several (e.g. /robot1)")
     parser.add_argument("--dpi", type=int, default=130, help="PNG resolution (default 130)")
     parser.add_argument("--quiet", action="store_true", help="do not print the table")
     argv = sys.argv[1:] if argv is None else argv
@@ -555,7 +614,7 @@ def main(argv: list[str] | None = None) -> int:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", DeprecationWarning)
             contents = read_bag(args.bag, torque_limits=tuple(args.torque_limits) if args.torque_limits else None,
-                                sample_time_s=args.sample_time)
+                                sample_time_s=args.sample_time, namespace=args.namespace)
         paths = write_report(contents, args.out, args.title, args.dpi)
     except (BagError, OSError) as exc:
         print(f"ilc_report: error: {exc}", file=sys.stderr)

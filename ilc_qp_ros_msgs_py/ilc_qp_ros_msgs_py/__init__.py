@@ -17,6 +17,7 @@ from .errors import ContractError, ErrorKind
 if TYPE_CHECKING:  # the names below, for type checkers
     from .codecs import (  # noqa: F401
         DIAGNOSTIC_NAME,
+        MEASURED_SIGNALS,
         TRIAL_SIGNALS,
         JointSample,
         Reference,
@@ -40,6 +41,7 @@ if TYPE_CHECKING:  # the names below, for type checkers
         DIAGNOSTICS_TOPIC,
         ILC_NODE_NAME,
         JOINT_STATES_TOPIC,
+        LOOP_TOPICS,
         PLANT_NODE_NAME,
         RECORDER_NODE_NAME,
         REFERENCE_TOPIC,
@@ -48,12 +50,16 @@ if TYPE_CHECKING:  # the names below, for type checkers
         desired_qos,
         diagnostics_qos,
         joint_states_qos,
+        normalize_namespace,
+        qualified,
         reference_qos,
+        split_loop_topic,
         trial_record_qos,
     )
 
 _CODECS = (
     "DIAGNOSTIC_NAME",
+    "MEASURED_SIGNALS",
     "TRIAL_SIGNALS",
     "JointSample",
     "Reference",
@@ -77,6 +83,7 @@ _TOPICS = (
     "DIAGNOSTICS_TOPIC",
     "ILC_NODE_NAME",
     "JOINT_STATES_TOPIC",
+    "LOOP_TOPICS",
     "PLANT_NODE_NAME",
     "RECORDER_NODE_NAME",
     "REFERENCE_TOPIC",
@@ -85,7 +92,10 @@ _TOPICS = (
     "desired_qos",
     "diagnostics_qos",
     "joint_states_qos",
+    "normalize_namespace",
+    "qualified",
     "reference_qos",
+    "split_loop_topic",
     "trial_record_qos",
 )
 

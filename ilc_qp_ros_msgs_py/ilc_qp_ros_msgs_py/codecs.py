@@ -15,13 +15,20 @@ reference (``/ilc/reference``)
 desired trajectory (``/ilc/desired``)
     ``data = [first_sample, y*(...)]``, ``data_offset = 1``, dims as the reference;
     ``first_sample`` is the sample index of the first row (1 for y(1..p)).
-per-trial record (``/sim_plant/trial``)
+per-trial record (``sim_plant/trial``)
     ``data = [reference_index, trial_seq, signals...]``, ``data_offset = 2``,
-    dims ``[("signal:" + ",".join(TRIAL_SIGNALS), 5, 5*S*n), ("sample", S, S*n),
-    ("joint", n, n)]`` with S = p + 1 samples k = 0..p and n joints. Signals:
-    position (rad), velocity (rad/s), applied torque (N m), demanded torque
-    (N m, what the actuator would have produced without its limit), saturated
-    (1.0 where the limit clamped during the sample interval, else 0.0).
+    dims ``[("signal:" + ",".join(signals), s, s*S*n), ("sample", S, S*n),
+    ("joint", n, n)]`` with S = p + 1 samples k = 0..p and n joints. The label
+    names the signals the record carries, in order, one of two sets:
+
+    - ``TRIAL_SIGNALS`` (a simulated plant, which knows everything): position (rad),
+      velocity (rad/s), applied torque (N m), demanded torque (N m, what the actuator
+      would have produced without its limit), saturated (1.0 where the limit clamped
+      during the sample interval, else 0.0);
+    - ``MEASURED_SIGNALS`` (a robot: ``trial_runner`` from ``joint_states``): position,
+      velocity and applied torque (the joint's effort) only. The demanded torque and
+      the saturation flags are *unknown* on hardware: they are absent, never faked (no
+      NaN, no copy of the applied torque); decoded, they are ``None``.
 """
 
 from __future__ import annotations
@@ -45,7 +52,10 @@ TRIAL_SIGNALS: tuple[str, ...] = (
     "demanded_torque",
     "saturated",
 )
+#: The signals of a record measured on a robot: no demanded torque, no saturation flags.
+MEASURED_SIGNALS: tuple[str, ...] = TRIAL_SIGNALS[:3]
 SIGNAL_DIM_LABEL = "signal:" + ",".join(TRIAL_SIGNALS)
+MEASURED_DIM_LABEL = "signal:" + ",".join(MEASURED_SIGNALS)
 DIAGNOSTIC_NAME = "ilc_qp_ros: learning"
 _MAX_EXACT_INT = 2**53
 
@@ -221,7 +231,8 @@ class TrialRecord:
         trial_seq: the plant's own running count of trials (repeats included).
         position: rad. velocity: rad/s. applied_torque: N m, what the actuator
         delivered. demanded_torque: N m, what it would have delivered without
-        its limit. saturated: bool, the limit clamped during the sample interval.
+        its limit, or None where unknown (a robot). saturated: bool, the limit
+        clamped during the sample interval, or None where unknown.
     """
 
     reference_index: int
@@ -229,8 +240,8 @@ class TrialRecord:
     position: np.ndarray
     velocity: np.ndarray
     applied_torque: np.ndarray
-    demanded_torque: np.ndarray
-    saturated: np.ndarray
+    demanded_torque: np.ndarray | None = None
+    saturated: np.ndarray | None = None
 
     @property
     def samples(self) -> int:
@@ -240,8 +251,17 @@ class TrialRecord:
     def joints(self) -> int:
         return self.position.shape[1]
 
+    @property
+    def measured_only(self) -> bool:
+        """True for a robot's record: no demanded torque, no saturation flags (``MEASURED_SIGNALS``)."""
+        return self.demanded_torque is None
+
+    @property
+    def signal_names(self) -> tuple[str, ...]:
+        return MEASURED_SIGNALS if self.measured_only else TRIAL_SIGNALS
+
     def signals(self) -> tuple[np.ndarray, ...]:
-        return tuple(getattr(self, name) for name in TRIAL_SIGNALS)
+        return tuple(getattr(self, name) for name in self.signal_names)
 
 
 def _as_2d(a: np.ndarray, name: str) -> np.ndarray:
@@ -259,14 +279,19 @@ def encode_trial_record(record: TrialRecord) -> Float64MultiArray:
         _check_index_in(record.reference_index, "trial record: reference index"),
         _check_index_in(record.trial_seq, "trial record: trial_seq"),
     ]
-    arrays = [_as_2d(getattr(record, n), n) for n in TRIAL_SIGNALS]
+    if (record.demanded_torque is None) != (record.saturated is None):
+        raise ContractError("trial record: demanded torque and saturated flags are both known or both unknown",
+                            ErrorKind.VALUE)
+    names = record.signal_names
+    arrays = [_as_2d(getattr(record, n), n) for n in names]
     shape = arrays[0].shape
-    for name, a in zip(TRIAL_SIGNALS, arrays):
+    for name, a in zip(names, arrays):
         if a.shape != shape:
             raise ContractError(f"trial record: {name} has shape {a.shape}, position {shape}", ErrorKind.VALUE)
         _finite(a, f"trial record {name}")
+    label = MEASURED_DIM_LABEL if record.measured_only else SIGNAL_DIM_LABEL
     msg = Float64MultiArray()
-    msg.layout = _layout(((SIGNAL_DIM_LABEL, len(TRIAL_SIGNALS)), ("sample", shape[0]), ("joint", shape[1])), 2)
+    msg.layout = _layout(((label, len(names)), ("sample", shape[0]), ("joint", shape[1])), 2)
     msg.data = np.concatenate([np.asarray(head)] + [a.ravel() for a in arrays]).tolist()
     return msg
 
@@ -274,10 +299,13 @@ def encode_trial_record(record: TrialRecord) -> Float64MultiArray:
 def decode_trial_record(
     msg: Float64MultiArray, samples: int | None = None, joints: int | None = None
 ) -> TrialRecord:
-    """Decode and check a per-trial record; optionally require S samples, n joints."""
-    data, (nsig, s, n) = _check_layout(msg, "trial record", (SIGNAL_DIM_LABEL, "sample", "joint"), 2)
-    if nsig != len(TRIAL_SIGNALS):
-        raise ContractError(f"trial record: expected {len(TRIAL_SIGNALS)} signals, got {nsig}", ErrorKind.LENGTH)
+    """Decode and check a per-trial record (either signal set); optionally require S samples, n joints."""
+    label = msg.layout.dim[0].label if isinstance(msg, Float64MultiArray) and msg.layout.dim else SIGNAL_DIM_LABEL
+    label = MEASURED_DIM_LABEL if label == MEASURED_DIM_LABEL else SIGNAL_DIM_LABEL
+    names = MEASURED_SIGNALS if label == MEASURED_DIM_LABEL else TRIAL_SIGNALS
+    data, (nsig, s, n) = _check_layout(msg, "trial record", (label, "sample", "joint"), 2)
+    if nsig != len(names):
+        raise ContractError(f"trial record: expected {len(names)} signals, got {nsig}", ErrorKind.LENGTH)
     if samples is not None and s != samples:
         raise ContractError(f"trial record: expected {samples} samples, got {s}", ErrorKind.LENGTH)
     if joints is not None and n != joints:
@@ -285,6 +313,8 @@ def decode_trial_record(
     ref = _as_index(float(data[0]), "trial record: reference index")
     seq = _as_index(float(data[1]), "trial record: trial_seq")
     body = _finite(data[2:], "trial record values").reshape(nsig, s, n)
+    if names == MEASURED_SIGNALS:
+        return TrialRecord(ref, seq, body[0].copy(), body[1].copy(), body[2].copy())
     sat = body[4]
     if not np.all((sat == 0.0) | (sat == 1.0)):
         raise ContractError("trial record: saturated flags must be 0.0 or 1.0", ErrorKind.FLAGS)
@@ -366,8 +396,10 @@ class TrialDiagnostics:
     Attributes:
         trial: index of the trial measured. rms_error: RMS of the error at the
         kept (non-deleted) samples, rad. rms_error_all: RMS over all samples,
-        rad. max_abs_torque / max_abs_torque_demand: N m, applied / demanded.
-        saturated_samples: samples where the actuator limit clamped.
+        rad. max_abs_torque / max_abs_torque_demand: N m, applied / demanded
+        (NaN: the record carried no demanded torque, ``MEASURED_SIGNALS``).
+        saturated_samples: samples where the actuator limit clamped (-1: unknown,
+        the record carried no saturation flags).
         qp_status: solver status text. qp_iterations, qp_solve_ms: solver
         effort. level: 0 OK, 1 WARN, 2 ERROR. message: one-line summary.
         extra: further string key/values.

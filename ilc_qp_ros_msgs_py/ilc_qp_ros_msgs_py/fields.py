@@ -29,7 +29,9 @@ class FieldSpec:
 
     Attributes:
         name: the ROS parameter name (``trajectory.kind``). field: the dataclass field name.
-        type: ``float``, ``int``, ``bool`` or ``str``. default: its default value.
+        type: ``float``, ``int``, ``bool``, ``str``, or ``tuple`` for an array parameter
+            (``tuple[str, ...]`` or ``tuple[float, ...]`` in the dataclass). default: its
+            default value. item: the element type of an array (``str`` or ``float``), else None.
         description: one line. unit: SI unit text ("" if dimensionless).
         low / high: inclusive range of a number (None: unbounded; a float whose default
             is NaN means "take it from elsewhere" and has no range).
@@ -47,6 +49,7 @@ class FieldSpec:
     high: float | int | None = None
     choices: tuple[str, ...] = ()
     read_only: bool = True
+    item: type | None = None
 
     @property
     def text(self) -> str:
@@ -65,7 +68,9 @@ def ros_name(field_name: str) -> str:
     return field_name.replace("__", ".")
 
 
-_TYPES = {"float": float, "int": int, "str": str, "bool": bool}
+_TYPES: dict[str, tuple[type, type | None]] = {
+    "float": (float, None), "int": (int, None), "str": (str, None), "bool": (bool, None),
+    "tuple[str, ...]": (tuple, str), "tuple[float, ...]": (tuple, float)}
 
 
 def specs_of(cls: type) -> dict[str, FieldSpec]:
@@ -75,8 +80,8 @@ def specs_of(cls: type) -> dict[str, FieldSpec]:
         md = f.metadata.get(_META)
         if md is None:
             continue
-        typ = _TYPES[f.type] if isinstance(f.type, str) else f.type
-        out[ros_name(f.name)] = FieldSpec(ros_name(f.name), f.name, typ, f.default, **md)
+        typ, item = _TYPES[f.type] if isinstance(f.type, str) else (f.type, None)
+        out[ros_name(f.name)] = FieldSpec(ros_name(f.name), f.name, typ, f.default, item=item, **md)
     return out
 
 
@@ -85,6 +90,15 @@ def check_value(spec: FieldSpec, value: Any, error: Callable[[str, str], Excepti
     if spec.type is bool:
         if not isinstance(value, bool):
             raise error(spec.name, f"must be true or false, got {value!r}")
+        return
+    if spec.type is tuple:
+        if not isinstance(value, (tuple, list)):
+            raise error(spec.name, f"must be a list of {spec.item.__name__}, got {type(value).__name__} {value!r}")
+        for v in value:
+            if isinstance(v, bool) or not isinstance(v, spec.item):
+                raise error(spec.name, f"must be a list of {spec.item.__name__}, got {v!r} in {list(value)!r}")
+            if spec.item is float and not math.isfinite(v):
+                raise error(spec.name, f"must hold finite numbers, got {v!r}")
         return
     if isinstance(value, bool) or not isinstance(value, spec.type):
         raise error(spec.name, f"must be {spec.type.__name__}, got {type(value).__name__} {value!r}")
@@ -107,7 +121,10 @@ def coerce(spec: FieldSpec, value: Any, error: Callable[[str, str], Exception]) 
     """Accept a YAML int for a float and an integral float for an int; check the rest."""
     if isinstance(value, bool) and spec.type is not bool:
         raise error(spec.name, f"must be {spec.type.__name__}, got bool {value!r}")
-    if spec.type is float and isinstance(value, int):
+    if spec.type is tuple and isinstance(value, (list, tuple)):
+        value = tuple(float(v) if spec.item is float and isinstance(v, int) and not isinstance(v, bool) else v
+                      for v in value)
+    elif spec.type is float and isinstance(value, int):
         value = float(value)
     elif spec.type is int and isinstance(value, float) and value.is_integer():
         value = int(value)

@@ -60,7 +60,9 @@ def descriptor(spec: FieldSpec):
 
     types = {float: ParameterType.PARAMETER_DOUBLE, int: ParameterType.PARAMETER_INTEGER,
              str: ParameterType.PARAMETER_STRING, bool: ParameterType.PARAMETER_BOOL}
-    d = ParameterDescriptor(name=spec.name, type=types[spec.type], description=spec.text, read_only=spec.read_only)
+    arrays = {str: ParameterType.PARAMETER_STRING_ARRAY, float: ParameterType.PARAMETER_DOUBLE_ARRAY}
+    kind = arrays[spec.item] if spec.type is tuple else types[spec.type]
+    d = ParameterDescriptor(name=spec.name, type=kind, description=spec.text, read_only=spec.read_only)
     if spec.type is float and not math.isnan(spec.default):
         d.floating_point_range = [FloatingPointRange(
             from_value=float(-1e300 if spec.low is None else spec.low),
@@ -86,8 +88,10 @@ def declare_all(node: Any, specs: Mapping[str, FieldSpec], error: Callable[[str,
 
     values: dict[str, Any] = {}
     for name, spec in specs.items():
+        default = list(spec.default) if spec.type is tuple else spec.default
         try:
-            values[name] = node.declare_parameter(name, spec.default, descriptor(spec)).value
+            value = node.declare_parameter(name, default, descriptor(spec)).value
+            values[name] = tuple(value) if spec.type is tuple else value
         except InvalidParameterTypeException as exc:
             raise error(name, f"wrong type ({exc}); write floats with a decimal point") from None
         except ParameterException as exc:
@@ -152,9 +156,14 @@ class RefusalReporter:
 
 def publish_status(node: Any, publisher: _Publisher, name: str, hardware_id: str, level: Level, message: str,
                    values: Mapping[str, Any]) -> None:
-    """Publish one ``DiagnosticStatus`` (in a ``DiagnosticArray`` stamped with the node's clock)."""
+    """Publish one ``DiagnosticStatus`` (in a ``DiagnosticArray`` stamped with the node's clock).
+
+    ``/diagnostics`` is shared by every robot of the graph: the status carries the node's
+    namespace (key ``namespace``) so that a reader can tell the loops apart.
+    """
     from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 
+    values = {"namespace": node.get_namespace(), **values}
     status = DiagnosticStatus(level=Level(level).byte, name=name, hardware_id=hardware_id, message=message,
                               values=[KeyValue(key=str(k), value=str(v)) for k, v in values.items()])
     msg = DiagnosticArray(status=[status])

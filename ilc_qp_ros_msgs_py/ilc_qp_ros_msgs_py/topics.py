@@ -1,14 +1,23 @@
 """Topic names and QoS profiles of the ilc_qp_ros topic contract.
 
-| topic                | type                           | QoS                                   |
-|----------------------|--------------------------------|---------------------------------------|
-| ``/ilc/reference``   | std_msgs/Float64MultiArray     | reliable, transient local, depth 1    |
-| ``/ilc/desired``     | std_msgs/Float64MultiArray     | reliable, transient local, depth 1    |
-| ``/joint_states``    | sensor_msgs/JointState         | reliable, volatile, depth >= samples  |
-| ``/sim_plant/trial`` | std_msgs/Float64MultiArray     | reliable, volatile, depth 10          |
-| ``/diagnostics``     | diagnostic_msgs/DiagnosticArray| reliable, volatile, depth 10 (default)|
+| topic               | type                           | QoS                                   |
+|---------------------|--------------------------------|---------------------------------------|
+| ``ilc/reference``   | std_msgs/Float64MultiArray     | reliable, transient local, depth 1    |
+| ``ilc/desired``     | std_msgs/Float64MultiArray     | reliable, transient local, depth 1    |
+| ``joint_states``    | sensor_msgs/JointState         | reliable, volatile, depth >= samples  |
+| ``sim_plant/trial`` | std_msgs/Float64MultiArray     | reliable, volatile, depth 10          |
+| ``/diagnostics``    | diagnostic_msgs/DiagnosticArray| reliable, volatile, depth 10 (default)|
 
 Depths are the writers'; readers of the per-trial topics keep ``SUBSCRIBER_DEPTH``.
+
+Names: the four topics of one learning loop are relative, so they resolve in the node's
+namespace: ``--ros-args -r __ns:=/robot1`` moves a robot's whole loop to
+``/robot1/ilc/reference``, ``/robot1/joint_states``, ... and several loops share one ROS
+graph; a remapping (``-r ilc/reference:=/cell3/ref``) still moves a single topic.
+``/diagnostics`` stays absolute, as ROS convention has it; every status the project
+publishes names the publishing node's namespace (key ``namespace``), so a reader tells
+the loops apart. :func:`qualified` gives a loop topic's full name in a namespace and
+:func:`split_loop_topic` the namespace and contract name of a full name (bags, reports).
 
 The reference is latched (transient local, depth 1) so that a plant that starts
 late, or restarts, still receives the latest reference. Every reference carries
@@ -32,16 +41,49 @@ from rclpy.qos import (
     ReliabilityPolicy,
 )
 
-REFERENCE_TOPIC = "/ilc/reference"
-DESIRED_TOPIC = "/ilc/desired"
-JOINT_STATES_TOPIC = "/joint_states"
-TRIAL_RECORD_TOPIC = "/sim_plant/trial"
+REFERENCE_TOPIC = "ilc/reference"
+DESIRED_TOPIC = "ilc/desired"
+JOINT_STATES_TOPIC = "joint_states"
+TRIAL_RECORD_TOPIC = "sim_plant/trial"
 DIAGNOSTICS_TOPIC = "/diagnostics"
+#: The relative topics of one learning loop (each robot's, in its namespace).
+LOOP_TOPICS: tuple[str, ...] = (REFERENCE_TOPIC, DESIRED_TOPIC, JOINT_STATES_TOPIC, TRIAL_RECORD_TOPIC)
 
 #: Default ROS node names of the two nodes and the recorder.
 ILC_NODE_NAME = "ilc"
 PLANT_NODE_NAME = "sim_plant"
 RECORDER_NODE_NAME = "trial_recorder"
+
+
+def normalize_namespace(namespace: str) -> str:
+    """``robot1``, ``/robot1/`` -> ``/robot1``; ``""`` and ``/`` -> ``/`` (the root namespace)."""
+    parts = [p for p in str(namespace).split("/") if p]
+    return "/" + "/".join(parts)
+
+
+def qualified(name: str, namespace: str = "/") -> str:
+    """The fully qualified name of topic ``name`` for a node in ``namespace``, as ROS resolves it.
+
+    An absolute name (``/diagnostics``) stays as it is; a relative one is put under the
+    namespace: ``qualified(REFERENCE_TOPIC, "/robot1")`` is ``/robot1/ilc/reference``.
+    """
+    if name.startswith("/"):
+        return name
+    ns = normalize_namespace(namespace)
+    return (ns if ns != "/" else "") + "/" + name
+
+
+def split_loop_topic(topic: str) -> tuple[str, str] | None:
+    """``(namespace, contract name)`` of a fully qualified loop topic, or None for any other topic.
+
+    ``/robot1/ilc/reference`` -> ``("/robot1", "ilc/reference")``; ``/joint_states`` ->
+    ``("/", "joint_states")``. A name without the leading slash counts as in the root namespace.
+    """
+    full = topic if topic.startswith("/") else "/" + topic
+    for name in LOOP_TOPICS:
+        if full == "/" + name or full.endswith("/" + name):
+            return normalize_namespace(full[: -len(name) - 1]), name
+    return None
 
 
 def _reliable(depth: int, durability: DurabilityPolicy) -> QoSProfile:

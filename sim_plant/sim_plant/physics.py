@@ -79,6 +79,7 @@ __all__ = [
     "IntersampleRecord",
     "InvalidReferenceError",
     "Plant",
+    "StreamingPlant",
     "TrialResult",
     "check_reference",
     "simulate_trial",
@@ -341,6 +342,61 @@ def _rk4_segment(f: Callable[[float, float, float], float], iv: _Interval,
             v + h / 6.0 * (k1v + 2 * k2v + 2 * k3v + k4v))
 
 
+class _Dynamics:
+    """One sample interval of the plant under a held controller output: the one home of the
+    continuous-time solution, used by every trial (:func:`simulate_trial`) and by the
+    streaming loop (:class:`StreamingPlant`)."""
+
+    def __init__(self, params: PlantParams) -> None:
+        P = self.P = params
+        self.exact = _Exact(P) if P.method == "exact" else None
+        self.a_T = math.exp(-P.T / P.tau)
+        self.sat_scale = max(abs(P.u_max), abs(P.u_min), 1.0)
+        h = P.T / P.substeps
+        self.grid = [j * h for j in range(1, P.substeps)] + [P.T]
+        I, b, G, Fc, vs = P.I, P.b, P.gravity_torque, P.coulomb_friction, P.friction_velocity
+
+        def accel(uu: float, qq: float, vv: float) -> float:
+            return (uu - b * vv - G * math.sin(qq) - Fc * math.tanh(vv / vs)) / I
+
+        self.accel = accel
+
+    def interval(self, q: float, v: float, u: float, ud: float, w: float,
+                 fine: dict[str, np.ndarray] | None = None, j1: int = 0) -> tuple[float, float, float, float, bool]:
+        """State (q, q', u, u_d) one period T after (q, v, u, ud) under controller output w held,
+        and whether the clamp took off more than roundoff in the interval. ``fine``: the substep
+        grid's arrays, filled from index ``j1`` on (the interval's interior points)."""
+        P, T = self.P, self.P.T
+        iv = _Interval(w, u, T, P.tau, P.u_min, P.u_max)
+        # Flag the sample only when the clamp takes off more than roundoff: a trajectory that
+        # rides the limit exactly (as the constrained ILC's does) ends on it to ~1e-13 N m.
+        sat = iv.limit is not None and iv.t_clamp < T and iv.excess > SATURATION_RTOL * self.sat_scale
+        if self.exact is not None:
+            exact = self.exact
+            x0 = np.array([q, v, u])
+            x_clamp = exact.at(x0, iv, iv.t_clamp, None) if iv.limit is not None else None
+            if fine is not None:
+                for j, s in enumerate(self.grid[:-1], start=j1):
+                    xs = exact.at(x0, iv, s, x_clamp)
+                    fine["q"][j], fine["v"][j], fine["u"][j] = xs
+                    fine["ud"][j] = w + (ud - w) * math.exp(-s / P.tau)
+            x = exact.at(x0, iv, T, x_clamp)
+            q, v = float(x[0]), float(x[1])
+        else:
+            s0 = 0.0
+            for j, s1 in enumerate(self.grid, start=j1):
+                if s0 < iv.t_clamp < s1:  # split the substep at the clamp instant
+                    q, v = _rk4_segment(self.accel, iv, q, v, s0, iv.t_clamp)
+                    q, v = _rk4_segment(self.accel, iv, q, v, iv.t_clamp, s1)
+                else:
+                    q, v = _rk4_segment(self.accel, iv, q, v, s0, s1)
+                s0 = s1
+                if fine is not None and s1 < T:
+                    fine["q"][j], fine["v"][j], fine["u"][j] = q, v, iv.u(s1)
+                    fine["ud"][j] = w + (ud - w) * math.exp(-s1 / P.tau)
+        return q, v, iv.u_end, w + (ud - w) * self.a_T, sat
+
+
 # ---------------------------------------------------------------------- trial
 
 
@@ -381,22 +437,13 @@ def simulate_trial(params: PlantParams, reference: ArrayLike, *,
     ud_out = np.empty(p + 1)
     w_out = np.empty(p)
     sat = np.zeros(p + 1, dtype=bool)
-    sat_scale = max(abs(P.u_max), abs(P.u_min), 1.0)
     fine = None
     if record_intersample:
         fine = {k: np.empty(p * S + 1) for k in ("q", "v", "u", "ud")}
 
     ctrl = _Controller(P)
-    a_T = math.exp(-T / P.tau)
+    dyn = _Dynamics(P)
     q, v, u, ud = P.q0, P.qd0, P.u0, P.u0
-    exact = _Exact(P) if P.method == "exact" else None
-    I, b, G, Fc, vs = P.I, P.b, P.gravity_torque, P.coulomb_friction, P.friction_velocity
-
-    def accel(uu: float, qq: float, vv: float) -> float:
-        return (uu - b * vv - G * math.sin(qq) - Fc * math.tanh(vv / vs)) / I
-
-    h = T / S
-    grid = [j * h for j in range(1, S)] + [T]
     for k in range(p):
         q_out[k], v_out[k], u_out[k], ud_out[k] = q, v, u, ud
         if fine is not None:
@@ -404,40 +451,13 @@ def simulate_trial(params: PlantParams, reference: ArrayLike, *,
             fine["q"][j0], fine["v"][j0], fine["u"][j0], fine["ud"][j0] = q, v, u, ud
         w = ctrl.output(r[k], q + n[k])
         w_out[k] = w
-        iv = _Interval(w, u, T, P.tau, P.u_min, P.u_max)
-        # Flag the sample only when the clamp takes off more than roundoff: a trajectory that
-        # rides the limit exactly (as the constrained ILC's does) ends on it to ~1e-13 N m.
-        sat[k + 1] = iv.limit is not None and iv.t_clamp < T and iv.excess > SATURATION_RTOL * sat_scale
-        if exact is not None:
-            x0 = np.array([q, v, u])
-            x_clamp = exact.at(x0, iv, iv.t_clamp, None) if iv.limit is not None else None
-            if fine is not None:
-                for j, s in enumerate(grid[:-1], start=k * S + 1):
-                    xs = exact.at(x0, iv, s, x_clamp)
-                    fine["q"][j], fine["v"][j], fine["u"][j] = xs
-                    fine["ud"][j] = w + (ud - w) * math.exp(-s / P.tau)
-            x = exact.at(x0, iv, T, x_clamp)
-            q, v = float(x[0]), float(x[1])
-        else:
-            s0 = 0.0
-            for j, s1 in enumerate(grid, start=k * S + 1):
-                if s0 < iv.t_clamp < s1:  # split the substep at the clamp instant
-                    q, v = _rk4_segment(accel, iv, q, v, s0, iv.t_clamp)
-                    q, v = _rk4_segment(accel, iv, q, v, iv.t_clamp, s1)
-                else:
-                    q, v = _rk4_segment(accel, iv, q, v, s0, s1)
-                s0 = s1
-                if fine is not None and s1 < T:
-                    fine["q"][j], fine["v"][j], fine["u"][j] = q, v, iv.u(s1)
-                    fine["ud"][j] = w + (ud - w) * math.exp(-s1 / P.tau)
-        u = iv.u_end
-        ud = w + (ud - w) * a_T
+        q, v, u, ud, sat[k + 1] = dyn.interval(q, v, u, ud, w, fine, k * S + 1)
 
     q_out[p], v_out[p], u_out[p], ud_out[p] = q, v, u, ud
     intersample = None
     if fine is not None:
         fine["q"][-1], fine["v"][-1], fine["u"][-1], fine["ud"][-1] = q, v, u, ud
-        intersample = IntersampleRecord(np.arange(p * S + 1) * h, fine["q"], fine["v"],
+        intersample = IntersampleRecord(np.arange(p * S + 1) * (T / S), fine["q"], fine["v"],
                                         fine["u"], fine["ud"])
     return TrialResult(
         t=np.arange(p + 1) * T, reference=r, position=q_out, measured=q_out + n,
@@ -483,3 +503,64 @@ class Plant:
         result = simulate_trial(P, reference, noise=noise, record_intersample=record_intersample)
         self.trials_run += 1
         return result
+
+
+class StreamingPlant:
+    """The plant as a robot that takes one position command per sample period, its state carried on.
+
+    What a robot under a forward position controller does, sample by sample: at every
+    instant t_k = k T it measures y(k) = q(t_k) + noise(k), its digital controller turns the
+    command in force and y(k) into w(k), and the link moves under w(k) held over
+    [t_k, t_{k+1}). Unlike :class:`Plant`, nothing is reset between trials: the link, the
+    actuator and the controller keep their state (only a motion brings the link back), so
+    k = 0 of a trial is whatever state the robot is in then. Started from
+    (q0, qd0, u0) at rest, with the controller's memory y(-1) = y(0), exactly as a trial of
+    :func:`simulate_trial` starts: a trial run from that state gives the same samples.
+
+    Attributes:
+        cycles: sample periods advanced. saturated_cycles: those in which the actuator's
+            clamp took off more than roundoff (as ``TrialResult.saturated``).
+    """
+
+    def __init__(self, params: PlantParams | None = None) -> None:
+        self._params = params if params is not None else PlantParams()
+        P = self._params
+        self._dyn = _Dynamics(P)
+        self._ctrl = _Controller(P)
+        self._rng = np.random.default_rng(P.noise_seed)
+        self.q, self.v, self.u, self.ud = P.q0, P.qd0, P.u0, P.u0
+        self.cycles = 0
+        self.saturated_cycles = 0
+
+    @property
+    def params(self) -> PlantParams:
+        return self._params
+
+    @params.setter
+    def params(self, params: PlantParams) -> None:
+        """New parameters from the next sample period on; the state and the controller's memory stay."""
+        memory = (self._ctrl._prev, self._ctrl._sum) if self._ctrl.kind == params.controller else (None, 0.0)
+        reseed = params.noise_seed != self._params.noise_seed
+        self._params = params
+        self._dyn = _Dynamics(params)
+        self._ctrl = _Controller(params)
+        self._ctrl._prev, self._ctrl._sum = memory
+        if reseed:
+            self._rng = np.random.default_rng(params.noise_seed)
+
+    def advance(self, command: float) -> tuple[float, float, float, bool]:
+        """One sample period: measure at t_k, hold ``command`` (rad) over [t_k, t_{k+1}).
+
+        Returns:
+            (y(k), q'(t_k), u(t_k), saturated): the sample of the instant t_k (measured
+            position, velocity, applied torque) and whether the clamp acted in the period
+            that follows.
+        """
+        P = self._params
+        y = self.q + (float(self._rng.normal(0.0, P.noise_std)) if P.noise_std > 0.0 else 0.0)
+        sample = (y, self.v, self.u)
+        w = self._ctrl.output(float(command), y)
+        self.q, self.v, self.u, self.ud, sat = self._dyn.interval(self.q, self.v, self.u, self.ud, w)
+        self.cycles += 1
+        self.saturated_cycles += bool(sat)
+        return (*sample, bool(sat))
