@@ -101,7 +101,8 @@ def test_round_trip_matches_offline_simulation(ros_context, executor):
 
     js = peer.joints[: P_TEST + 1]
     stamps = np.array([j.stamp_ns for j in js])
-    np.testing.assert_array_equal(np.diff(stamps), 10_000_000)  # k T on the plant's clock
+    # as fast as possible: stamped when published, on the node's clock, never ahead of it
+    assert np.all(np.diff(stamps) > 0) and stamps[-1] <= time.time_ns()
     assert all(j.names == ("joint1",) for j in js)
     np.testing.assert_array_equal([j.position[0] for j in js], offline.measured)
     np.testing.assert_array_equal([j.effort[0] for j in js], offline.applied_torque)
@@ -196,7 +197,9 @@ def test_real_time_factor_paces_the_samples(ros_context, executor):
     # the last sample is due p T / rtf after the trial start, which follows the send
     assert peer.record_wall[0] - sent >= P_TEST * 0.01 / rtf
     assert len(peer.joints) == P_TEST + 1
-    np.testing.assert_array_equal(np.diff([j.stamp_ns for j in peer.joints]), 10_000_000)
+    # each sample stamped with the instant it is due, k T / rtf after the trial start
+    np.testing.assert_array_equal(np.diff([j.stamp_ns for j in peer.joints]), 5_000_000)
+    assert peer.joints[-1].stamp_ns <= time.time_ns()
 
 
 # ------------------------------------------------------------------ parameters
@@ -291,5 +294,5 @@ def test_long_trial_is_published_in_order_in_chunks(ros_context, executor):
     peer.send(1, rise(p))
     spin(executor, lambda: peer.records and len(peer.joints) >= p + 1, "long trial", timeout=30.0)
     assert len(peer.joints) == p + 1
-    np.testing.assert_array_equal(np.diff([j.stamp_ns for j in peer.joints]), 10_000_000)
+    assert np.all(np.diff([j.stamp_ns for j in peer.joints]) > 0)
     np.testing.assert_array_equal([j.position[0] for j in peer.joints], peer.records[0].position[:, 0])

@@ -1,4 +1,4 @@
-# sim_plant reference scenario (DESIGN.md section 4; the paper's Section VII made concrete).
+# sim_plant reference scenario (the paper's Section VII robot made concrete).
 #   ros2 run sim_plant sim_plant_node --ros-args --params-file sim_plant/config/default.yaml
 # The node is named "sim_plant" (ilc_qp_ros_msgs_py.PLANT_NODE_NAME). Floats are written
 # with a decimal point: ROS refuses an integer for a double parameter.
@@ -39,3 +39,11 @@ sim_plant:
     joint_name: joint1
     joint_states_rate: 2000.0 # samples/s at most while /joint_states has subscribers; 0 = no limit
     wait_for_observers: 0    # hold the first trial until this many /joint_states subscribers are matched
+    # mode streaming only (see streaming.yaml): a robot under ros2_control conventions
+    mode: trial              # trial | streaming
+    command_controller: forward_position_controller  # follows <name>/commands
+    trajectory_controller: "" # also follow <name>/joint_trajectory; "" = off
+    publish_clock: false     # simulated time on /clock (use_sim_time on every node)
+    lockstep: false          # with publish_clock: wait for each sample's command
+    lockstep_timeout: 0.5    # s of wall-clock time at most
+    command_latency: 0.0     # s; a command takes effect this long after it arrived

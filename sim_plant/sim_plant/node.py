@@ -6,7 +6,11 @@ Run::
 
 Behaviour (topic contract: :mod:`ilc_qp_ros_msgs_py`):
 
-* subscribes to ``/ilc/reference`` (reliable, transient local: a late-starting plant
+* ``mode: streaming`` makes it a robot under ros2_control conventions instead (commands
+  sample by sample, state kept, simulated time on ``/clock``): :mod:`sim_plant.streaming`.
+  The rest of this list is ``mode: trial`` (the default);
+* topic names are relative (``--ros-args -r __ns:=/robot1`` moves them all);
+* subscribes to ``ilc/reference`` (reliable, transient local: a late-starting plant
   still gets the latest reference); every *new* valid reference runs one trial;
 * a reference is rejected, with a rate-limited warning naming the problem and a
   rate-limited WARN status ``sim_plant: input`` on ``/diagnostics``, when it is empty,
@@ -15,12 +19,17 @@ Behaviour (topic contract: :mod:`ilc_qp_ros_msgs_py`):
   trial index is not above the last accepted one (stale or duplicate); the plant keeps
   the last valid reference. Trial index 0 always starts a new learning run (an ILC that
   restarted from scratch): it is accepted and resets the index history;
-* for every trial it publishes ``/joint_states`` at every sample k = 0..p (position =
-  measured angle, velocity, effort = applied torque), stamped on the plant's clock
-  ``t_start + k T`` where ``t_start`` is the node clock at the trial start, moved later
-  if needed so stamps never go back across trials; then one per-trial record on
-  ``/sim_plant/trial`` (``TrialRecord``: the reference index used, the plant's trial
+* for every trial it publishes ``joint_states`` at every sample k = 0..p (position =
+  measured angle, velocity, effort = applied torque); then one per-trial record on
+  ``sim_plant/trial`` (``TrialRecord``: the reference index used, the plant's trial
   sequence number, position, velocity, applied and demanded torque, saturated flags);
+* joint-state stamps are on the node's clock (system time, or ``/clock`` with
+  ``use_sim_time``) and never run ahead of it: with ``real_time_factor`` r > 0 sample k is
+  stamped ``t_start + k T / r``, the instant it is due (so ``t_start + k T`` in real time),
+  and published then; as fast as possible (r = 0), where a trial's simulated second takes
+  a few milliseconds, each sample is stamped with the instant it is published. Stamps
+  strictly increase. The sample time of the trial is T whatever the stamps: the ILC's
+  diagnostics state it (``sample_time``);
 * ``real_time_factor`` 0 runs a trial as fast as possible; r > 0 publishes sample k at
   ``k T / r`` wall-clock seconds after the trial start (the record after the last one);
 * while anyone subscribes to ``/joint_states``, the samples go out at most
@@ -82,6 +91,7 @@ from ilc_qp_ros_msgs_py.scaffold import LOG_PERIOD_S, RefusalReporter, declare_a
 
 from .params import ParameterError, PlantParams, param_specs
 from .physics import Plant, TrialResult
+from .streaming import StreamingLoop, command_topic, trajectory_topic
 
 __all__ = ["SimPlantNode", "main"]
 
@@ -143,8 +153,25 @@ class SimPlantNode(Node):
         self._ack_suspended: int | None = None  # subscriber count at the last unanswered wait
 
         self._pub_js = self.create_publisher(JointState, JOINT_STATES_TOPIC, joint_states_qos(p + 1))
-        self._pub_rec = self.create_publisher(Float64MultiArray, TRIAL_RECORD_TOPIC, trial_record_qos())
         self._pub_diag = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, diagnostics_qos())
+        self.streaming: StreamingLoop | None = None
+        P = self._plant.params
+        if P.mode == "streaming":
+            self.input = RefusalReporter(self, self._pub_diag, status_name=INPUT_STATUS_NAME, hardware_id="sim_plant",
+                                         topic=self.resolve_topic_name(command_topic(P.command_controller)))
+            self.streaming = StreamingLoop(self, P, self._pub_js, self._pub_diag,
+                                           lambda kind, text: self.input.refuse(kind, f"refused {text}"))
+            self.add_on_set_parameters_callback(self._on_set_parameters)
+            clock = "simulated time on /clock" + (", lockstep" if P.lockstep else "") if P.publish_clock else \
+                "the node's clock, real time"
+            self.get_logger().info(
+                f"ready (streaming): T={P.T} s, limits [{P.u_min}, {P.u_max}] N m, controller {P.controller}; "
+                f"following {self.resolve_topic_name(command_topic(P.command_controller))}"
+                + (f" and {self.resolve_topic_name(trajectory_topic(P.trajectory_controller))}"
+                   if P.trajectory_controller else "")
+                + f"; {self._pub_js.topic_name} every sample period, on {clock}")
+            return
+        self._pub_rec = self.create_publisher(Float64MultiArray, TRIAL_RECORD_TOPIC, trial_record_qos())
         self.input = RefusalReporter(self, self._pub_diag, status_name=INPUT_STATUS_NAME, hardware_id="sim_plant",
                                      topic=self.resolve_topic_name(REFERENCE_TOPIC),
                                      context=lambda: {"last_accepted_index": str(self._last_index)})
@@ -173,7 +200,10 @@ class SimPlantNode(Node):
             if candidate == self._plant.params and self._staged is None:
                 return SetParametersResult(successful=True)
             text = ", ".join(f"{p.name}={p.value!r}" for p in params)
-            if self._active is None:  # idle: apply now (a trial in progress keeps its values)
+            if self.streaming is not None:  # from the next sample period on
+                self._plant.params = self.streaming.params = candidate
+                self.get_logger().info(f"parameters changed: {text}")
+            elif self._active is None:  # idle: apply now (a trial in progress keeps its values)
                 self._plant.params = candidate
                 self._staged = None
                 self._update_timer()
@@ -293,8 +323,6 @@ class SimPlantNode(Node):
         result = self._plant.run_trial(r)
         self._last_valid = (idx, r)
         stamp0 = max(self.get_clock().now().nanoseconds, self._stamp_floor_ns)
-        T_ns = round(P.T * 1e9)
-        self._stamp_floor_ns = stamp0 + (P.p + 1) * T_ns
         active = _Active(result, idx, self._seq, stamp0, wall0)
         self._seq += 1
         log = self.get_logger().debug if repeat else self.get_logger().info
@@ -320,18 +348,22 @@ class SimPlantNode(Node):
         assert a is not None
         P = self._plant.params
         res = a.result
-        T_ns = round(P.T * 1e9)
         last_k = res.p
         if P.real_time_factor > 0.0:
             last_k = min(last_k, int((now - a.wall0) * P.real_time_factor / P.T + 1e-9))
+            step_ns = P.T / P.real_time_factor * 1e9
         subscribers = self._pub_js.get_subscription_count()
         budget = self._paced_budget(now, subscribers)
         last_k = min(last_k, a.next_k + min(budget, PUBLISH_BURST) - 1)
         names = [P.joint_name]
         for k in range(a.next_k, last_k + 1):
+            # Stamps never run ahead of the clock: paced, the instant the sample is due (at or before
+            # its publication); as fast as possible, the instant of publication. Strictly increasing.
+            stamp = a.stamp0_ns + round(k * step_ns) if P.real_time_factor > 0.0 else \
+                self.get_clock().now().nanoseconds
+            stamp = self._stamp_floor_ns = max(stamp, self._stamp_floor_ns + 1)
             self._pub_js.publish(encode_joint_state(
-                a.stamp0_ns + k * T_ns, names, res.measured[k:k + 1], res.velocity[k:k + 1],
-                res.applied_torque[k:k + 1]))
+                stamp, names, res.measured[k:k + 1], res.velocity[k:k + 1], res.applied_torque[k:k + 1]))
         if subscribers and P.joint_states_rate > 0.0:
             self._tokens -= max(0, last_k + 1 - a.next_k)
         a.next_k = max(a.next_k, last_k + 1)
@@ -354,7 +386,13 @@ class SimPlantNode(Node):
                 demanded_torque=res.demanded_torque, saturated=res.saturated.astype(np.float64))))
             self._active = None
 
+    def shutdown(self) -> None:
+        if self.streaming is not None:
+            self.streaming.report()
+
     def stop_summary(self) -> str:
+        if self.streaming is not None:
+            return self.streaming.summary()
         with self._lock:
             during = f", stopped during trial {self._active.seq}" if self._active is not None else ""
         return f"{self.trials_run} trial(s) run{during}"
@@ -363,7 +401,8 @@ class SimPlantNode(Node):
 def main(args: list[str] | None = None) -> int:
     """Entry point of ``sim_plant_node``; returns the process exit code (0 on SIGINT/SIGTERM)."""
     return run_node(lambda context: SimPlantNode(context=context), prog="sim_plant_node",
-                    summary="The simulated one-link robot under feedback control, one trial per reference.",
+                    summary="The simulated one-link robot under feedback control: one trial per reference "
+                            "(mode trial), or a robot streamed sample by sample (mode streaming).",
                     options=((s.name, s.default, s.text) for s in param_specs().values()),
                     argv=args, startup_errors=(ParameterError,))
 

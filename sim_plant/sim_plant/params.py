@@ -37,6 +37,7 @@ from ilc_qp_ros_msgs_py.fields import FieldSpec, check_value, coerce, param, spe
 __all__ = [
     "CONTROLLERS",
     "INTEGRATORS",
+    "MODES",
     "ParamSpec",
     "ParameterError",
     "PlantParams",
@@ -50,6 +51,8 @@ CONTROLLERS: tuple[str, ...] = ("p_rate", "pd", "pid", "open_loop")
 #: ``rk4`` (fixed-step RK4 with ``substeps`` per sample), ``auto`` (exact when the
 #: mechanics are linear, else rk4).
 INTEGRATORS: tuple[str, ...] = ("auto", "exact", "rk4")
+#: Node modes: the per-trial protocol, or a streaming robot (see the ``mode`` parameter).
+MODES: tuple[str, ...] = ("trial", "streaming")
 
 _F64_MAX = 1e12  # "unbounded" for ROS FloatingPointRange purposes
 
@@ -132,7 +135,8 @@ class PlantParams:
     # node behaviour
     real_time_factor: float = _p(
         0.0, "pace of published samples relative to plant time (1 = real time; "
-        "0 = as fast as possible)", "", 0.0, 1e6)
+        "0 = as fast as possible; streaming: the pace of simulated time with publish_clock, "
+        "real time without)", "", 0.0, 1e6)
     repeat_period: float = _p(
         0.0, "if > 0, rerun the last valid reference this many wall-clock seconds after the "
         "previous trial started while no new reference arrives (0 disables)", "s", 0.0, 1e6)
@@ -143,8 +147,35 @@ class PlantParams:
         "trial until every subscriber has acknowledged its samples, so that a subscriber that "
         "takes this many messages per second gets every one (0 = no limit)", "1/s", 0.0, 1e9)
     wait_for_observers: int = _p(
-        0, "hold the first trial until this many subscribers are matched on /joint_states "
+        0, "trial mode: hold the first trial until this many subscribers are matched on joint_states "
         "(a recorder), so that they get every sample; 0 = do not wait", "", 0, 1000)
+    # streaming mode: a robot under ros2_control conventions
+    mode: str = _p(
+        "trial", "trial: one whole trial per reference on ilc/reference, from the reset state, and a "
+        "trial record; streaming: a robot under a forward position controller, one command per "
+        "sample on <command_controller>/commands, joint_states at 1/T, state kept between trials "
+        "(run trial_runner against it)", "", choices=MODES, read_only=True)
+    command_controller: str = _p(
+        "forward_position_controller", "streaming: the forward command controller whose "
+        "<name>/commands (std_msgs/Float64MultiArray, one position per joint) the plant follows",
+        "", read_only=True)
+    trajectory_controller: str = _p(
+        "", "streaming: also follow trajectory_msgs/JointTrajectory on <name>/joint_trajectory "
+        "(each point's position held from its time on); '' = off", "", read_only=True)
+    publish_clock: bool = _p(
+        False, "streaming: simulated time: publish it on /clock, T per sample period (run every node "
+        "with use_sim_time:=true, as with Gazebo); false = the node's own clock, in real time",
+        read_only=True)
+    lockstep: bool = _p(
+        False, "streaming with publish_clock: after each sample period wait (at most lockstep_timeout "
+        "of wall-clock time) for the next command before simulated time goes on, so a streaming "
+        "client is never late however fast the simulation runs")
+    lockstep_timeout: float = _p(
+        0.5, "streaming lockstep: longest wall-clock wait for a command before the sample period "
+        "goes on with the command in force", "s", 1e-4, 60.0)
+    command_latency: float = _p(
+        0.0, "streaming: a command takes effect this long after it arrived (a slow link to the "
+        "robot; on the plant's clock); 0 = at once", "s", 0.0, 10.0)
 
     # ------------------------------------------------------------------ construction
 
