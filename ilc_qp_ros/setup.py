@@ -11,7 +11,7 @@ from glob import glob
 from setuptools import find_packages, setup
 
 PACKAGE = "ilc_qp_ros"
-EXECUTABLES = ["ilc_node", "trial_recorder", "ilc_report"]
+EXECUTABLES = ["ilc_node", "trial_recorder", "trial_runner", "ilc_report"]
 
 setup(
     name=PACKAGE,
@@ -34,6 +34,7 @@ setup(
         "console_scripts": [
             "ilc_node = ilc_qp_ros.node:main",
             "trial_recorder = ilc_qp_ros.recorder:main",
+            "trial_runner = ilc_qp_ros.trial_runner:main",
             "ilc_report = ilc_qp_ros.report:main"
         ],
     },

@@ -49,10 +49,11 @@ DIAGNOSTICS_TOPIC = "/diagnostics"
 #: The relative topics of one learning loop (each robot's, in its namespace).
 LOOP_TOPICS: tuple[str, ...] = (REFERENCE_TOPIC, DESIRED_TOPIC, JOINT_STATES_TOPIC, TRIAL_RECORD_TOPIC)
 
-#: Default ROS node names of the two nodes and the recorder.
+#: Default ROS node names of the two nodes, the recorder and the trial runner.
 ILC_NODE_NAME = "ilc"
 PLANT_NODE_NAME = "sim_plant"
 RECORDER_NODE_NAME = "trial_recorder"
+RUNNER_NODE_NAME = "trial_runner"
 
 
 def normalize_namespace(namespace: str) -> str:

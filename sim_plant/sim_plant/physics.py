@@ -365,12 +365,14 @@ class _Dynamics:
                  fine: dict[str, np.ndarray] | None = None, j1: int = 0) -> tuple[float, float, float, float, bool]:
         """State (q, q', u, u_d) one period T after (q, v, u, ud) under controller output w held,
         and whether the clamp took off more than roundoff in the interval. ``fine``: the substep
-        grid's arrays, filled from index ``j1`` on (the interval's interior points)."""
+        grid's arrays, filled from index ``j1`` on (the interval's interior points). Afterwards
+        ``excess`` holds how far (N m) the unclamped lag would have ended beyond the limit."""
         P, T = self.P, self.P.T
         iv = _Interval(w, u, T, P.tau, P.u_min, P.u_max)
         # Flag the sample only when the clamp takes off more than roundoff: a trajectory that
         # rides the limit exactly (as the constrained ILC's does) ends on it to ~1e-13 N m.
         sat = iv.limit is not None and iv.t_clamp < T and iv.excess > SATURATION_RTOL * self.sat_scale
+        self.excess = iv.excess if iv.limit is not None and iv.t_clamp < T else 0.0
         if self.exact is not None:
             exact = self.exact
             x0 = np.array([q, v, u])
@@ -519,7 +521,9 @@ class StreamingPlant:
 
     Attributes:
         cycles: sample periods advanced. saturated_cycles: those in which the actuator's
-            clamp took off more than roundoff (as ``TrialResult.saturated``).
+            clamp took off more than roundoff (as ``TrialResult.saturated``). max_excess: the
+            most the clamp took off in any period, N m (how far past its limit the
+            controller asked the actuator to go).
     """
 
     def __init__(self, params: PlantParams | None = None) -> None:
@@ -531,6 +535,7 @@ class StreamingPlant:
         self.q, self.v, self.u, self.ud = P.q0, P.qd0, P.u0, P.u0
         self.cycles = 0
         self.saturated_cycles = 0
+        self.max_excess = 0.0
 
     @property
     def params(self) -> PlantParams:
@@ -563,4 +568,5 @@ class StreamingPlant:
         self.q, self.v, self.u, self.ud, sat = self._dyn.interval(self.q, self.v, self.u, self.ud, w)
         self.cycles += 1
         self.saturated_cycles += bool(sat)
+        self.max_excess = max(self.max_excess, self._dyn.excess)
         return (*sample, bool(sat))

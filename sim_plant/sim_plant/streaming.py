@@ -26,8 +26,9 @@ teleport back to its start. In this mode the plant behaves like such a robot, so
   simulation runs. Without ``publish_clock`` the cycles run in real time on the node's clock;
 - every 100 periods, and when it stops, a status ``sim_plant: streaming`` on
   ``/diagnostics``: periods run, commands taken and refused, periods in which the actuator's
-  clamp acted (``saturated_cycles``: 0 means no torque past the limits was ever demanded),
-  lockstep periods that went on without a command.
+  clamp acted (``saturated_cycles``: 0 means no torque past the limits was ever demanded)
+  and the most it took off (``max_excess``, N m), lockstep periods that went on without a
+  command.
 
 Refused commands (wrong length, NaN/Inf, |value| above ``MAX_ABS_COMMAND``) are counted and
 reported as ``sim_plant: input`` like refused references, and never applied.
@@ -209,15 +210,17 @@ class StreamingLoop:
         """Publish the streaming status (see the module docstring)."""
         p = self.plant
         publish_status(self.node, self.pub_diag, STATUS_NAME, "sim_plant", level,
-                       f"{p.cycles} sample periods, {p.saturated_cycles} with the actuator clamped",
+                       f"{p.cycles} sample periods, {p.saturated_cycles} with the actuator clamped "
+                       f"(by {p.max_excess:.3g} N m at most)",
                        {"cycles": p.cycles, "commands": self.commands, "saturated_cycles": p.saturated_cycles,
+                        "max_excess": repr(p.max_excess),
                         "lockstep_timeouts": self.lockstep_timeouts, "time_ns": self.t_ns - self.T_ns,
                         "command": repr(self.command)})
 
     def summary(self) -> str:
         p = self.plant
         return (f"{p.cycles} sample period(s) streamed, {self.commands} command(s), "
-                f"{p.saturated_cycles} with the actuator clamped")
+                f"{p.saturated_cycles} with the actuator clamped (by {p.max_excess:.3g} N m at most)")
 
 
 def _steady_clock():
