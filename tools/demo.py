@@ -9,6 +9,13 @@ as ``ros2 run PKG EXE --ros-args --params-file FILE`` would (the executables und
 stops everything cleanly after the last trial and turns the bag into a report:
 ``bags/<scenario>/<scenario>.mcap`` and ``bags/<scenario>/report/``.
 
+``SCENARIO=streaming`` runs the feasible scenario on a streaming robot instead: the plant in
+``mode: streaming`` (``sim_plant/config/streaming.yaml``: per-sample commands, state kept,
+simulated time on ``/clock`` in lockstep), ``trial_runner`` between it and the ILC (homing,
+limit checks, records from ``joint_states``), every node but the recorder on the simulated
+time (``use_sim_time`` in their parameter files). It also prints what the plant's streaming
+status and the runner's per-trial statuses said (clamped periods, records not published).
+
 Nothing is left to timing: the ILC holds its first reference until this driver's monitor
 and the recorder are matched on ``/diagnostics`` (``wait_for_observers``), and the plant its
 first trial until the recorder is matched on ``/joint_states``; the monitor and the recorder
@@ -30,7 +37,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from procs import Children, guarded, ros_defaults  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
-SCENARIOS = ("feasible", "feasible-unconstrained", "infeasible", "contraction", "isometry")
+SCENARIOS = ("feasible", "feasible-unconstrained", "infeasible", "contraction", "isometry", "streaming")
 
 ros_defaults()
 
@@ -71,12 +78,17 @@ class Monitor:
         self.node = rclpy.create_node("demo_monitor", context=context)
         self.rows: dict[int, object] = {}
         self.stopped_message = ""
+        self.statuses: dict[str, list[dict[str, str]]] = {}  # the other statuses' values, by name
         self.node.create_subscription(DiagnosticArray, DIAGNOSTICS_TOPIC, self._on_diag,
                                       diagnostics_qos(SUBSCRIBER_DEPTH))
 
     def _on_diag(self, msg) -> None:
-        from ilc_qp_ros_msgs_py import ContractError, decode_diagnostics
+        from ilc_qp_ros_msgs_py import DIAGNOSTIC_NAME, ContractError, decode_diagnostics
 
+        for status in msg.status:
+            if status.name != DIAGNOSTIC_NAME:
+                self.statuses.setdefault(status.name, []).append(
+                    {"message": status.message, **{kv.key: kv.value for kv in status.values}})
         try:
             d = decode_diagnostics(msg)
         except ContractError:
@@ -84,9 +96,12 @@ class Monitor:
         if d.trial in self.rows:
             return
         self.rows[d.trial] = d
+        # a robot's record carries no demanded torque (NaN) and no saturation flags (-1): unknown
+        sat = "-" if d.saturated_samples < 0 else d.saturated_samples
+        demand = "-" if d.max_abs_torque_demand != d.max_abs_torque_demand else f"{d.max_abs_torque_demand:.2f}"
         print(
             f"{d.trial:>5} {d.rms_error:>14.3e} {d.rms_error_all:>14.3e} {d.max_abs_torque:>11.2f} "
-            f"{d.max_abs_torque_demand:>10.2f} {d.saturated_samples:>4} {d.qp_status:>14} {d.qp_solve_ms:>7.2f}",
+            f"{demand:>10} {sat:>4} {d.qp_status:>14} {d.qp_solve_ms:>7.2f}",
             flush=True,
         )
         if d.extra.get("learning") == "stopped":
@@ -123,6 +138,26 @@ def check_bag(bag: Path, trials: int, samples: int) -> list[str]:
     return problems
 
 
+def report_streaming(statuses: dict[str, list[dict[str, str]]]) -> int:
+    """Print what the streaming plant and the runner reported; 1 if the runner published no record."""
+    plant = statuses.get("sim_plant: streaming", [])
+    if plant:
+        last = plant[-1]
+        print(f"plant: {last['cycles']} sample periods streamed, {last['saturated_cycles']} with the actuator "
+              f"clamped (max_excess {float(last['max_excess']):.3g} N m), "
+              f"{last['lockstep_timeouts']} lockstep timeout(s)")
+    trials = statuses.get("trial_runner: trial", [])
+    refused = [t for t in trials if t.get("record") == "refused"]
+    if trials:
+        jitter = max(float(t.get("period_jitter_max_ms", "nan")) for t in trials)
+        lead = min(float(t.get("lead_min_ms", "nan")) for t in trials)
+        print(f"runner: {len(trials) - len(refused)} record(s) published, {len(refused)} not published; commands "
+              f"at least {lead:.3f} ms ahead of their cycle, period jitter at most {jitter:.3f} ms (simulated time)")
+    for t in refused:
+        print(f"runner: {t['message']}")
+    return 0 if trials and len(refused) < len(trials) else 1
+
+
 def run(scenario: str, trials: int, timeout_s: float, out_root: Path, plant_params: str | None,
         extra_ilc_args: list[str]) -> int:
     import shutil
@@ -139,7 +174,8 @@ def run(scenario: str, trials: int, timeout_s: float, out_root: Path, plant_para
     logs = out / "logs"
     logs.mkdir()
     ilc_yaml = config("ilc_qp_ros", f"{scenario}.yaml")
-    plant_yaml = plant_params or config("sim_plant", "default.yaml")
+    streaming = scenario == "streaming"
+    plant_yaml = plant_params or config("sim_plant", "streaming.yaml" if streaming else "default.yaml")
     from ilc_qp_ros_msgs_py.fields import unwrap_params_file
 
     plant_values = unwrap_params_file(yaml.safe_load(Path(plant_yaml).read_text()), lambda k, why: SystemExit(
@@ -147,12 +183,17 @@ def run(scenario: str, trials: int, timeout_s: float, out_root: Path, plant_para
     samples = int(plant_values.get("p", 100)) + 1
     commands = {
         "trial_recorder": executable("ilc_qp_ros", "trial_recorder") + ["--output", str(out)],
+        # trial mode: the first trial waits for the recorder on joint_states; streaming: the robot runs
+        # all along, and the ILC's first reference waits for the recorder on /diagnostics
         "sim_plant_node": executable("sim_plant", "sim_plant_node")
-        + ["--ros-args", "--params-file", plant_yaml, "-p", "wait_for_observers:=1"],
-        "ilc_node": executable("ilc_qp_ros", "ilc_node")
-        + ["--ros-args", "--params-file", ilc_yaml, "-p", f"max_trials:={trials}", "-p", "wait_for_observers:=2",
-           "-p", "start_delay:=0.0"] + extra_ilc_args,
+        + ["--ros-args", "--params-file", plant_yaml] + ([] if streaming else ["-p", "wait_for_observers:=1"]),
     }
+    if streaming:
+        commands["trial_runner"] = executable("ilc_qp_ros", "trial_runner") + [
+            "--ros-args", "--params-file", config("ilc_qp_ros", "trial_runner.yaml")]
+    commands["ilc_node"] = executable("ilc_qp_ros", "ilc_node") + [
+        "--ros-args", "--params-file", ilc_yaml, "-p", f"max_trials:={trials}", "-p", "wait_for_observers:=2",
+        "-p", "start_delay:=0.0"] + extra_ilc_args
     print(f"scenario {scenario}: {trials} trials; ROS_DOMAIN_ID={os.environ['ROS_DOMAIN_ID']}, "
           f"discovery {os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE']}")
     print(f"  ILC parameters   {ilc_yaml}\n  plant parameters {plant_yaml}\n  logs             {logs}/")
@@ -192,6 +233,8 @@ def run(scenario: str, trials: int, timeout_s: float, out_root: Path, plant_para
             status = 1
     if monitor.stopped_message:
         print(f"ILC: {monitor.stopped_message}")
+    if streaming:
+        status = max(status, report_streaming(monitor.statuses))
     bag = out / f"{scenario}.mcap"
     if not bag.is_file():
         print(f"error: no bag at {bag}")

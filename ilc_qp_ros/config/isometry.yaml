@@ -5,7 +5,7 @@
 # YAML 1.1 reads 1e-4 as a string.
 ilc:
   ros__parameters:
-    model_file: ""            # plant-format YAML; "" = the reference scenario (DESIGN.md section 4)
+    model_file: ""            # plant-format YAML; "" = the reference scenario (sim_plant/config/default.yaml)
     law: isometry
     form: one_qp              # one_qp, or sequential (Sec. VI: one small QP per time step)
     gain: 0.0                 # phi; 0 = 1/sigma_max(P_D)
@@ -13,8 +13,8 @@ ilc:
     s: 1.0e-4                 # R = s I (Eq. 14)
     deletion: every_other     # keep y(2), y(4), ..., y(p) (Sec. II.D: sampled zero near -3.31)
     solver: auto
-    max_trials: 0             # 0 = learn until stopped
-    record_timeout: 0.0
+    max_trials: 15            # then learning stops (the plant keeps the last reference); 0 = learn until stopped
+    record_timeout: -1.0      # s; -1 = automatic (3 p T + 2 s): a lost record never stalls the loop
     trajectory:
       kind: optimal_rotation  # Sec. VII: rotate as far as possible in 1 s, torque within +/-115 N m
       smoothing: 1.3e-4

@@ -6,6 +6,7 @@
 # (copy them from the robot's joint_limits.yaml). Position and velocity limits are required.
 trial_runner:
   ros__parameters:
+    use_sim_time: true           # the simulator's /clock; false (or drop it) on a robot in real time
     joints: [joint1]
     home: [0.0]                  # rad: the ILC model's q0
     sample_time: 0.01            # s: the ILC model's T, one command per controller cycle
@@ -13,8 +14,8 @@ trial_runner:
     controller: forward_position_controller
     homing_speed: 0.25           # share of the velocity/acceleration/jerk limits the homing motion uses
     homing_min_duration: 0.2     # s
-    position_tolerance: 1.0e-8   # rad: at rest at home before each trial...
-    velocity_tolerance: 1.0e-7   # rad/s
+    position_tolerance: 1.0e-8   # rad: at rest at home before each trial (a simulator settles that far;
+    velocity_tolerance: 1.0e-7   # rad/s   a robot's encoders and noise want far larger tolerances)
     settle_samples: 10           # ...for this many consecutive samples
     settle_timeout: 10.0         # s: then a WARN status, and it keeps waiting
     stamp_tolerance: 0.25        # share of T: a joint state's stamp is the sample of instant t_k

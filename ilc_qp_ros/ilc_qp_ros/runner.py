@@ -108,6 +108,8 @@ class RunnerSettings:
                                         "waiting", "s", 0.0, 1e6)
     stamp_tolerance: float = param(0.25, "a joint state is the sample of instant t_k when its stamp is within "
                                          "this share of T of t_k", "", 1e-6, 0.5)
+    trajectory_lead: float = param(0.1, "command_interface trajectory: a motion's first point is this long "
+                                        "after it is sent (room for the message to arrive)", "s", 0.0, 60.0)
 
     @classmethod
     def specs(cls) -> dict[str, FieldSpec]:

@@ -81,6 +81,9 @@ from .runner import (AtRest, CommandTiming, JointLimits, RunnerSettings, Setting
 
 __all__ = ["TrialRunner", "main", "TRIAL_STATUS", "INPUT_STATUS", "HOMING_STATUS"]
 
+#: Joint-state stamps this far (ns) before the latest mean the robot's clock was reset (a simulator
+#: restarted); nearer ones are samples that arrived out of order.
+CLOCK_RESET_NS = 1_000_000_000
 TRIAL_STATUS = "trial_runner: trial"
 INPUT_STATUS = "trial_runner: input"
 HOMING_STATUS = "trial_runner: homing"
@@ -131,6 +134,9 @@ class TrialRunner(Node):
                                             f"[{lim.min_position}, {lim.max_position}]")
         self.T_ns = round(s.sample_time * 1e9)
         self.n = len(s.joints)
+        # cycles between sending a motion and its first point: the next cycle, or (a trajectory
+        # sent whole) trajectory_lead later
+        self.lead = 1 if s.command_interface == "forward" else max(1, round(s.trajectory_lead / s.sample_time))
         self.pub_record = self.create_publisher(Float64MultiArray, TRIAL_RECORD_TOPIC, trial_record_qos())
         self.pub_diag = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, diagnostics_qos())
         if s.command_interface == "forward":
@@ -152,6 +158,7 @@ class TrialRunner(Node):
         self._command = self.home.copy()           # the command in force (last sent)
         self._rest = AtRest(self.home, s.position_tolerance, s.velocity_tolerance, s.settle_samples)
         self._last_stamp: int | None = None
+        self._seen = 0                             # the stamp of the last cycle seen
         self._cycle_stamp: int | None = None
         self._homing_started = self._settle_started = 0
         self._settle_reported = 0
@@ -212,21 +219,28 @@ class TrialRunner(Node):
                                         f"(it names {list(js.names)}); not used", Level.OK)
             return
         stamp = js.stamp_ns
+        q, v, e = js.position[cols], js.velocity[cols], js.effort[cols]
         if self._last_stamp is not None and stamp <= self._last_stamp:
-            if stamp < self._last_stamp:
+            if stamp < self._last_stamp - CLOCK_RESET_NS:
                 self._clock_went_back(stamp)
+            elif stamp < self._last_stamp and self._trial is not None:  # late, out of order: still a sample
+                self._gather(self._trial, stamp, q, v, e)
             return
         self._last_stamp = stamp
-        q, v, e = js.position[cols], js.velocity[cols], js.effort[cols]
-        trial = self._trial
-        if trial is not None:
-            trial.stamps.append(stamp)
-            trial.values.append((q, v, e))
-            trial.receipt_lag_ns.append(self.get_clock().now().nanoseconds - stamp)
+        if self._trial is not None:
+            self._gather(self._trial, stamp, q, v, e)
         if self._cycle_stamp is not None and stamp - self._cycle_stamp < self.T_ns // 2:
             return  # a faster joint-state stream: one command per controller cycle
         self._cycle_stamp = stamp
         self._cycle(stamp, q, v)
+
+    def _gather(self, trial: _Trial, stamp: int, q: np.ndarray, v: np.ndarray, e: np.ndarray) -> None:
+        i = len(trial.stamps)
+        while i > 0 and trial.stamps[i - 1] > stamp:
+            i -= 1
+        trial.stamps.insert(i, stamp)
+        trial.values.insert(i, (q, v, e))
+        trial.receipt_lag_ns.append(self.get_clock().now().nanoseconds - stamp)
 
     def _clock_went_back(self, stamp: int) -> None:
         """The robot's clock jumped back (a simulator restarted): whatever runs is void; home again."""
@@ -237,9 +251,14 @@ class TrialRunner(Node):
         self._last_stamp = self._cycle_stamp = None
         self._phase = "start"
 
+    def _now(self, s: int) -> int:
+        """ROS time now, ns; at least ``s``, the stamp of the cycle just seen (a /clock message may lag it)."""
+        return max(self.get_clock().now().nanoseconds, s)
+
     def _cycle(self, s: int, q: np.ndarray, v: np.ndarray) -> None:
         """The joint state of the cycle at ``s`` is in: choose and send the command for the cycle at s + T."""
         t = s + self.T_ns
+        self._seen = s
         trial = self._trial
         if trial is not None and s >= trial.t_end:
             self._finish(trial)
@@ -248,6 +267,8 @@ class TrialRunner(Node):
             self._start_homing(q, s)
         if self._phase == "running" and trial is not None:
             k = (t - trial.t0) // self.T_ns
+            if k < 0:  # a trajectory sent ahead: its first point is still to come
+                return
             if k < trial.p:
                 self._send(trial.r[k], t, trial)
                 return
@@ -273,12 +294,13 @@ class TrialRunner(Node):
         if self._phase == "ready" and self._pending is not None and self._trial is None:
             idx, r = self._pending
             self._pending = None
-            self._trial = _Trial(idx, self.trials_run, r, t, self.T_ns)
+            t0 = s + self.lead * self.T_ns
+            self._trial = _Trial(idx, self.trials_run, r, t0, self.T_ns)
             self.trials_run += 1
             self._phase = "running"
             if self.settings.command_interface == "trajectory":
-                self._send_trajectory(r, t)
-                self._trial.timing.add(t, self.get_clock().now().nanoseconds)
+                self._send_trajectory(r, t0)
+                self._trial.timing.add(t0, self._now(s))
             else:
                 self._send(r[0], t, self._trial)
             return
@@ -290,7 +312,8 @@ class TrialRunner(Node):
                                      S.homing_min_duration)
         self._phase, self._homing_started = "homing", s
         if S.command_interface == "trajectory":  # the whole motion at once; the cycles count it down
-            self._send_trajectory(self._motion, s + self.T_ns)
+            self._send_trajectory(self._motion, s + self.lead * self.T_ns)
+            self._motion = np.concatenate((np.repeat(self._motion[:1], self.lead - 1, axis=0), self._motion))
 
     def _report_settling(self, s: int) -> None:
         timeout = self.settings.settle_timeout
@@ -312,7 +335,7 @@ class TrialRunner(Node):
         if self.settings.command_interface == "forward":
             self.pub_cmd.publish(Float64MultiArray(data=self._command.tolist()))
             if trial is not None:
-                trial.timing.add(instant, self.get_clock().now().nanoseconds)
+                trial.timing.add(instant, self._now(self._seen))
 
     def _send_trajectory(self, points: np.ndarray, first_instant: int) -> None:
         msg = JointTrajectory(joint_names=list(self.settings.joints))
@@ -338,6 +361,11 @@ class TrialRunner(Node):
         if not why and missing.size:
             why = (f"no joint state for {missing.size} of {trial.p + 1} samples (first: k = {int(missing[0])}, "
                    f"instant {int(instants[missing[0]])} ns)")
+        sent = set(trial.timing.instants)
+        unsent = [k for k in range(trial.p) if int(trial.t0 + k * self.T_ns) not in sent]
+        if not why and unsent and self.settings.command_interface == "forward":
+            why = (f"{len(unsent)} command(s) never sent (first: r({unsent[0]}); the joint state of the cycle "
+                   f"before it did not come in time): the robot held the previous command")
         if not why and late:
             k = late[0]
             delay = (trial.timing.published[k] - (trial.timing.instants[k] - self.T_ns // 2)) * 1e-6
@@ -356,7 +384,7 @@ class TrialRunner(Node):
                    if np.any(q[:, c] < lim.min_position) or np.any(q[:, c] > lim.max_position)]
         lag = np.asarray(trial.receipt_lag_ns, dtype=float) * 1e-6
         values = {"reference_index": trial.index, "trial_seq": trial.seq, "samples": trial.p + 1,
-                  "missing_samples": int(missing.size),
+                  "missing_samples": int(missing.size), "unsent_commands": len(unsent),
                   "stamp_offset_max_ms": repr(float(np.nanmax(off)) * 1e-6 if found.size else math.nan),
                   "joint_state_delay_max_ms": repr(float(lag.max()) if lag.size else math.nan),
                   "homing_s": repr(self.homing_s), "settle_s": repr(self.settle_s),
