@@ -44,8 +44,11 @@ LIMIT = 115.0
 
 
 def settings_of(scenario: str) -> IlcSettings:
+    from ilc_qp_ros_msgs_py.fields import unwrap_params_file
+
     doc = yaml.safe_load(Path(demo.config("ilc_qp_ros", f"{scenario}.yaml")).read_text())
-    return IlcSettings.from_mapping(doc["ilc"]["ros__parameters"])
+    body = unwrap_params_file(doc, lambda k, why: SystemExit(f"{scenario}.yaml: {k}: {why}"))
+    return IlcSettings.from_mapping(body)
 
 
 def figure(width: float, height: float):

@@ -3,7 +3,7 @@
 #   ros2 run ilc_qp_ros ilc_node --ros-args --params-file contraction.yaml
 # Write floats with a decimal point and an exponent with a mantissa (1.0e-4, not 1e-4):
 # YAML 1.1 reads 1e-4 as a string.
-ilc:
+/**/ilc:
   ros__parameters:
     model_file: ""            # plant-format YAML; "" = the reference scenario (sim_plant/config/default.yaml)
     law: contraction

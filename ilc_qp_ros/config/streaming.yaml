@@ -4,7 +4,7 @@
 #   ros2 run ilc_qp_ros ilc_node --ros-args --params-file ilc_qp_ros/config/streaming.yaml
 # The ILC needs nothing else: the runner's records carry position, velocity and effort, and
 # torque_base model (the default) never uses a demanded torque, which a robot cannot report.
-ilc:
+/**/ilc:
   ros__parameters:
     use_sim_time: true        # the plant's /clock (drop this line on a robot in real time)
     model_file: ""            # plant-format YAML; "" = the reference scenario (sim_plant/config/default.yaml)

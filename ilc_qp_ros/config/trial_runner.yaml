@@ -4,7 +4,7 @@
 # For a robot of your own: its joints, the ILC model's initial position (home), its sample
 # period, and its joint limits, named as ros2_control's joint_limits parameters name them
 # (copy them from the robot's joint_limits.yaml). Position and velocity limits are required.
-trial_runner:
+/**/trial_runner:
   ros__parameters:
     use_sim_time: true           # the simulator's /clock; false (or drop it) on a robot in real time
     joints: [joint1]

@@ -85,13 +85,16 @@ def declare_all(node: Any, specs: Mapping[str, FieldSpec], error: Callable[[str,
     ``error(name, why)``.
     """
     from rclpy.exceptions import InvalidParameterTypeException, ParameterException
+    from rclpy.parameter import Parameter
 
     values: dict[str, Any] = {}
     for name, spec in specs.items():
         default = list(spec.default) if spec.type is tuple else spec.default
+        if spec.type is tuple and not default:  # rclpy would take [] for a byte array: declare the type instead
+            default = Parameter.Type.STRING_ARRAY if spec.item is str else Parameter.Type.DOUBLE_ARRAY
         try:
             value = node.declare_parameter(name, default, descriptor(spec)).value
-            values[name] = tuple(value) if spec.type is tuple else value
+            values[name] = (tuple(value) if value is not None else ()) if spec.type is tuple else value
         except InvalidParameterTypeException as exc:
             raise error(name, f"wrong type ({exc}); write floats with a decimal point") from None
         except ParameterException as exc:

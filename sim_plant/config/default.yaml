@@ -3,7 +3,7 @@
 # The node is named "sim_plant" (ilc_qp_ros_msgs_py.PLANT_NODE_NAME). Floats are written
 # with a decimal point: ROS refuses an integer for a double parameter.
 # The ILC may load this same file as its model of the plant (sim_plant.params.load_yaml).
-sim_plant:
+/**/sim_plant:
   ros__parameters:
     # one-link robot, Eq. (46): I q'' + b q' = u - gravity_torque sin(q) - coulomb_friction tanh(q'/friction_velocity)
     I: 10.0                  # kg m^2

@@ -5,7 +5,7 @@
 # simulated time on /clock (run every node with -p use_sim_time:=true), advanced in
 # lockstep with the commands, so nothing waits in real time and no command is late.
 # The robot is the reference scenario of default.yaml (the ILC's default model).
-sim_plant:
+/**/sim_plant:
   ros__parameters:
     mode: streaming
     command_controller: forward_position_controller
