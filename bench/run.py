@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Benchmark of the constrained-ILC update at p = 100 ... 100,000 (`make bench`).
 
-Scenario (DESIGN.md section 4, the paper's Section VII): the reference loop at the same
+Scenario (the paper's Section VII, sim_plant's defaults): the reference loop at the same
 sample time T = 0.01 s over a longer time (p samples = p/100 s). Desired trajectory: the
 Section VII optimal rotation (1 s, 100 samples, rides the 115 N m limit for ~38 % of the
 time) played forward and back alternately, p/100 times -- at p = 100 it is the paper's.

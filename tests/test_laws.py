@@ -1,8 +1,8 @@
 """Learning laws, deletion and feasibility: closed forms, KKT, a second solver, the safety invariant.
 
 The lifted models here are built independently of core/models.py and core/lifting.py: the
-reference loop of DESIGN.md section 4 discretised with scipy, and small random systems,
-lifted by a plain loop over Markov parameters (the time-major convention of TEAM.md).
+reference loop (the paper's Section VII robot) discretised with scipy, and small random systems,
+lifted by a plain loop over Markov parameters (time-major, as core.lifting).
 """
 
 from __future__ import annotations
@@ -69,7 +69,7 @@ def lift(A, B, C, p, x0=None) -> tuple[np.ndarray, np.ndarray]:
 
 
 def reference_loop(T=0.01, I=10.0, b=1.0, tau=0.02, Kp=1000.0, Kv=0.14):
-    """DESIGN.md section 4: one-link robot, actuator lag, P control with rate feedback, ZOH.
+    """The reference scenario: one-link robot, actuator lag, P control with rate feedback, ZOH.
 
     Closed-loop state [q, q', u, q(k-1)]; y = q, z = u (the lagged actuator torque).
     """
