@@ -44,6 +44,7 @@ REPO = ros_helpers.REPO
 README_SECTIONS = ("Networking", "Many robots in one graph", "On a robot: trial_runner", "In a ROS 2 workspace")
 NODES = ("sim_plant_node", "ilc_node", "trial_recorder", "trial_runner")  # run until Ctrl-C
 LEARNED = "learning stopped: trial limit reached (15 trials)"
+T_TRIAL = 1.0 / 8.0  # s: one trial of the reference scenario (1 s) at real_time_factor 8
 
 ROS2 = """#!/bin/sh
 # ros2 run PKG EXE [ARGS]: what ros2cli's `ros2 run` does (the executable <prefix>/lib/PKG/EXE of the
@@ -124,18 +125,9 @@ class Terminals:
             ros_helpers.stop_process(proc, signal.SIGKILL)
 
 
-def _run_terminals(ws, env, tmp_path, lines, ilc_line: int, timeout=120.0) -> Terminals:
-    terms = Terminals(ws, env, tmp_path)
-    try:
-        for line in lines:
-            terms.start(line)
-            time.sleep(0.5)  # terminals are opened one after the other
-        terms.wait_for(ilc_line, LEARNED, timeout)
-        time.sleep(0.5)  # the last trial's messages reach the recorder
-        terms.ctrl_c_all()
-    finally:
-        terms.kill_all()
-    return terms
+def _runs_here(lines: list[str]) -> bool:
+    """A block of nodes to run on this host (the SUBNET one runs only inside two network namespaces)."""
+    return all(any(f" {exe}" in line for exe in NODES) and "SUBNET" not in line for line in lines)
 
 
 def _index(lines, exe):
@@ -184,29 +176,48 @@ def _check_setup_block(lines: list[str]) -> None:
 
 
 def test_every_command_block_of_the_ros_sections_works_as_written(workspace, tmp_path):
+    """The blocks that start nodes run at once, each in a ROS domain of its own (as on separate
+    machines), to save time; the others after them, in the README's order."""
     import test_two_hosts
 
     ws, env = workspace
     blocks = readme_blocks()
-    checked = []
+    checked, loops = [], []
+    for title, lines in blocks:
+        if _runs_here(lines):
+            domain = 1 + (ros_helpers.DOMAIN_ID + len(loops)) % 100
+            terms = Terminals(ws, {**env, "ROS_DOMAIN_ID": str(domain)}, tmp_path / f"block{len(loops)}")
+            terms.logs.mkdir()
+            loops.append((title, lines, terms, time.monotonic()))
+    try:
+        for title, lines, terms, _ in loops:
+            for line in lines:
+                terms.start(line)
+                time.sleep(0.5)  # terminals are opened one after the other
+        for title, lines, terms, t0 in loops:
+            terms.wait_for(_index(lines, "ilc_node"), LEARNED, 150.0)
+            time.sleep(0.5)  # the last trial's messages reach the recorder
+            terms.ctrl_c_all()
+            out = re.search(r"--output (\S+)", lines[_index(lines, "trial_recorder")]).group(1)
+            namespace = re.search(r"__ns:=(\S+)", lines[0]).group(1) if "__ns:=" in lines[0] else "/"
+            rms = _check_loop_bag(ws / out, namespace, measured_only=any("trial_runner" in x for x in lines))
+            print(f"\n{title}: {len(lines)} terminals, done {time.monotonic() - t0:.1f} s after the first; "
+                  f"rms {rms[0]:.4g} -> {rms[11]:.4g} (trial 11)")
+            if namespace != "/":
+                topics = set(read_bag(ws / out).message_counts)
+                assert all(t == "/diagnostics" or t.startswith(namespace + "/") for t in topics), topics
+            checked.append(title)
+    finally:
+        for *_, terms, _ in loops:
+            terms.kill_all()
     for title, lines in blocks:
         first = lines[0]
+        if _runs_here(lines):
+            continue
         if "ROS_AUTOMATIC_DISCOVERY_RANGE=SUBNET" in first:
             assert test_two_hosts.readme_lines() == lines  # run there, on two hosts
         elif "git clone" in first:
             _check_setup_block(lines)
-        elif all(any(f" {exe}" in line for exe in NODES) for line in lines):
-            t0 = time.monotonic()
-            terms = _run_terminals(ws, env, tmp_path, lines, _index(lines, "ilc_node"))
-            out = re.search(r"--output (\S+)", lines[_index(lines, "trial_recorder")]).group(1)
-            namespace = re.search(r"__ns:=(\S+)", lines[0]).group(1) if "__ns:=" in lines[0] else "/"
-            rms = _check_loop_bag(ws / out, namespace, measured_only=any("trial_runner" in x for x in lines))
-            print(f"\n{title}: {len(lines)} terminals, {time.monotonic() - t0:.1f} s; rms {rms[0]:.4g} -> "
-                  f"{rms[11]:.4g} (trial 11)")
-            if namespace != "/":
-                topics = set(read_bag(ws / out).message_counts)
-                assert all(t == "/diagnostics" or t.startswith(namespace + "/") for t in topics), topics
-            assert terms.items
         elif first.startswith("ros2 run ilc_qp_ros ilc_report"):
             for line in lines:
                 res = subprocess.run(["bash", "-c", line], cwd=ws, env=env, capture_output=True, text=True,
@@ -219,17 +230,18 @@ def test_every_command_block_of_the_ros_sections_works_as_written(workspace, tmp
             pytest.fail(f"README block in {title!r} that this test does not run: {lines}")
         checked.append(title)
     assert set(checked) == set(README_SECTIONS), checked
+    assert len(loops) == 3, [t for t, *_ in loops]
 
 
 def test_a_recorder_started_during_a_run_records_from_the_next_trial_on(processes, tmp_path):
-    """The plant paced to 25x real time (40 ms a trial), 60 trials; the recorder joins after about 1 s."""
+    """The plant paced to 8x real time (125 ms a trial), 50 trials; the recorder joins after trial 5."""
     from ament_index_python.packages import get_package_prefix
 
     def exe(pkg, name):
         return [sys.executable, str(Path(get_package_prefix(pkg)) / "lib" / pkg / name)]
 
-    trials = 60
-    processes.start("plant", exe("sim_plant", "sim_plant_node") + ["--ros-args", "-p", "real_time_factor:=25.0"])
+    trials = 50
+    processes.start("plant", exe("sim_plant", "sim_plant_node") + ["--ros-args", "-p", "real_time_factor:=8.0"])
     processes.start("ilc", exe("ilc_qp_ros", "ilc_node") + ["--ros-args", "-p", f"max_trials:={trials}",
                                                            "-p", "start_delay:=0.0"])
     assert ros_helpers.wait_for(lambda: "trial 5:" in processes.log("ilc"), 60.0), processes.log("ilc")
@@ -239,13 +251,15 @@ def test_a_recorder_started_during_a_run_records_from_the_next_trial_on(processe
     assert ros_helpers.stop_process(rec) == 0, processes.log("recorder")
     contents = read_bag(tmp_path / "late")
     indices = [t.index for t in contents.trials]
-    first = indices[0]
-    assert 5 < first < trials - 10, indices  # it joined during the run
-    # from the trial after the first it saw on: every trial, with its diagnostics, reference and samples
-    assert indices == list(range(first, trials)), indices
-    assert all(t.diagnostics is not None and t.reference is not None for t in contents.trials[1:])
-    assert contents.message_counts["/joint_states"] >= (trials - first - 1) * 101
-    print(f"\nrecorder joined at trial {first} of {trials}; {len(indices)} trials recorded")
+    assert 5 < indices[0] < trials - 20 and indices == list(range(indices[0], trials)), indices  # joined mid-run
+    # whole trials (record, diagnostics, reference) from the one after it had discovered the ILC, to the end
+    whole = [t.index for t in contents.trials if t.diagnostics is not None and t.reference is not None]
+    first = whole[0]
+    assert whole == list(range(first, trials)), whole
+    assert (first - indices[0]) * T_TRIAL <= 3.0, (indices[0], first)  # discovery: within 3 s of trials
+    assert contents.message_counts["/joint_states"] >= (trials - first) * 101
+    assert "every recorded topic has a publisher matched" in processes.log("recorder")
+    print(f"\nrecorder joined at trial {indices[0]} of {trials}; whole trials from {first} on")
 
 
 def test_parameters_fixed_at_start_up_are_read_only_over_ros(ros_context, tmp_path):

@@ -3,8 +3,9 @@
 Run it as ``ros2 run ilc_qp_ros trial_recorder --output bags/demo`` (the same as
 ``--ros-args -p output:=bags/demo``; or the console script ``trial_recorder``). Start it
 first: it records what arrives from the moment its subscriptions are matched, so a
-recorder started during a run records from the next trial on (the reference and the
-desired trajectory are latched, so it also gets the latest of each). It subscribes, with
+recorder started during a run records every trial whole from the next one after it has
+discovered every publisher (it logs when; about a second on a busy machine), and the latest
+reference and desired trajectory (latched) at once. It subscribes, with
 the QoS of the topic contract, to the reference and the desired trajectory, the joint
 states, the per-trial record and the diagnostics, and writes what arrives, byte for byte
 as received, with :class:`~.bag.BagWriter` (the layout rosbag2's MCAP storage plugin
@@ -162,12 +163,18 @@ class TrialRecorder(Node):
                 callback = self._make_callback(topic, type_name_of(msg_type), qos, per_trial, qos_key == "trial_record")
                 self._subscriptions_by_topic[topic] = self.create_subscription(msg_type, topic, callback, qos, raw=True)
         self.topics = list(self._subscriptions_by_topic)
+        #: every topic has a matched publisher (from then on each trial is recorded whole)
+        self.all_matched = False
         self._last_message = time.monotonic()
         self._idle_flush_timer = self.create_timer(_IDLE_FLUSH_S / 2, self._flush_if_idle)
         self.get_logger().info(f"recording {', '.join(self.topics)} to {self.path}")
 
     def _flush_if_idle(self) -> None:
-        """Close the open chunk once the topics have been quiet for a moment."""
+        """Close the open chunk once the topics have been quiet for a moment; say when all topics are matched."""
+        if not self.all_matched and all(sub.get_publisher_count() > 0 for sub in self._subscriptions_by_topic.values()):
+            self.all_matched = True
+            self.get_logger().info("every recorded topic has a publisher matched: every trial from the next on "
+                                   "is recorded whole")
         bag = self.bag
         if bag is not None and bag.pending_messages and time.monotonic() - self._last_message > _IDLE_FLUSH_S:
             bag.flush()
