@@ -125,7 +125,8 @@ def test_three_robots_in_one_graph_each_learn_as_alone_from_their_own_plant(ros_
                                     + "; ".join(f"{n}: {processes.log(n)[-800:]}" for n in dead()))
     finally:
         ex.shutdown()
-    for name in ("rec_all", "rec_robot2"):
+    for name, records in (("rec_all", 3 * TRIALS), ("rec_robot2", TRIALS)):  # the recorders have every record
+        ros_helpers.wait_for(lambda: f"trial record {records} written" in processes.log(name), 20.0)
         assert ros_helpers.stop_process(next(p for n, p, _ in processes.items if n == name)) == 0, processes.log(name)
     together = {ns: [rows[ns][j].rms_error for j in range(TRIALS)] for ns in NAMESPACES}
     for ns in NAMESPACES:

@@ -243,8 +243,7 @@ class CommandTiming:
     """When the commands of one trial went out (ROS time, ns), against their instants t_k.
 
     Attributes:
-        instants, published: per command k = 0..p-1. cycle_stamps: the stamp of the joint
-        state that triggered each (the cycle k-1), or -1 for one sent on the deadline.
+        instants, published: per command sent, the instant t_k it is for and when it went out.
     """
 
     T_ns: int

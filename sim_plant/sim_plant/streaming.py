@@ -100,9 +100,16 @@ class StreamingLoop:
         if params.trajectory_controller:
             node.create_subscription(JointTrajectory, trajectory_topic(params.trajectory_controller),
                                      self._on_trajectory, SUBSCRIBER_DEPTH)
-        tick = min(0.005, params.T / 4.0, params.lockstep_timeout / 4.0)
-        if params.publish_clock and params.real_time_factor > 0.0:
-            tick = min(tick, params.T / params.real_time_factor / 2.0)
+        # the service timer (wall clock): real time, the cycles' instants; paced simulated time, half a
+        # period's wall time; lockstep, the timeout's resolution (the commands drive the cycles)
+        if not params.publish_clock:
+            tick = min(0.005, params.T / 4.0)
+        elif params.real_time_factor > 0.0:
+            tick = params.T / params.real_time_factor / 2.0
+        elif params.lockstep:
+            tick = params.lockstep_timeout / 4.0
+        else:
+            tick = 0.0  # as fast as possible
         self._timer = node.create_timer(max(tick, 1e-4), self._tick, clock=_steady_clock())
 
     @property
