@@ -15,6 +15,7 @@ recorder records all three loops (``namespaces``), another only robot 2's (``__n
 from __future__ import annotations
 
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -127,6 +128,7 @@ def test_three_robots_in_one_graph_each_learn_as_alone_from_their_own_plant(ros_
         ex.shutdown()
     for name, records in (("rec_all", 3 * TRIALS), ("rec_robot2", TRIALS)):  # the recorders have every record
         ros_helpers.wait_for(lambda: f"trial record {records} written" in processes.log(name), 20.0)
+        time.sleep(0.5)  # the last trial's diagnostics follow its record
         assert ros_helpers.stop_process(next(p for n, p, _ in processes.items if n == name)) == 0, processes.log(name)
     together = {ns: [rows[ns][j].rms_error for j in range(TRIALS)] for ns in NAMESPACES}
     for ns in NAMESPACES:

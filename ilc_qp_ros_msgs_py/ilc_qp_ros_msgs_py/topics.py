@@ -5,10 +5,15 @@
 | ``ilc/reference``   | std_msgs/Float64MultiArray     | reliable, transient local, depth 1    |
 | ``ilc/desired``     | std_msgs/Float64MultiArray     | reliable, transient local, depth 1    |
 | ``joint_states``    | sensor_msgs/JointState         | reliable, volatile, depth >= samples  |
-| ``sim_plant/trial`` | std_msgs/Float64MultiArray     | reliable, volatile, depth 10          |
-| ``/diagnostics``    | diagnostic_msgs/DiagnosticArray| reliable, volatile, depth 10 (default)|
+| ``sim_plant/trial`` | std_msgs/Float64MultiArray     | reliable, volatile, depth 100         |
+| ``/diagnostics``    | diagnostic_msgs/DiagnosticArray| reliable, volatile, depth 100         |
 
-Depths are the writers'; readers of the per-trial topics keep ``SUBSCRIBER_DEPTH``.
+Depths are the writers'; readers of the per-trial topics keep ``SUBSCRIBER_DEPTH``. The
+writers of the per-trial record and the diagnostics keep ``PER_TRIAL_WRITER_DEPTH`` messages
+(depth is not part of QoS matching, so readers with the ROS default depth 10 still match): a
+reliable writer can resend only what it still holds, and on a busy machine a message lost in
+transit is asked for again only at the next heartbeat, by which time a loop at full speed has
+published more than 10 others (three loops and one reader lost 2 of 36 diagnostics so).
 
 Names: the four topics of one learning loop are relative, so they resolve in the node's
 namespace: ``--ros-args -r __ns:=/robot1`` moves a robot's whole loop to
@@ -129,11 +134,15 @@ def joint_states_qos(samples_per_trial: int) -> QoSProfile:
     return _reliable(max(int(samples_per_trial), 10), DurabilityPolicy.VOLATILE)
 
 
-def trial_record_qos(depth: int = 10) -> QoSProfile:
-    """QoS of ``/sim_plant/trial``: reliable, volatile, depth 10; subscribers pass a deeper ``depth``."""
+#: History kept by the writers of the per-trial record and the diagnostics (module docstring).
+PER_TRIAL_WRITER_DEPTH = 100
+
+
+def trial_record_qos(depth: int = PER_TRIAL_WRITER_DEPTH) -> QoSProfile:
+    """QoS of ``sim_plant/trial``: reliable, volatile, depth 100; subscribers pass a deeper ``depth``."""
     return _reliable(depth, DurabilityPolicy.VOLATILE)
 
 
-def diagnostics_qos(depth: int = 10) -> QoSProfile:
-    """QoS of ``/diagnostics``: the ROS default (reliable, volatile, depth 10); subscribers pass a deeper ``depth``."""
+def diagnostics_qos(depth: int = PER_TRIAL_WRITER_DEPTH) -> QoSProfile:
+    """QoS of ``/diagnostics``: reliable, volatile (as ROS's default), depth 100; readers pass a deeper ``depth``."""
     return _reliable(depth, DurabilityPolicy.VOLATILE)
