@@ -19,6 +19,8 @@
     settle_samples: 10           # ...for this many consecutive samples
     settle_timeout: 10.0         # s: then a WARN status, and it keeps waiting
     stamp_tolerance: 0.25        # share of T: a joint state's stamp is the sample of instant t_k
+    command_deadline: 0.5        # share of T: each command goes out at least this long before its cycle
+    trajectory_lead: 0.1         # s: command_interface trajectory, the first point this long after sending
     joint_limits:
       joint1:
         has_position_limits: true

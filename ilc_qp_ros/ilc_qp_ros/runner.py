@@ -19,10 +19,11 @@ follows the ros2_control conventions. Its decisions live here, so they are teste
 - :class:`CommandTiming`: when each command went out against its deadline, and the jitter.
 
 Timing rule: the command for the instant t_k (the robot's controller cycle k) is published as
-soon as the joint state of cycle k-1 arrives, and at the latest at its *deadline* t_k - T/2.
-A command published by its deadline and delivered up to T/2 later is still in force at t_k,
-so the record is consistent; a command published after its deadline may have been applied a
-period late, and the trial's record is not published.
+soon as the joint state of cycle k-1 arrives, and at the latest at its *deadline* t_k - d T
+(``command_deadline`` d, 1/2 by default). A command published by its deadline and delivered
+up to d T later is still in force at t_k, so the record is consistent; a command published
+after its deadline may have been applied a period late, and the trial's record is not
+published. (A link known to deliver faster may use a smaller d.)
 """
 
 from __future__ import annotations
@@ -108,6 +109,9 @@ class RunnerSettings:
                                         "waiting", "s", 0.0, 1e6)
     stamp_tolerance: float = param(0.25, "a joint state is the sample of instant t_k when its stamp is within "
                                          "this share of T of t_k", "", 1e-6, 0.5)
+    command_deadline: float = param(0.5, "a command must go out at least this share of T before its cycle "
+                                         "(room for its delivery); a trial with a later one gives no record", "",
+                                    0.0, 1.0)
     trajectory_lead: float = param(0.1, "command_interface trajectory: a motion's first point is this long "
                                         "after it is sent (room for the message to arrive)", "s", 0.0, 60.0)
 
@@ -247,6 +251,7 @@ class CommandTiming:
     """
 
     T_ns: int
+    deadline: float = 0.5
     instants: list[int] = field(default_factory=list)
     published: list[int] = field(default_factory=list)
 
@@ -255,8 +260,9 @@ class CommandTiming:
         self.published.append(int(published_ns))
 
     def late(self) -> list[int]:
-        """Commands published after their deadline t_k - T/2."""
-        return [k for k, (t, p) in enumerate(zip(self.instants, self.published)) if p > t - self.T_ns // 2]
+        """Commands published after their deadline t_k - deadline T."""
+        margin = round(self.deadline * self.T_ns)
+        return [k for k, (t, p) in enumerate(zip(self.instants, self.published)) if p > t - margin]
 
     def summary(self) -> dict[str, float]:
         """Lead of each command before its instant (ms: min, mean) and jitter of the publication period (ms)."""

@@ -20,7 +20,7 @@ between them, in the robot's namespace:
   position per joint, in ``joints`` order) on ``<controller>/commands`` per controller cycle,
   as ros2_control's ``forward_command_controller`` takes them; the command for the cycle at
   t_k goes out as soon as the joint state of cycle k-1 arrives, and must go out by its
-  deadline t_k - T/2 (:mod:`.runner`). While no trial runs it repeats the hold position every
+  deadline t_k - ``command_deadline`` T (T/2 by default, :mod:`.runner`). While no trial runs it repeats the hold position every
   cycle, as streaming drivers do. ``command_interface: trajectory`` sends each homing motion
   and each trial as one ``trajectory_msgs/JointTrajectory`` (points every T, ``header.stamp``
   the instant of the first) on ``<controller>/joint_trajectory`` instead.
@@ -92,10 +92,10 @@ HOMING_STATUS = "trial_runner: homing"
 class _Trial:
     """The trial being streamed and the joint states gathered for its record."""
 
-    def __init__(self, index: int, seq: int, r: np.ndarray, t0: int, T_ns: int) -> None:
+    def __init__(self, index: int, seq: int, r: np.ndarray, t0: int, T_ns: int, deadline: float) -> None:
         self.index, self.seq, self.r, self.t0 = index, seq, r, t0
         self.p = r.shape[0]
-        self.timing = CommandTiming(T_ns)
+        self.timing = CommandTiming(T_ns, deadline)
         self.t_end = t0 + self.p * T_ns          # the instant of the last sample, k = p
         self.stamps: list[int] = []
         self.values: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
@@ -295,7 +295,7 @@ class TrialRunner(Node):
             idx, r = self._pending
             self._pending = None
             t0 = s + self.lead * self.T_ns
-            self._trial = _Trial(idx, self.trials_run, r, t0, self.T_ns)
+            self._trial = _Trial(idx, self.trials_run, r, t0, self.T_ns, self.settings.command_deadline)
             self.trials_run += 1
             self._phase = "running"
             if self.settings.command_interface == "trajectory":
@@ -368,8 +368,10 @@ class TrialRunner(Node):
                    f"before it did not come in time): the robot held the previous command")
         if not why and late:
             k = late[0]
-            delay = (trial.timing.published[k] - (trial.timing.instants[k] - self.T_ns // 2)) * 1e-6
-            why = (f"{len(late)} command(s) published after their deadline (T/2 before their cycle); first: "
+            margin = round(self.settings.command_deadline * self.T_ns)
+            delay = (trial.timing.published[k] - (trial.timing.instants[k] - margin)) * 1e-6
+            why = (f"{len(late)} command(s) published after their deadline ({margin * 1e-6:g} ms before their "
+                   f"cycle); first: "
                    f"r({k}), {delay:.3f} ms late: the robot may have applied it a period late")
         found = idx[idx >= 0]
         if found.size:
