@@ -219,9 +219,12 @@ def run(scenario: str, trials: int, timeout_s: float, out_root: Path, plant_para
                     status = 1
                     break
             # the recorder has the last trial's messages once the monitor has (both subscribe alike);
-            # a moment for the joint states of the last trial, which precede its record
+            # a moment for the joint states of the last trial, which precede its record, and (streaming)
+            # for the runner's last per-trial status, which a busy machine may deliver after the ILC's
             end = time.monotonic() + 0.5
-            while time.monotonic() < end:
+            late = time.monotonic() + 5.0
+            while time.monotonic() < end or (streaming and time.monotonic() < late
+                                              and len(monitor.statuses.get("trial_runner: trial", [])) < trials):
                 ex.spin_once(timeout_sec=0.05)
         finally:
             codes = children.stop_all()
