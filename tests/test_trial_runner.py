@@ -286,10 +286,12 @@ def test_a_reference_past_the_joint_limits_is_refused_and_nothing_of_it_is_strea
     plant, runner = _loop(ros_context)
     ex = ros_helpers.make_executor(ros_context, [plant, runner, spy.node])
     try:
-        assert ros_helpers.spin_until(ex, lambda: spy.pub.get_subscription_count() > 0, 20.0, "runner matched")
+        assert ros_helpers.spin_until(ex, lambda: spy.pub.get_subscription_count() > 0 and len(spy.commands) >= 5,
+                                      20.0, "runner matched and streaming")
         spy.pub.publish(encode_reference(0, bad))
         assert ros_helpers.spin_until(ex, lambda: bool(spy.named(INPUT_STATUS)), 20.0, "refusal")
-        ros_helpers.spin_until(ex, lambda: False, 0.5, "a while: nothing may be streamed")
+        n = len(spy.commands)
+        assert ros_helpers.spin_until(ex, lambda: len(spy.commands) >= n + 50, 20.0, "50 periods more")
         streamed_while_refused = list(spy.commands)
         spy.pub.publish(encode_reference(1, _smooth_reference()))  # the loop goes on with a good one
         assert ros_helpers.spin_until(ex, lambda: bool(spy.records), 60.0, "the next, good reference runs")
@@ -405,7 +407,8 @@ def test_make_demo_streaming_learns_a_thousandfold_in_12_trials(tmp_path):
                             "saturated_samples", "qp_status", "qp_solve_ms", "qp_iterations", "source"}
     assert max(row["max_abs_torque"] for row in rows) <= LIMIT * (1 + 1e-12)
     assert all(row["max_abs_torque_demand"] is None and row["saturated_samples"] is None for row in rows)
-    assert "runner: 15 record(s) published, 0 not published" in proc.stdout, proc.stdout[-2000:]
+    said = [x for x in proc.stdout.splitlines() if x.startswith(("runner:", "plant:"))]
+    assert "runner: 15 record(s) published, 0 not published" in proc.stdout, said
     line = next(x for x in proc.stdout.splitlines() if x.startswith("plant: "))
     assert float(line.split("max_excess ")[1].split()[0]) <= 1e-7 * LIMIT, line
     for name in ("streaming.mcap", "metadata.yaml", "report/overview.png", "report/torque.png", "logs/trial_runner.log"):

@@ -11,7 +11,7 @@
     command_controller: forward_position_controller
     publish_clock: true
     lockstep: true
-    lockstep_timeout: 0.5    # s of wall-clock time: with no client the simulation crawls on
+    lockstep_timeout: 2.0    # s of wall-clock time: a client stalled longer (a busy machine) misses a period
     real_time_factor: 0.0    # 0 = as fast as the commands come; 1 = real time
     command_latency: 0.0
     joint_name: joint1
