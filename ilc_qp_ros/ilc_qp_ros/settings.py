@@ -24,11 +24,13 @@ import yaml
 
 from ilc_qp_ros_msgs_py.fields import FieldSpec, check_value, flatten, param, ros_name, specs_of, unwrap_params_file
 
+from .core.qp import DEFAULT_SOLVER, solver_names
 from .supervisor import DEFAULT_RTOL, DEFAULT_STALL_TRIALS
 
 LAWS = ("quadratic_cost", "contraction", "isometry")
 DELETIONS = ("every_other", "none")
-SOLVERS = ("auto", "osqp", "daqp", "clarabel", "pdas")
+#: QP backends by name, from the one registry (``core.qp.registry``); ``auto`` first.
+SOLVERS = solver_names()
 FORMULATIONS = ("auto", "condensed", "sparse")
 #: formulation auto: condensed up to this many samples per trial, sparse above.
 CONDENSED_MAX_P = 2000
@@ -79,7 +81,7 @@ class IlcSettings:
     rate_limit: float = _f(0.0, "limit on |rate of change of the actuator torque|, N m/s; 0 = none", 0.0, 1e9)
     max_trials: int = _i(0, "stop learning after this many trials; 0 = never", 0, runtime=True)
     error_tolerance: float = _f(0.0, "stop learning when the RMS error at the kept samples falls below this, rad; 0 = never", 0.0, 1e3, runtime=True)
-    solver: str = _s("auto", "QP solver backend; auto chooses by problem size (condensed: daqp, sparse: pdas); daqp is condensed-only", SOLVERS)
+    solver: str = _s(DEFAULT_SOLVER, f"QP solver backend, one of {', '.join(SOLVERS)}; auto chooses by problem (condensed: daqp, sparse: pdas, each with a fallback); daqp is condensed-only", SOLVERS)
     formulation: str = _s("auto", "QP formulation: condensed (dense p x p lifted matrices, Eqs. 16-17, fastest for short trials), sparse (the trajectory's states as variables, banded dynamics: O(p) memory, for long trials; quadratic_cost only), auto = condensed for p <= 2000, sparse above", FORMULATIONS)
     start_delay: float = _f(1.0, "seconds between start-up and the first reference (at least; see wait_for_observers); 0 = at once", 0.0, 60.0)
     wait_for_observers: int = _i(0, "before the first reference, wait until this many subscribers are matched on /diagnostics (a recorder, a monitor), so that they see every trial; 0 = do not wait", 0, 1000)
