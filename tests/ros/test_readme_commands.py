@@ -138,7 +138,8 @@ def _check_loop_bag(path: Path, namespace: str = "/", measured_only: bool = Fals
     contents = read_bag(path)
     assert contents.complete and contents.namespace == namespace
     assert [t.index for t in contents.trials] == list(range(15))
-    assert all(t.diagnostics is not None for t in contents.trials)
+    no_diagnostics = [t.index for t in contents.trials if t.diagnostics is None]
+    assert not no_diagnostics, (path, no_diagnostics, contents.message_counts)
     assert all((t.demanded is None) == measured_only for t in contents.trials)
     assert contents.message_counts[f"{namespace.rstrip('/')}/joint_states"] >= 15 * 101
     rms = [t.diagnostics.rms_error for t in contents.trials]
