@@ -109,3 +109,30 @@ def desired(p: int = P, u_max: float = LIMIT):
     from ilc_qp_ros.core.trajectory import optimal_rotation
 
     return optimal_rotation(10.0, 1.0, 0.02, 0.01, p, u_max)
+
+
+def small_model(p: int = 16, seed: int = 0, m: int = 1, x0_scale: float = 0.0) -> Lifted:
+    """A random stable discrete system with m inputs, m tracked outputs and m constrained ones."""
+    rng = np.random.default_rng(seed)
+    n = 3 * m
+    A = rng.standard_normal((n, n))
+    A *= 0.8 / max(abs(np.linalg.eigvals(A)))
+    B = rng.standard_normal((n, m))
+    Cy = rng.standard_normal((m, n))
+    Cz = rng.standard_normal((m, n)) * 3.0
+    x0 = x0_scale * rng.standard_normal(n)
+    P, yf = lift(A, B, Cy, p, x0)
+    Pz, zf = lift(A, B, Cz, p, x0)
+    # make the first Markov parameter well away from zero (CB != 0)
+    P += np.kron(np.eye(p), 0.5 * np.eye(m))
+    Pz += np.kron(np.eye(p), 1.0 * np.eye(m))
+    return Lifted(p, m, m, m, P, Pz, yf, zf, tuple(f"z{i}" for i in range(m)))
+
+
+def safe_phi(cls, L, fraction=0.5) -> float:
+    """fraction of the contraction bound: 2/sigma_max^2 (Eq. 43) or 2/sigma_max (Eq. 44) of P_D."""
+    from ilc_qp_ros.core.deletion import Deletion
+    from ilc_qp_ros.core.laws import ContractionMappingILC
+
+    smax = np.linalg.norm(Deletion.every_other(L.p, L.ny).rows(L.P), 2)
+    return fraction * (2 / smax**2 if cls is ContractionMappingILC else 2 / smax)

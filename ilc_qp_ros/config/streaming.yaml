@@ -10,13 +10,15 @@
     model_file: ""            # plant-format YAML; "" = the reference scenario (sim_plant/config/default.yaml)
     law: quadratic_cost
     constrained: true
-    s: 1.0e-4                 # R = s I (Eq. 14)
-    deletion: every_other     # keep y(2), y(4), ..., y(p) (Sec. II.D: sampled zero near -3.31)
+    s: 1.0e-6                 # R = s I (Eq. 14); about sigma_min(P_D)^2 here (README, Choices)
+    deletion: every_other     # keep y(2), y(4), ..., y(p) (Sec. II.D; this scenario's sampled zero: -3.31)
+    step_bound: 1.0           # rad: Sec. VII's bounds on the steps (as feasible.yaml): never active here
     solver: auto
     torque_base: model        # the limits bind the model's predicted torque: no demanded torque needed
     max_trials: 15            # then learning stops (the runner holds the robot at home); 0 = learn until stopped
     record_timeout: -1.0      # s; -1 = automatic (3 p T + 2 s, wall clock): a refused or lost record never stalls the loop
     trajectory:
-      kind: optimal_rotation  # Sec. VII: rotate as far as possible in 1 s, torque within +/-115 N m
+      kind: optimal_rotation  # Sec. VII: rotate as far as possible in 1 s, torque within +/-115 N m;
+                              # smoothing penalises torque changes: the torque ramps 0 -> limit over 12 samples
       smoothing: 1.3e-4
       peak_torque: 0.0        # 0 = as designed (rides the limit)

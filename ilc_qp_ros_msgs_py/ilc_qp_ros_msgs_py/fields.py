@@ -153,6 +153,17 @@ def unwrap_params_file(data: Any, error: Callable[[str, str], Exception]) -> dic
     return dict(data)
 
 
+#: Parameters every rclpy node declares itself (``use_sim_time``, the type-description
+#: service switch, QoS overrides): a params file may set them for any node, and no node's
+#: own settings know them.
+ROS_OWN_PARAMETERS = ("use_sim_time", "start_type_description_service")
+
+
+def is_ros_own_parameter(name: str) -> bool:
+    """True for a parameter rclpy declares itself (see ``ROS_OWN_PARAMETERS``)."""
+    return name in ROS_OWN_PARAMETERS or name.startswith("qos_overrides.")
+
+
 def flatten(values: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
     """``{"a": {"b": 1}}`` -> ``{"a.b": 1}`` (ROS parameter names of nested YAML keys)."""
     out: dict[str, Any] = {}

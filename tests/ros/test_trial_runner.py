@@ -219,8 +219,10 @@ def test_the_streaming_robot_learns_as_the_per_trial_plant(ros_context):
     print(f"\nper-trial plant: {['%.4g' % e for e in per_trial]}\nstreaming robot: {['%.4g' % e for e in streamed]}"
           f"\n{trials} trials in {wall:.1f} s wall, {plant.streaming.t_ns * 1e-9:.1f} s simulated; "
           f"{plant.streaming.summary()}")
-    # the same learning: the robot starts each trial at rest within 1e-8 rad of the reset state
-    np.testing.assert_allclose(streamed, per_trial, rtol=1e-3)
+    # the same learning: the robot starts each trial at rest within 1e-8 rad of the reset state;
+    # that start offset moves the error by a few 1e-13 rad, which is 0.2 % of the 1e-10 rad
+    # reached by trial 10 at s = 1e-6: the floor of the comparison is 1e-11 of the first error
+    np.testing.assert_allclose(streamed, per_trial, rtol=1e-3, atol=1e-11 * per_trial[0])
     assert streamed[11] <= 1e-3 * streamed[0]
     assert runner.records_published == trials and runner.records_refused == 0
     # no torque past the limits: the applied torque (effort) never is, and the controller never asked the
