@@ -59,8 +59,15 @@ def measure(p: int = 100, trials: int = 20, solver: str = "auto", timeout_s: flo
     from rclpy.executors import SingleThreadedExecutor
     from std_msgs.msg import Float64MultiArray
 
-    from ilc_qp_ros_msgs_py import (REFERENCE_TOPIC, TRIAL_RECORD_TOPIC, ContractError, decode_reference,
-                                    decode_trial_record, reference_qos, trial_record_qos)
+    from ilc_qp_ros_msgs_py import (
+        REFERENCE_TOPIC,
+        TRIAL_RECORD_TOPIC,
+        ContractError,
+        decode_reference,
+        decode_trial_record,
+        reference_qos,
+        trial_record_qos,
+    )
 
     rec: dict = {"backend": f"ros-loop({solver})", "formulation": form, "p": p, "trajectory": kind,
                  "what": "trial record j arrives -> reference j+1 arrives (observer node, same host)",

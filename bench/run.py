@@ -65,8 +65,8 @@ CASES = [
     ("clarabel", "condensed", 1000, "condensed: dense p x p H and Pz (O(p^2) memory, O(p^3) set-up)"),
     ("auto", "condensed", 1000, "condensed: dense p x p H and Pz (O(p^2) memory, O(p^3) set-up)"),
     ("osqp-default", "condensed", 1000, "baseline: condensed, dense p x p matrices"),
-    ("cvxpy-default", "condensed", 1000, "baseline: condensed, dense p x p matrices; cvxpy's canonicalisation of a dense "
-                                         "p x p quadratic form is itself O(p^2) memory and slow"),
+    ("cvxpy-default", "condensed", 1000, "baseline: condensed, dense p x p matrices; cvxpy's canonicalisation "
+                                         "of a dense p x p quadratic form is itself O(p^2) memory and slow"),
     ("pdas", "sparse", 100_000, ""),
     ("clarabel", "sparse", 100_000, ""),
     ("osqp", "sparse", 10_000, "OSQP on the sparse QP stops at its iteration limit at every p measured (no accurate "
@@ -161,6 +161,7 @@ class OSQPDefault:
     def __init__(self, backend: str, p: int):
         import osqp
         import scipy.sparse as sp
+
         from ilc_qp_ros.core.deletion import Deletion
         from ilc_qp_ros.core.lifting import lift
         from ilc_qp_ros.core.models import reference_loop
@@ -205,6 +206,7 @@ class CvxpyDefault:
 
     def __init__(self, backend: str, p: int):
         import cvxpy as cp
+
         from ilc_qp_ros.core.deletion import Deletion
         from ilc_qp_ros.core.lifting import lift
         from ilc_qp_ros.core.models import reference_loop
@@ -255,8 +257,8 @@ class Sparse:
     """SparseQuadraticCostILC (core/laws) with a backend."""
 
     def __init__(self, backend: str, p: int):
-        from ilc_qp_ros.core.models import reference_loop
         from ilc_qp_ros.core.laws import SparseQuadraticCostILC
+        from ilc_qp_ros.core.models import reference_loop
 
         self.q = SparseQuadraticCostILC(reference_loop(), p, s=S_GAIN, deletion="every_other", limits=limits(),
                                        solver=backend)
@@ -432,11 +434,14 @@ def table(rows: list[dict]) -> str:
     lines = [head, "-" * len(head)]
     for r in rows:
         if r.get("skipped_reason") and r.get("median_ms") is None:
-            lines.append(f"{r['p']:>7} {r['formulation']:<10} {r['backend']:<20} {'skipped':>10}  {r['skipped_reason'][:90]}")
+            lines.append(f"{r['p']:>7} {r['formulation']:<10} {r['backend']:<20} {'skipped':>10}  "
+                         f"{r['skipped_reason'][:90]}")
             continue
-        name = r["backend"] + (f"({r['chosen']})" if r.get("chosen") and r["backend"] in ("auto", "cvxpy-default") else "")
+        chosen = r.get("chosen") and r["backend"] in ("auto", "cvxpy-default")
+        name = r["backend"] + (f"({r['chosen']})" if chosen else "")
         lines.append(f"{r['p']:>7} {r['formulation']:<10} {name:<20} {fmt(r.get('median_ms'), '10.3f')} "
-                     f"{fmt(r.get('p90_ms'), '10.3f')} {fmt(r.get('setup_ms'), '10.1f')} {fmt(r.get('peak_mb'), '8.0f')} "
+                     f"{fmt(r.get('p90_ms'), '10.3f')} {fmt(r.get('setup_ms'), '10.1f')} "
+                     f"{fmt(r.get('peak_mb'), '8.0f')} "
                      f"{fmt(r.get('kkt_residual'), '8.1e')} {fmt(r.get('max_violation'), '8.1e')} "
                      f"{fmt(r.get('step_err'), '8.1e')}  {r.get('status', '')[:60]}")
     return "\n".join(lines)

@@ -27,7 +27,8 @@ setup(
     zip_safe=False,
     maintainer="ilc_qp_ros maintainers",
     maintainer_email="maintainers@ilc-qp-ros.invalid",
-    description="Iterative learning control that respects actuator limits by solving a quadratic program between trials (Longman, Mombaur, Panomruttanarug).",
+    description="Iterative learning control that respects actuator limits by solving a quadratic program "
+                "between trials (Longman, Mombaur, Panomruttanarug).",
     license="Apache-2.0",
     python_requires=">=3.11",
     entry_points={

@@ -20,7 +20,8 @@ setup(
     zip_safe=False,
     maintainer="ilc_qp_ros maintainers",
     maintainer_email="maintainers@ilc-qp-ros.invalid",
-    description="Topic contract of ilc_qp_ros: topic names, QoS profiles and numpy codecs over standard ROS 2 messages.",
+    description="Topic contract of ilc_qp_ros: topic names, QoS profiles and numpy codecs over standard "
+                "ROS 2 messages.",
     license="Apache-2.0",
     python_requires=">=3.11",
 )

@@ -117,9 +117,9 @@ def node_parameters(path: str, node: str, what: str) -> dict:
 def check_params_files(ilc_yaml: str, plant_yaml: str) -> tuple[int, str]:
     """Check both parameter files as the nodes would; returns (the plant's samples per trial p + 1,
     the ILC's model_file)."""
-    from ilc_qp_ros_msgs_py import ILC_NODE_NAME, PLANT_NODE_NAME
     from ilc_qp_ros.design import build_design
     from ilc_qp_ros.settings import IlcSettings, SettingsError
+    from ilc_qp_ros_msgs_py import ILC_NODE_NAME, PLANT_NODE_NAME
     from sim_plant.params import ParameterError, PlantParams
 
     plant_values = node_parameters(plant_yaml, PLANT_NODE_NAME, "plant")
@@ -220,12 +220,12 @@ def count_bag(bag: Path) -> dict[str, int]:
 
 def valid_counts(bag: Path) -> dict[str, int]:
     """Messages per topic that follow the topic contract (a flood's garbage, recorded too, not counted)."""
-    import ilc_qp_ros_msgs_py as c
     from diagnostic_msgs.msg import DiagnosticArray
     from rclpy.serialization import deserialize_message
     from sensor_msgs.msg import JointState
     from std_msgs.msg import Float64MultiArray
 
+    import ilc_qp_ros_msgs_py as c
     from ilc_qp_ros.bag.reader import BagReader
 
     decoders = {c.qualified(c.TRIAL_RECORD_TOPIC): (Float64MultiArray, c.decode_trial_record),
@@ -258,7 +258,8 @@ def check_bag(bag: Path, trials: int, samples: int) -> list[str]:
     if counts.get(c.qualified(c.TRIAL_RECORD_TOPIC), 0) < trials:
         problems.append(f"{counts.get(c.qualified(c.TRIAL_RECORD_TOPIC), 0)} trial records, expected {trials}")
     if counts.get(c.qualified(c.JOINT_STATES_TOPIC), 0) < trials * samples:
-        problems.append(f"{counts.get(c.qualified(c.JOINT_STATES_TOPIC), 0)} joint states, expected {trials} x {samples}")
+        problems.append(f"{counts.get(c.qualified(c.JOINT_STATES_TOPIC), 0)} joint states, "
+                        f"expected {trials} x {samples}")
     if counts.get(c.DIAGNOSTICS_TOPIC, 0) < trials:
         problems.append(f"{counts.get(c.DIAGNOSTICS_TOPIC, 0)} learning diagnostics, expected {trials}")
     return problems
@@ -368,7 +369,8 @@ def run(scenario: str, trials: int, timeout_s: float, out_root: Path, plant_para
     problems = check_bag(bag, trials, samples)
     counts, valid = count_bag(bag), valid_counts(bag)
     js = qualified(JOINT_STATES_TOPIC)
-    garbage = sum(counts.get(t, 0) - n for t, n in valid.items() if t != "other_statuses") - valid.get("other_statuses", 0)
+    garbage = (sum(counts.get(t, 0) - n for t, n in valid.items() if t != "other_statuses")
+               - valid.get("other_statuses", 0))
     print(f"bag: {valid.get(js, 0)} joint states, "
           + ", ".join(f"{valid.get(t, n)} on {t}" for t, n in sorted(counts.items()) if t != js)
           + (f" (and {valid['other_statuses']} other statuses)" if valid.get("other_statuses") else "")
@@ -377,7 +379,8 @@ def run(scenario: str, trials: int, timeout_s: float, out_root: Path, plant_para
         print(f"error: the bag is incomplete: {p}")
         status = 1
     with Children() as children:
-        report = children.run("ilc_report", executable("ilc_qp_ros", "ilc_report") + [str(bag), "--out", str(out / "report")])
+        report = children.run("ilc_report",
+                              executable("ilc_qp_ros", "ilc_report") + [str(bag), "--out", str(out / "report")])
     if report.returncode != 0:
         print("error: ilc_report failed")
         return 1

@@ -34,6 +34,7 @@ import argparse
 import json
 import shutil
 import sys
+from itertools import pairwise
 from pathlib import Path
 from statistics import median
 
@@ -44,6 +45,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import demo  # noqa: E402  (sets the ROS networking defaults first)
 from procs import guarded  # noqa: E402
 
+# isort: split
 from ilc_qp_ros.design import build_design  # noqa: E402
 from ilc_qp_ros.report import draw_error, draw_torque, draw_trajectories, read_bag, summarize  # noqa: E402
 from ilc_qp_ros.settings import IlcSettings  # noqa: E402
@@ -180,7 +182,7 @@ def numbers(bags: dict, fig3_stats: dict) -> dict:
             trials_saturated=sum(1 for r in rows if r["saturated_samples"]),
             qp_ms_median=median(ms) if ms else None, qp_ms_max=max(ms) if ms else None,
             largest_step=max((float(np.max(np.abs(nxt.reference - prev.reference)))
-                              for prev, nxt in zip(contents.trials, contents.trials[1:])), default=0.0))
+                              for prev, nxt in pairwise(contents.trials)), default=0.0))
     out["fig3"] = fig3_stats
     out["qp"] = {s: qp_size(s) for s in ("feasible", "infeasible")}
     out["feasible"]["initial_command_peak_torque"] = initial_torque("feasible")

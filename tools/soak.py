@@ -95,9 +95,19 @@ def run_soak(trials: int = 10_000, every: int = 500, noise_std: float = 1e-5, st
     from ilc_qp_ros.core.lifting import lift
     from ilc_qp_ros.core.models import reference_loop
     from ilc_qp_ros.node import STALL_STATUS_NAME
-    from ilc_qp_ros_msgs_py import (DIAGNOSTIC_NAME, DIAGNOSTICS_TOPIC, REFERENCE_TOPIC, SUBSCRIBER_DEPTH,
-                                    TRIAL_RECORD_TOPIC, decode_diagnostics, decode_reference, decode_trial_record,
-                                    diagnostics_qos, reference_qos, trial_record_qos)
+    from ilc_qp_ros_msgs_py import (
+        DIAGNOSTIC_NAME,
+        DIAGNOSTICS_TOPIC,
+        REFERENCE_TOPIC,
+        SUBSCRIBER_DEPTH,
+        TRIAL_RECORD_TOPIC,
+        decode_diagnostics,
+        decode_reference,
+        decode_trial_record,
+        diagnostics_qos,
+        reference_qos,
+        trial_record_qos,
+    )
 
     work = Path(work or tempfile.mkdtemp(prefix="ilc_soak_"))
     work.mkdir(parents=True, exist_ok=True)
@@ -241,7 +251,8 @@ def findings(result: SoakResult, rss_growth_mb: float = 20.0, time_factor: float
     if result.counts.get("records", 0) < learned or result.counts.get("diagnostics", 0) != learned:
         out.append(f"the observer saw {result.counts} for {learned} trials learned")
     if result.bag_counts.get(qualified(TRIAL_RECORD_TOPIC), 0) < learned:
-        out.append(f"the bag holds {result.bag_counts.get(qualified(TRIAL_RECORD_TOPIC), 0)} trial records, {learned} learned")
+        out.append(f"the bag holds {result.bag_counts.get(qualified(TRIAL_RECORD_TOPIC), 0)} trial records, "
+                   f"{learned} learned")
     if result.bag_counts.get(qualified(JOINT_STATES_TOPIC), 0) < 101 * learned:
         out.append(f"the bag holds {result.bag_counts.get(qualified(JOINT_STATES_TOPIC), 0)} joint states, "
                    f"expected {101 * learned}")

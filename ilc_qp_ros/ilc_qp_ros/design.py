@@ -24,8 +24,15 @@ from typing import Any
 
 import numpy as np
 
-from .core.laws import (ContractionMappingILC, LawInputError, LearningLaw, Limits, PartialIsometryILC, QuadraticCostILC,
-                        SparseQuadraticCostILC)
+from .core.laws import (
+    ContractionMappingILC,
+    LawInputError,
+    LearningLaw,
+    Limits,
+    PartialIsometryILC,
+    QuadraticCostILC,
+    SparseQuadraticCostILC,
+)
 from .core.learner import IterativeLearner
 from .core.lifting import LiftedModel, lift
 from .core.models import REFERENCE_PARAMS, ClosedLoop, ModelError, reference_loop
@@ -102,7 +109,8 @@ def build_design(settings: IlcSettings, search: tuple[Path, ...] = ()) -> Design
         raise SettingsError("model_file", str(exc)) from None
     poles = np.abs(np.linalg.eigvals(loop.system.A))
     if poles.size and poles.max() >= 1.0 + 1e-9:
-        raise SettingsError("model_file", f"the model's closed loop is unstable (largest pole magnitude {poles.max():.4f})")
+        raise SettingsError("model_file",
+                            f"the model's closed loop is unstable (largest pole magnitude {poles.max():.4f})")
     x0 = np.zeros(loop.n_states)
     for i, name in enumerate(loop.state_names):
         if name in ("q", "qd", "u", "q_prev"):
@@ -124,7 +132,8 @@ def build_design(settings: IlcSettings, search: tuple[Path, ...] = ()) -> Design
     else:
         model = lift(loop, p, x0=x0)
     if model.y_offset != 1:
-        raise SettingsError("model_file", f"the loop's relative degree is {model.y_offset}; the trial record carries y(1..p)")
+        raise SettingsError("model_file",
+                            f"the loop's relative degree is {model.y_offset}; the trial record carries y(1..p)")
 
     tcfg: dict[str, Any] = {"kind": settings.trajectory__kind}
     if settings.trajectory__kind == "optimal_rotation":
@@ -143,7 +152,8 @@ def build_design(settings: IlcSettings, search: tuple[Path, ...] = ()) -> Design
         raise SettingsError(key, f"{exc} (the model has p = {p} samples per trial)") from None
     y_desired = np.asarray(traj.y_desired(), dtype=float)
     if y_desired.shape != (p,):
-        raise SettingsError("trajectory.kind", f"the desired trajectory has {y_desired.size} samples, the model p = {p}")
+        raise SettingsError("trajectory.kind",
+                            f"the desired trajectory has {y_desired.size} samples, the model p = {p}")
 
     limits = Limits(lower=u_min, upper=u_max,
                     rate_lower=-settings.rate_limit if settings.rate_limit > 0 else None,

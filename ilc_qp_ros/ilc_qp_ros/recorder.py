@@ -27,7 +27,8 @@ writes; see :mod:`ilc_qp_ros.bag`).
 - Every valid trial record closes the open chunk and hands it to the operating system
   (with the reference and the joint states of the trial before it), and so does a pause of
   0.2 s in the traffic; other messages, a flood's garbage included, do not (a chunk per
-  message would make a flooded recorder fall behind and lose samples). A recorder killed outright (SIGKILL) so leaves a file holding
+  message would make a flooded recorder fall behind and lose samples). A recorder killed
+  outright (SIGKILL) so leaves a file holding
   every trial record that arrived (the record carries the whole trial: outputs,
   applied and demanded torque, saturation), readable by a streaming reader
   (:class:`~.bag.BagReader`, and ``ilc_report``);
@@ -107,7 +108,8 @@ class RecorderSettings:
     output: str = param("", "bag folder (DIR/DIR.mcap + metadata.yaml) or a .mcap file; '' = "
                             "bags/recording_<date>_<time>")
     overwrite: bool = param(False, "replace an existing .mcap file instead of refusing to start")
-    compression: str = param("zstd", "chunk compression (falls back to what is installed)", choices=("zstd", "lz4", "none"))
+    compression: str = param("zstd", "chunk compression (falls back to what is installed)",
+                             choices=("zstd", "lz4", "none"))
     chunk_size: int = param(1024 * 1024, "uncompressed bytes after which a chunk is closed (chunks also close "
                                          "at every trial)", "B", 1024, 1 << 30)
     samples_per_trial: int = param(5000, "joint-state subscription depth: at least the samples of one trial", "",
@@ -300,7 +302,8 @@ def main(argv: list[str] | None = None) -> int:
     return run_node(lambda context: TrialRecorder(context=context), prog="trial_recorder",
                     summary="Record the ILC topics of every trial to an MCAP bag (rosbag2 layout); "
                             "Ctrl-C or SIGTERM finishes the file.\n\n"
-                            "  -o, --output PATH   bag folder (writes PATH/<name>.mcap + metadata.yaml) or a .mcap file",
+                            "  -o, --output PATH   bag folder (writes PATH/<name>.mcap + metadata.yaml) "
+                            "or a .mcap file",
                     options=[(s.name, s.default, s.text) for s in specs_of(RecorderSettings).values()],
                     argv=args, startup_errors=(BagError, FileExistsError, OSError))
 

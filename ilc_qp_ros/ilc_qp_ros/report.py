@@ -186,8 +186,9 @@ def read_bag(bag: str | Path, *, torque_limits: tuple[float, float] | None = Non
         BagError: no such bag, not MCAP, no per-trial record in it, or several loops and
             no (or an absent) ``namespace``.
     """
-    import ilc_qp_ros_msgs_py as c
     from rclpy.serialization import deserialize_message
+
+    import ilc_qp_ros_msgs_py as c
 
     path = find_bag_file(bag)
     out = BagContents(path=path, complete=False)
@@ -376,7 +377,8 @@ def summarize(contents: BagContents) -> list[dict[str, Any]]:
             "qp_iterations": int(d.qp_iterations) if d else None,
             "source": {
                 "rms_error": "diagnostics" if d else None,
-                "rms_error_all": "diagnostics" if d else ("trial record and desired" if contents.desired is not None else None),
+                "rms_error_all": "diagnostics" if d else ("trial record and desired" if contents.desired is not None
+                                                          else None),
                 "torque": "trial record" + (" (applied only: demand and saturation unknown)"
                                             if t.demanded is None else ""),
                 "qp": "diagnostics" if d else None,
@@ -404,7 +406,7 @@ def _shades(cmap_name: str, n: int) -> list[Any]:
     from matplotlib import colormaps
 
     cmap = colormaps[cmap_name]
-    return [cmap(v) for v in (np.linspace(*_SHADE_RANGE, n) if n > 1 else [_SHADE_RANGE[1]])]
+    return [cmap(v) for v in (np.linspace(*_SHADE_RANGE, n) if n > 1 else [_SHADE_RANGE[1]] * n)]
 
 
 def _trial_colorbar(ax, cmap_name: str, shown: Sequence[Trial], label: str) -> None:
@@ -450,7 +452,7 @@ def draw_trajectories(ax, contents: BagContents, joint: int = 0) -> None:
 
     shown = _shown(contents.trials)
     greens, reds = _shades("Greens", len(shown)), _shades("Reds", len(shown))
-    for t, g, r in zip(shown, greens, reds):
+    for t, g, r in zip(shown, greens, reds, strict=True):
         if t.reference is not None:
             ax.plot(_time(contents, t.reference.shape[0]), t.reference[:, min(joint, t.reference.shape[1] - 1)],
                     color=g, lw=1.1)
@@ -481,7 +483,7 @@ def draw_torque(ax, contents: BagContents, joint: int = 0) -> None:
 
     shown = _shown(contents.trials)
     colours = _shades("viridis_r", len(shown))
-    for t, col in zip(shown, colours):
+    for t, col in zip(shown, colours, strict=True):
         time_s = _time(contents, t.applied.shape[0])
         if t.demanded is not None:
             ax.plot(time_s, t.demanded[:, joint], color=col, lw=0.9, ls="--", alpha=0.8)
@@ -514,9 +516,9 @@ def draw_error(ax, contents: BagContents, summary: Sequence[dict[str, Any]] | No
     drew = False
     for key, label, style in (("rms_error", "kept samples (learning objective)", dict(marker="o", ls="-")),
                               ("rms_error_all", "all samples", dict(marker="s", ls="--", mfc="none"))):
-        pts = [(t, r[key]) for t, r in zip(trials, rows) if r[key] is not None and r[key] > 0]
+        pts = [(t, r[key]) for t, r in zip(trials, rows, strict=True) if r[key] is not None and r[key] > 0]
         if pts:
-            x, y = zip(*pts)
+            x, y = zip(*pts, strict=True)
             ax.semilogy(x, y, label=label, lw=1.4, ms=4, **style)
             drew = True
     values = [r[k] for r in rows for k in ("rms_error", "rms_error_all") if r[k] is not None and r[k] > 0]
@@ -622,7 +624,8 @@ def main(argv: list[str] | None = None) -> int:
     for w in contents.warnings[:10]:
         print(f"ilc_report: warning: skipped {w}", file=sys.stderr)
     if sum(contents.skipped.values()) > 10:
-        print("ilc_report: warning: skipped " + ", ".join(f"{n} messages on {t}" for t, n in sorted(contents.skipped.items()))
+        print("ilc_report: warning: skipped "
+              + ", ".join(f"{n} messages on {t}" for t, n in sorted(contents.skipped.items()))
               + " in all (they do not follow the topic contract)", file=sys.stderr)
     if not contents.complete:
         print(f"ilc_report: warning: {contents.path} was cut short; read up to its last complete chunk",

@@ -141,7 +141,7 @@ def check_reference(r: np.ndarray, home: Sequence[float], T: float, joints: Sequ
     the home position (a jump there is a change per sample like any other).
     """
     r = np.asarray(r, dtype=float)
-    for j, (name, lim) in enumerate(zip(joints, limits)):
+    for j, (name, lim) in enumerate(zip(joints, limits, strict=True)):
         x = np.concatenate((np.full(3, float(home[j])), r[:, j]))
         checks = []
         if lim.has_position_limits:
@@ -175,7 +175,7 @@ def homing_motion(start: Sequence[float], home: Sequence[float], T: float, limit
     a, b = np.asarray(start, dtype=float), np.asarray(home, dtype=float)
     delta = np.abs(b - a)
     D = float(min_duration)
-    for d, lim in zip(delta, limits):
+    for d, lim in zip(delta, limits, strict=True):
         if d == 0.0:
             continue
         if lim.has_velocity_limits:
@@ -232,7 +232,7 @@ def sample_at(stamps: np.ndarray, instants: np.ndarray, tolerance_ns: float) -> 
     if stamps.size == 0:
         return idx, off
     pos = np.searchsorted(stamps, instants)
-    for i, (t, p) in enumerate(zip(instants, pos)):
+    for i, (t, p) in enumerate(zip(instants, pos, strict=True)):
         best, dist = -1, math.inf
         for c in (p - 1, p):
             if 0 <= c < stamps.size and abs(int(stamps[c]) - int(t)) < dist:
@@ -262,7 +262,7 @@ class CommandTiming:
     def late(self) -> list[int]:
         """Commands published after their deadline t_k - deadline T."""
         margin = round(self.deadline * self.T_ns)
-        return [k for k, (t, p) in enumerate(zip(self.instants, self.published)) if p > t - margin]
+        return [k for k, (t, p) in enumerate(zip(self.instants, self.published, strict=True)) if p > t - margin]
 
     def summary(self) -> dict[str, float]:
         """Lead of each command before its instant (ms: min, mean) and jitter of the publication period (ms)."""

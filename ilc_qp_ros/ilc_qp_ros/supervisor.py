@@ -270,7 +270,8 @@ class Supervisor:
             kind, cause, share = self._cause(update, error)
             w = self.stall_trials
             message = (f"stalled: the RMS error has not improved by more than the noise allowance "
-                       f"({self.allowance(self._prefix_min(len(h) - w)):.2e} rad) in {w} trials (best {self.best_rms:.4e} rad at trial "
+                       f"({self.allowance(self._prefix_min(len(h) - w)):.2e} rad) in {w} trials "
+                       f"(best {self.best_rms:.4e} rad at trial "
                        f"{self.best_trial}, now {rms:.4e} rad); learning goes on")
             if cause:
                 message += f"; likely cause: {cause}"

@@ -20,7 +20,8 @@ between them, in the robot's namespace:
   position per joint, in ``joints`` order) on ``<controller>/commands`` per controller cycle,
   as ros2_control's ``forward_command_controller`` takes them; the command for the cycle at
   t_k goes out as soon as the joint state of cycle k-1 arrives, and must go out by its
-  deadline t_k - ``command_deadline`` T (T/2 by default, :mod:`.runner`). While no trial runs it repeats the hold position every
+  deadline t_k - ``command_deadline`` T (T/2 by default, :mod:`.runner`). While no trial
+  runs it repeats the hold position every
   cycle, as streaming drivers do. ``command_interface: trajectory`` sends each homing motion
   and each trial as one ``trajectory_msgs/JointTrajectory`` (points every T, ``header.stamp``
   the instant of the first) on ``<controller>/joint_trajectory`` instead.
@@ -76,8 +77,18 @@ from ilc_qp_ros_msgs_py import (
 from ilc_qp_ros_msgs_py.fields import specs_of
 from ilc_qp_ros_msgs_py.scaffold import Level, RefusalReporter, declare_all, publish_status, run_node
 
-from .runner import (AtRest, CommandTiming, JointLimits, RunnerSettings, SettingsError, check_reference,
-                     homing_motion, limit_specs, limits_from_values, sample_at)
+from .runner import (
+    AtRest,
+    CommandTiming,
+    JointLimits,
+    RunnerSettings,
+    SettingsError,
+    check_reference,
+    homing_motion,
+    limit_specs,
+    limits_from_values,
+    sample_at,
+)
 
 __all__ = ["TrialRunner", "main", "TRIAL_STATUS", "INPUT_STATUS", "HOMING_STATUS"]
 
@@ -128,7 +139,7 @@ class TrialRunner(Node):
                                     f"streams nothing it cannot check")
             self.limits.append(lim)
         self.home = np.asarray(s.home, dtype=float)
-        for joint, h, lim in zip(s.joints, self.home, self.limits):
+        for joint, h, lim in zip(s.joints, self.home, self.limits, strict=True):
             if not lim.min_position <= h <= lim.max_position:
                 raise SettingsError("home", f"home position {h} of joint {joint} is outside its position limits "
                                             f"[{lim.min_position}, {lim.max_position}]")
@@ -166,11 +177,12 @@ class TrialRunner(Node):
         self.trials_run = self.records_published = self.records_refused = 0
         self.refusals: dict[str, int] = {}
         limits = "; ".join(f"{j} [{lim.min_position:g}, {lim.max_position:g}] rad, {lim.max_velocity:g} rad/s"
-                           for j, lim in zip(s.joints, self.limits))
+                           for j, lim in zip(s.joints, self.limits, strict=True))
         self.get_logger().info(
             f"ready: joints {list(s.joints)}, T = {s.sample_time} s, home {list(s.home)}, limits {limits}; "
             f"commands to {self.pub_cmd.topic_name}, joint states from "
-            f"{self.resolve_topic_name(JOINT_STATES_TOPIC)}, references from {self.resolve_topic_name(REFERENCE_TOPIC)}")
+            f"{self.resolve_topic_name(JOINT_STATES_TOPIC)}, "
+            f"references from {self.resolve_topic_name(REFERENCE_TOPIC)}")
 
     # ------------------------------------------------------------------ references
     def _on_reference(self, msg: Float64MultiArray) -> None:
@@ -380,9 +392,9 @@ class TrialRunner(Node):
         else:
             q = effort = np.zeros((1, self.n))
         peak_effort = float(np.max(np.abs(effort)))
-        over = [j for j, lim in zip(self.settings.joints, self.limits)
+        over = [j for j, lim in zip(self.settings.joints, self.limits, strict=True)
                 if lim.has_effort_limits and np.max(np.abs(effort[:, self.settings.joints.index(j)])) > lim.max_effort]
-        outside = [j for c, (j, lim) in enumerate(zip(self.settings.joints, self.limits))
+        outside = [j for c, (j, lim) in enumerate(zip(self.settings.joints, self.limits, strict=True))
                    if np.any(q[:, c] < lim.min_position) or np.any(q[:, c] > lim.max_position)]
         lag = np.asarray(trial.receipt_lag_ns, dtype=float) * 1e-6
         values = {"reference_index": trial.index, "trial_seq": trial.seq, "samples": trial.p + 1,

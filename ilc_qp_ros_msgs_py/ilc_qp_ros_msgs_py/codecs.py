@@ -102,7 +102,7 @@ def _layout(dims: Sequence[tuple[str, int]], offset: int) -> MultiArrayLayout:
     return MultiArrayLayout(
         dim=[
             MultiArrayDimension(label=label, size=size, stride=stride)
-            for (label, _), size, stride in zip(dims, sizes, strides)
+            for (label, _), size, stride in zip(dims, sizes, strides, strict=True)
         ],
         data_offset=offset,
     )
@@ -285,7 +285,7 @@ def encode_trial_record(record: TrialRecord) -> Float64MultiArray:
     names = record.signal_names
     arrays = [_as_2d(getattr(record, n), n) for n in names]
     shape = arrays[0].shape
-    for name, a in zip(names, arrays):
+    for name, a in zip(names, arrays, strict=True):
         if a.shape != shape:
             raise ContractError(f"trial record: {name} has shape {a.shape}, position {shape}", ErrorKind.VALUE)
         _finite(a, f"trial record {name}")
@@ -360,7 +360,7 @@ def encode_joint_state(
             f"got {[a.shape for a in arrays]}",
             ErrorKind.VALUE,
         )
-    for label, a in zip(("position", "velocity", "effort"), arrays):
+    for label, a in zip(("position", "velocity", "effort"), arrays, strict=True):
         _finite(a, f"joint state {label}")
     msg = JointState()
     msg.header.stamp = ns_to_stamp(int(stamp_ns))

@@ -321,7 +321,6 @@ class SimPlantNode(Node):
         if self._staged is not None:
             self._plant.params = self._staged
             self._staged = None
-        P = self._plant.params
         wall0 = time.monotonic()
         self._last_start_wall = wall0
         result = self._plant.run_trial(r)

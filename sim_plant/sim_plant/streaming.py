@@ -42,11 +42,10 @@ from typing import Any
 
 import numpy as np
 from rosgraph_msgs.msg import Clock
-from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 from trajectory_msgs.msg import JointTrajectory
 
-from ilc_qp_ros_msgs_py import SUBSCRIBER_DEPTH, encode_joint_state, joint_states_qos, ns_to_stamp, stamp_to_ns
+from ilc_qp_ros_msgs_py import SUBSCRIBER_DEPTH, encode_joint_state, ns_to_stamp, stamp_to_ns
 from ilc_qp_ros_msgs_py.scaffold import Level, publish_status
 
 from .params import PlantParams
@@ -231,6 +230,7 @@ class StreamingLoop:
 
 
 def _steady_clock():
-    from rclpy.clock import Clock as RclClock, ClockType
+    from rclpy.clock import Clock as RclClock
+    from rclpy.clock import ClockType
 
     return RclClock(clock_type=ClockType.STEADY_TIME)

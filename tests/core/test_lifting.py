@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import warnings
+from itertools import pairwise
 
 import numpy as np
 import pytest
@@ -339,4 +340,4 @@ def test_sampled_zeros_tend_to_the_fast_sampling_limit():
     assert np.allclose(np.sort(z.real), [-2 - math.sqrt(3), -2 + math.sqrt(3)], atol=2e-3)
     mags = [np.max(np.abs(Lf.sampled_zeros(M.link_plant({"T": T}).system.select(outputs=[0]))))
             for T in (0.001, 0.01, 0.1, 0.5)]
-    assert all(a > b > 1.0 for a, b in zip(mags, mags[1:]))  # slower sampling: closer to -1, still outside
+    assert all(a > b > 1.0 for a, b in pairwise(mags))  # slower sampling: closer to -1, still outside

@@ -618,7 +618,7 @@ def reference_by_ode(r: np.ndarray, I=10.0, b=1.0, tau=0.02, Kp=1000.0, Kv=0.14,
         q_prev = qk
         wk = Kp * (r[k] - f)
         sol = scipy.integrate.solve_ivp(
-            lambda t, s: [s[1], (s[2] - b * s[1]) / I, (wk - s[2]) / tau],
+            lambda t, s, wk=wk: [s[1], (s[2] - b * s[1]) / I, (wk - s[2]) / tau],
             (0.0, T), x, method="DOP853", rtol=1e-12, atol=1e-13)
         x = sol.y[:, -1]
         q.append(x[0])

@@ -10,6 +10,8 @@ Section VI laws stay within limits and reduce the error trial by trial.
 
 from __future__ import annotations
 
+from itertools import pairwise
+
 import numpy as np
 import pytest
 
@@ -85,5 +87,5 @@ def test_section_vi_laws_with_limits_reduce_the_error_every_trial(law, form):
     rms = [t["rms"] for t in log]
     for j, t in enumerate(log):
         assert t["applied"] <= LIMIT + TOL and t["demanded"] <= LIMIT + TOL, f"trial {j}: {t}"
-    assert all(b <= a * (1 + 1e-9) for a, b in zip(rms, rms[1:])), f"error not decreasing: {rms}"
+    assert all(b <= a * (1 + 1e-9) for a, b in pairwise(rms)), f"error not decreasing: {rms}"
     assert rms[-1] < rms[0], rms

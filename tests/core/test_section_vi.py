@@ -21,6 +21,8 @@ scenario, and a separately written per-time-step loop for the cautious reading.
 
 from __future__ import annotations
 
+from itertools import pairwise
+
 import numpy as np
 import pytest
 
@@ -164,7 +166,7 @@ def per_step_checked(Pz: np.ndarray, t: np.ndarray, lo: np.ndarray, up: np.ndarr
         a = Pz @ delta
         c = Pz[:, k]
 
-        def interval(rows, lo_r, up_r):
+        def interval(rows, lo_r, up_r, a=a, c=c):
             b1, b2 = (lo_r - a[rows]) / c[rows], (up_r - a[rows]) / c[rows]
             return np.max(np.where(c[rows] > 0, b1, b2), initial=-np.inf), np.min(np.where(c[rows] > 0, b2, b1),
                                                                                      initial=np.inf)
@@ -232,7 +234,7 @@ def test_on_the_scenario_checked_is_within_10x_of_one_qp_and_the_cautious_readin
     trials = 15
     runs = {form: learn_scenario(trials, law=law, form=form) for form in FORMS}
     for form, rms in runs.items():
-        assert all(b <= a * (1 + 1e-9) for a, b in zip(rms, rms[1:])), (form, rms)
+        assert all(b <= a * (1 + 1e-9) for a, b in pairwise(rms)), (form, rms)
     one, checked, cautious = runs["one_qp"][-1], runs["sequential_checked"][-1], runs["sequential"][-1]
     # measured after 15 trials: one_qp 8.8e-4 / 1.3e-4, checked 7.8e-4 / 1.3e-4 rad; cautious 0.94 of trial 0
     assert checked <= 10 * one, (checked, one)

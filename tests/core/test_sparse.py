@@ -118,7 +118,7 @@ def test_rate_limits_and_offsets_match_the_condensed_law():
     law, sq, out = run_both(p, trials=3, s=1e-4, limits=lim)
     assert "rate" in sq.blocks
     unrefined = 0
-    for rc, rs, e, z in out:
+    for rc, rs, _e, _z in out:
         assert rs.max_violation <= 1e-9
         if rs.qp.info.get("refined"):
             assert np.max(np.abs(rs.step - rc.step)) <= 1e-7 * np.max(np.abs(rc.step))

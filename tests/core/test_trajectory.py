@@ -385,7 +385,8 @@ def test_from_config_min_jerk_and_file(tmp_path):
     np.save(tmp_path / "q.npy", q)
     a = from_config({"kind": "file", "path": "q.npy"}, plant=PLANT, base_dir=tmp_path)
     np.testing.assert_array_equal(a.q, q)
-    (tmp_path / "q.csv").write_text("# desired angle\nt,q\n" + "".join(f"{k * T},{float(v)!r}\n" for k, v in enumerate(q)))
+    (tmp_path / "q.csv").write_text("# desired angle\nt,q\n"
+                                    + "".join(f"{k * T},{float(v)!r}\n" for k, v in enumerate(q)))
     c = from_config({"kind": "file", "path": str(tmp_path / "q.csv"), "column": "q", "T": T})
     np.testing.assert_array_equal(c.q, q)
     assert c.p == P and c.w is None and c.u is None

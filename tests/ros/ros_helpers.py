@@ -103,7 +103,8 @@ def make_executor(context, nodes: Iterable = (), multi_threaded: bool = False):
     """An executor bound to ``context`` with ``nodes`` added."""
     from rclpy.executors import MultiThreadedExecutor, SingleThreadedExecutor
 
-    ex = MultiThreadedExecutor(num_threads=4, context=context) if multi_threaded else SingleThreadedExecutor(context=context)
+    ex = (MultiThreadedExecutor(num_threads=4, context=context) if multi_threaded
+          else SingleThreadedExecutor(context=context))
     for n in nodes:
         ex.add_node(n)
     return ex

@@ -128,7 +128,8 @@ def test_every_kind_of_bad_trial_record_is_refused_logged_reported_and_never_lea
     for kind, msg, needle in cases:
         before = loop.ilc.refused.get(kind, 0)
         pub.publish(obs.ignore(msg))
-        loop.spin(lambda: loop.ilc.refused.get(kind, 0) == before + 1, f"{kind} record refused ({needle})")
+        loop.spin(lambda kind=kind, before=before: loop.ilc.refused.get(kind, 0) == before + 1,
+                  f"{kind} record refused ({needle})")
         assert loop.ilc.index == waiting and loop.ilc.supervisor.history == history, f"{kind} was learned from"
     assert sum(loop.ilc.refused.values()) == len(cases)
     # a specific log line and a WARN input status for each kind: the first of the kind (a
@@ -142,7 +143,8 @@ def test_every_kind_of_bad_trial_record_is_refused_logged_reported_and_never_lea
     assert levels.pop("stale") == 0 and set(levels.values()) == {1}, levels  # OK for stale (plant repeats), else WARN
     for kind, needle in first.items():
         (values, message), *_ = obs.statuses(ILC_INPUT, kind)
-        assert values["topic"] == qualified(TRIAL_RECORD_TOPIC) and values["waiting_for_reference"] == str(waiting), values
+        assert values["topic"] == qualified(TRIAL_RECORD_TOPIC), values
+        assert values["waiting_for_reference"] == str(waiting), values
         assert message.startswith("refused trial record") and needle in message, (kind, message)
         assert any(kind in line for line in obs.log_lines("ilc", needle)), (kind, obs.log_lines("ilc", needle))
     for kind in first:
@@ -278,7 +280,8 @@ def test_every_kind_of_bad_reference_is_rejected_by_the_plant_and_learning_goes_
     for kind, msg, needle in cases:
         before = plant.rejections.get(kind, 0)
         pub.publish(obs.ignore(msg))
-        loop.spin(lambda: plant.rejections.get(kind, 0) > before, f"{kind} reference rejected ({needle})")
+        loop.spin(lambda kind=kind, before=before: plant.rejections.get(kind, 0) > before,
+                  f"{kind} reference rejected ({needle})")
         assert needle in plant.last_rejection, (kind, plant.last_rejection)
     loop.pause(0.2)
     assert plant._last_index == last and plant.trials_run == n0, "a bad reference ran a trial"
@@ -289,7 +292,8 @@ def test_every_kind_of_bad_reference_is_rejected_by_the_plant_and_learning_goes_
     loop.spin(lambda: all(obs.log_lines("sim_plant", n) for n in first.values()), "a plant log line per kind")
     for kind, needle in first.items():
         (values, message), *_ = obs.statuses(PLANT_INPUT, kind)
-        assert values["topic"] == qualified(REFERENCE_TOPIC) and message.startswith("rejected reference") and needle in message
+        assert values["topic"] == qualified(REFERENCE_TOPIC), values
+        assert message.startswith("rejected reference") and needle in message, message
         assert values["last_accepted_index"] == str(last)
     for kind in first:
         assert len(obs.statuses(PLANT_INPUT, kind)) <= sum(1 for k, _, _ in cases if k == kind)
@@ -413,8 +417,10 @@ START_UP_CASES = [
     ("zero weights without deletion", {"s": 0.0, "deletion": "none"}, "'s'", "singular"),
     ("wrong type", {"s": "big"}, "'s'", "type"),
     ("unknown law", {"law": "newton"}, "'law'", "one of"),
-    ("too few trajectory samples", {"trajectory.kind": "file", "trajectory.file": 50}, "'trajectory.file'", "p+1 = 101"),
-    ("too many trajectory samples", {"trajectory.kind": "file", "trajectory.file": 150}, "'trajectory.file'", "p+1 = 101"),
+    ("too few trajectory samples", {"trajectory.kind": "file", "trajectory.file": 50}, "'trajectory.file'",
+     "p+1 = 101"),
+    ("too many trajectory samples", {"trajectory.kind": "file", "trajectory.file": 150}, "'trajectory.file'",
+     "p+1 = 101"),
     ("trajectory file missing", {"trajectory.kind": "file"}, "'trajectory.file'", "required"),
     ("negative Kp", {"model_file": {"Kp": -1000.0}}, "'Kp'", "> 0"),
     ("huge Kp: unstable loop", {"model_file": {"Kp": 1e9}}, "'model_file'", "unstable"),

@@ -76,7 +76,7 @@ def records(draw):
 def test_trial_record_round_trip_is_exact(rec):
     out = decode_trial_record(encode_trial_record(rec), samples=rec.samples, joints=rec.joints)
     assert (out.reference_index, out.trial_seq) == (rec.reference_index, rec.trial_seq)
-    for a, b in zip(out.signals(), rec.signals()):
+    for a, b in zip(out.signals(), rec.signals(), strict=True):
         np.testing.assert_array_equal(a, b)
     assert out.saturated.dtype == np.bool_
 
@@ -85,7 +85,9 @@ def test_trial_record_round_trip_is_exact(rec):
 @given(
     st.integers(0, 10**6), finite, finite, finite, finite, st.integers(0, 10**4),
     st.text(max_size=20), st.integers(0, 10**5), finite, st.integers(0, 2),
-    st.dictionaries(st.text(min_size=1, max_size=8).filter(lambda k: not k.startswith(("rms", "max", "qp", "trial", "sat"))), st.text(max_size=8), max_size=3),
+    st.dictionaries(st.text(min_size=1, max_size=8).filter(
+                        lambda k: not k.startswith(("rms", "max", "qp", "trial", "sat"))),
+                    st.text(max_size=8), max_size=3),
 )
 def test_diagnostics_round_trip_is_exact(trial, e, ea, t, td, sat, status, it, ms, level, extra):
     d = TrialDiagnostics(trial, e, ea, t, td, sat, status, it, ms, level, "msg", extra)
@@ -93,13 +95,14 @@ def test_diagnostics_round_trip_is_exact(trial, e, ea, t, td, sat, status, it, m
 
 
 @settings(max_examples=40, deadline=None)
-@given(st.integers(0, 2**62), st.integers(1, 4).flatmap(lambda n: st.tuples(*[arrays(np.float64, n, elements=finite)] * 3)))
+@given(st.integers(0, 2**62),
+       st.integers(1, 4).flatmap(lambda n: st.tuples(*[arrays(np.float64, n, elements=finite)] * 3)))
 def test_joint_state_round_trip_is_exact(stamp, pve):
     n = pve[0].size
     names = [f"j{i}" for i in range(n)]
     js = decode_joint_state(encode_joint_state(stamp, names, *pve))
     assert js.stamp_ns == stamp and js.names == tuple(names)
-    for a, b in zip((js.position, js.velocity, js.effort), pve):
+    for a, b in zip((js.position, js.velocity, js.effort), pve, strict=True):
         np.testing.assert_array_equal(a, b)
 
 

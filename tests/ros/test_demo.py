@@ -28,7 +28,8 @@ _RUNS: dict[str, dict] = {}
 def _demo(scenario: str, out, *extra: str, timeout: float = 240.0) -> dict:
     t0 = time.monotonic()
     proc = subprocess.run([sys.executable, str(REPO / "tools" / "demo.py"), "--scenario", scenario, "--out", str(out),
-                           *extra], capture_output=True, text=True, timeout=timeout, env=ros_helpers.ros_env(), cwd=REPO)
+                           *extra], capture_output=True, text=True, timeout=timeout, env=ros_helpers.ros_env(),
+                          cwd=REPO)
     elapsed = time.monotonic() - t0
     if proc.returncode != 0:
         errors = [line for line in proc.stdout.splitlines() if line.startswith(("error", "bag:"))]
@@ -92,7 +93,7 @@ def test_the_demo_learns_alike_under_a_flood_of_malformed_messages(tmp_path):
     total = int(report.split("flooder: ")[1].split()[0])
     assert total >= 1000 * run["elapsed"] * 0.8, report  # the flood ran all along, at about 1,500 messages/s
     # the same learning, to the last digit: the flood changed nothing the loop used
-    for a, b in zip(_rows(base), _rows(run)):
+    for a, b in zip(_rows(base), _rows(run), strict=True):
         assert a["rms_error"] == b["rms_error"] and a["max_abs_torque"] == b["max_abs_torque"], (a, b)
     # refusals are logged at most once per kind per 2 s, so the logs stay short
     for log in run["logs"].iterdir():

@@ -50,7 +50,8 @@ def test_the_plant_restarted_mid_run_gets_the_latched_reference_and_the_ilc_carr
     assert loop.ilc.index == waiting and loop.learned() == learned  # waiting, not crashed
     records = len(loop.obs.records)
     new = loop.start_plant({})  # a fresh plant: no index history, gets the latched reference
-    loop.spin(lambda: new.trials_run >= 1 and len(loop.obs.records) > records, "the new plant ran the latched reference")
+    loop.spin(lambda: new.trials_run >= 1 and len(loop.obs.records) > records,
+              "the new plant ran the latched reference")
     first = next(r for r in loop.obs.records[records:])
     assert first.reference_index == waiting and first.trial_seq == 0
     loop.spin(lambda: loop.learned() > learned, "the ILC learned from the new plant")
@@ -209,7 +210,7 @@ def _read_bag(path: Path, complete: bool, tmp: Path) -> tuple[list, int]:
         # (rosbags reads every connection for an empty list: a bag cut before the first record has none)
         theirs = [rb.deserialize(data, c.msgtype) for c, _, data in rb.messages(connections=conns)] if conns else []
     assert len(ours) == len(theirs)
-    for (_, a), b in zip(ours, theirs):
+    for (_, a), b in zip(ours, theirs, strict=True):
         assert list(a.data) == list(b.data)
     return [decode_trial_record(_as_message(d)) for _, d in ours], raw
 
@@ -238,7 +239,7 @@ def test_the_recorder_killed_at_random_moments_leaves_readable_bags(loop_factory
         name = f"rec{round_}"
         proc = processes.start(name, [sys.executable, "-m", "ilc_qp_ros.recorder", "--ros-args",
                                       "-p", f"output:={out}"])
-        loop.spin(lambda: "recording /ilc/reference" in processes.log(name), "recorder up", 60.0)
+        loop.spin(lambda name=name: "recording /ilc/reference" in processes.log(name), "recorder up", 60.0)
         loop.spin(lambda: obs.node.count_subscribers(TRIAL_RECORD_TOPIC) >= 3, "recorder subscribed", 30.0)
         loop.pause(rng.uniform(0.05, 1.2))
         os.killpg(proc.pid, sig)
@@ -252,7 +253,8 @@ def test_the_recorder_killed_at_random_moments_leaves_readable_bags(loop_factory
         assert len(records) >= written, f"seed {seed} round {round_}: {len(records)} in the bag, {written} logged"
         # the observer in this process may take a record a moment after the recorder did
         keys = {(r.reference_index, r.trial_seq) for r in records}
-        ros_helpers.spin_until(loop.ex, lambda: keys <= {(r.reference_index, r.trial_seq) for r in obs.records},
+        ros_helpers.spin_until(loop.ex,
+                               lambda keys=keys: keys <= {(r.reference_index, r.trial_seq) for r in obs.records},
                                5.0, "observer caught up")
         on_wire = {(r.reference_index, r.trial_seq): r for r in obs.records}
         for rec in records:

@@ -25,13 +25,14 @@ from ament_index_python.packages import get_package_prefix
 from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.parameter import Parameter
 
-import ros_helpers
 from ilc_qp_ros.bag import BagError
 from ilc_qp_ros.node import IlcNode
 from ilc_qp_ros.report import read_bag
 from ilc_qp_ros_msgs_py import DIAGNOSTIC_NAME, DIAGNOSTICS_TOPIC, decode_diagnostics, diagnostics_qos, qualified
 from ilc_qp_ros_msgs_py.fields import flatten, unwrap_params_file
 from sim_plant.node import SimPlantNode
+
+import ros_helpers
 
 REPO = ros_helpers.REPO
 TRIALS = 12
@@ -127,7 +128,8 @@ def test_three_robots_in_one_graph_each_learn_as_alone_from_their_own_plant(ros_
     finally:
         ex.shutdown()
     for name, records in (("rec_all", 3 * TRIALS), ("rec_robot2", TRIALS)):  # the recorders have every record
-        ros_helpers.wait_for(lambda: f"trial record {records} written" in processes.log(name), 20.0)
+        ros_helpers.wait_for(
+            lambda records=records, name=name: f"trial record {records} written" in processes.log(name), 20.0)
         time.sleep(0.5)  # the last trial's diagnostics follow its record
         assert ros_helpers.stop_process(next(p for n, p, _ in processes.items if n == name)) == 0, processes.log(name)
     together = {ns: [rows[ns][j].rms_error for j in range(TRIALS)] for ns in NAMESPACES}

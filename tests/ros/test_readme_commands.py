@@ -33,12 +33,12 @@ import time
 import xml.etree.ElementTree as ET
 from pathlib import Path
 
-import numpy as np
 import pytest
 from rclpy.parameter import Parameter
 
-import ros_helpers
 from ilc_qp_ros.report import read_bag
+
+import ros_helpers
 
 REPO = ros_helpers.REPO
 README_SECTIONS = ("Networking", "Many robots in one graph", "On a robot: trial_runner", "In a ROS 2 workspace")
@@ -191,7 +191,7 @@ def test_every_command_block_of_the_ros_sections_works_as_written(workspace, tmp
             terms.logs.mkdir()
             loops.append((title, lines, terms, time.monotonic()))
     try:
-        for title, lines, terms, _ in loops:
+        for _title, lines, terms, _ in loops:
             for line in lines:
                 terms.start(line)
                 time.sleep(0.5)  # terminals are opened one after the other
@@ -297,9 +297,9 @@ def test_parameters_fixed_at_start_up_are_read_only_over_ros(ros_context, tmp_pa
     client_node = ros_helpers.track(ros_context, rclpy.create_node("describer", context=ros_context))
     ex = ros_helpers.make_executor(ros_context, [client_node] + [n for n, _ in nodes.values()])
     try:
-        for name, (node, specs) in nodes.items():
+        for name, (_node, specs) in nodes.items():
             client = AsyncParameterClient(client_node, name)
-            assert ros_helpers.spin_until(ex, lambda: client.services_are_ready(), 20.0, f"{name} services")
+            assert ros_helpers.spin_until(ex, client.services_are_ready, 20.0, f"{name} services")
             future = client.describe_parameters(list(specs))
             assert ros_helpers.spin_until(ex, future.done, 20.0, f"describe {name}")
             got = {d.name: d for d in future.result().descriptors}

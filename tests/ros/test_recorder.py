@@ -135,7 +135,8 @@ def ros_source(node, c) -> tuple[TrialSource, object]:
     from sensor_msgs.msg import JointState
     from std_msgs.msg import Float64MultiArray
 
-    kinds = ((c.REFERENCE_TOPIC, Float64MultiArray, c.reference_qos()), (c.DESIRED_TOPIC, Float64MultiArray, c.desired_qos()),
+    kinds = ((c.REFERENCE_TOPIC, Float64MultiArray, c.reference_qos()),
+             (c.DESIRED_TOPIC, Float64MultiArray, c.desired_qos()),
              (c.JOINT_STATES_TOPIC, JointState, c.joint_states_qos(P + 1)),
              (c.TRIAL_RECORD_TOPIC, Float64MultiArray, c.trial_record_qos()),
              (c.DIAGNOSTICS_TOPIC, DiagnosticArray, c.diagnostics_qos()))
@@ -571,7 +572,8 @@ def test_recorder_in_process_records_every_message_as_published(ros_context, exe
     pub.record_and_diagnostics(0)
     for j in (1, 2, None):  # the next reference follows once the recorder has the trial (depth 1)
         total = sum(len(v) for v in pub.sent.values())
-        assert ros_helpers.spin_until(executor, lambda: rec.bag.message_count == total, 10.0, f"{total} messages")
+        assert ros_helpers.spin_until(executor, lambda total=total: rec.bag.message_count == total, 10.0,
+                                      f"{total} messages")
         if j is not None:
             pub.trial(j)
     assert rec.trials_recorded == 3
@@ -622,7 +624,8 @@ def test_recorder_process_stopped_by_sigterm_mid_trial_keeps_every_trial(ros_con
     pub.desired()
     for j in range(3):  # paced as the plant is: one trial after the other
         pub.trial(j)
-        assert _wait_for_log(processes, "recorder", f"trial record {j + 1} written", executor), processes.log("recorder")
+        assert _wait_for_log(processes, "recorder", f"trial record {j + 1} written", executor), \
+            processes.log("recorder")
     pub.reference(3)
     pub.joint_states(3, range(P // 2))  # trial 3 is half done when the signal comes
     ros_helpers.spin_until(executor, lambda: False, 0.3, "let the half trial arrive")
@@ -662,7 +665,8 @@ def test_recorder_process_killed_leaves_every_trial_for_a_tolerant_reader(ros_co
     assert ros_helpers.spin_until(executor, matched, 20.0, "recorder process subscribed")
     for j in range(2):
         pub.trial(j)
-        assert _wait_for_log(processes, "recorder", f"trial record {j + 1} written", executor), processes.log("recorder")
+        assert _wait_for_log(processes, "recorder", f"trial record {j + 1} written", executor), \
+            processes.log("recorder")
     os.killpg(proc.pid, signal.SIGKILL)
     assert proc.wait(timeout=10) == -signal.SIGKILL
     path = out / "kill.mcap"

@@ -103,7 +103,8 @@ def test_a_background_job_of_a_script_starts_with_sigint_ignored(tmp_path):
                            "sys.exit(7 if signal.getsignal(signal.SIGINT) == signal.SIG_IGN else 8)"], tmp_path, True)
     assert probe.wait() == 7
     direct = Proc("probe2", [sys.executable, "-c", "import signal, sys; "
-                             "sys.exit(7 if signal.getsignal(signal.SIGINT) == signal.SIG_IGN else 8)"], tmp_path, False)
+                             "sys.exit(7 if signal.getsignal(signal.SIGINT) == signal.SIG_IGN else 8)"],
+                  tmp_path, False)
     assert direct.wait() == 8
 
 
@@ -114,7 +115,8 @@ def _plant_file(tmp: Path, rtf: float) -> Path:
 
 
 def _wait_log(proc: Proc, needle: str, timeout: float = 60.0) -> None:
-    assert ros_helpers.wait_for(lambda: needle in proc.text(), timeout), f"{proc.name}: no '{needle}':\n{proc.text()[-3000:]}"
+    assert ros_helpers.wait_for(lambda: needle in proc.text(), timeout), \
+        f"{proc.name}: no '{needle}':\n{proc.text()[-3000:]}"
 
 
 def _check_stopped(proc: Proc, sig: int) -> str:
@@ -170,7 +172,8 @@ def test_a_running_loop_stops_cleanly_in_the_middle_of_a_trial(tmp_path, sig, ba
     recorder = Proc("recorder", _exe("ilc_qp_ros", "trial_recorder") + ["--output", str(out)], tmp_path, background)
     _wait_log(recorder, "recording ")
     plant = Proc("plant", _exe("sim_plant", "sim_plant_node") + ["--ros-args", "--params-file",
-                                                                  str(_plant_file(tmp_path, 1.0))], tmp_path, background)
+                                                                  str(_plant_file(tmp_path, 1.0))],
+                 tmp_path, background)
     ilc = Proc("ilc", _exe("ilc_qp_ros", "ilc_node") + ["--ros-args", "-p", "start_delay:=0.0"], tmp_path, background)
     _wait_log(ilc, "trial 0: rms error")            # one trial learned: the loop runs
     _wait_log(plant, "trial 1 (reference 1)")        # the second 1 s trial has started

@@ -32,7 +32,8 @@ def test_in_process_nodes_exchange_under_one_executor(ros_context, executor):
     executor.add_node(a)
     executor.add_node(b)
     got = []
-    b.create_subscription(Float64MultiArray, REFERENCE_TOPIC, lambda m: got.append(decode_reference(m)), reference_qos())
+    b.create_subscription(Float64MultiArray, REFERENCE_TOPIC, lambda m: got.append(decode_reference(m)),
+                          reference_qos())
     pub = a.create_publisher(Float64MultiArray, REFERENCE_TOPIC, reference_qos())
     pub.publish(encode_reference(5, np.array([1.0, 2.0])))
     result = ros_helpers.spin_until(executor, lambda: bool(got), 10.0, "reference delivered")

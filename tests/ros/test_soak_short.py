@@ -29,7 +29,8 @@ def test_two_hundred_trials_at_full_speed_with_a_recorder(tmp_path):
     assert res["learned"] == TRIALS and res["exit_codes"] == {"recorder": 0, "plant": 0, "ilc": 0}, res["exit_codes"]
     # one of each per trial (the first reference is trial 0's): nothing lost, repeated or refused
     counts = dict(res["counts"])
-    counts.pop("stall_statuses")  # the noise floor is reached: stalls are reported there (tests/core/test_supervisor.py)
+    # the noise floor is reached: stalls are reported there (tests/core/test_supervisor.py)
+    counts.pop("stall_statuses")
     assert counts == {"references": TRIALS, "records": TRIALS, "diagnostics": TRIALS, "input_statuses": 0}
     assert res["bag_counts"]["/sim_plant/trial"] == TRIALS
     assert res["bag_counts"]["/joint_states"] == TRIALS * 101

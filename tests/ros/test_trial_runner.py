@@ -31,18 +31,34 @@ from rclpy.parameter import Parameter
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
-import ros_helpers
 from ilc_qp_ros.node import IlcNode
-from ilc_qp_ros.runner import (JointLimits, RunnerSettings, check_reference, homing_motion, limit_specs,
-                               limits_from_values, sample_at)
+from ilc_qp_ros.runner import (
+    JointLimits,
+    RunnerSettings,
+    check_reference,
+    homing_motion,
+    limit_specs,
+    limits_from_values,
+    sample_at,
+)
 from ilc_qp_ros.trial_runner import INPUT_STATUS, TRIAL_STATUS, TrialRunner
-from ilc_qp_ros_msgs_py import (DIAGNOSTICS_TOPIC, JOINT_STATES_TOPIC, REFERENCE_TOPIC, TRIAL_RECORD_TOPIC,
-                                decode_trial_record, diagnostics_qos, encode_reference, reference_qos,
-                                trial_record_qos)
+from ilc_qp_ros_msgs_py import (
+    DIAGNOSTICS_TOPIC,
+    JOINT_STATES_TOPIC,
+    REFERENCE_TOPIC,
+    TRIAL_RECORD_TOPIC,
+    decode_trial_record,
+    diagnostics_qos,
+    encode_reference,
+    reference_qos,
+    trial_record_qos,
+)
 from ilc_qp_ros_msgs_py.fields import flatten, unwrap_params_file
 from sim_plant.node import SimPlantNode
 from sim_plant.params import PlantParams
 from sim_plant.physics import simulate_trial
+
+import ros_helpers
 
 REPO = ros_helpers.REPO
 T = 0.01
@@ -413,7 +429,8 @@ def test_make_demo_streaming_learns_a_thousandfold_in_12_trials(tmp_path):
     assert "runner: 15 record(s) published, 0 not published" in proc.stdout, said
     line = next(x for x in proc.stdout.splitlines() if x.startswith("plant: "))
     assert float(line.split("max_excess ")[1].split()[0]) <= 1e-7 * LIMIT, line
-    for name in ("streaming.mcap", "metadata.yaml", "report/overview.png", "report/torque.png", "logs/trial_runner.log"):
+    for name in ("streaming.mcap", "metadata.yaml", "report/overview.png", "report/torque.png",
+                 "logs/trial_runner.log"):
         assert (tmp_path / "streaming" / name).is_file(), name
 
 

@@ -34,8 +34,9 @@ from pathlib import Path
 import pytest
 from rclpy.parameter import Parameter
 
-import ros_helpers
 from ilc_qp_ros.report import read_bag
+
+import ros_helpers
 
 REPO = ros_helpers.REPO
 LEARNED = "learning stopped: trial limit reached (15 trials)"

@@ -13,8 +13,16 @@ from __future__ import annotations
 
 import numpy as np
 
-from .laws import (DEFAULT_VIOLATION_RTOL, INITIAL_COMMANDS, FeasibleReference, LawInputError, LearningLaw, UpdateResult,
-                   check_vector, clipped_torque_reference)
+from .laws import (
+    DEFAULT_VIOLATION_RTOL,
+    INITIAL_COMMANDS,
+    FeasibleReference,
+    LawInputError,
+    LearningLaw,
+    UpdateResult,
+    check_vector,
+    clipped_torque_reference,
+)
 
 __all__ = ["IterativeLearner"]
 

@@ -98,7 +98,8 @@ class SparseTrialModel:
         self._G = None if G is None or not np.any(G) else np.asarray(G, dtype=float)
 
         # dynamics: x(t) - A x(t-1) - B r(t-1) = 0 for t = 1..K; x(0) = G r(0)
-        Ex = (sp.identity(K * n, format="csr") - sp.kron(sp.eye(K, k=-1), A, format="csr")) if K else sp.csr_matrix((0, 0))
+        Ex = ((sp.identity(K * n, format="csr") - sp.kron(sp.eye(K, k=-1), A, format="csr")) if K
+              else sp.csr_matrix((0, 0)))
         Er = sp.kron(sp.eye(K, p), B, format="csr") if K else sp.csr_matrix((0, p * m))
         if self._G is not None and K:
             Er = Er + sp.kron(_unit(K, p, 0, 0), A @ self._G, format="csr")
@@ -157,7 +158,8 @@ class SparseTrialModel:
             out += self.Er.T @ self._lu.solve(ux, trans="T")
         return out
 
-    def free_response(self, x0: np.ndarray | None = None, disturbance: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    def free_response(self, x0: np.ndarray | None = None,
+                      disturbance: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """(y_free (p*ny,), z_free (p*nz,)): the outputs with r = 0 (Eq. 24/36), by simulation."""
         s = self.loop.system
         nd = self.loop.n_disturbances

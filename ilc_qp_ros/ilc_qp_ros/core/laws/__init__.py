@@ -15,8 +15,16 @@
 from .condensed import CondensedLaw
 from .constraints import ConstraintSet, Limits
 from .feasibility import INITIAL_COMMANDS, clipped_torque_reference, project_feasible
-from .interface import (FeasibleReference, LawInputError, LearningLaw, TrialModel, UpdateResult, UpdateStatus,
-                        check_vector, resolve_deletion)
+from .interface import (
+    FeasibleReference,
+    LawInputError,
+    LearningLaw,
+    TrialModel,
+    UpdateResult,
+    UpdateStatus,
+    check_vector,
+    resolve_deletion,
+)
 from .quadratic import QuadraticCostILC
 from .safety import DEFAULT_SHRINK_MAX, DEFAULT_VIOLATION_RTOL, SafetyCheck
 from .section_vi import FORMS, ContractionMappingILC, PartialIsometryILC, SequentialLaw

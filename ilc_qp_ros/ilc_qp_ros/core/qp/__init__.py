@@ -15,8 +15,19 @@ from .active_set import BandedKKT, KKTSolver, PDASOutcome, guess_active, refine_
 from .auto import AUTO_DENSE_MAX_N, AutoSolver
 from .clarabel import CLARABEL_SETTINGS, ClarabelSolver
 from .daqp import DAQP_SETTINGS, DAQPSolver
-from .interface import (ACCEPT_RTOL, INFEASIBLE_STATUSES, INVALID_BOUNDS, REFUSED, KKTResidual, QPData, QPProblem,
-                        QPResult, QPSetupError, QPSolver, kkt_residual)
+from .interface import (
+    ACCEPT_RTOL,
+    INFEASIBLE_STATUSES,
+    INVALID_BOUNDS,
+    REFUSED,
+    KKTResidual,
+    QPData,
+    QPProblem,
+    QPResult,
+    QPSetupError,
+    QPSolver,
+    kkt_residual,
+)
 from .osqp import OSQP_SETTINGS, OSQPSolver
 from .pdas import PDASSolver
 from .registry import DEFAULT_SOLVER, SOLVERS, make_solver, register_solver, solver_names
