@@ -127,6 +127,7 @@ def build_design(settings: IlcSettings, search: tuple[Path, ...] = ()) -> Design
     if settings.trajectory__kind == "optimal_rotation" and p > OPTIMAL_ROTATION_MAX_P:
         raise SettingsError("trajectory.kind", f"optimal_rotation builds dense (p, 3, p) matrices; p = {p} is above "
                                                f"{OPTIMAL_ROTATION_MAX_P}: use min_jerk or file for long trials")
+    model: LiftedModel | SparseLiftedModel
     if formulation == "sparse":
         model = SparseLiftedModel(loop, p, x0=x0)
     else:
@@ -144,7 +145,7 @@ def build_design(settings: IlcSettings, search: tuple[Path, ...] = ()) -> Design
         tcfg.update(path=settings.trajectory__file)
     if settings.trajectory__peak_torque > 0:
         tcfg["peak_torque"] = settings.trajectory__peak_torque
-    plant_keys = {k: params[k] for k in ("I", "b", "tau", "T", "p") if k in params}
+    plant_keys: dict[str, Any] = {k: params[k] for k in ("I", "b", "tau", "T", "p") if k in params}
     try:
         traj = from_config(tcfg, plant=plant_keys)
     except TrajectoryConfigError as exc:
@@ -155,7 +156,7 @@ def build_design(settings: IlcSettings, search: tuple[Path, ...] = ()) -> Design
         raise SettingsError("trajectory.kind",
                             f"the desired trajectory has {y_desired.size} samples, the model p = {p}")
 
-    limits = Limits(lower=u_min, upper=u_max,
+    limits: Limits | None = Limits(lower=u_min, upper=u_max,
                     rate_lower=-settings.rate_limit if settings.rate_limit > 0 else None,
                     rate_upper=settings.rate_limit if settings.rate_limit > 0 else None,
                     step_bound=settings.step_bound if settings.step_bound > 0 else None)
@@ -163,7 +164,7 @@ def build_design(settings: IlcSettings, search: tuple[Path, ...] = ()) -> Design
         limits = None
     deletion = "every_other" if settings.deletion == "every_other" else "none"
     solver = settings.solver  # a name from the QP registry (settings validates it); auto chooses by problem
-    common = dict(deletion=deletion, limits=limits, dt=float(params["T"]))
+    common: dict[str, Any] = dict(deletion=deletion, limits=limits, dt=float(params["T"]))
     law: LearningLaw
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
@@ -189,9 +190,9 @@ def build_design(settings: IlcSettings, search: tuple[Path, ...] = ()) -> Design
             raise SettingsError("initial_command", f"paper: {exc}") from None
     notes += [str(w.message) for w in caught]
     h = hashlib.sha256()
-    if formulation == "sparse":  # no dense P: the loop's matrices, x(0), p and y* determine the lifting
+    if isinstance(model, SparseLiftedModel):  # no dense P: the loop's matrices, x(0), p and y* determine the lifting
         sysm = loop.system
-        parts = (sysm.A, sysm.B, sysm.C, sysm.D, x0, np.array([p, loop.ny, loop.nz]), y_desired)
+        parts: tuple[np.ndarray, ...] = (sysm.A, sysm.B, sysm.C, sysm.D, x0, np.array([p, loop.ny, loop.nz]), y_desired)
     else:
         parts = (model.P, model.Pz, y_desired)
     for part in parts:

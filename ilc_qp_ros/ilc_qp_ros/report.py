@@ -47,7 +47,7 @@ import sys
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterable, Sequence
+from typing import Any, Callable, Iterable, Sequence
 
 import numpy as np
 import yaml
@@ -193,7 +193,7 @@ def read_bag(bag: str | Path, *, torque_limits: tuple[float, float] | None = Non
     path = find_bag_file(bag)
     out = BagContents(path=path, complete=False)
     classes: dict[int, type | None] = {}
-    decoders = {
+    decoders: dict[str, Callable[[Any], Any]] = {
         c.TRIAL_RECORD_TOPIC: c.decode_trial_record,
         c.REFERENCE_TOPIC: c.decode_reference,
         c.DESIRED_TOPIC: c.decode_desired,
@@ -202,6 +202,7 @@ def read_bag(bag: str | Path, *, torque_limits: tuple[float, float] | None = Non
     loops: dict[str, _Loop] = {}
     diagnostics: list[Any] = []
     reader = BagReader(path)
+    decode: Callable[[Any], Any]
     for item in reader:
         topic, record = item.topic, item.message
         if topic == c.DIAGNOSTICS_TOPIC:
@@ -234,6 +235,7 @@ def read_bag(bag: str | Path, *, torque_limits: tuple[float, float] | None = Non
         if name == c.DIAGNOSTICS_TOPIC:
             diagnostics.append(decoded)
             continue
+        assert where is not None  # a loop topic: diagnostics went on above
         loop = loops.setdefault(where[0], _Loop())
         if name == c.TRIAL_RECORD_TOPIC:
             previous = loop.records.get(decoded.reference_index)
@@ -327,12 +329,12 @@ def _torque_limits(trials: Sequence[Trial], given: tuple[float, float] | None):
                 return (-hi, hi), "diagnostics"
         except ValueError:
             pass
-    known = [t for t in trials if t.saturated is not None]
-    hi = [float(t.applied[t.saturated & (t.applied > 0)].max()) for t in known if (t.saturated & (t.applied > 0)).any()]
-    lo = [float(t.applied[t.saturated & (t.applied < 0)].min()) for t in known if (t.saturated & (t.applied < 0)).any()]
-    if hi or lo:
-        upper = max(hi) if hi else -min(lo)
-        lower = min(lo) if lo else -max(hi)
+    known = [(t.applied, t.saturated) for t in trials if t.saturated is not None]
+    highs = [float(a[s & (a > 0)].max()) for a, s in known if (s & (a > 0)).any()]
+    lows = [float(a[s & (a < 0)].min()) for a, s in known if (s & (a < 0)).any()]
+    if highs or lows:
+        upper = max(highs) if highs else -min(lows)
+        lower = min(lows) if lows else -max(highs)
         return (lower, upper), "saturated samples"
     return None, None
 

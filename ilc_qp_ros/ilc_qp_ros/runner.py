@@ -30,7 +30,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field, replace
-from typing import Mapping, Sequence
+from typing import Any, Mapping, Sequence
 
 import numpy as np
 
@@ -71,7 +71,7 @@ def limit_specs(joint: str) -> dict[str, FieldSpec]:
             for name, spec in specs_of(JointLimits).items()}
 
 
-def limits_from_values(joint: str, values: Mapping[str, object]) -> JointLimits:
+def limits_from_values(joint: str, values: Mapping[str, Any]) -> JointLimits:
     """The limits of ``joint`` from declared parameter values (keys as :func:`limit_specs` names them)."""
     out = JointLimits(**{spec.field: values[name] for name, spec in limit_specs(joint).items()})
     if out.has_position_limits and not out.min_position < out.max_position:
@@ -127,7 +127,7 @@ class RunnerSettings:
                                         f"{len(self.home)} value(s)")
 
 
-def check_reference(r: np.ndarray, home: Sequence[float], T: float, joints: Sequence[str],
+def check_reference(r: np.ndarray, home: Sequence[float] | np.ndarray, T: float, joints: Sequence[str],
                     limits: Sequence[JointLimits]) -> str:
     """'' if the commands r(0..p-1) keep every joint's limits, else why not (joint, sample, value, limit).
 
@@ -162,8 +162,8 @@ def check_reference(r: np.ndarray, home: Sequence[float], T: float, joints: Sequ
     return ""
 
 
-def homing_motion(start: Sequence[float], home: Sequence[float], T: float, limits: Sequence[JointLimits],
-                  speed: float, min_duration: float = 0.0) -> np.ndarray:
+def homing_motion(start: Sequence[float] | np.ndarray, home: Sequence[float] | np.ndarray, T: float,
+                  limits: Sequence[JointLimits], speed: float, min_duration: float = 0.0) -> np.ndarray:
     """Position commands, one per sample period, from ``start`` to ``home``: ``(K, n)``, last row ``home``.
 
     A minimum-jerk motion, x(s) = a + (b - a)(10 s^3 - 15 s^4 + 6 s^5), s = t / D, whose

@@ -322,7 +322,8 @@ class Supervisor:
         share = self.limit_share(z, error)
         if not share >= LIMIT_SHARE:
             return "", "", share
-        lo, hi = self.limits  # limit_share is NaN without limits
+        assert self.limits is not None  # limit_share is NaN without limits
+        lo, hi = self.limits
         zz = np.asarray(z, dtype=float)
         tol = AT_LIMIT_RTOL * max(abs(lo), abs(hi))
         n_at = int(np.count_nonzero((zz >= hi - tol) | (zz <= lo + tol)))

@@ -347,9 +347,9 @@ def ns_to_stamp(ns: int) -> Time:
 def encode_joint_state(
     stamp_ns: int,
     names: Sequence[str],
-    position: np.ndarray,
-    velocity: np.ndarray,
-    effort: np.ndarray,
+    position: np.ndarray | Sequence[float],
+    velocity: np.ndarray | Sequence[float],
+    effort: np.ndarray | Sequence[float],
     frame_id: str = "",
 ) -> JointState:
     """One sample: position (rad), velocity (rad/s), effort = applied torque (N m)."""

@@ -13,6 +13,7 @@ key ``trajectory: {kind: ...}`` is the parameter ``trajectory.kind``).
 
 from __future__ import annotations
 
+import builtins
 import dataclasses
 import math
 from dataclasses import dataclass
@@ -41,7 +42,7 @@ class FieldSpec:
 
     name: str
     field: str
-    type: type
+    type: builtins.type[Any]
     default: Any
     description: str
     unit: str = ""
@@ -49,7 +50,7 @@ class FieldSpec:
     high: float | int | None = None
     choices: tuple[str, ...] = ()
     read_only: bool = True
-    item: type | None = None
+    item: builtins.type[Any] | None = None  # (``type`` is the field above in this scope)
 
     @property
     def text(self) -> str:
@@ -92,12 +93,14 @@ def check_value(spec: FieldSpec, value: Any, error: Callable[[str, str], Excepti
             raise error(spec.name, f"must be true or false, got {value!r}")
         return
     if spec.type is tuple:
+        item = spec.item
+        assert item is not None  # specs_of gives every array its element type
         if not isinstance(value, (tuple, list)):
-            raise error(spec.name, f"must be a list of {spec.item.__name__}, got {type(value).__name__} {value!r}")
+            raise error(spec.name, f"must be a list of {item.__name__}, got {type(value).__name__} {value!r}")
         for v in value:
-            if isinstance(v, bool) or not isinstance(v, spec.item):
-                raise error(spec.name, f"must be a list of {spec.item.__name__}, got {v!r} in {list(value)!r}")
-            if spec.item is float and not math.isfinite(v):
+            if isinstance(v, bool) or not isinstance(v, item):
+                raise error(spec.name, f"must be a list of {item.__name__}, got {v!r} in {list(value)!r}")
+            if item is float and not math.isfinite(v):
                 raise error(spec.name, f"must hold finite numbers, got {v!r}")
         return
     if isinstance(value, bool) or not isinstance(value, spec.type):

@@ -61,7 +61,7 @@ def descriptor(spec: FieldSpec):
     types = {float: ParameterType.PARAMETER_DOUBLE, int: ParameterType.PARAMETER_INTEGER,
              str: ParameterType.PARAMETER_STRING, bool: ParameterType.PARAMETER_BOOL}
     arrays = {str: ParameterType.PARAMETER_STRING_ARRAY, float: ParameterType.PARAMETER_DOUBLE_ARRAY}
-    kind = arrays[spec.item] if spec.type is tuple else types[spec.type]
+    kind = types[spec.type] if spec.item is None else arrays[spec.item]  # an item type: an array
     d = ParameterDescriptor(name=spec.name, type=kind, description=spec.text, read_only=spec.read_only)
     if spec.type is float and not math.isnan(spec.default):
         d.floating_point_range = [FloatingPointRange(

@@ -67,6 +67,7 @@ from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.duration import Duration
 from rclpy.node import Node
 from rclpy.parameter import Parameter
+from rclpy.timer import Timer
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
@@ -143,9 +144,9 @@ class SimPlantNode(Node):
         self._staged: PlantParams | None = None
         self._active: _Active | None = None
         self._seq = 0
-        self._last_start_wall: float | None = None
+        self._last_start_wall = 0.0  # monotonic time of the last trial's start (read once one ran)
         self._stamp_floor_ns = 0
-        self._timer = None
+        self._timer: Timer | None = None
         # Joint-state pacing: a token bucket holding at most one trial's samples (the contract's
         # reader depth), refilled at joint_states_rate.
         self._tokens = float(p + 1)

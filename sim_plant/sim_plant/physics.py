@@ -264,6 +264,7 @@ class _Interval:
         free_end = w + (u0 - w) * math.exp(-T / tau)
         #: how far the unclamped lag would end beyond the limit, N m (0 when it does not)
         self.excess = max(free_end - hi, lo - free_end, 0.0)
+        self.limit: float | None
         if free_end > hi:
             self.limit = hi
         elif free_end < lo:
@@ -280,8 +281,8 @@ class _Interval:
             self.u_end = self.limit
 
     def u(self, s: float) -> float:
-        if s >= self.t_clamp:
-            return self.limit  # type: ignore[return-value]
+        if s >= self.t_clamp and self.limit is not None:  # t_clamp is inf without a limit
+            return self.limit
         v = self.w + (self.u0 - self.w) * math.exp(-s / self.tau)
         return min(max(v, self.lo), self.hi)
 

@@ -145,7 +145,8 @@ class StreamingLoop:
             return
         j = list(msg.joint_names).index(name)
         start = stamp_to_ns(msg.header.stamp) or self._now_ns()
-        times, positions = [], []
+        times: list[int] = []
+        positions: list[float] = []
         for point in msg.points:
             t = start + stamp_to_ns(point.time_from_start)
             if len(point.positions) != len(msg.joint_names) or not np.isfinite(point.positions[j]) \

@@ -126,7 +126,7 @@ class IterativeLearner:
         """
         e = self.error(y_measured)
         if z_measured is None and self.nz > 0:
-            z = self.predict()[1]
+            z: np.ndarray | None = self.predict()[1]
         else:
             z = None if z_measured is None else check_vector(z_measured, self.p * self.nz, "z_measured")
         self.trials_seen += 1

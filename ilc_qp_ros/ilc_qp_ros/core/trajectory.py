@@ -387,7 +387,7 @@ def scaled(traj: DesiredTrajectory, factor: float) -> DesiredTrajectory:
     info = dict(traj.info)
     info["scale"] = float(info.get("scale", 1.0)) * factor
     return DesiredTrajectory(
-        T=traj.T, q=mul(traj.q), qd=mul(traj.qd), u=mul(traj.u), w=mul(traj.w),
+        T=traj.T, q=factor * traj.q, qd=mul(traj.qd), u=mul(traj.u), w=mul(traj.w),
         kind=traj.kind, model=traj.model, info=info,
     )
 

@@ -155,7 +155,10 @@ class LearningLaw(Protocol):
     closest reference whose predicted z meets the limits (Fig. 3), in the law's formulation.
     """
 
-    model: TrialModel
+    # read-only to the learner, so a law may hold a more specific model (a SparseLiftedModel)
+    @property
+    def model(self) -> TrialModel: ...
+
     deletion: Deletion
     limits: "Limits | None"
 

@@ -70,7 +70,7 @@ class ClosedLoop:
     nz: int
     z_names: tuple[str, ...]
     n_disturbances: int = 0
-    z_offsets: tuple[int, ...] | None = None
+    z_offsets: tuple[int, ...] = None  # type: ignore[assignment]  # None -> from D, in __post_init__
     disturbance_names: tuple[str, ...] = ()
     state_names: tuple[str, ...] = ()
     r0_to_x0: np.ndarray | None = field(default=None, repr=False)
@@ -299,7 +299,7 @@ def unity_feedback_loop(plant: StateSpace | Plant, controller: StateSpace, *,
     pl = as_plant(plant)
     if not isinstance(controller, StateSpace) or not controller.is_discrete:
         raise ModelError("unity_feedback_loop: controller must be a discrete StateSpace")
-    return filtered_feedback_loop(pl, controller, unity_filter(controller.dt, pl.ny),
+    return filtered_feedback_loop(pl, controller, unity_filter(same_dt(controller, what="unity_feedback_loop"), pl.ny),
                                   output_disturbance=output_disturbance,
                                   constrain_controller_output=constrain_controller_output,
                                   controller_output_names=controller_output_names,

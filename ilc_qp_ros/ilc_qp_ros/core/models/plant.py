@@ -39,7 +39,7 @@ class Plant:
     """
 
     system: StateSpace
-    ny: int | None = None
+    ny: int = None  # type: ignore[assignment]  # None -> every output, in __post_init__
     nd: int = 0
     z_names: tuple[str, ...] = ()
     state_names: tuple[str, ...] = ()

@@ -14,7 +14,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import scipy.signal
@@ -74,8 +74,8 @@ def sample_time(T: Any, name: str = "T") -> float:
 
 def same_dt(*systems: "StateSpace", what: str) -> float:
     """The common sample period of discrete ``systems`` (``what`` names the caller in errors)."""
-    dts = [s.dt for s in systems]
-    if any(d is None for d in dts):
+    dts = [s.dt for s in systems if s.dt is not None]
+    if len(dts) != len(systems):
         raise ModelError(f"{what}: every block must be discrete (dt set); use c2d_zoh on continuous models")
     d0 = dts[0]
     for d in dts[1:]:
@@ -115,8 +115,11 @@ class StateSpace:
     A: np.ndarray
     B: np.ndarray
     C: np.ndarray
-    D: np.ndarray | None = None
+    D: np.ndarray = None  # type: ignore[assignment]  # None -> zeros, in __post_init__
     dt: float | None = None
+
+    if TYPE_CHECKING:  # what the constructor takes: array-likes (scalars, lists), None for D
+        def __init__(self, A: Any, B: Any, C: Any, D: Any = None, dt: float | None = None) -> None: ...
 
     def __post_init__(self) -> None:
         A = as_matrix(self.A, "A")

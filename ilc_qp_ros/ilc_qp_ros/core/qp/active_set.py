@@ -181,10 +181,11 @@ class KKTSolver:
         if data.dense:
             self.dense = n <= DENSE_KKT_MAX
         else:  # a sparse matrix that is mostly full (the condensed QP handed over as sparse)
-            self.dense = n <= DENSE_KKT_MAX and data.H.nnz + data.A.nnz > 0.2 * (n * n + m * n)
+            nnz = sp.csc_matrix(data.H).nnz + sp.csc_matrix(data.A).nnz
+            self.dense = n <= DENSE_KKT_MAX and nnz > 0.2 * (n * n + m * n)
         if self.dense:
-            self._H = np.asarray(data.H if data.dense else data.H.toarray(), dtype=float)
-            self._A = np.asarray(data.A if data.dense else data.A.toarray(), dtype=float)
+            self._H = np.asarray(data.H if data.dense else sp.csc_matrix(data.H).toarray(), dtype=float)
+            self._A = np.asarray(data.A if data.dense else sp.csc_matrix(data.A).toarray(), dtype=float)
         else:
             self._Hs = sp.csc_matrix(data.H)
             self._As = sp.csr_matrix(data.A)

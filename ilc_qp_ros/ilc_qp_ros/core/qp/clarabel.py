@@ -77,7 +77,7 @@ class ClarabelSolver:
         self._data = data
         self._Hu = sp.triu(data.H, format="csc")
         self._Hu.sort_indices()
-        self._Acsr = data.A.tocsr()
+        self._Acsr = sp.csr_matrix(data.A)  # sparse: checked without dense=True
         self._l, self._u = lv, uv
         t0 = time.perf_counter()
         self._build(lv, uv)
