@@ -441,7 +441,8 @@ class IlcNode(Node):
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``ilc_node``."""
     # One executor thread; the solve runs on the node's own solver thread. rclpy's
-    # MultiThreadedExecutor added tens of ms to the loop's latency (bench/results.json).
+    # MultiThreadedExecutor made the loop's latency much longer (README, "Speed: solvers,
+    # formulations, benchmark"; bench/results.json).
     return run_node(lambda context: IlcNode(context=context), prog="ilc_node",
                     summary="Iterative learning control: one QP per trial, next reference published.",
                     options=((s.name, s.default, s.text) for s in IlcSettings.specs().values()),

@@ -182,8 +182,8 @@ def _one_blas_thread() -> AbstractContextManager[Any]:
     """A context in which BLAS/LAPACK run on one thread, for the matrix exponentials below.
 
     They are 3x3 and 4x4 (one per clamp instant and intersample point, so up to thousands
-    per trial): OpenBLAS's threads only add overhead to them, which reaches milliseconds per
-    call when the cores are busy; on one thread scipy's expm takes ~20-30 us.
+    per trial): OpenBLAS's threads only add overhead to them, most when the cores are busy
+    (README, "Dependencies").
     """
     return _blas().limit(limits=1, user_api="blas")
 

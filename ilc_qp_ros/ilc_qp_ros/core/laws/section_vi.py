@@ -97,8 +97,8 @@ class SequentialLaw(CondensedLaw):
         stable systems, both laws; the fast step kept in 55 % and 46 % of the trials),
         and where the fast step is safe it learns as fast (this project's reference
         scenario: kept every trial, the same numbers as the current-sample reading).
-        Cost at p = 100: 2-7 ms per update (at most two passes), against 0.5 ms for
-        ``one_qp``.
+        At most two passes per update; its cost against ``one_qp``: README, "Choices made,
+        and why".
         Checking each one-variable step of the fast pass against the later samples'
         limits instead, falling back to the cautious value when it fails, gives the
         cautious step exactly: the fast value t_k clipped to the interval of sample k+1,

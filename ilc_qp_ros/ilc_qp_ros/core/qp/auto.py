@@ -18,9 +18,9 @@ from .registry import make_solver, register_solver
 
 __all__ = ["AutoSolver", "AUTO_DENSE_MAX_N"]
 
-#: DAQP (dense active set) up to this many variables of a dense problem, PDAS above: on the
-#: condensed reference QP DAQP is the faster up to p = 1000; above ~2000 the condensed
-#: problem itself is the wrong choice (use the sparse formulation).
+#: DAQP (dense active set) up to this many variables of a dense problem, PDAS above; beyond
+#: it the condensed problem itself is the wrong choice (use the sparse formulation). The
+#: measurements behind it: bench/results.json (README, "Speed: solvers, formulations, benchmark").
 AUTO_DENSE_MAX_N = 2000
 
 
