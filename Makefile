@@ -1,7 +1,7 @@
 # ilc_qp_ros: one command for the main job, one for the tests. Each sets itself up.
 #   make demo [SCENARIO=feasible|feasible-unconstrained|infeasible|contraction|isometry|streaming] [DEMO_OUT=dir]
 #             [PLANT_PARAMS=plant.yaml] [ILC_PARAMS=ilc.yaml]   (params files; default: the scenario's)
-#   make test
+#   make test    (ruff check . and mypy (mypy.ini: the three packages) first, then pytest)
 #   make paper   (Figs. 2-4 of the paper through the ROS nodes)
 #   make bench   (solver benchmarks -> bench/results.json)
 #   make soak    (10,000 trials at full speed with a recorder: stalls, memory, time per trial)
@@ -37,6 +37,8 @@ $(VENV)/.pkgs: $(VENV)/.deps $(PKG_SOURCES)
 venv: $(VENV)/.pkgs
 
 test: $(VENV)/.pkgs
+	$(VENV)/bin/ruff check .
+	$(VENV)/bin/mypy --config-file mypy.ini
 	$(RUN) $(VENV)/bin/python -m pytest tests
 
 demo: $(VENV)/.pkgs
