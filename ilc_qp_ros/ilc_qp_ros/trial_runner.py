@@ -392,6 +392,9 @@ class TrialRunner(Node):
                   "homing_s": repr(self.homing_s), "settle_s": repr(self.settle_s),
                   "peak_effort": repr(peak_effort), "effort_over_limit": ",".join(over),
                   "position_outside_limits": ",".join(outside),
+                  # which commands were late (the first 20 sample indices): a late one is named even when
+                  # a busy machine made earlier ones late too
+                  "late_samples": ",".join(str(k) for k in late[:20]),
                   **{k: (repr(v) if isinstance(v, float) else v) for k, v in timing.items()}}
         if why:
             self.records_refused += 1

@@ -322,11 +322,13 @@ class SimPlantNode(Node):
             self._plant.params = self._staged
             self._staged = None
         P = self._plant.params
+        # the clock read at the same instant as wall0, before the simulation: sample k is due at
+        # wall0 + k T / r and stamped stamp0 + k T / r, so no stamp runs ahead of its publication
         wall0 = time.monotonic()
+        stamp0 = max(self.get_clock().now().nanoseconds, self._stamp_floor_ns)
         self._last_start_wall = wall0
         result = self._plant.run_trial(r)
         self._last_valid = (idx, r)
-        stamp0 = max(self.get_clock().now().nanoseconds, self._stamp_floor_ns)
         active = _Active(result, idx, self._seq, stamp0, wall0)
         self._seq += 1
         log = self.get_logger().debug if repeat else self.get_logger().info

@@ -194,7 +194,9 @@ def test_real_time_factor_paces_the_samples(ros_context, executor):
     connected(peer, executor)
     sent = time.monotonic()
     peer.send(0, rise(P_TEST))
-    spin(executor, lambda: bool(peer.records), "paced trial")
+    # the record follows the trial's last joint state, but on another topic: the executor may take
+    # the record first, so wait for both
+    spin(executor, lambda: bool(peer.records) and len(peer.joints) >= P_TEST + 1, "paced trial")
     # the last sample is due p T / rtf after the trial start, which follows the send
     assert peer.record_wall[0] - sent >= P_TEST * 0.01 / rtf
     assert len(peer.joints) == P_TEST + 1

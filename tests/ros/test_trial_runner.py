@@ -376,7 +376,8 @@ def test_a_command_sent_past_its_deadline_withholds_the_record_in_real_time(ros_
         ex.shutdown()
     _, level, message, values = spy.named(TRIAL_STATUS)[0]
     assert not spy.records and values["record"] == "refused" and level == 1
-    assert "published after their deadline" in message and "r(11)" in message, message
+    # r(11) is late (the held joint state); on a busy machine others may be late too, and come first
+    assert "published after their deadline" in message and "11" in values["late_samples"].split(","), message
     assert int(values["late_commands"]) >= 1 and float(values["joint_state_delay_max_ms"]) >= 0.7 * Tl * 1e3
 
 
