@@ -41,7 +41,8 @@ sys.path.insert(0, str(HERE))
 for _pkg in ("ilc_qp_ros", "sim_plant", "ilc_qp_ros_msgs_py"):
     sys.path.insert(0, str(ROOT / _pkg))
 
-PARTS = ("input checks", "error and bounds", "QP data", "solve", "acceptance check", "safety check", "copies and the rest")
+PARTS = ("input checks", "error and bounds", "QP data", "solve", "acceptance check", "safety check",
+         "copies and the rest")
 
 
 class Timer:
@@ -92,15 +93,17 @@ def trials(p: int = 100):
 
 def measure(repeats: int = 40, p: int = 100) -> dict:
     import run as bench_run
+
     from ilc_qp_ros.core.laws import condensed, constraints, quadratic, safety
-    from ilc_qp_ros.core.qp import active_set, daqp, interface as qpi
+    from ilc_qp_ros.core.qp import active_set, daqp
+    from ilc_qp_ros.core.qp import interface as qpi
 
     E, Z = trials(p)
     # the update as the benchmark measures it, no wrappers
     plain = []
     for _ in range(repeats):
         case = bench_run.Condensed("auto", p)
-        for e, z in zip(E, Z):
+        for e, z in zip(E, Z, strict=True):
             t0 = time.perf_counter()
             case.law.update(e, z)
             plain.append(time.perf_counter() - t0)
@@ -133,7 +136,7 @@ def measure(repeats: int = 40, p: int = 100) -> dict:
             case = bench_run.Condensed("auto", p)
             prim = case.law._solver._primary
             prim._model = _ModelProxy(prim._model, timer)
-            for e, z in zip(E, Z):
+            for e, z in zip(E, Z, strict=True):
                 before = dict(timer.total)
                 t0 = time.perf_counter()
                 case.law.update(e, z)
@@ -148,9 +151,9 @@ def measure(repeats: int = 40, p: int = 100) -> dict:
     # the split of a typical update: the update of median total (wrapped) time, and each
     # part's median over all updates; the mean includes the rare slow ones (a refinement)
     typical = int(np.argsort(np.array(wrapped))[len(wrapped) // 2])
-    per = dict(zip(PARTS, (float(v) for v in parts[typical])))
-    per_median = dict(zip(PARTS, (float(v) for v in np.median(parts, axis=0))))
-    per_mean = dict(zip(PARTS, (float(v) for v in np.mean(parts, axis=0))))
+    per = dict(zip(PARTS, (float(v) for v in parts[typical]), strict=True))
+    per_median = dict(zip(PARTS, (float(v) for v in np.median(parts, axis=0)), strict=True))
+    per_mean = dict(zip(PARTS, (float(v) for v in np.mean(parts, axis=0)), strict=True))
     wrapped_us = float(np.mean(wrapped)) * 1e6
     return {"backend": "profile(auto)", "formulation": "condensed", "p": p, "repeats": repeats,
             "updates": n_updates, "median_ms": float(np.median(plain_ms)), "p90_ms": float(np.percentile(plain_ms, 90)),

@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Benchmark of the constrained-ILC update at p = 100 ... 100,000 (`make bench`).
 
-Scenario (the paper's Section VII): the reference loop at the same
+Scenario (the paper's Section VII, sim_plant's defaults): the reference loop at the same
 sample time T = 0.01 s over a longer time (p samples = p/100 s). Desired trajectory: the
 Section VII optimal rotation (1 s, 100 samples, rides the 115 N m limit for ~38 % of the
 time) played forward and back alternately, p/100 times -- at p = 100 it is the paper's.
@@ -35,7 +35,6 @@ the README's tables from it.
 from __future__ import annotations
 
 import argparse
-import functools
 import importlib.util
 import json
 import os
@@ -75,8 +74,8 @@ CASES = [
     ("clarabel", "condensed", 1000, "condensed: dense p x p H and Pz (O(p^2) memory, O(p^3) set-up)"),
     ("auto", "condensed", 1000, "condensed: dense p x p H and Pz (O(p^2) memory, O(p^3) set-up)"),
     ("osqp-default", "condensed", 1000, "baseline: condensed, dense p x p matrices"),
-    ("cvxpy-default", "condensed", 1000, "baseline: condensed, dense p x p matrices; cvxpy's canonicalisation of a dense "
-                                         "p x p quadratic form is itself O(p^2) memory and slow"),
+    ("cvxpy-default", "condensed", 1000, "baseline: condensed, dense p x p matrices; cvxpy's canonicalisation "
+                                         "of a dense p x p quadratic form is itself O(p^2) memory and slow"),
     ("pdas", "sparse", 100_000, ""),
     ("clarabel", "sparse", 100_000, ""),
     ("osqp", "sparse", 10_000, "OSQP on the sparse QP stops at its iteration limit at every p measured (no accurate "
@@ -171,6 +170,7 @@ class OSQPDefault:
     def __init__(self, backend: str, p: int):
         import osqp
         import scipy.sparse as sp
+
         from ilc_qp_ros.core.deletion import Deletion
         from ilc_qp_ros.core.lifting import lift
         from ilc_qp_ros.core.models import reference_loop
@@ -215,6 +215,7 @@ class CvxpyDefault:
 
     def __init__(self, backend: str, p: int):
         import cvxpy as cp
+
         from ilc_qp_ros.core.deletion import Deletion
         from ilc_qp_ros.core.lifting import lift
         from ilc_qp_ros.core.models import reference_loop
@@ -265,8 +266,8 @@ class Sparse:
     """SparseQuadraticCostILC (core/laws) with a backend."""
 
     def __init__(self, backend: str, p: int):
-        from ilc_qp_ros.core.models import reference_loop
         from ilc_qp_ros.core.laws import SparseQuadraticCostILC
+        from ilc_qp_ros.core.models import reference_loop
 
         self.q = SparseQuadraticCostILC(reference_loop(), p, s=S_GAIN, deletion="every_other", limits=limits(),
                                        solver=backend)
@@ -305,6 +306,7 @@ class Forward:
         self.d = relative_degree(self.loop.y_system)
         self.offs = tuple(self.loop.z_offsets)
         self.N = max((p + self.d,) + tuple(p + o for o in self.offs))
+        self._free = self._outputs(None)
 
     def _outputs(self, dr: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
         w = np.zeros((self.N, self.m + self.loop.n_disturbances))
@@ -315,10 +317,9 @@ class Forward:
         z = np.stack([yall[o:o + p, ny + i] for i, o in enumerate(self.offs)], axis=1)
         return yall[d:d + p, :ny].reshape(-1), z.reshape(-1)
 
-    @functools.cache
     def free_response(self) -> tuple[np.ndarray, np.ndarray]:
         """(y_free, z_free): the outputs with r = 0."""
-        return self._outputs(None)
+        return self._free
 
     def response(self, dr: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(P dr, Pz dr): the outputs' changes."""
@@ -558,11 +559,14 @@ def table(rows: list[dict]) -> str:
     lines = [head, "-" * len(head)]
     for r in rows:
         if r.get("skipped_reason") and r.get("median_ms") is None:
-            lines.append(f"{r['p']:>7} {r['formulation']:<10} {r['backend']:<20} {'skipped':>10}  {r['skipped_reason'][:90]}")
+            lines.append(f"{r['p']:>7} {r['formulation']:<10} {r['backend']:<20} {'skipped':>10}  "
+                         f"{r['skipped_reason'][:90]}")
             continue
-        name = r["backend"] + (f"({r['chosen']})" if r.get("chosen") and r["backend"] in ("auto", "cvxpy-default") else "")
+        chosen = r.get("chosen") and r["backend"] in ("auto", "cvxpy-default")
+        name = r["backend"] + (f"({r['chosen']})" if chosen else "")
         lines.append(f"{r['p']:>7} {r['formulation']:<10} {name:<20} {fmt(r.get('median_ms'), '10.3f')} "
-                     f"{fmt(r.get('p90_ms'), '10.3f')} {fmt(r.get('setup_ms'), '10.1f')} {fmt(r.get('peak_mb'), '8.0f')} "
+                     f"{fmt(r.get('p90_ms'), '10.3f')} {fmt(r.get('setup_ms'), '10.1f')} "
+                     f"{fmt(r.get('peak_mb'), '8.0f')} "
                      f"{fmt(r.get('kkt_residual'), '8.1e')} {fmt(r.get('max_violation'), '8.1e')} "
                      f"{fmt(r.get('step_err'), '8.1e')}  {r.get('status', '')[:60]}")
     return "\n".join(lines)
@@ -634,7 +638,8 @@ def _drive(args: argparse.Namespace, children: Children) -> int:
         st["load_average"] = {"before": load0, "after": load_average()}
         rows.append(st)
         print(f"pdas stress: {st.get('trials')} cold trials, {st.get('fallbacks')} fallbacks, "
-              f"{st.get('kkt_failures')} KKT failures, globalised {st.get('globalised')}; {st.get('status')}", flush=True)
+              f"{st.get('kkt_failures')} KKT failures, globalised {st.get('globalised')}; {st.get('status')}",
+              flush=True)
     if not args.no_latency:
         rows.extend(loop_latency(children))
     add_ratios(rows)

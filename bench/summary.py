@@ -136,9 +136,9 @@ def main(argv: list[str] | None = None) -> int:
     mach = rows[0].get("machine", {}) if rows else {}
     loads = [v for r in rows for k in ("before", "after") for v in [(r.get("load_average") or {}).get(k)] if v]
     one_min = [v[0] for v in loads]
+    versions = ", ".join(f"{k} {v}" for k, v in (mach.get("versions") or {}).items())
     print(f"Machine: {mach.get('cpu')}, {mach.get('cores')} cores, Python {mach.get('python')}, "
-          f"numpy BLAS {mach.get('numpy_blas')}; " + ", ".join(f"{k} {v}" for k, v in (mach.get('versions') or {}).items())
-          + ".")
+          f"numpy BLAS {mach.get('numpy_blas')}; {versions}.")
     if one_min:
         print(f"Load average (1 min) during the run: {min(one_min):.1f}-{max(one_min):.1f} "
               f"(start {mach.get('load_average_start')}, end {mach.get('load_average_end')}; 1, 5, 15 min); "

@@ -38,7 +38,7 @@ DEFAULT_S = (1e-4, 1e-5, 3e-6, 1e-6, 3e-7, 1e-7, 1e-8)
 
 
 def scenario(name: str, **changes) -> IlcSettings:
-    doc = yaml.safe_load((REPO / "ilc_qp_ros" / "config" / f"{name}.yaml").read_text())["ilc"]["ros__parameters"]
+    doc = yaml.safe_load((REPO / "ilc_qp_ros" / "config" / f"{name}.yaml").read_text())["/**/ilc"]["ros__parameters"]
     return IlcSettings.from_mapping({**doc, **changes})
 
 

@@ -11,7 +11,7 @@ from glob import glob
 from setuptools import find_packages, setup
 
 PACKAGE = "ilc_qp_ros"
-EXECUTABLES = ["ilc_node", "trial_recorder", "ilc_report"]
+EXECUTABLES = ["ilc_node", "trial_recorder", "trial_runner", "ilc_report"]
 
 setup(
     name=PACKAGE,
@@ -27,13 +27,15 @@ setup(
     zip_safe=False,
     maintainer="ilc_qp_ros maintainers",
     maintainer_email="maintainers@ilc-qp-ros.invalid",
-    description="Iterative learning control that respects actuator limits by solving a quadratic program between trials (Longman, Mombaur, Panomruttanarug).",
+    description="Iterative learning control that respects actuator limits by solving a quadratic program "
+                "between trials (Longman, Mombaur, Panomruttanarug).",
     license="Apache-2.0",
     python_requires=">=3.11",
     entry_points={
         "console_scripts": [
             "ilc_node = ilc_qp_ros.node:main",
             "trial_recorder = ilc_qp_ros.recorder:main",
+            "trial_runner = ilc_qp_ros.trial_runner:main",
             "ilc_report = ilc_qp_ros.report:main"
         ],
     },

@@ -10,6 +10,13 @@ as ``ros2 run PKG EXE --ros-args --params-file FILE`` would (the executables und
 stops everything cleanly after the last trial and turns the bag into a report:
 ``bags/<scenario>/<scenario>.mcap`` and ``bags/<scenario>/report/``.
 
+``SCENARIO=streaming`` runs the feasible scenario on a streaming robot instead: the plant in
+``mode: streaming`` (``sim_plant/config/streaming.yaml``: per-sample commands, state kept,
+simulated time on ``/clock`` in lockstep), ``trial_runner`` between it and the ILC (homing,
+limit checks, records from ``joint_states``), every node but the recorder on the simulated
+time (``use_sim_time`` in their parameter files). It also prints what the plant's streaming
+status and the runner's per-trial statuses said (clamped periods, records not published).
+
 Parameter files: the scenario's (``ilc_qp_ros/config/<scenario>.yaml`` and sim_plant's
 ``default.yaml``) unless ``--ilc-params`` / ``--plant-params`` name others (either, both or
 neither); the outputs are named after the scenario all the same. Both files are checked
@@ -38,7 +45,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from procs import Children, guarded, ros_defaults  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
-SCENARIOS = ("feasible", "feasible-unconstrained", "infeasible", "contraction", "isometry")
+SCENARIOS = ("feasible", "feasible-unconstrained", "infeasible", "contraction", "isometry", "streaming")
 
 ros_defaults()
 
@@ -67,7 +74,7 @@ class ParamsFileError(Exception):
 
 
 def node_parameters(path: str, node: str, what: str) -> dict:
-    """The ``ros__parameters`` a params file gives node ``node`` (entries ``/**``, then ``node``, merged).
+    """The ``ros__parameters`` a params file gives node ``node`` (entries ``/**``, ``/**/node``, then ``node``, merged).
 
     Raises ParamsFileError naming the file (and the key) when the file is missing, is not
     YAML, is not in the params-file form ``<node>: {ros__parameters: {...}}``, or gives the
@@ -87,7 +94,7 @@ def node_parameters(path: str, node: str, what: str) -> dict:
                               f"got {type(doc).__name__ if not isinstance(doc, dict) else 'an empty mapping'}")
     values: dict = {}
     found = False
-    for key in ("/**", node, f"/{node}"):
+    for key in ("/**", f"/**/{node}", node, f"/{node}"):
         if key not in doc:
             continue
         body = doc[key]
@@ -100,15 +107,19 @@ def node_parameters(path: str, node: str, what: str) -> dict:
         raise ParamsFileError(f"{what} parameter file {path}: no 'ros__parameters' for node '{node}' "
                               f"(top-level keys: {', '.join(map(str, doc))}); ROS would start the node "
                               "with its defaults")
-    return values
+    from ilc_qp_ros_msgs_py.fields import flatten, is_ros_own_parameter
+
+    # rclpy's own parameters (use_sim_time, ...) are the node's business, not its settings'
+    own = {k.split(".")[0] for k in flatten(values) if is_ros_own_parameter(k)}
+    return {k: v for k, v in values.items() if k not in own}
 
 
 def check_params_files(ilc_yaml: str, plant_yaml: str) -> tuple[int, str]:
     """Check both parameter files as the nodes would; returns (the plant's samples per trial p + 1,
     the ILC's model_file)."""
-    from ilc_qp_ros_msgs_py import ILC_NODE_NAME, PLANT_NODE_NAME
     from ilc_qp_ros.design import build_design
     from ilc_qp_ros.settings import IlcSettings, SettingsError
+    from ilc_qp_ros_msgs_py import ILC_NODE_NAME, PLANT_NODE_NAME
     from sim_plant.params import ParameterError, PlantParams
 
     plant_values = node_parameters(plant_yaml, PLANT_NODE_NAME, "plant")
@@ -136,7 +147,8 @@ def params_files(scenario: str, plant_params: str | None, ilc_params: str | None
     (``check_params_files``; raises ParamsFileError). Prints a note when only the plant file is
     given and the ILC's model is still the reference scenario's."""
     ilc_yaml = str(Path(ilc_params).resolve()) if ilc_params else config("ilc_qp_ros", f"{scenario}.yaml")
-    plant_yaml = str(Path(plant_params).resolve()) if plant_params else config("sim_plant", "default.yaml")
+    plant_yaml = (str(Path(plant_params).resolve()) if plant_params
+                  else config("sim_plant", "streaming.yaml" if scenario == "streaming" else "default.yaml"))
     samples, model_file = check_params_files(ilc_yaml, plant_yaml)
     if plant_params and not model_file:
         print(f"note: the ILC's model_file is '' (the reference scenario's model), the plant runs {plant_yaml}; "
@@ -161,12 +173,17 @@ class Monitor:
         self.node = rclpy.create_node("demo_monitor", context=context)
         self.rows: dict[int, object] = {}
         self.stopped_message = ""
+        self.statuses: dict[str, list[dict[str, str]]] = {}  # the other statuses' values, by name
         self.node.create_subscription(DiagnosticArray, DIAGNOSTICS_TOPIC, self._on_diag,
                                       diagnostics_qos(SUBSCRIBER_DEPTH))
 
     def _on_diag(self, msg) -> None:
-        from ilc_qp_ros_msgs_py import ContractError, decode_diagnostics
+        from ilc_qp_ros_msgs_py import DIAGNOSTIC_NAME, ContractError, decode_diagnostics
 
+        for status in msg.status:
+            if status.name != DIAGNOSTIC_NAME:
+                self.statuses.setdefault(status.name, []).append(
+                    {"message": status.message, **{kv.key: kv.value for kv in status.values}})
         try:
             d = decode_diagnostics(msg)
         except ContractError:
@@ -174,9 +191,12 @@ class Monitor:
         if d.trial in self.rows:
             return
         self.rows[d.trial] = d
+        # a robot's record carries no demanded torque (NaN) and no saturation flags (-1): unknown
+        sat = "-" if d.saturated_samples < 0 else d.saturated_samples
+        demand = "-" if d.max_abs_torque_demand != d.max_abs_torque_demand else f"{d.max_abs_torque_demand:.2f}"
         print(
             f"{d.trial:>5} {d.rms_error:>14.3e} {d.rms_error_all:>14.3e} {d.max_abs_torque:>11.2f} "
-            f"{d.max_abs_torque_demand:>10.2f} {d.saturated_samples:>4} {d.qp_status:>14} {d.qp_solve_ms:>7.2f}",
+            f"{demand:>10} {sat:>4} {d.qp_status:>14} {d.qp_solve_ms:>7.2f}",
             flush=True,
         )
         if d.extra.get("learning") == "stopped":
@@ -200,16 +220,16 @@ def count_bag(bag: Path) -> dict[str, int]:
 
 def valid_counts(bag: Path) -> dict[str, int]:
     """Messages per topic that follow the topic contract (a flood's garbage, recorded too, not counted)."""
-    import ilc_qp_ros_msgs_py as c
     from diagnostic_msgs.msg import DiagnosticArray
     from rclpy.serialization import deserialize_message
     from sensor_msgs.msg import JointState
     from std_msgs.msg import Float64MultiArray
 
+    import ilc_qp_ros_msgs_py as c
     from ilc_qp_ros.bag.reader import BagReader
 
-    decoders = {c.TRIAL_RECORD_TOPIC: (Float64MultiArray, c.decode_trial_record),
-                c.JOINT_STATES_TOPIC: (JointState, c.decode_joint_state),
+    decoders = {c.qualified(c.TRIAL_RECORD_TOPIC): (Float64MultiArray, c.decode_trial_record),
+                c.qualified(c.JOINT_STATES_TOPIC): (JointState, c.decode_joint_state),
                 c.DIAGNOSTICS_TOPIC: (DiagnosticArray, c.decode_diagnostics)}
     out: dict[str, int] = {}
     for item in BagReader(bag):
@@ -235,13 +255,34 @@ def check_bag(bag: Path, trials: int, samples: int) -> list[str]:
 
     counts = valid_counts(bag)
     problems = []
-    if counts.get(c.TRIAL_RECORD_TOPIC, 0) < trials:
-        problems.append(f"{counts.get(c.TRIAL_RECORD_TOPIC, 0)} trial records, expected {trials}")
-    if counts.get(c.JOINT_STATES_TOPIC, 0) < trials * samples:
-        problems.append(f"{counts.get(c.JOINT_STATES_TOPIC, 0)} joint states, expected {trials} x {samples}")
+    if counts.get(c.qualified(c.TRIAL_RECORD_TOPIC), 0) < trials:
+        problems.append(f"{counts.get(c.qualified(c.TRIAL_RECORD_TOPIC), 0)} trial records, expected {trials}")
+    if counts.get(c.qualified(c.JOINT_STATES_TOPIC), 0) < trials * samples:
+        problems.append(f"{counts.get(c.qualified(c.JOINT_STATES_TOPIC), 0)} joint states, "
+                        f"expected {trials} x {samples}")
     if counts.get(c.DIAGNOSTICS_TOPIC, 0) < trials:
         problems.append(f"{counts.get(c.DIAGNOSTICS_TOPIC, 0)} learning diagnostics, expected {trials}")
     return problems
+
+
+def report_streaming(statuses: dict[str, list[dict[str, str]]]) -> int:
+    """Print what the streaming plant and the runner reported; 1 if the runner published no record."""
+    plant = statuses.get("sim_plant: streaming", [])
+    if plant:
+        last = plant[-1]
+        print(f"plant: {last['cycles']} sample periods streamed, {last['saturated_cycles']} with the actuator "
+              f"clamped (max_excess {float(last['max_excess']):.3g} N m), "
+              f"{last['lockstep_timeouts']} lockstep timeout(s)")
+    trials = statuses.get("trial_runner: trial", [])
+    refused = [t for t in trials if t.get("record") == "refused"]
+    if trials:
+        jitter = max(float(t.get("period_jitter_max_ms", "nan")) for t in trials)
+        lead = min(float(t.get("lead_min_ms", "nan")) for t in trials)
+        print(f"runner: {len(trials) - len(refused)} record(s) published, {len(refused)} not published; commands "
+              f"at least {lead:.3f} ms ahead of their cycle, period jitter at most {jitter:.3f} ms (simulated time)")
+    for t in refused:
+        print(f"runner: {t['message']}")
+    return 0 if trials and len(refused) < len(trials) else 1
 
 
 def run(scenario: str, trials: int, timeout_s: float, out_root: Path, plant_params: str | None,
@@ -250,7 +291,7 @@ def run(scenario: str, trials: int, timeout_s: float, out_root: Path, plant_para
 
     import rclpy
 
-    from ilc_qp_ros_msgs_py import JOINT_STATES_TOPIC
+    from ilc_qp_ros_msgs_py import JOINT_STATES_TOPIC, qualified
 
     try:
         ilc_yaml, plant_yaml, samples = params_files(scenario, plant_params, ilc_params)
@@ -263,14 +304,20 @@ def run(scenario: str, trials: int, timeout_s: float, out_root: Path, plant_para
     out.mkdir(parents=True)
     logs = out / "logs"
     logs.mkdir()
+    streaming = scenario == "streaming"
     commands = {
         "trial_recorder": executable("ilc_qp_ros", "trial_recorder") + ["--output", str(out)],
+        # trial mode: the first trial waits for the recorder on joint_states; streaming: the robot runs
+        # all along, and the ILC's first reference waits for the recorder on /diagnostics
         "sim_plant_node": executable("sim_plant", "sim_plant_node")
-        + ["--ros-args", "--params-file", plant_yaml, "-p", "wait_for_observers:=1"],
-        "ilc_node": executable("ilc_qp_ros", "ilc_node")
-        + ["--ros-args", "--params-file", ilc_yaml, "-p", f"max_trials:={trials}", "-p", "wait_for_observers:=2",
-           "-p", "start_delay:=0.0"] + extra_ilc_args,
+        + ["--ros-args", "--params-file", plant_yaml] + ([] if streaming else ["-p", "wait_for_observers:=1"]),
     }
+    if streaming:
+        commands["trial_runner"] = executable("ilc_qp_ros", "trial_runner") + [
+            "--ros-args", "--params-file", config("ilc_qp_ros", "trial_runner.yaml")]
+    commands["ilc_node"] = executable("ilc_qp_ros", "ilc_node") + [
+        "--ros-args", "--params-file", ilc_yaml, "-p", f"max_trials:={trials}", "-p", "wait_for_observers:=2",
+        "-p", "start_delay:=0.0"] + extra_ilc_args
     print(f"scenario {scenario}: {trials} trials; ROS_DOMAIN_ID={os.environ['ROS_DOMAIN_ID']}, "
           f"discovery {os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE']}")
     print(f"  ILC parameters   {ilc_yaml}\n  plant parameters {plant_yaml}\n  logs             {logs}/")
@@ -296,9 +343,12 @@ def run(scenario: str, trials: int, timeout_s: float, out_root: Path, plant_para
                     status = 1
                     break
             # the recorder has the last trial's messages once the monitor has (both subscribe alike);
-            # a moment for the joint states of the last trial, which precede its record
+            # a moment for the joint states of the last trial, which precede its record, and (streaming)
+            # for the runner's last per-trial status, which a busy machine may deliver after the ILC's
             end = time.monotonic() + 0.5
-            while time.monotonic() < end:
+            late = time.monotonic() + 5.0
+            while time.monotonic() < end or (streaming and time.monotonic() < late
+                                              and len(monitor.statuses.get("trial_runner: trial", [])) < trials):
                 ex.spin_once(timeout_sec=0.05)
         finally:
             codes = children.stop_all()
@@ -310,22 +360,27 @@ def run(scenario: str, trials: int, timeout_s: float, out_root: Path, plant_para
             status = 1
     if monitor.stopped_message:
         print(f"ILC: {monitor.stopped_message}")
+    if streaming:
+        status = max(status, report_streaming(monitor.statuses))
     bag = out / f"{scenario}.mcap"
     if not bag.is_file():
         print(f"error: no bag at {bag}")
         return 1
     problems = check_bag(bag, trials, samples)
     counts, valid = count_bag(bag), valid_counts(bag)
-    garbage = sum(counts.get(t, 0) - n for t, n in valid.items() if t != "other_statuses") - valid.get("other_statuses", 0)
-    print(f"bag: {valid.get(JOINT_STATES_TOPIC, 0)} joint states, "
-          + ", ".join(f"{valid.get(t, n)} on {t}" for t, n in sorted(counts.items()) if t != JOINT_STATES_TOPIC)
+    js = qualified(JOINT_STATES_TOPIC)
+    garbage = (sum(counts.get(t, 0) - n for t, n in valid.items() if t != "other_statuses")
+               - valid.get("other_statuses", 0))
+    print(f"bag: {valid.get(js, 0)} joint states, "
+          + ", ".join(f"{valid.get(t, n)} on {t}" for t, n in sorted(counts.items()) if t != js)
           + (f" (and {valid['other_statuses']} other statuses)" if valid.get("other_statuses") else "")
           + (f"; and {garbage} messages that do not follow the topic contract" if garbage else ""))
     for p in problems:
         print(f"error: the bag is incomplete: {p}")
         status = 1
     with Children() as children:
-        report = children.run("ilc_report", executable("ilc_qp_ros", "ilc_report") + [str(bag), "--out", str(out / "report")])
+        report = children.run("ilc_report",
+                              executable("ilc_qp_ros", "ilc_report") + [str(bag), "--out", str(out / "report")])
     if report.returncode != 0:
         print("error: ilc_report failed")
         return 1

@@ -24,8 +24,15 @@ from typing import Any
 
 import numpy as np
 
-from .core.laws import (ContractionMappingILC, LawInputError, LearningLaw, Limits, PartialIsometryILC, QuadraticCostILC,
-                        SparseQuadraticCostILC)
+from .core.laws import (
+    ContractionMappingILC,
+    LawInputError,
+    LearningLaw,
+    Limits,
+    PartialIsometryILC,
+    QuadraticCostILC,
+    SparseQuadraticCostILC,
+)
 from .core.learner import IterativeLearner
 from .core.lifting import LiftedModel, lift
 from .core.models import REFERENCE_PARAMS, ClosedLoop, ModelError, reference_loop
@@ -102,7 +109,8 @@ def build_design(settings: IlcSettings, search: tuple[Path, ...] = ()) -> Design
         raise SettingsError("model_file", str(exc)) from None
     poles = np.abs(np.linalg.eigvals(loop.system.A))
     if poles.size and poles.max() >= 1.0 + 1e-9:
-        raise SettingsError("model_file", f"the model's closed loop is unstable (largest pole magnitude {poles.max():.4f})")
+        raise SettingsError("model_file",
+                            f"the model's closed loop is unstable (largest pole magnitude {poles.max():.4f})")
     x0 = np.zeros(loop.n_states)
     for i, name in enumerate(loop.state_names):
         if name in ("q", "qd", "u", "q_prev"):
@@ -119,12 +127,14 @@ def build_design(settings: IlcSettings, search: tuple[Path, ...] = ()) -> Design
     if settings.trajectory__kind == "optimal_rotation" and p > OPTIMAL_ROTATION_MAX_P:
         raise SettingsError("trajectory.kind", f"optimal_rotation builds dense (p, 3, p) matrices; p = {p} is above "
                                                f"{OPTIMAL_ROTATION_MAX_P}: use min_jerk or file for long trials")
+    model: LiftedModel | SparseLiftedModel
     if formulation == "sparse":
         model = SparseLiftedModel(loop, p, x0=x0)
     else:
         model = lift(loop, p, x0=x0)
     if model.y_offset != 1:
-        raise SettingsError("model_file", f"the loop's relative degree is {model.y_offset}; the trial record carries y(1..p)")
+        raise SettingsError("model_file",
+                            f"the loop's relative degree is {model.y_offset}; the trial record carries y(1..p)")
 
     tcfg: dict[str, Any] = {"kind": settings.trajectory__kind}
     if settings.trajectory__kind == "optimal_rotation":
@@ -135,7 +145,7 @@ def build_design(settings: IlcSettings, search: tuple[Path, ...] = ()) -> Design
         tcfg.update(path=settings.trajectory__file)
     if settings.trajectory__peak_torque > 0:
         tcfg["peak_torque"] = settings.trajectory__peak_torque
-    plant_keys = {k: params[k] for k in ("I", "b", "tau", "T", "p") if k in params}
+    plant_keys: dict[str, Any] = {k: params[k] for k in ("I", "b", "tau", "T", "p") if k in params}
     try:
         traj = from_config(tcfg, plant=plant_keys)
     except TrajectoryConfigError as exc:
@@ -143,9 +153,10 @@ def build_design(settings: IlcSettings, search: tuple[Path, ...] = ()) -> Design
         raise SettingsError(key, f"{exc} (the model has p = {p} samples per trial)") from None
     y_desired = np.asarray(traj.y_desired(), dtype=float)
     if y_desired.shape != (p,):
-        raise SettingsError("trajectory.kind", f"the desired trajectory has {y_desired.size} samples, the model p = {p}")
+        raise SettingsError("trajectory.kind",
+                            f"the desired trajectory has {y_desired.size} samples, the model p = {p}")
 
-    limits = Limits(lower=u_min, upper=u_max,
+    limits: Limits | None = Limits(lower=u_min, upper=u_max,
                     rate_lower=-settings.rate_limit if settings.rate_limit > 0 else None,
                     rate_upper=settings.rate_limit if settings.rate_limit > 0 else None,
                     step_bound=settings.step_bound if settings.step_bound > 0 else None)
@@ -153,7 +164,7 @@ def build_design(settings: IlcSettings, search: tuple[Path, ...] = ()) -> Design
         limits = None
     deletion = "every_other" if settings.deletion == "every_other" else "none"
     solver = settings.solver  # a name from the QP registry (settings validates it); auto chooses by problem
-    common = dict(deletion=deletion, limits=limits, dt=float(params["T"]))
+    common: dict[str, Any] = dict(deletion=deletion, limits=limits, dt=float(params["T"]))
     law: LearningLaw
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
@@ -179,9 +190,9 @@ def build_design(settings: IlcSettings, search: tuple[Path, ...] = ()) -> Design
             raise SettingsError("initial_command", f"paper: {exc}") from None
     notes += [str(w.message) for w in caught]
     h = hashlib.sha256()
-    if formulation == "sparse":  # no dense P: the loop's matrices, x(0), p and y* determine the lifting
+    if isinstance(model, SparseLiftedModel):  # no dense P: the loop's matrices, x(0), p and y* determine the lifting
         sysm = loop.system
-        parts = (sysm.A, sysm.B, sysm.C, sysm.D, x0, np.array([p, loop.ny, loop.nz]), y_desired)
+        parts: tuple[np.ndarray, ...] = (sysm.A, sysm.B, sysm.C, sysm.D, x0, np.array([p, loop.ny, loop.nz]), y_desired)
     else:
         parts = (model.P, model.Pz, y_desired)
     for part in parts:
@@ -215,10 +226,15 @@ class Plausibility:
     position: float
     torque: float
 
-    def check(self, position: np.ndarray, applied: np.ndarray, demanded: np.ndarray) -> str:
-        """'' if plausible, else the reason naming the signal, its largest magnitude and sample."""
+    def check(self, position: np.ndarray, applied: np.ndarray, demanded: np.ndarray | None = None) -> str:
+        """'' if plausible, else the reason naming the signal, its largest magnitude and sample.
+
+        ``demanded`` None: the record carries no demanded torque (a robot's), nothing to check.
+        """
         for name, values, bound in (("position", position, self.position), ("applied torque", applied, self.torque),
                                     ("demanded torque", demanded, DEMANDED_FACTOR * self.torque)):
+            if values is None:
+                continue
             a = np.abs(np.asarray(values, dtype=float)).ravel()
             if a.size and a.max() > bound:
                 k = int(np.argmax(a))

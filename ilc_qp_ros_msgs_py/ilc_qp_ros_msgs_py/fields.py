@@ -13,6 +13,7 @@ key ``trajectory: {kind: ...}`` is the parameter ``trajectory.kind``).
 
 from __future__ import annotations
 
+import builtins
 import dataclasses
 import math
 from dataclasses import dataclass
@@ -29,7 +30,9 @@ class FieldSpec:
 
     Attributes:
         name: the ROS parameter name (``trajectory.kind``). field: the dataclass field name.
-        type: ``float``, ``int``, ``bool`` or ``str``. default: its default value.
+        type: ``float``, ``int``, ``bool``, ``str``, or ``tuple`` for an array parameter
+            (``tuple[str, ...]`` or ``tuple[float, ...]`` in the dataclass). default: its
+            default value. item: the element type of an array (``str`` or ``float``), else None.
         description: one line. unit: SI unit text ("" if dimensionless).
         low / high: inclusive range of a number (None: unbounded; a float whose default
             is NaN means "take it from elsewhere" and has no range).
@@ -39,7 +42,7 @@ class FieldSpec:
 
     name: str
     field: str
-    type: type
+    type: builtins.type[Any]
     default: Any
     description: str
     unit: str = ""
@@ -47,6 +50,7 @@ class FieldSpec:
     high: float | int | None = None
     choices: tuple[str, ...] = ()
     read_only: bool = True
+    item: builtins.type[Any] | None = None  # (``type`` is the field above in this scope)
 
     @property
     def text(self) -> str:
@@ -65,7 +69,9 @@ def ros_name(field_name: str) -> str:
     return field_name.replace("__", ".")
 
 
-_TYPES = {"float": float, "int": int, "str": str, "bool": bool}
+_TYPES: dict[str, tuple[type, type | None]] = {
+    "float": (float, None), "int": (int, None), "str": (str, None), "bool": (bool, None),
+    "tuple[str, ...]": (tuple, str), "tuple[float, ...]": (tuple, float)}
 
 
 def specs_of(cls: type) -> dict[str, FieldSpec]:
@@ -75,8 +81,8 @@ def specs_of(cls: type) -> dict[str, FieldSpec]:
         md = f.metadata.get(_META)
         if md is None:
             continue
-        typ = _TYPES[f.type] if isinstance(f.type, str) else f.type
-        out[ros_name(f.name)] = FieldSpec(ros_name(f.name), f.name, typ, f.default, **md)
+        typ, item = _TYPES[f.type] if isinstance(f.type, str) else (f.type, None)
+        out[ros_name(f.name)] = FieldSpec(ros_name(f.name), f.name, typ, f.default, item=item, **md)
     return out
 
 
@@ -85,6 +91,17 @@ def check_value(spec: FieldSpec, value: Any, error: Callable[[str, str], Excepti
     if spec.type is bool:
         if not isinstance(value, bool):
             raise error(spec.name, f"must be true or false, got {value!r}")
+        return
+    if spec.type is tuple:
+        item = spec.item
+        assert item is not None  # specs_of gives every array its element type
+        if not isinstance(value, (tuple, list)):
+            raise error(spec.name, f"must be a list of {item.__name__}, got {type(value).__name__} {value!r}")
+        for v in value:
+            if isinstance(v, bool) or not isinstance(v, item):
+                raise error(spec.name, f"must be a list of {item.__name__}, got {v!r} in {list(value)!r}")
+            if item is float and not math.isfinite(v):
+                raise error(spec.name, f"must hold finite numbers, got {v!r}")
         return
     if isinstance(value, bool) or not isinstance(value, spec.type):
         raise error(spec.name, f"must be {spec.type.__name__}, got {type(value).__name__} {value!r}")
@@ -107,7 +124,10 @@ def coerce(spec: FieldSpec, value: Any, error: Callable[[str, str], Exception]) 
     """Accept a YAML int for a float and an integral float for an int; check the rest."""
     if isinstance(value, bool) and spec.type is not bool:
         raise error(spec.name, f"must be {spec.type.__name__}, got bool {value!r}")
-    if spec.type is float and isinstance(value, int):
+    if spec.type is tuple and isinstance(value, (list, tuple)):
+        value = tuple(float(v) if spec.item is float and isinstance(v, int) and not isinstance(v, bool) else v
+                      for v in value)
+    elif spec.type is float and isinstance(value, int):
         value = float(value)
     elif spec.type is int and isinstance(value, float) and value.is_integer():
         value = int(value)
@@ -134,6 +154,17 @@ def unwrap_params_file(data: Any, error: Callable[[str, str], Exception]) -> dic
                 raise error(f"{key}.ros__parameters", "must be a mapping")
             return dict(inner)
     return dict(data)
+
+
+#: Parameters every rclpy node declares itself (``use_sim_time``, the type-description
+#: service switch, QoS overrides): a params file may set them for any node, and no node's
+#: own settings know them.
+ROS_OWN_PARAMETERS = ("use_sim_time", "start_type_description_service")
+
+
+def is_ros_own_parameter(name: str) -> bool:
+    """True for a parameter rclpy declares itself (see ``ROS_OWN_PARAMETERS``)."""
+    return name in ROS_OWN_PARAMETERS or name.startswith("qos_overrides.")
 
 
 def flatten(values: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:

@@ -60,7 +60,9 @@ def descriptor(spec: FieldSpec):
 
     types = {float: ParameterType.PARAMETER_DOUBLE, int: ParameterType.PARAMETER_INTEGER,
              str: ParameterType.PARAMETER_STRING, bool: ParameterType.PARAMETER_BOOL}
-    d = ParameterDescriptor(name=spec.name, type=types[spec.type], description=spec.text, read_only=spec.read_only)
+    arrays = {str: ParameterType.PARAMETER_STRING_ARRAY, float: ParameterType.PARAMETER_DOUBLE_ARRAY}
+    kind = types[spec.type] if spec.item is None else arrays[spec.item]  # an item type: an array
+    d = ParameterDescriptor(name=spec.name, type=kind, description=spec.text, read_only=spec.read_only)
     if spec.type is float and not math.isnan(spec.default):
         d.floating_point_range = [FloatingPointRange(
             from_value=float(-1e300 if spec.low is None else spec.low),
@@ -83,11 +85,16 @@ def declare_all(node: Any, specs: Mapping[str, FieldSpec], error: Callable[[str,
     ``error(name, why)``.
     """
     from rclpy.exceptions import InvalidParameterTypeException, ParameterException
+    from rclpy.parameter import Parameter
 
     values: dict[str, Any] = {}
     for name, spec in specs.items():
+        default = list(spec.default) if spec.type is tuple else spec.default
+        if spec.type is tuple and not default:  # rclpy would take [] for a byte array: declare the type instead
+            default = Parameter.Type.STRING_ARRAY if spec.item is str else Parameter.Type.DOUBLE_ARRAY
         try:
-            values[name] = node.declare_parameter(name, spec.default, descriptor(spec)).value
+            value = node.declare_parameter(name, default, descriptor(spec)).value
+            values[name] = (tuple(value) if value is not None else ()) if spec.type is tuple else value
         except InvalidParameterTypeException as exc:
             raise error(name, f"wrong type ({exc}); write floats with a decimal point") from None
         except ParameterException as exc:
@@ -152,9 +159,14 @@ class RefusalReporter:
 
 def publish_status(node: Any, publisher: _Publisher, name: str, hardware_id: str, level: Level, message: str,
                    values: Mapping[str, Any]) -> None:
-    """Publish one ``DiagnosticStatus`` (in a ``DiagnosticArray`` stamped with the node's clock)."""
+    """Publish one ``DiagnosticStatus`` (in a ``DiagnosticArray`` stamped with the node's clock).
+
+    ``/diagnostics`` is shared by every robot of the graph: the status carries the node's
+    namespace (key ``namespace``) so that a reader can tell the loops apart.
+    """
     from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 
+    values = {"namespace": node.get_namespace(), **values}
     status = DiagnosticStatus(level=Level(level).byte, name=name, hardware_id=hardware_id, message=message,
                               values=[KeyValue(key=str(k), value=str(v)) for k, v in values.items()])
     msg = DiagnosticArray(status=[status])

@@ -41,7 +41,7 @@ LIMIT = 115.0
 
 
 def scenario_settings(name: str, **changes) -> IlcSettings:
-    doc = yaml.safe_load((CONFIG / f"{name}.yaml").read_text())["ilc"]["ros__parameters"]
+    doc = yaml.safe_load((CONFIG / f"{name}.yaml").read_text())["/**/ilc"]["ros__parameters"]
     return IlcSettings.from_mapping({**doc, **changes})
 
 

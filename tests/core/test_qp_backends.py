@@ -9,7 +9,7 @@ others. Tolerances, and why:
 * Clarabel stops at its tolerance: its own step is accurate to about tol / lambda_min(H).
   The backend refines it on its active set (exact, like DAQP's and PDAS's); the
   comparisons here ask 1e-6 relative on well-conditioned QPs, and on the reference QP its
-  feasibility and the refinement's step (tests/test_qp_accuracy.py asks more of every
+  feasibility and the refinement's step (tests/core/test_qp_accuracy.py asks more of every
   backend).
 """
 

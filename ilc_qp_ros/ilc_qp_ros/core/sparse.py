@@ -51,7 +51,6 @@ from typing import Any
 
 import numpy as np
 import scipy.sparse as sp
-import scipy.sparse.linalg as spla
 
 from . import lifting
 from .models import ClosedLoop
@@ -313,7 +312,8 @@ class SparseTrialModel:
             out += self.Er.T @ self._solve_ex(ux, transpose=True)
         return out
 
-    def free_response(self, x0: np.ndarray | None = None, disturbance: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    def free_response(self, x0: np.ndarray | None = None,
+                      disturbance: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """(y_free (p*ny,), z_free (p*nz,)): the outputs with r = 0 (Eq. 24/36), by simulation."""
         s = self.loop.system
         nd = self.loop.n_disturbances

@@ -18,8 +18,9 @@ multipliers by nonnegative least squares; if that has not converged after
 ``GLOBAL_PRIMAL_AFTER`` outer iterations, the primal active-set method finishes from the
 feasible point nearest its iterate on the segment from a feasible start). :func:`verify`, the refinement of another
 backend's answer, uses the block iteration alone and then the primal active-set method
-(:func:`primal_active_set`: one row in or out per KKT solve, from a feasible point). Why it matters here: the ILC Hessian H = sI + P_D'P_D has
-lambda_min(H) = s (P_D has only p/2 rows), so a stationarity error e of an iterative
+(:func:`primal_active_set`: one row in or out per KKT solve, from a feasible point). Why it
+matters here: the ILC Hessian H = sI + P_D'P_D has lambda_min(H) = s (P_D has only p/2
+rows), so a stationarity error e of an iterative
 solver becomes a step error of about e / s; an interior-point answer accurate to 1e-8 is
 1e-2 away from the step at s = 1e-6.
 
@@ -189,8 +190,9 @@ class BandedKKT:
             x = x + dz[order]
         if not np.all(np.isfinite(x)):
             return None
-        if delta and np.max(np.abs(self._apply(W, x) - rhs)) > 1e-8 * (float(np.max(np.abs(rhs), initial=0.0)) + 1e-300) \
-                * (1 + float(np.max(np.abs(self._hv), initial=0.0)) + float(np.max(np.abs(self._av), initial=0.0))):
+        size = (float(np.max(np.abs(rhs), initial=0.0)) + 1e-300) \
+            * (1 + float(np.max(np.abs(self._hv), initial=0.0)) + float(np.max(np.abs(self._av), initial=0.0)))
+        if delta and np.max(np.abs(self._apply(W, x) - rhs)) > 1e-8 * size:
             return None
         return x
 
@@ -222,10 +224,11 @@ class KKTSolver:
         if data.dense:
             self.dense = n <= DENSE_KKT_MAX
         else:  # a sparse matrix that is mostly full (the condensed QP handed over as sparse)
-            self.dense = n <= DENSE_KKT_MAX and data.H.nnz + data.A.nnz > 0.2 * (n * n + m * n)
+            nnz = sp.csc_matrix(data.H).nnz + sp.csc_matrix(data.A).nnz
+            self.dense = n <= DENSE_KKT_MAX and nnz > 0.2 * (n * n + m * n)
         if self.dense:
-            self._H = np.asarray(data.H if data.dense else data.H.toarray(), dtype=float)
-            self._A = np.asarray(data.A if data.dense else data.A.toarray(), dtype=float)
+            self._H = np.asarray(data.H if data.dense else sp.csc_matrix(data.H).toarray(), dtype=float)
+            self._A = np.asarray(data.A if data.dense else sp.csc_matrix(data.A).toarray(), dtype=float)
         else:
             self._Hs = sp.csc_matrix(data.H)
             self._As = sp.csr_matrix(data.A)
@@ -562,8 +565,8 @@ def _sign_correct_set(problem: QPProblem, x: np.ndarray, near_rtol: float = 1e-7
     if S.size == 0:
         return None
     sign = np.where(near_u[S], 1.0, -1.0)
-    AS = d.A[S]
-    AS = AS.toarray() if sp.issparse(AS) else np.asarray(AS)
+    rows_S: Any = d.A[S]
+    AS = rows_S.toarray() if sp.issparse(rows_S) else np.asarray(rows_S)
     rhs = -(np.asarray(d.H @ x).reshape(-1) + g)
     eqS = eq[S]
     # equality rows take either sign: a column for each

@@ -32,9 +32,9 @@ norm-wise relative stationarity 1e-4 was 1 % away from the exact step.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, field
-import functools
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
@@ -116,6 +116,12 @@ def _abs_sum(M: Any, axis: int) -> np.ndarray:
     return np.asarray(abs(M).sum(axis=axis), dtype=float).reshape(-1)
 
 
+def _sq_sum_rows(M: Any) -> np.ndarray:
+    """||M_i||_2^2 per row."""
+    sq = M.multiply(M) if sp.issparse(M) else np.square(M)
+    return np.asarray(sq.sum(axis=1), dtype=float).reshape(-1)
+
+
 def _finite_abs(v: np.ndarray) -> np.ndarray:
     return np.where(np.isfinite(v), np.abs(v), 0.0)
 
@@ -135,7 +141,7 @@ class QPData:
         self.h_row = _abs_sum(H, 1)
         self.a_row = _abs_sum(A, 1)
         self.a_col = _abs_sum(A, 0)
-        self.a_row2 = np.asarray((A.multiply(A) if sp.issparse(A) else A * A).sum(axis=1), dtype=float).reshape(-1)
+        self.a_row2 = _sq_sum_rows(A)
 
     @property
     def dense(self) -> bool:

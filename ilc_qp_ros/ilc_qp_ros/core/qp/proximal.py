@@ -162,7 +162,8 @@ def proximal_step(H: Any, g: np.ndarray, A: Any, l: np.ndarray, u: np.ndarray, x
     last_rel = np.inf
     hscale = max(float(np.max(np.abs(H.diagonal() if hasattr(H, "diagonal") else np.diag(H)), initial=0.0)),
                  sigma, 1e-300)
-    for steps in range(1, max_newton + 1):
+    for _ in range(max_newton):
+        steps += 1
         Ax = np.asarray(A @ x).reshape(-1)
         t = Ax + y / rho
         P = np.clip(t, l, u)
