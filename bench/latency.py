@@ -39,6 +39,11 @@ def _env(domain: int) -> dict[str, str]:
     return env
 
 
+#: Trials the ILC runs beyond the measured ones (the first records may still arrive before the
+#: probe is matched with the ILC's reference publisher: those trials are not counted).
+WARMUP_TRIALS = 3
+
+
 def measure(p: int = 100, trials: int = 20, solver: str = "auto", timeout_s: float = 120.0,
             formulation: str = "auto", trajectory: str = "", children: Children | None = None) -> dict:
     """Run the loop for ``trials`` trials of p samples; returns a results.json record.
@@ -88,6 +93,7 @@ def measure(p: int = 100, trials: int = 20, solver: str = "auto", timeout_s: flo
     own = children is None
     kids = Children() if own else children
     procs = []
+    matched = float("inf")
     with rclpy.Context() as ctx:
         node = rclpy.create_node("latency_probe", context=ctx)
 
@@ -107,23 +113,33 @@ def measure(p: int = 100, trials: int = 20, solver: str = "auto", timeout_s: flo
                 return
             t_ref.setdefault(r.trial_index, t)
 
-        node.create_subscription(Float64MultiArray, TRIAL_RECORD_TOPIC, on_record, trial_record_qos())
-        node.create_subscription(Float64MultiArray, REFERENCE_TOPIC, on_reference, reference_qos())
+        sub_rec = node.create_subscription(Float64MultiArray, TRIAL_RECORD_TOPIC, on_record, trial_record_qos())
+        sub_ref = node.create_subscription(Float64MultiArray, REFERENCE_TOPIC, on_reference, reference_qos())
         ex = SingleThreadedExecutor(context=ctx)
         ex.add_node(node)
         cmds = {
             "sim_plant_node": [sys.executable, str(ROOT / "sim_plant" / "scripts" / "sim_plant_node"),
                                "--ros-args", "-p", "real_time_factor:=0.0", "-p", f"p:={p}"],
             "ilc_node": [sys.executable, str(ROOT / "ilc_qp_ros" / "scripts" / "ilc_node"), "--ros-args",
-                         "-p", f"max_trials:={trials + 1}", "-p", f"solver:={solver}", *ilc_args],
+                         "-p", f"max_trials:={trials + 1 + WARMUP_TRIALS}", "-p", f"solver:={solver}", *ilc_args],
         }
         try:
-            for name, cmd in cmds.items():
-                procs.append(kids.start(name, cmd, logs / f"{name}.log", env=env))
+            # the plant first, and the ILC (whose first reference starts the trials) only once the
+            # probe is matched with the plant's record publisher: at full speed a trial of p = 100
+            # takes ~60 ms, and a probe discovered late (a busy machine) saw none of them
+            for name, sub in (("sim_plant_node", sub_rec), ("ilc_node", sub_ref)):
+                procs.append(kids.start(name, cmds[name], logs / f"{name}.log", env=env))
+                t_match = time.monotonic()
+                while sub.get_publisher_count() < 1 and time.monotonic() - t_match < 60.0 \
+                        and procs[-1].poll() is None:
+                    ex.spin_once(timeout_sec=0.05)
+            # only trials whose record arrived after the probe saw the ILC's publisher count (an
+            # earlier reference may reach the probe late, at its matching)
+            matched = time.monotonic()
             start = time.monotonic()
             while time.monotonic() - start < timeout_s:
                 ex.spin_once(timeout_sec=0.05)
-                done = [j for j in t_rec if j + 1 in t_ref]
+                done = [j for j in t_rec if j + 1 in t_ref and t_rec[j] >= matched]
                 if len(done) >= trials:
                     break
                 if any(pr.poll() is not None for pr in procs):
@@ -134,7 +150,7 @@ def measure(p: int = 100, trials: int = 20, solver: str = "auto", timeout_s: flo
             kids.items = [(n, pr) for n, pr in kids.items if pr not in procs]
             ex.shutdown()
             node.destroy_node()
-    lat = np.array([t_ref[j + 1] - t_rec[j] for j in sorted(t_rec) if j + 1 in t_ref]) * 1e3
+    lat = np.array([t_ref[j + 1] - t_rec[j] for j in sorted(t_rec) if j + 1 in t_ref and t_rec[j] >= matched]) * 1e3
     lat = lat[lat > 0]  # a reference published before its record arrived is not a loop latency
     rec["trials"] = int(lat.size)
     if lat.size:
