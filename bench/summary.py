@@ -53,17 +53,27 @@ def cases_table(rows: list[dict]) -> str:
     out = ["| p | formulation | backend | median ms | p90 ms | set-up ms | peak MB | KKT rel | viol rel | step err "
            "| status |", "|---:|---|---|---:|---:|---:|---:|---:|---:|---:|---|"]
     for r in rows:
-        if not is_case(r):
+        if not is_case(r) or r.get("status") == "skipped":
             continue
         if r.get("median_ms") is None:
-            out.append(f"| {r['p']:,} | {r['formulation']} | {name(r)} | skipped | | | | | | | "
-                       f"{(r.get('skipped_reason') or r.get('status', ''))[:80]} |")
+            out.append(f"| {r['p']:,} | {r['formulation']} | {name(r)} | - | | | | | | | "
+                       f"{r.get('status', '')}: {(r.get('skipped_reason') or '')[:80]} |")
             continue
         out.append(f"| {r['p']:,} | {r['formulation']} | {name(r)} | {ms(r['median_ms'])} | {ms(r.get('p90_ms'))} "
                    f"| {ms(r.get('setup_ms'))} | {fmt(r.get('peak_mb'), '.0f')} | {fmt(r.get('kkt_residual'), '.1e')} "
                    f"| {fmt(r.get('max_violation'), '.1e')} | {fmt(r.get('step_err'), '.1e')} "
                    f"| {r.get('status', '')[:60]} |")
     return "\n".join(out)
+
+
+def skipped(rows: list[dict]) -> str:
+    """The cases not run, one line per reason."""
+    why: dict[str, list[str]] = {}
+    for r in rows:
+        if is_case(r) and r.get("status") == "skipped":
+            why.setdefault(r.get("skipped_reason", ""), []).append(f"{r['backend']} ({r['formulation']}) "
+                                                                   f"at p = {r['p']:,}")
+    return "\n".join(f"- {', '.join(cases)}: {reason}" for reason, cases in why.items())
 
 
 def ratio_table(rows: list[dict]) -> str:
@@ -144,13 +154,15 @@ def main(argv: list[str] | None = None) -> int:
               f"(start {mach.get('load_average_start')}, end {mach.get('load_average_end')}; 1, 5, 15 min); "
               f"the run took {fmt((mach.get('wall_s') or 0) / 60, '.0f')} min.")
     print("\n" + cases_table(rows))
+    print("\nNot run:\n")
+    print(skipped(rows))
     print("\nSpeed-up over the baselines of the same run (baseline median / median):\n")
     print(ratio_table(rows))
     prof = next((r for r in rows if "split_us" in r), None)
     if prof:
         print(f"\nThe p = 100 update, split (bench/profile_update.py, {prof['updates']} updates; unwrapped median "
               f"{prof['median_ms'] * 1e3:.0f} us, p90 {prof['p90_ms'] * 1e3:.0f} us; the wrappers add "
-              f"{prof['overhead_us']:.0f} us per update):\n")
+              f"{prof['overhead_us']:.0f} us per update on average):\n")
         print(split_table(prof))
     st = next((r for r in rows if r.get("backend") == "pdas-stress"), None)
     if st:
