@@ -1,5 +1,5 @@
 # ilc_qp_ros: one command for the main job, one for the tests. Each sets itself up.
-#   make demo [SCENARIO=feasible|feasible-unconstrained|infeasible|contraction|isometry] [DEMO_OUT=dir]
+#   make demo [SCENARIO=feasible|feasible-unconstrained|infeasible|contraction|isometry|identified] [DEMO_OUT=dir]
 #   make test
 #   make paper   (Figs. 2-4 of the paper through the ROS nodes)
 #   make bench   (solver benchmarks -> bench/results.json)

@@ -16,6 +16,7 @@
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-scipy</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
+  <exec_depend>python3-threadpoolctl</exec_depend>
   <!-- PyPI only (requirements.txt pins it): message definitions and type hashes of the bags -->
   <exec_depend>python3-rosbags-pip</exec_depend>
 

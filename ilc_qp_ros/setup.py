@@ -11,7 +11,7 @@ from glob import glob
 from setuptools import find_packages, setup
 
 PACKAGE = "ilc_qp_ros"
-EXECUTABLES = ["ilc_node", "trial_recorder", "ilc_report"]
+EXECUTABLES = ["ilc_node", "trial_recorder", "ilc_report", "ilc_identify"]
 
 setup(
     name=PACKAGE,
@@ -34,7 +34,8 @@ setup(
         "console_scripts": [
             "ilc_node = ilc_qp_ros.node:main",
             "trial_recorder = ilc_qp_ros.recorder:main",
-            "ilc_report = ilc_qp_ros.report:main"
+            "ilc_report = ilc_qp_ros.report:main",
+            "ilc_identify = ilc_qp_ros.identify:main",
         ],
     },
 )

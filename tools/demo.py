@@ -30,7 +30,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from procs import Children, guarded, ros_defaults  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
-SCENARIOS = ("feasible", "feasible-unconstrained", "infeasible", "contraction", "isometry")
+SCENARIOS = ("feasible", "feasible-unconstrained", "infeasible", "contraction", "isometry", "identified")
 
 ros_defaults()
 
@@ -45,10 +45,13 @@ def executable(pkg: str, exe: str) -> list[str]:
     return [sys.executable, str(path)]
 
 
-def config(pkg: str, name: str) -> str:
+def config(pkg: str, name: str, default: str | None = None) -> str:
+    """The installed parameter file ``name`` of ``pkg`` (or its ``default`` file when there is none)."""
     from ament_index_python.packages import get_package_share_directory
 
     path = Path(get_package_share_directory(pkg)) / "config" / name
+    if not path.is_file() and default is not None:
+        path = path.with_name(default)
     if not path.is_file():
         raise SystemExit(f"no parameter file {path}")
     return str(path)
@@ -170,7 +173,7 @@ def run(scenario: str, trials: int, timeout_s: float, out_root: Path, plant_para
     logs = out / "logs"
     logs.mkdir()
     ilc_yaml = config("ilc_qp_ros", f"{scenario}.yaml")
-    plant_yaml = plant_params or config("sim_plant", "default.yaml")
+    plant_yaml = plant_params or config("sim_plant", f"{scenario}.yaml", default="default.yaml")  # a scenario's own plant
     from ilc_qp_ros_msgs_py.fields import unwrap_params_file
 
     plant_values = unwrap_params_file(yaml.safe_load(Path(plant_yaml).read_text()), lambda k, why: SystemExit(

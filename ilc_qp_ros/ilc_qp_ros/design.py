@@ -1,9 +1,11 @@
 """From the ILC node's settings to a ready learning design, and its supervision (ROS-free).
 
 ``build_design`` runs once at start-up: it reads the model of the loop (a plant-format
-YAML), builds the closed loop and lifts it (``core.models``, ``core.lifting``), makes the
-desired trajectory (``core.trajectory``), the law (``core.laws``) and the learner
-(``core.learner``), projecting an infeasible first command onto the limits (Fig. 3).
+YAML, or an identified model file of ``ilc_identify``), builds the closed loop and lifts it
+(``core.models``, ``core.lifting``), makes the desired trajectory (``core.trajectory``),
+the law (``core.laws``, ``make_law``) and the learner (``core.learner``), projecting an
+infeasible first command onto the limits (Fig. 3); with ``model_source: identified`` the
+learner is ``core.identified_learner.IdentifiedLearner`` (``identified.build_learner``).
 ``plausibility`` gives the bounds beyond which a trial record is refused.
 ``build_supervisor`` makes the design's ``supervisor.Supervisor`` (stops, divergence,
 stalls, the best reference so far); ``save_state`` / ``load_state`` persist the learning
@@ -24,10 +26,13 @@ from typing import Any
 
 import numpy as np
 
+from . import identified
+from .core.deletion import Deletion
+from .core.identified_learner import IdentifiedLearner
 from .core.laws import (ContractionMappingILC, LearningLaw, Limits, PartialIsometryILC, QuadraticCostILC,
-                        SparseQuadraticCostILC)
+                        SparseQuadraticCostILC, project_feasible)
 from .core.learner import IterativeLearner
-from .core.lifting import LiftedModel, lift
+from .core.lifting import LiftedModel, has_unstable_sampled_zero, lift
 from .core.models import REFERENCE_PARAMS, ClosedLoop, ModelError, reference_loop
 from .core.sparse import SparseLiftedModel
 from .core.trajectory import DesiredTrajectory, TrajectoryConfigError, from_config
@@ -57,11 +62,11 @@ class Design:
 
     settings: IlcSettings
     model_params: dict[str, Any]
-    loop: ClosedLoop
+    loop: ClosedLoop | None
     model: LiftedModel | SparseLiftedModel
     trajectory: DesiredTrajectory
     limits: Limits | None
-    learner: IterativeLearner
+    learner: IterativeLearner | IdentifiedLearner
     fingerprint: str
     notes: list[str] = field(default_factory=list)
     formulation: str = "condensed"
@@ -69,6 +74,11 @@ class Design:
     @property
     def p(self) -> int:
         return self.model.p
+
+    @property
+    def identified(self) -> bool:
+        """``model_source: identified``: the learner probes, identifies and refines its own model."""
+        return isinstance(self.learner, IdentifiedLearner)
 
     @property
     def u_limits(self) -> tuple[float, float]:
@@ -96,17 +106,30 @@ def build_design(settings: IlcSettings, search: tuple[Path, ...] = ()) -> Design
     p = params["p"]
     if isinstance(p, bool) or not isinstance(p, int) or p < 2:
         raise SettingsError("model_file", f"p must be an integer >= 2, got {p!r}")
-    try:
-        loop = reference_loop(params)
-    except ModelError as exc:
-        raise SettingsError("model_file", str(exc)) from None
-    poles = np.abs(np.linalg.eigvals(loop.system.A))
-    if poles.size and poles.max() >= 1.0 + 1e-9:
-        raise SettingsError("model_file", f"the model's closed loop is unstable (largest pole magnitude {poles.max():.4f})")
-    x0 = np.zeros(loop.n_states)
-    for i, name in enumerate(loop.state_names):
-        if name in ("q", "qd", "u", "q_prev"):
-            x0[i] = float(params.get({"q_prev": "q0"}.get(name, name + "0"), 0.0))
+    file_model: LiftedModel | None = None
+    loop: ClosedLoop | None = None
+    if identified.is_model_file(params):  # a lifted model from ilc_identify: no loop behind it
+        try:
+            file_model = identified.load_model(params, dt=float(params["T"]))
+        except identified.ModelFileError as exc:
+            raise SettingsError("model_file", str(exc)) from None
+        if file_model.p != p:
+            raise SettingsError("model_file", f"identified model has p = {file_model.p}, the file says p = {p}")
+        if settings.formulation == "sparse":
+            raise SettingsError("formulation", "an identified model file is a dense lifted model: condensed only")
+        x0 = np.zeros(0)
+    else:
+        try:
+            loop = reference_loop(params)
+        except ModelError as exc:
+            raise SettingsError("model_file", str(exc)) from None
+        poles = np.abs(np.linalg.eigvals(loop.system.A))
+        if poles.size and poles.max() >= 1.0 + 1e-9:
+            raise SettingsError("model_file", f"the model's closed loop is unstable (largest pole magnitude {poles.max():.4f})")
+        x0 = np.zeros(loop.n_states)
+        for i, name in enumerate(loop.state_names):
+            if name in ("q", "qd", "u", "q_prev"):
+                x0[i] = float(params.get({"q_prev": "q0"}.get(name, name + "0"), 0.0))
     formulation = settings.formulation
     if formulation == "auto":
         formulation = "condensed" if p <= CONDENSED_MAX_P else "sparse"
@@ -119,9 +142,13 @@ def build_design(settings: IlcSettings, search: tuple[Path, ...] = ()) -> Design
     if settings.trajectory__kind == "optimal_rotation" and p > OPTIMAL_ROTATION_MAX_P:
         raise SettingsError("trajectory.kind", f"optimal_rotation builds dense (p, 3, p) matrices; p = {p} is above "
                                                f"{OPTIMAL_ROTATION_MAX_P}: use min_jerk or file for long trials")
-    if formulation == "sparse":
+    if file_model is not None:
+        model = file_model
+    elif formulation == "sparse":
+        assert loop is not None
         model = SparseLiftedModel(loop, p, x0=x0)
     else:
+        assert loop is not None
         model = lift(loop, p, x0=x0)
     if model.y_offset != 1:
         raise SettingsError("model_file", f"the loop's relative degree is {model.y_offset}; the trial record carries y(1..p)")
@@ -151,42 +178,78 @@ def build_design(settings: IlcSettings, search: tuple[Path, ...] = ()) -> Design
                     step_bound=settings.step_bound if settings.step_bound > 0 else None)
     if not settings.constrained:
         limits = None
-    deletion = "every_other" if settings.deletion == "every_other" else "none"
+    deletion = _deletion(settings, loop, params)
     solver = settings.solver  # a name from the QP registry (settings validates it); auto chooses by problem
-    common = dict(deletion=deletion, limits=limits, dt=float(params["T"]))
-    law: LearningLaw
+    T = float(params["T"])
+    learner: IterativeLearner | IdentifiedLearner
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         if isinstance(model, SparseLiftedModel):
             law = SparseQuadraticCostILC(model, s=settings.s, Q=settings.q_weight, deletion=deletion,
-                                         limits=limits, dt=float(params["T"]), solver=solver)
-        elif settings.law == "quadratic_cost":
-            Q = None if settings.q_weight == 1.0 else settings.q_weight * np.eye(_kept(p, deletion))
-            law = QuadraticCostILC(model, s=settings.s, Q=Q, solver=solver, **common)
+                                         limits=limits, dt=T, solver=solver)
+            learner = IterativeLearner(law, y_desired, dt=T)
+        elif settings.model_source == "identified":
+            assert isinstance(model, LiftedModel)
+            base = None
+            if settings.identification__prior == "nominal" and limits is not None:
+                proj = project_feasible(model, limits, y_desired, dt=T, solver=solver)
+                base = proj.r if proj.ok else None
+            learner = identified.build_learner(
+                settings, y_desired=y_desired, model=model, limits=limits, torque_limits=(u_min, u_max), dt=T,
+                base=base, law_factory=lambda m, lim, dele: make_law(settings, m, lim, dele, T, warn=False))
         else:
-            cls = ContractionMappingILC if settings.law == "contraction" else PartialIsometryILC
-            phi = settings.gain
-            if phi == 0.0:
-                P_D = model.P[1::2] if deletion == "every_other" else model.P
-                smax = float(np.linalg.norm(P_D, 2))
-                phi = 1.0 / smax**2 if settings.law == "contraction" else 1.0 / smax
-            law = cls(model, phi=phi, form=settings.form, solver=solver, **common)
-        learner = IterativeLearner(law, y_desired, dt=float(params["T"]))
+            law = make_law(settings, model, limits, deletion, T)
+            learner = IterativeLearner(law, y_desired, dt=T)
     notes += [str(w.message) for w in caught]
     h = hashlib.sha256()
     if formulation == "sparse":  # no dense P: the loop's matrices, x(0), p and y* determine the lifting
+        assert loop is not None
         sysm = loop.system
         parts = (sysm.A, sysm.B, sysm.C, sysm.D, x0, np.array([p, loop.ny, loop.nz]), y_desired)
     else:
         parts = (model.P, model.Pz, y_desired)
     for part in parts:
         h.update(np.ascontiguousarray(part).tobytes())
-    h.update(json.dumps([settings.law, settings.constrained, settings.s, settings.deletion, u_min, u_max]).encode())
+    h.update(json.dumps([settings.law, settings.constrained, settings.s, settings.deletion, u_min, u_max,
+                         settings.model_source]).encode())
     return Design(settings, params, loop, model, traj, limits, learner, h.hexdigest()[:16], notes, formulation)
 
 
-def _kept(p: int, deletion: str) -> int:
-    return p // 2 if deletion == "every_other" else p
+def _deletion(settings: IlcSettings, loop: ClosedLoop | None, params: dict[str, Any]) -> str:
+    """every_other or none; ``auto``: every_other when the model has a sampled zero outside the unit circle
+    (the nominal loop's, or those recorded in an identified model file; every_other when unknown).
+    With model_source identified, ``auto`` is decided again from the identified model (IdentifiedLearner)."""
+    if settings.deletion != "auto":
+        return settings.deletion
+    if loop is not None:
+        return "every_other" if has_unstable_sampled_zero(loop) else "none"
+    zeros = identified.zeros_of(params)
+    return "none" if zeros is not None and not np.any(np.abs(zeros) > 1.0 + 1e-3) else "every_other"
+
+
+def make_law(settings: IlcSettings, model: LiftedModel, limits: Limits | None, deletion: str | Deletion,
+             dt: float, *, warn: bool = True) -> LearningLaw:
+    """The condensed law of ``settings.law`` on ``model`` (``warn``: the sampled-zero warning of the law)."""
+    solver = settings.solver
+    common = dict(deletion=deletion, limits=limits, dt=dt)
+    if settings.law == "quadratic_cost":
+        kept = deletion.n_kept if isinstance(deletion, Deletion) else _kept(model.p * model.ny, deletion)
+        Q = None if settings.q_weight == 1.0 else settings.q_weight * np.eye(kept)
+        return QuadraticCostILC(model, s=settings.s, Q=Q, solver=solver, warn_sampled_zero=warn, **common)
+    cls = ContractionMappingILC if settings.law == "contraction" else PartialIsometryILC
+    phi = settings.gain
+    if phi == 0.0:
+        if isinstance(deletion, Deletion):
+            P_D = deletion.rows(model.P)
+        else:
+            P_D = model.P[1::2] if deletion == "every_other" else model.P
+        smax = float(np.linalg.norm(P_D, 2))
+        phi = 1.0 / smax**2 if settings.law == "contraction" else 1.0 / smax
+    return cls(model, phi=phi, form=settings.form, solver=solver, **common)
+
+
+def _kept(n: int, deletion: str) -> int:
+    return n // 2 if deletion == "every_other" else n
 
 
 # ------------------------------------------------------------------------------ plausibility

@@ -308,6 +308,8 @@ class IlcNode(Node):
                 self._publish_reference()
 
     def _learn(self, rec) -> None:
+        if self.design.identified:
+            return self._learn_identified(rec)
         t0 = time.perf_counter()
         d = self.design
         y = rec.position[1:].reshape(-1)
@@ -361,6 +363,66 @@ class IlcNode(Node):
         elif level:
             self.get_logger().error(message)
         # After a stop the plant keeps the last reference; a divergence stop republishes the best one.
+        self._advance(trial + 1, reference, publish=not stop or self.supervisor.diverged)
+
+    def _learn_identified(self, rec) -> None:
+        """One trial of ``model_source: identified`` (``core.identified_learner``): probing trials are not
+        supervised (their error says nothing about learning); the prediction errors, the back-off and the
+        identification's state go on /diagnostics with the learning status."""
+        t0 = time.perf_counter()
+        learner = self.learner
+        p, ny, nz = self.p, self.design.model.ny, self.design.model.nz
+        y = rec.position[1:].reshape(-1)
+        off = self.design.model.z_offsets[0] if nz else 1
+        applied = np.asarray(rec.applied_torque, dtype=float).reshape(p + 1, -1)[:, :nz]
+        z = applied[off:off + p].reshape(-1)
+        saturated = getattr(rec, "saturated", None)
+        reset = np.concatenate([rec.position[0].reshape(-1)[:ny], applied[0]])
+        e = learner.error(y)
+        rms_kept = learner.rms_kept(e)
+        rms_all = float(np.sqrt(np.mean(e**2)))
+        trial, reference = self.index, self.reference
+        phase = learner.phase
+        stop, level = "", Level.OK
+        if phase == "learning":
+            verdict = self.supervisor.observe(trial, rms_kept, reference, learner.last_result, e)
+            stop = verdict.stop
+            if verdict.new_stall or verdict.stall_over:
+                self._report_stall(verdict)
+        elif self.settings.max_trials and trial + 1 >= self.settings.max_trials:
+            stop = self.supervisor.stopped = f"trial limit reached ({self.settings.max_trials} trials)"
+        if stop:
+            if self.supervisor.diverged and self.supervisor.best_reference is not None:
+                reference = self.supervisor.best_reference
+                learner.restore(reference, learner.j)
+                level = Level.ERROR
+            status, message, values, result = "not_solved", f"learning stopped: {stop}", {"phase": phase}, None
+        else:
+            out = learner.observe(y, z, saturated, reset=reset, applied=applied)
+            reference, status, message, values, result = out.reference, out.status, out.message, out.values, out.result
+            level = Level(out.level)
+            self.supervisor.kept = learner.deletion.row_mask
+        lo, hi = self.design.u_limits
+        demanded = math.nan if getattr(rec, "demanded_torque", None) is None else float(np.max(np.abs(rec.demanded_torque)))
+        saturated_n = -1 if saturated is None else int(np.count_nonzero(saturated))
+        extra = {"learning": "stopped" if stop else "on", "law": self.settings.law,
+                 "constrained": str(self.settings.constrained).lower(), "reference_index": str(trial),
+                 "torque_lower": repr(lo), "torque_upper": repr(hi), "model_source": "identified",
+                 "identification_prior": self.settings.identification__prior,
+                 "update_ms": f"{1e3 * (time.perf_counter() - t0):.4f}", **values}
+        if self._closing:
+            return
+        iters = int(result.iterations) if result is not None else 0
+        ms = 1e3 * result.solve_time_s if result is not None else 0.0
+        self._publish_diag(TrialDiagnostics(trial, rms_kept, rms_all, float(np.max(np.abs(applied))), demanded,
+                                            saturated_n, status, iters, ms, int(level), message, extra))
+        self.trials_learned += 1
+        self.get_logger().info(
+            f"trial {trial} ({phase}): rms error {rms_kept:.3e} rad (kept); max |u| {float(np.max(np.abs(applied))):.2f} "
+            f"N m, {saturated_n} saturated samples; prediction error {values.get('prediction_error_z_max', 'nan')} N m; "
+            f"{status}: {message}")
+        if level >= Level.WARN:
+            (self.get_logger().error if level >= Level.ERROR else self.get_logger().warning)(message)
         self._advance(trial + 1, reference, publish=not stop or self.supervisor.diverged)
 
     def _report_stall(self, verdict) -> None:

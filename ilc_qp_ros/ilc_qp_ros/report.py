@@ -15,8 +15,11 @@ rclpy's own deserialiser and the topic contract's codecs, and writes into ``DIR`
 - ``overview.png``: the three side by side;
 - ``summary.json``: one object per trial: ``trial``, ``rms_error`` (kept samples),
   ``rms_error_all``, ``max_abs_torque`` (applied), ``max_abs_torque_demand``,
-  ``saturated_samples``, ``qp_status``, ``qp_solve_ms``, ``qp_iterations``, and
-  ``source``, which names where each value came from.
+  ``saturated_samples``, ``qp_status``, ``qp_solve_ms``, ``qp_iterations``, ``phase``
+  (``identification`` for the probing trials of ``model_source: identified``, ``learning``
+  for the others, null without diagnostics), and ``source``, which names where each value
+  came from. Identification trials are drawn dotted in the trajectory and torque figures
+  and shaded in the error figure.
 
 Where the values come from: the RMS errors and the QP figures are the ILC node's
 diagnostics (``/diagnostics``); the torques and saturation counts are measured, from the
@@ -304,6 +307,22 @@ def _finite_or_none(v: Any) -> float | None:
     return float(v) if v is not None and math.isfinite(float(v)) else None
 
 
+#: The diagnostics' phase of an identification (probing) trial (``core.identified_learner``).
+IDENTIFICATION = "identification"
+
+
+def _phase(trial: Trial) -> str | None:
+    """``identification`` or ``learning`` from the trial's diagnostics (None without them)."""
+    d = trial.diagnostics
+    if d is None:
+        return None
+    return (getattr(d, "extra", None) or {}).get("phase", "learning")
+
+
+def _probing(trial: Trial) -> bool:
+    return _phase(trial) == IDENTIFICATION
+
+
 def summarize(contents: BagContents) -> list[dict[str, Any]]:
     """One dict per trial (the ``summary.json`` content; module doc for the sources)."""
     rows = []
@@ -319,6 +338,7 @@ def summarize(contents: BagContents) -> list[dict[str, Any]]:
             "qp_status": d.qp_status if d else None,
             "qp_solve_ms": _finite_or_none(d.qp_solve_ms) if d else None,
             "qp_iterations": int(d.qp_iterations) if d else None,
+            "phase": _phase(t),
             "source": {
                 "rms_error": "diagnostics" if d else None,
                 "rms_error_all": "diagnostics" if d else ("trial record and desired" if contents.desired is not None else None),
@@ -395,11 +415,12 @@ def draw_trajectories(ax, contents: BagContents, joint: int = 0) -> None:
     shown = _shown(contents.trials)
     greens, reds = _shades("Greens", len(shown)), _shades("Reds", len(shown))
     for t, g, r in zip(shown, greens, reds):
+        ls = ":" if _probing(t) else "-"
         if t.reference is not None:
             ax.plot(_time(contents, t.reference.shape[0]), t.reference[:, min(joint, t.reference.shape[1] - 1)],
-                    color=g, lw=1.1)
-        ax.plot(_time(contents, t.position.shape[0]), t.position[:, joint], color=r, lw=1.1)
-    handles = []
+                    color=g, lw=1.1, ls=ls)
+        ax.plot(_time(contents, t.position.shape[0]), t.position[:, joint], color=r, lw=1.1, ls=ls)
+    handles = _identification_handle(shown)
     if contents.desired is not None:
         ax.plot(_time(contents, contents.desired.shape[0], contents.desired_first),
                 contents.desired[:, min(joint, contents.desired.shape[1] - 1)], color=DESIRED_COLOUR, lw=3.2,
@@ -419,6 +440,17 @@ def draw_trajectories(ax, contents: BagContents, joint: int = 0) -> None:
     _trial_colorbar(ax, "Reds", shown, "trial j (outputs red, commands green)")
 
 
+def _identification_handle(shown: Sequence[Trial]) -> list:
+    """A legend entry for the dotted identification trials, when any is shown."""
+    from matplotlib.lines import Line2D
+
+    probes = [t.index for t in shown if _probing(t)]
+    if not probes:
+        return []
+    return [Line2D([], [], color="0.35", lw=1.1, ls=":", label=f"identification trials {probes[0]}-{probes[-1]}"
+                   if len(probes) > 1 else f"identification trial {probes[0]}")]
+
+
 def draw_torque(ax, contents: BagContents, joint: int = 0) -> None:
     """Applied torque per trial (solid), demanded torque (dashed), limits as lines."""
     from matplotlib.lines import Line2D
@@ -428,8 +460,8 @@ def draw_torque(ax, contents: BagContents, joint: int = 0) -> None:
     for t, col in zip(shown, colours):
         time_s = _time(contents, t.applied.shape[0])
         ax.plot(time_s, t.demanded[:, joint], color=col, lw=0.9, ls="--", alpha=0.8)
-        ax.plot(time_s, t.applied[:, joint], color=col, lw=1.3)
-    handles = [Line2D([], [], color=colours[0], lw=1.3, label=f"applied u, trial {shown[0].index}"),
+        ax.plot(time_s, t.applied[:, joint], color=col, lw=1.3, ls=":" if _probing(t) else "-")
+    handles = _identification_handle(shown) + [Line2D([], [], color=colours[0], lw=1.3, label=f"applied u, trial {shown[0].index}"),
                Line2D([], [], color=colours[-1], lw=1.3, label=f"applied u, trial {shown[-1].index}"),
                Line2D([], [], color="0.4", lw=0.9, ls="--", label="demanded (unsaturated)")]
     if contents.torque_limits is not None:
@@ -453,7 +485,11 @@ def draw_error(ax, contents: BagContents, summary: Sequence[dict[str, Any]] | No
     """RMS error against trial, log scale: kept samples and all samples."""
     rows = list(summary if summary is not None else summarize(contents))
     trials = [r["trial"] for r in rows]
-    drew = False
+    probes = [r["trial"] for r in rows if r.get("phase") == IDENTIFICATION]
+    for k in probes:
+        ax.axvspan(k - 0.5, k + 0.5, color="0.85", zorder=0, lw=0,
+                   label="identification trials" if k == probes[0] else None)
+    drew = bool(probes)
     for key, label, style in (("rms_error", "kept samples (learning objective)", dict(marker="o", ls="-")),
                               ("rms_error_all", "all samples", dict(marker="s", ls="--", mfc="none"))):
         pts = [(t, r[key]) for t, r in zip(trials, rows) if r[key] is not None and r[key] > 0]

@@ -28,7 +28,9 @@ from .core.qp import DEFAULT_SOLVER, solver_names
 from .supervisor import DEFAULT_RTOL, DEFAULT_STALL_TRIALS
 
 LAWS = ("quadratic_cost", "contraction", "isometry")
-DELETIONS = ("every_other", "none")
+DELETIONS = ("every_other", "none", "auto")
+MODEL_SOURCES = ("nominal", "identified")
+PRIORS = ("nominal", "none")
 #: QP backends by name, from the one registry (``core.qp.registry``); ``auto`` first.
 SOLVERS = solver_names()
 FORMULATIONS = ("auto", "condensed", "sparse")
@@ -72,7 +74,7 @@ class IlcSettings:
     constrained: bool = _b(True, "respect the actuator limits (QP); false reproduces the paper's unconstrained baseline and may overdrive the actuator")
     s: float = _f(1e-4, "quadratic-cost weight on the step, R = s I (Eq. 14), rad^2 per rad^2", 0.0, 1e6)
     q_weight: float = _f(1.0, "weight on the kept errors, Q = q_weight I (Eq. 10)", 1e-12, 1e12)
-    deletion: str = _s("every_other", "error deletion (Sec. II.D): every_other keeps y(2), y(4), ..., y(p); none keeps all", DELETIONS)
+    deletion: str = _s("every_other", "error deletion (Sec. II.D): every_other keeps y(2), y(4), ..., y(p); none keeps all; auto = every_other when the model (nominal, or identified with model_source identified) has a sampled zero outside the unit circle, else none", DELETIONS)
     form: str = _s("one_qp", "contraction/isometry with limits: one_qp (the unconstrained step projected onto the limits) or sequential (Sec. VI: p one-variable QPs in time order)", ("one_qp", "sequential"))
     gain: float = _f(0.0, "learning gain phi of contraction/isometry (Eqs. 43-44); 0 = automatic (1/sigma_max^2, or 1)", 0.0, 1e6)
     u_max: float = _f(math.nan, "upper actuator limit, N m; NaN = u_max of the model file")
@@ -94,6 +96,21 @@ class IlcSettings:
     torque_base: str = _s("model", "what the limits are imposed on: model = the model's prediction of the next trial, Pz r + z_free, stays within the limits whatever the plant does; measured = the last trial's measured demanded torque plus the model's increment (Eq. 29 with measured u_j: compensates a repeating disturbance, but under model mismatch or saturation the model-predicted torque of a published reference can leave the limits)", TORQUE_BASES)
     plausible_position: float = _f(0.0, "trial records with any |position| above this are refused as implausible, rad; 0 = 10 max(1 rad, max|y*|)", 0.0, 1e9, runtime=True)
     plausible_torque: float = _f(0.0, "trial records with any |applied torque| above this, or |demanded torque| above 100 times this, are refused as implausible, N m; 0 = 10 times the larger limit magnitude", 0.0, 1e12, runtime=True)
+    # ---- learning without an exact model (core.identified_learner; issue: identify the loop from its own trials)
+    model_source: str = _s("nominal", "where the lifted model comes from: nominal = model_file's physical parameters (the model is trusted as it is); identified = estimated from this loop's own trials (probing trials first, refined after every learning trial), the limits bound with a back-off derived from the model's measured prediction error", MODEL_SOURCES)
+    identification__prior: str = _s("nominal", "identified: nominal = model_file's loop is the prior mean and designs the first probe; none = no model beyond T, p and the limits", PRIORS)
+    identification__probe_trials: int = _i(3, "identified: probing trials fitted before learning (2 at least; 3 separate the maps, the column-0 part and the free responses)", 2, 20)
+    identification__max_probe_trials: int = _i(6, "identified: probing trials at most, repeats of bad probes included", 2, 50)
+    identification__probe_torque: float = _f(0.3, "identified: the probes' predicted peak torque change, as a fraction of the torque margin (reset torque to the nearer limit); probes 1..n take 1/n, 2/n, ..., 1 of it", 1e-3, 0.95)
+    identification__probe_start: float = _f(0.02, "identified, prior none: the first probe's scale relative to the desired trajectory (a stated assumption about the plant's gain; later probes scale from the measured response)", 1e-6, 1.0)
+    identification__probe_excitation: float = _f(0.05, "identified: the random part of the probe shapes, relative to max|first command|", 1e-4, 10.0)
+    identification__seed: int = _i(0, "identified: seed of the probe shapes", 0)
+    identification__map_drift: float = _f(1e-2, "identified, forgetting rule: between trials the Markov parameters random-walk by sqrt(map_drift) of their prior spread for a predicted torque change as large as the margin (scaled by the actual change)", 0.0, 1e3)
+    identification__free_drift: float = _f(0.5, "identified, forgetting rule: between trials the free responses random-walk by free_drift times the change the model predicted for the trial", 0.0, 1e3)
+    identification__markov_length: int = _i(0, "identified: Markov parameters estimated per channel pair (the impulse response is taken as zero after them); 0 = p", 0, 100000)
+    identification__backoff_gain: float = _f(2.0, "identified: kappa; the limits bind the model's torque plus kappa times the error it made on the last trial (its misfit, and its relative error on the predicted change at every sample)", 0.0, 100.0)
+    identification__backoff_max: float = _f(0.5, "identified: the largest back-off, as a fraction of half the limit range", 0.0, 0.99)
+    identification__change_factor: float = _f(10.0, "identified: a trusted model's prediction error beyond this many times its budget means the plant may have changed (the trial is held back; confirmed by a repeat, identification starts again)", 1.01, 1e6)
     trajectory__kind: str = _s("optimal_rotation", "desired trajectory: optimal_rotation (Sec. VII), min_jerk, or file", TRAJECTORY_KINDS)
     trajectory__smoothing: float = _f(1.3e-4, "optimal_rotation: penalty on torque changes, rad/(N m)^2", 0.0, 1.0)
     trajectory__peak_torque: float = _f(0.0, "scale the trajectory so its torque peaks here, N m (140 = the infeasible case); 0 = as designed", 0.0, 1e6)
@@ -157,14 +174,33 @@ class IlcSettings:
                                                "got solver 'daqp' (dense)")
         if self.law == "quadratic_cost" and self.s == 0.0 and self.deletion == "none":
             raise SettingsError("s", "must be > 0 without deletion: P is singular to machine precision (Sec. II.D)")
+        if self.model_source == "identified":
+            if self.formulation == "sparse":
+                raise SettingsError("formulation", "model_source identified needs the condensed formulation (the "
+                                                   "identified maps are dense lifted matrices)")
+            if self.state_file:
+                raise SettingsError("state_file", "is not supported with model_source identified (the identified "
+                                                  "model is not saved): save one with ilc_identify and use it as "
+                                                  "model_file")
+            if self.torque_base != "model":
+                raise SettingsError("torque_base", "must be model with model_source identified: the identified model "
+                                                   "is anchored at every measured trial already")
+            if self.identification__max_probe_trials < self.identification__probe_trials:
+                raise SettingsError("identification.max_probe_trials",
+                                    f"must be at least identification.probe_trials "
+                                    f"({self.identification__probe_trials})")
 
 
 #: Keys of a plant-format YAML that the ILC's model uses.
-MODEL_KEYS = ("I", "b", "tau", "Kp", "Kv", "Kd", "Ki", "T", "p", "u_max", "u_min", "controller", "q0", "qd0", "u0")
+MODEL_KEYS = ("I", "b", "tau", "Kp", "Kv", "Kd", "Ki", "T", "p", "u_max", "u_min", "controller", "q0", "qd0", "u0",
+              "identified_model")
 
 
 def load_model_params(path: str | Path | None, search: tuple[Path, ...] = ()) -> dict[str, Any]:
     """Read a plant-format parameter file: one node's ``ros__parameters`` or a flat mapping.
+
+    An identified model file (``ilc_identify``, ``identified.py``) passes its block
+    ``identified_model`` through with T, p and the limits.
 
     Relative paths are tried against the working directory, then each folder in
     ``search``. ``None`` or ``""`` gives ``{}`` (the reference scenario).

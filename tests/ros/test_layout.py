@@ -16,7 +16,7 @@ import ros_helpers
 EXECUTABLES = {
     "ilc_qp_ros_msgs_py": [],
     "sim_plant": ["sim_plant_node"],
-    "ilc_qp_ros": ["ilc_node", "trial_recorder", "ilc_report"],
+    "ilc_qp_ros": ["ilc_node", "trial_recorder", "ilc_report", "ilc_identify"],
 }
 
 

@@ -1,0 +1,166 @@
+"""``ilc_identify BAG --output MODEL``: identify the lifted maps of a loop from a recorded bag.
+
+Reads the trials of a bag written by ``trial_recorder`` (``report.read_bag``: every
+trial's reference and record), estimates the maps the QP needs -- reference -> output P,
+reference -> applied torque Pz, and their free responses -- with the estimator of the
+identified mode (``core.identification.LiftedIdentifier``: regularised least squares on
+the Markov parameters, hyperparameters by marginal likelihood), and writes an identified
+model file (``identified.save_model``), which ``ilc_node`` takes as its ``model_file``
+(``model_source: nominal`` trusts it as it is; ``identified`` starts from it).
+
+Only the measured signals are used: the reference the ILC published, the position, and the
+applied torque (the effort; a record's demanded torque is not needed). Rows from a trial's
+first clamped sample on are left out (the record's saturation flags, or, without them, an
+applied torque at a limit). A trial with fewer than half its rows usable, or without its
+reference in the bag, is skipped and said so. The hyperparameters are fitted on the first
+``--ml-trials`` usable trials (the marginal likelihood's cost grows with the cube of the
+rows), and every usable trial then enters the posterior.
+
+Exit status: 0 written, 1 the bag is unusable or the fit fails, 2 bad arguments.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+from .bag import BagError
+from .core.identification import IdentificationError, LiftedIdentifier, clamped_rows, realize
+from .identified import save_model
+
+__all__ = ["identify_bag", "main"]
+
+
+def identify_bag(bag: str | Path, output: str | Path, *, torque_limits: tuple[float, float] | None = None,
+                 sample_time: float | None = None, markov_length: int | None = None, ml_trials: int = 4,
+                 prior_file: str | None = None, trials: list[int] | None = None,
+                 log=print) -> dict:
+    """Identify from ``bag`` and write ``output``; returns the mapping written. Raises IdentificationError/BagError."""
+    from .report import read_bag
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)
+        contents = read_bag(bag, torque_limits=torque_limits, sample_time_s=sample_time)
+    limits = contents.torque_limits
+    if limits is None:
+        raise IdentificationError("the bag has no torque limits (diagnostics) and none were given (--torque-limits)")
+    T = sample_time or _sample_time(contents)
+    if T is None:
+        raise IdentificationError("the sample time is unknown (no joint states or diagnostics): give --sample-time")
+    usable = [t for t in contents.trials if t.reference is not None and (trials is None or t.index in trials)]
+    if not usable:
+        raise IdentificationError("no trial in the bag has its reference recorded")
+    S, ny = usable[0].position.shape
+    p = S - 1
+    m = usable[0].reference.shape[1]
+    nz = usable[0].applied.shape[1]
+    prior = None
+    if prior_file:
+        from .design import build_design
+        from .settings import IlcSettings
+
+        prior = build_design(IlcSettings(model_file=str(prior_file))).model
+    ident = LiftedIdentifier(p, m, ny, nz, prior=prior, markov_length=markov_length, dt=T,
+                             reset=np.concatenate([usable[0].position[0], usable[0].applied[0]]))
+    offset = ident.z_offsets[0] if nz else 1
+    used, data = [], []
+    for t in usable:
+        if t.reference.shape != (p, m) or t.position.shape != (S, ny):
+            log(f"ilc_identify: trial {t.index}: shapes {t.reference.shape}, {t.position.shape} differ; skipped")
+            continue
+        sat = None if t.saturated is None else t.saturated
+        clamped = clamped_rows(p, offset, sat, t.applied, limits)
+        z = t.applied[offset:offset + p].reshape(-1)
+        try:
+            td = ident.check(t.reference.reshape(-1), t.position[1:].reshape(-1), z, clamped)
+        except IdentificationError as exc:
+            log(f"ilc_identify: trial {t.index}: {exc}; skipped")
+            continue
+        if td.n_valid < p // 2:
+            log(f"ilc_identify: trial {t.index}: clamped from sample {int(np.argmin(td.valid)) + 1}, fewer than half "
+                f"its rows usable; skipped")
+            continue
+        used.append(t.index)
+        data.append(td)
+    if len(data) < 2:
+        raise IdentificationError(f"{len(data)} usable trial(s): the maps need at least 2 trials with different "
+                                  f"references")
+    for td in data[:max(2, ml_trials)]:
+        ident.add(td)
+    hypers = ident.fit()
+    for td in data[max(2, ml_trials):]:
+        ident.measure(td)
+    try:
+        real = realize(ident.markov_y(), T, rtol=1e-4)
+    except IdentificationError:
+        real = None
+    doc = save_model(output, ident, torque_limits=limits, dt=T, realization=real, source=str(contents.path),
+                     trials=used)
+    model = ident.model()
+    res = [float(np.max(np.abs(model.predict(td.r)[1] - td.z)[np.repeat(td.valid, nz)])) for td in data]
+    zeros = [] if real is None else [complex(z) for z in real.zeros if abs(z) > 1.001]
+    log(f"ilc_identify: {len(used)} trials ({', '.join(map(str, used))}) of {contents.path}; p = {p}, T = {T:g} s, "
+        f"limits [{limits[0]:g}, {limits[1]:g}]")
+    log(f"ilc_identify: noise sd {', '.join(f'{h.sigma:.3g}' for h in hypers)} (y..., z...); largest torque misfit "
+        f"{max(res):.3g} N m; realisation order {real.order if real else '-'}; sampled zeros outside the unit "
+        f"circle {[complex(round(z.real, 3), round(z.imag, 3)) for z in zeros] or 'none'}")
+    log(f"ilc_identify: wrote {output}")
+    return doc
+
+
+def _sample_time(contents) -> float | None:
+    if contents.sample_time_s:
+        return float(contents.sample_time_s)
+    for t in contents.trials:
+        extra = getattr(t.diagnostics, "extra", None) or {}
+        try:
+            if "sample_time" in extra:
+                v = float(extra["sample_time"])
+                if math.isfinite(v) and v > 0:
+                    return v
+        except ValueError:
+            pass
+    return None
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of ``ilc_identify``; returns the process exit status."""
+    parser = argparse.ArgumentParser(prog="ilc_identify", description=__doc__.split("\n\n")[0].strip("`"))
+    parser.add_argument("bag", help="bag folder or .mcap file written by trial_recorder")
+    parser.add_argument("--output", "-o", required=True, help="the identified model file to write (YAML)")
+    parser.add_argument("--torque-limits", nargs=2, type=float, metavar=("LOWER", "UPPER"),
+                        help="actuator limits, N m (default: from the bag's diagnostics)")
+    parser.add_argument("--sample-time", type=float, metavar="T", help="sample time, s (default: from the bag)")
+    parser.add_argument("--markov-length", type=int, default=0, help="Markov parameters per channel pair (0 = p)")
+    parser.add_argument("--ml-trials", type=int, default=4, help="trials the hyperparameters are fitted on (>= 2)")
+    parser.add_argument("--prior", metavar="MODEL_FILE", help="a model file whose loop is the prior mean")
+    parser.add_argument("--trials", type=int, nargs="*", help="trial indices to use (default: every trial)")
+    argv = sys.argv[1:] if argv is None else argv
+    try:
+        from rclpy.utilities import remove_ros_args
+
+        argv = remove_ros_args(["ilc_identify", *argv])[1:]
+    except ImportError:
+        pass
+    args = parser.parse_args(argv)
+    if args.sample_time is not None and not args.sample_time > 0:
+        parser.error(f"--sample-time must be > 0, got {args.sample_time}")
+    if args.ml_trials < 2 or args.markov_length < 0:
+        parser.error("--ml-trials must be >= 2 and --markov-length >= 0")
+    try:
+        identify_bag(args.bag, args.output, torque_limits=tuple(args.torque_limits) if args.torque_limits else None,
+                     sample_time=args.sample_time, markov_length=args.markov_length or None,
+                     ml_trials=args.ml_trials, prior_file=args.prior, trials=args.trials)
+    except (BagError, IdentificationError, OSError, np.linalg.LinAlgError) as exc:
+        print(f"ilc_identify: error: {exc}", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
