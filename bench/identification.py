@@ -8,8 +8,8 @@ actuator) off the ILC's nominal model (the reference scenario: I = 10, b = 1, ta
 Kp = 1000, Kv = 0.14, P + rate feedback): each physical parameter off by +/-30 %, several at
 once, gravity or Coulomb friction on, the PD or PID controller instead of P + rate feedback.
 The desired trajectory is the Section VII optimal rotation of the nominal plant (it rides
-the +/-115 N m limit), the law the constrained quadratic cost (s = 1e-4, every other sample
-kept), the settings the node's defaults. Per case:
+the +/-115 N m limit), the law the constrained quadratic cost (every other sample kept), the
+settings the node's defaults (s included). Per case:
 
 - floor: the true constrained floor, the smallest kept-sample RMS error any reference can
   reach with the torque inside the limits at the sample times. Linear plants: from the true
@@ -56,7 +56,7 @@ for pkg in ("ilc_qp_ros", "sim_plant", "ilc_qp_ros_msgs_py"):
     sys.path.insert(0, str(ROOT / pkg))
 
 from ilc_qp_ros.core.deletion import Deletion  # noqa: E402
-from ilc_qp_ros.core.identification import LiftedIdentifier, probe_shapes, realize  # noqa: E402
+from ilc_qp_ros.core.identification import LiftedIdentifier, lifted_from_markov, probe_shapes  # noqa: E402
 from ilc_qp_ros.core.laws import Limits, QuadraticCostILC, project_feasible  # noqa: E402
 from ilc_qp_ros.core.learner import IterativeLearner  # noqa: E402
 from ilc_qp_ros.core.lifting import LiftedModel, lift  # noqa: E402
@@ -324,10 +324,10 @@ def run_exact(case: dict[str, Any], y_star: np.ndarray, s: float) -> Run:
 def case_row(name: str, case: dict[str, Any], y_star: np.ndarray) -> dict[str, Any]:
     t0 = time.perf_counter()
     pp = plant(case)
-    base = {"s": 1e-4}
+    s_gain = IlcSettings().s  # the node's default, as every run here uses
     if is_linear(pp):
         fl = floor_linear(true_model(pp), y_star)
-        exact = run_exact(case, y_star, base["s"]).summary(math.inf, False)
+        exact = run_exact(case, y_star, s_gain).summary(math.inf, False)
     else:
         nominal = build_design(IlcSettings())
         fl = floor_nonlinear(pp, y_star, nominal.learner.initial_reference())
@@ -400,8 +400,7 @@ def estimators(noise_levels=(0.0, 1e-4)) -> list[dict[str, Any]]:
                 ident.add(ident.check(t["r"], t["y"], t["z"]))
             ident.fit()
             M = ident.model()
-            row["fir_regularised"] = _errors(M.P, M.Pz, truth, time.perf_counter() - t0,
-                                             realize(ident.markov_y(), pp.T, rtol=1e-4).zeros)
+            row["fir_regularised"] = _errors(M.P, M.Pz, truth, time.perf_counter() - t0, ident.realization().zeros)
             # plain least squares on the same structure (no prior): minimum-norm solution
             t0 = time.perf_counter()
             s = ident.structure
@@ -410,8 +409,6 @@ def estimators(noise_levels=(0.0, 1e-4)) -> list[dict[str, Any]]:
             for ch in ("y", "z"):
                 th = np.linalg.lstsq(Phi, np.concatenate([t[ch] for t in trials]), rcond=None)[0]
                 h, c, _f = s.split(th)
-                from ilc_qp_ros.core.identification import lifted_from_markov
-
                 maps.append(lifted_from_markov(h[None], c[None], P))
             row["fir_least_squares"] = _errors(maps[0], maps[1], truth, time.perf_counter() - t0, None)
             for n in (4, 6):
@@ -494,7 +491,7 @@ def main(argv: list[str] | None = None) -> int:
               f"(none) {s2['reached']:.3e}; {row['seconds']:.1f} s", flush=True)
     est = [] if a.no_estimators else estimators()
     doc = {"machine": {"python": platform.python_version(), "processor": platform.processor() or platform.machine()},
-           "settings": {"law": "quadratic_cost", "s": 1e-4, "deletion": "every_other", "limits": LIMIT, "p": P,
+           "settings": {"law": "quadratic_cost", "s": IlcSettings().s, "deletion": "every_other", "limits": LIMIT, "p": P,
                         "learning_trials": LEARNING_TRIALS},
            "cases": rows, "estimators": est}
     a.out.write_text(json.dumps(doc, indent=1, default=float) + "\n")

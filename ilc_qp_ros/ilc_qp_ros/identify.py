@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from .bag import BagError
-from .core.identification import IdentificationError, LiftedIdentifier, clamped_rows, realize
+from .core.identification import IdentificationError, LiftedIdentifier, clamped_rows
 from .identified import save_model
 
 __all__ = ["identify_bag", "main"]
@@ -96,7 +96,7 @@ def identify_bag(bag: str | Path, output: str | Path, *, torque_limits: tuple[fl
     for td in data[max(2, ml_trials):]:
         ident.measure(td)
     try:
-        real = realize(ident.markov_y(), T, rtol=1e-4)
+        real = ident.realization()
     except IdentificationError:
         real = None
     doc = save_model(output, ident, torque_limits=limits, dt=T, realization=real, source=str(contents.path),

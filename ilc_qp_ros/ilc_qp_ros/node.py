@@ -392,11 +392,12 @@ class IlcNode(Node):
         elif self.settings.max_trials and trial + 1 >= self.settings.max_trials:
             stop = self.supervisor.stopped = f"trial limit reached ({self.settings.max_trials} trials)"
         if stop:
+            values = learner.prediction_errors(y, z)  # of the reference that ran, before a restore replaces it
             if self.supervisor.diverged and self.supervisor.best_reference is not None:
                 reference = self.supervisor.best_reference
                 learner.restore(reference, learner.j)
                 level = Level.ERROR
-            status, message, values, result = "not_solved", f"learning stopped: {stop}", {"phase": phase}, None
+            status, message, result = "not_solved", f"learning stopped: {stop}", None
         else:
             out = learner.observe(y, z, saturated, reset=reset, applied=applied)
             reference, status, message, values, result = out.reference, out.status, out.message, out.values, out.result

@@ -71,13 +71,13 @@ def _guarantee(learner: IdentifiedLearner, r: np.ndarray) -> None:
     pend = learner._pending
     _, z = learner.model.predict(r)
     assert np.array_equal(z, pend.z)
-    budget = np.broadcast_to(np.asarray(pend.budget_z, float), z.shape)
-    assert np.all(np.abs(z) + budget <= LIMIT * (1 + 1e-9) + learner.clamp_backoff * 0), (np.max(np.abs(z) + budget))
+    budget = np.broadcast_to(np.asarray(pend.budget_z, float), z.shape) + learner.clamp_backoff
+    assert np.all(np.abs(z) + budget <= LIMIT * (1 + 1e-9)), np.max(np.abs(z) + budget)
 
 
 def _exact(plant: PlantParams, y_star: np.ndarray, trials: int) -> list[float]:
     keys = {k: getattr(plant, k) for k in ("I", "b", "tau", "Kp", "Kv", "Kd", "Ki", "T", "controller")}
-    law = QuadraticCostILC(lift(reference_loop(keys), P), s=1e-4, deletion="every_other", limits=Limits(-LIMIT, LIMIT),
+    law = QuadraticCostILC(lift(reference_loop(keys), P), s=IlcSettings().s, deletion="every_other", limits=Limits(-LIMIT, LIMIT),
                            dt=plant.T, warn_sampled_zero=False)
     learner = IterativeLearner(law, y_star, dt=plant.T)
     r, out = learner.initial_reference(), []

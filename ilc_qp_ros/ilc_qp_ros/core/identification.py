@@ -668,6 +668,34 @@ class LiftedIdentifier:
     def hyperparameters(self) -> list[Hyperparameters]:
         return [post.hyper for post in self.channels]
 
+    def markov_y_spread(self) -> float:
+        """The largest posterior standard deviation of the Markov parameters of ``markov_y``, relative to
+        the largest of them in magnitude (how accurately the data determine the r -> y response)."""
+        s = self.structure
+        n_h = s.L - 1 if s.L == s.p else s.L
+        idx = np.concatenate([l * s.L + np.arange(n_h) for l in range(s.m)])
+        worst = 0.0
+        for o in range(self.ny):
+            post = self.channels[o]
+            Rinv = sla.solve_triangular(post.R, np.eye(s.n), check_finite=False)
+            sd = np.sqrt(np.sum(Rinv[idx] ** 2, axis=1))
+            h = post.mean()[idx]
+            worst = max(worst, float(np.max(sd)) / max(float(np.max(np.abs(h))), 1e-300))
+        return worst
+
+    @one_blas_thread
+    def realization(self, max_order: int = 12) -> "Realization":
+        """The ERA realisation (``realize``) of ``markov_y`` to the accuracy the posterior supports.
+
+        Its tolerance is a third of ``markov_y_spread`` (within [1e-6, 1e-2]): an order that matches
+        the identified Markov parameters more closely than their spread fits the noise and adds
+        spurious zeros; one that matches them less closely misses a real zero.
+        """
+        if not self.fitted:
+            raise IdentificationError("realization before fit")
+        rtol = float(min(max(self.markov_y_spread() / 3.0, 1e-6), 1e-2))
+        return realize(self.markov_y(), self.dt, rtol=rtol, max_order=max_order)
+
 
 # ----------------------------------------------------------------------------- realisation and zeros
 

@@ -1,85 +1,93 @@
 """Learning without an exact model: probe, identify, learn, refine, and trust the model only as far as it has earned.
 
-``IdentifiedLearner`` runs the trials of ``model_source: identified``:
+``IdentifiedLearner`` runs the trials of ``model_source: identified``.
 
-1. **Probing trials** (``probe_trials``, 3 by default). Probe k runs
-   r = r_hold + g_k (s_k - r_hold), s_k = base + excitation * max|base| * delta_k
-   (``identification.probe_shapes``; base = the first command of learning, r_hold its first
-   sample), so the plant is probed along the motion it will learn, scaled down to stay well
-   inside the actuator's linear range: g_k makes the predicted peak change of the torque
-   ``probe_torque`` of the torque margin (the distance from the reset torque to the nearer
-   limit). The prediction is the nominal model's for probe 1, halved (with no model, g_1 =
-   ``probe_start``); the measured response of probe 1 scaled linearly for probe 2; the
-   posterior of the trials so far, mean + 3 standard deviations, from probe 3 on.
-   After the last probe the maps are fitted (``identification.LiftedIdentifier``), their
-   sampled zeros found (``identification.realize``) and, with deletion ``auto``, the kept
-   samples chosen: every other one when a zero lies outside the unit circle (Sec. II.D),
-   else all.
-2. **Learning trials**: the law (any condensed law, built per trial by ``law_factory`` on
-   the current identified model) binds the model's prediction Pz r + z_free of the next
-   reference inside the limits shrunk by a back-off b (below); the first command is the
-   desired trajectory projected onto those limits (Fig. 3). After every learning trial the
-   model is refined with the trial's valid rows (drift, then measurement: the stated
-   forgetting rule of ``identification``).
+**Probing trials** (``probe_trials``, 3 by default). Probe k runs
+r = r_hold + g_k (s_k - r_hold), s_k = base + probe_excitation * max|base| * delta_k
+(``identification.probe_shapes``; base = the first command of learning, r_hold its first
+sample), so a plant that is not linear is probed along the motion it will learn, scaled down
+to stay well inside the actuator's linear range: g_k makes the predicted peak change of the
+torque k/n of ``probe_torque`` times the torque margin (the distance from the reset torque to
+the nearer limit), so that the last probe, predicted by the fit of the earlier ones, measures
+how the model extrapolates to a larger motion. The prediction is the nominal model's for
+probe 1 (without a model g_1 = ``probe_start``, a stated assumption about the plant's gain),
+the measured response of probe 1 scaled linearly for probe 2, and from probe 3 on the
+posterior of the trials so far, mean + 3 standard deviations. After the last probe the maps
+are fitted (``identification.LiftedIdentifier``), their sampled zeros found
+(``LiftedIdentifier.realization``, the order where the realisation matches the Markov parameters
+to a third of their posterior spread) and, with deletion ``auto``, the kept samples chosen:
+every other one when a zero lies outside the unit circle (Sec. II.D), else all (a non-square
+map, or no realisation: every other one). Then learning starts from the desired reference
+projected onto the guarded limits below (Fig. 3).
 
-**Prediction error and back-off.** For every trial, the prediction made when its reference
+**Learning trials.** The law (any condensed law, built per trial by ``law_factory``) works
+on the identified model, anchored at the last trial; after every trial the model is refined
+with the trial's valid rows (``LiftedIdentifier.refine``: the stated forgetting rule).
+
+**Prediction error and back-off.** For every trial the prediction made when its reference
 was published is compared with what was measured: the errors of the output and of the
-torque (their largest and RMS values go on ``/diagnostics``). From the last trial j the
-error of the predicted *change* of each signal s (y, z) is split, sample by sample, into a
-part proportional to the change and a part that is not:
+torque, their largest and RMS values, go on ``/diagnostics``. From the last trial j, per
+signal s (y, z):
 
-    |e_c(k)| <= a + rho |c(k)|   for every row k valid in trials j-1 and j,
+    c   = s^_j - s~_{j-1} = P (r_j - r_{j-1})       the predicted change (s~: the model's fit of a trial)
+    rho = (max|(s_j - s_{j-1}) - c| - sqrt(2) mu_{j-1})+ / max|c|    its relative error beyond the noise
+    mu  = max|s_j - s~_j|                            the refined model's misfit of trial j
+    D   = max|c|
 
-    c = s^_j - s~_{j-1} = P (r_j - r_{j-1})     the predicted change (s~ the model's fit of a trial)
-    e_c = (s_j - s_{j-1}) - c                    its error
+over the rows valid in both trials (and the clamped rows of trial j, where the measured
+error is a lower bound); rho grows at once and decays by at most half a trial. The next
+reference r_{j+1} = r_j + delta must keep, at every sample k and for each torque,
 
-with (a, rho) >= 0 the tightest such envelope (the smallest a + rho max|c|, one small LP);
-each may grow at once and decays by at most half a trial. After the refinement, mu is the
-model's misfit of trial j (its largest error over the valid rows). The next reference
-r_{j+1} = r_j + delta must then keep, at every sample k and for each torque,
+    z~_j(k) + (Pz delta)(k) +/- c |(Pz delta)(k)|  inside  [lower + b + beta(k), upper - b - beta(k)]
 
-    z~_j(k) + (Pz delta)(k) +/- kappa rho |(Pz delta)(k)|  inside  [lower + b, upper - b],
-    b = kappa (a + mu) + b_floor,       kappa = backoff_gain,
+    c = min(kappa rho, 0.75)                          the change's relative error, times kappa
+    b = kappa (mu + min(rho D / 2, 0.1 margin)) + b_floor     misfit, and the error a change half
+                                                      the last one spreads to later samples
+    kappa = backoff_gain (2), b at most backoff_max (0.5) of half the limit range,
+    b_floor = 2e-6 of the larger limit magnitude (a torque on its limit reads as clamped without flags)
 
-the torque the model predicts, moved by the error of its change that the last trial
-measured, times kappa. It is linear: each torque becomes two guard signals z~ + (1 +/- kappa
-rho) Pz delta bound to the backed-off limits, so any law takes it as its constrained
-signals, and the zero step stays feasible whenever the measured trial was (no fixed point,
-no forced pull-in). b is capped at backoff_max of half the limit range, kappa rho at
-``MAX_RELATIVE``; b_floor = 2e-6 of the larger limit magnitude keeps a record without
-saturation flags from reading a torque on its limit as clamped. The first learning trial
-takes (a, rho) from the last probe (predicted by the fit of the earlier ones: a
-cross-validation).
+It is linear: each torque becomes two guard signals z~ + (1 +/- c) Pz delta bound to the
+backed-off limits, which any law takes as its constrained signals, and the zero step stays
+feasible whenever the last trial was (no fixed point, no forced pull-in beyond b). c < 1 keeps
+a torque the model puts past the backed-off limits able to be pulled in.
 
-**A trial that saturated.** Its rows from the first clamp on are not used (a clamp changes
-that sample and every later one). The next reference goes halfway back to the last reference
-whose trial did not saturate (projected onto the backed-off limits when the model asks),
-so the next trial brings unclamped data where the model was wrong, instead of repeating a
-step the model cannot see past.
+**A trial that saturated.** Its rows from the first clamp on do not enter the model (a clamp
+changes that sample and every later one, never an earlier one). beta(k), the clamp back-off of
+row k, doubles and grows by kappa times the shortfall (the unclamped torque was at least the
+limit) where the actuator clamped, and halves elsewhere: a model that keeps under-predicting
+the torque at the same samples is backed off there until the clamp stops. When the model fell
+short by more than ``BACKTRACK_FACTOR`` (3) budgets, the next reference goes halfway back to
+the previous one (projected onto the guarded limits): its data, unclamped where the model was
+wrong, show the model the way, instead of a step it cannot see past.
 
 **Bad or useless data** gets a diagnostic and never enters the model: a non-finite or
-misshapen record (the probe is repeated); a probe that saturated before half its samples
-(repeated at half the amplitude); a probe that moved the torque by less than
-``MIN_EXCITATION`` of the margin (too little excitation: repeated at a larger amplitude);
-a fit whose first command's torque the model cannot predict to within ``MAX_PREDICTIVE_SD``
-of the margin (another probe, while ``max_probe_trials`` allow). A plant that changed: once
-the model has predicted ``TRUST_TRIALS`` learning trials within their back-off, a trial whose
-prediction error exceeds ``change_factor`` times that budget is not learned from, the model
-is kept (the last trusted one) and the last reference it predicted well is run again; if the
-next trial confirms it, identification starts again (its probes designed with the kept model).
+misshapen record (the same reference runs again); a probe that saturated before half its
+samples (repeated at half the amplitude); a probe that moved the torque by less than
+``MIN_EXCITATION`` (1 %) of the margin (too little excitation: repeated up to 10x larger); a
+fit that cannot predict the first command's torque to within ``MAX_PREDICTIVE_SD`` (5 %) of
+the margin (one more probe, while ``max_probe_trials`` allow); after ``max_probe_trials``
+the last trusted model is kept (or, without one, the start position held). A plant that
+changed: once the model has predicted ``TRUST_TRIALS`` (2) real changes within their budget,
+a trial whose prediction error exceeds ``change_factor`` times the budget is held back, the
+model kept, and the last well-predicted reference runs again; if that repeat is also far
+off, the plant changed and identification starts again (its probes designed with the kept
+model); if not, both trials are learned from.
 
 **What is guaranteed.** Every reference published for a learning trial has its torque, as
-predicted by the identified model in force, inside the limits with the back-off above at
-every sample time (the laws' safety invariant, ``laws.safety``, on the guard signals), and
-every probe's predicted torque is inside the limits when the probe is designed from a
-model. The plant's torque stays inside the limits when the model's error on that reference
-is within the back-off, i.e. when the model errs on the next change by at most kappa times
-the envelope it was measured to err by on the last one, plus kappa times its misfit. Not
-guaranteed: that this holds for a plant that
-is not linear or that changes, for the first learning trial (its b extrapolates the probes'
-error to a larger step), or for probe 1 without a model (its amplitude is ``probe_start``,
-a stated assumption about the plant's gain); the actuator's own clamp then protects the
-hardware, and the saturated trial is handled as above.
+the identified model in force predicts it, inside the limits less the back-off above, at
+every sample time (the laws' safety invariant, ``laws.safety``, on the guard signals); every
+probe designed from a model has its predicted torque change within ``probe_torque`` of the
+margin; no record that is non-finite, clamped (from its first clamp on) or held back as a
+possible plant change enters the model. **Not guaranteed:** that the plant's torque stays
+inside the limits -- it does when the model errs on the next change by at most kappa times
+the error measured on the last one (relative part c, the part b spread over later samples,
+and the misfit), which holds for a linear plant once identified (measured:
+``bench/identification.py``) but not for a plant that is not linear, whose linearisation
+moves with the trajectory, nor for the first learning trial (its b extrapolates the last
+probe's error to a larger step), nor for probe 1 without a model (its amplitude is an
+assumption); the actuator's own clamp then protects the hardware, and the clamped trial is
+handled as above. Nor that the error reaches the floor: a back-off that has not decayed, or
+a model that stays wrong where learning does not excite it, leaves it above.
 """
 
 from __future__ import annotations
@@ -92,7 +100,7 @@ import numpy as np
 
 from .deletion import Deletion
 from .identification import (IdentificationError, LiftedIdentifier, Realization, TrialData, clamped_rows,
-                             one_blas_thread, probe_shapes, realize)
+                             one_blas_thread, probe_shapes)
 from .laws import FeasibleReference, LawInputError, LearningLaw, Limits, UpdateResult, check_vector
 from .lifting import LiftedModel
 
@@ -195,7 +203,8 @@ class TrialOutcome:
 class _Prediction:
     """The model's prediction for a published reference, and what its trial is held to.
 
-    ``fit_prev``: the same model's fit (y, z) of the trial before (the base of the predicted change).
+    ``fit_prev``: the same model's fit (y, z) of ``base``, the trial the change is predicted from
+    (the last one learned from when the reference was published).
     """
 
     r: np.ndarray
@@ -205,6 +214,11 @@ class _Prediction:
     budget_z: np.ndarray | float = math.inf
     backoff: float = 0.0
     fit_prev: tuple[np.ndarray, np.ndarray] | None = None
+    base: TrialData | None = None
+
+    def anchor(self, fit: tuple[np.ndarray, np.ndarray] | None, base: TrialData | None) -> None:
+        """The base trial of the predicted change and the model's fit of it."""
+        self.fit_prev, self.base = fit, base
 
 
 class IdentifiedLearner:
@@ -431,7 +445,7 @@ class IdentifiedLearner:
         if fitted is not None:
             M = fitted.model()
             self._pending = self._predict(self._r, model=M)
-            self._pending.fit_prev = M.predict(ident.trials[-1].r)  # type: ignore[union-attr]
+            self._pending.anchor(M.predict(ident.trials[-1].r), ident.trials[-1])  # type: ignore[union-attr]
         else:
             design = self.trusted.model() if self.trusted is not None else self.prior
             self._pending = self._predict(self._r, model=design)
@@ -489,6 +503,12 @@ class IdentifiedLearner:
         self.failures += 1
         return TrialOutcome(self._r.copy(), self.phase, None, "rejected", f"{why}; keeping the model and the reference",
                             level=1, values={"phase": self.phase, "identification": "rejected"})
+
+    def prediction_errors(self, y: np.ndarray, z: np.ndarray) -> dict[str, str]:
+        """The diagnostics' prediction errors of a trial of the reference in force, without learning from it."""
+        yy = check_vector(y, self.p * self.ny, "y")
+        zz = check_vector(z, self.p * self.nz, "z")
+        return self._prediction_values(TrialData(self._r, yy, zz, np.ones(self.p, dtype=bool)))
 
     def _prediction_values(self, trial: TrialData) -> dict[str, str]:
         """Prediction errors of the output and the torque against the prediction made at publication."""
@@ -603,7 +623,7 @@ class IdentifiedLearner:
         self._r = r0
         by, bz = self._budgets(model, r0 - last.r, mu_y, mu_z, b)
         self._pending = self._predict(r0, backoff=float(np.max(bz)), budget_y=by, budget_z=bz)
-        self._pending.fit_prev = fit
+        self._pending.anchor(fit, last)
         values.update(self._model_values(hypers))
         values.update(identification="identified", backoff_next=repr(b), backoff_relative_next=repr(self._relative()),
                       trust_ratio_z=repr(self.rho["z"]), trust_ratio_y=repr(self.rho["y"]))
@@ -639,27 +659,12 @@ class IdentifiedLearner:
     def _update_realization(self, ident: LiftedIdentifier) -> None:
         """The sampled zeros of the identified r -> y map; with deletion auto, the kept samples."""
         try:
-            self.realization = realize(ident.markov_y(), self.dt, rtol=self._markov_rtol(ident))
+            self.realization = ident.realization()
         except (IdentificationError, np.linalg.LinAlgError, ValueError):
             self.realization = None
         if self.deletion_setting == "auto":
             keep_all = self.m == self.ny and self.realization is not None and self.realization.outside.size == 0
             self.deletion = Deletion.none(self.p, self.ny) if keep_all else Deletion.every_other(self.p, self.ny)
-
-    @staticmethod
-    def _markov_rtol(ident: LiftedIdentifier) -> float:
-        """The realisation's accuracy target: a third of the Markov parameters' relative posterior sd."""
-        import scipy.linalg as sla
-
-        s = ident.structure
-        worst = 0.0
-        for o in range(ident.ny):
-            post = ident.channels[o]
-            Rinv = sla.solve_triangular(post.R, np.eye(s.n), check_finite=False)
-            sd = np.sqrt(np.sum(Rinv[:s.m * s.L] ** 2, axis=1))
-            h = post.mean()[:s.m * s.L]
-            worst = max(worst, float(np.max(sd)) / max(float(np.max(np.abs(h))), 1e-300))
-        return float(min(max(worst / 3.0, 1e-6), 1e-2))
 
     def _model_values(self, hypers) -> dict[str, str]:
         v: dict[str, str] = {"deletion": self._deletion_name(), "identifications": str(self.identifications)}
@@ -777,7 +782,7 @@ class IdentifiedLearner:
         """The envelope of this trial's predicted change, then the refinement; (model, fit, mu_y, mu_z)."""
         ident = self.identifier
         assert ident is not None
-        prev = self._last
+        prev = pend.base if pend.base is not None else self._last
         clamped = trial.clamped if trial.clamped is not None else np.zeros(self.p, dtype=bool)
         if prev is not None and pend.fit_prev is not None and pend.z is not None and pend.y is not None:
             rows = (trial.valid | clamped) & prev.valid
@@ -815,10 +820,15 @@ class IdentifiedLearner:
             self._held = (trial, pend)
             values["identification"] = "plant changed?"
             r = self._r_trusted if self._r_trusted is not None else self._r
+            last = self._last if self._last is not None else trial
+            b = self._backoff(self._mu["z"])
+            if self._last_fit is not None and self.law_limits is not None:
+                proj = self._safe_reference(self.model, last.r, self._last_fit[1], r, b)
+                r = proj.r if proj.ok and proj.r is not None else last.r
             self._r = r.copy()
-            self._pending = self._predict(self._r, backoff=pend.backoff, budget_y=self._budgets_repeat()[0],
-                                          budget_z=self._budgets_repeat()[1])
-            self._pending.fit_prev = self._last_fit
+            by, bz = self._budgets(self.model, self._r - last.r, self._mu["y"], self._mu["z"], b)
+            self._pending = self._predict(self._r, backoff=float(np.max(bz)), budget_y=by, budget_z=bz)
+            self._pending.anchor(self._last_fit, self._last)
             return TrialOutcome(self._r.copy(), "learning", None, "plant_changed",
                                 f"the torque and output prediction errors ({ez:.3g} N m, {ey:.3g} rad) are more than "
                                 f"{cfg.change_factor:g} times the model's budget: the plant may have changed; the "
@@ -861,7 +871,7 @@ class IdentifiedLearner:
             self.failures += 1
             by, bz = self._budgets(model, np.zeros(self.p * self.m), mu_y, mu_z, b)
             self._pending = self._predict(self._r, backoff=b, budget_y=by, budget_z=bz)
-            self._pending.fit_prev = fit
+            self._pending.anchor(fit, trial)
             return TrialOutcome(self._r.copy(), "learning", result, str(result.status),
                                 f"update failed ({result.status}: {result.message}); repeating the last safe reference",
                                 level=1, values=values)
@@ -869,7 +879,7 @@ class IdentifiedLearner:
         self.j += 1
         by, bz = self._budgets(model, result.step, mu_y, mu_z, b)
         self._pending = self._predict(self._r, backoff=float(np.max(bz)), budget_y=by, budget_z=bz)
-        self._pending.fit_prev = fit
+        self._pending.anchor(fit, trial)
         peak = float(np.max(np.abs(self._pending.z))) if self._pending.z is not None else math.nan
         return TrialOutcome(self._r.copy(), "learning", result, str(result.status),
                             f"max predicted |u| {peak:.2f} N m, back-off {b:.3g} N m + {self._relative():.3g} x the "
@@ -884,16 +894,6 @@ class IdentifiedLearner:
         short = np.abs(trial.z - pend.z)[sel]
         noise = 1e-6 * self._scale_limit()
         return bool(np.any(short > BACKTRACK_FACTOR * (budget + noise)))
-
-    def _budgets_repeat(self) -> tuple[np.ndarray, np.ndarray]:
-        """The budgets of a repeat of the last trusted reference: no change, the misfit and envelope floor."""
-        kappa = self.config.backoff_gain
-        by = np.zeros(self.p * self.ny)
-        bz = np.full(self.p * self.nz, self._backoff(0.0))
-        if self._last is not None and self._last_fit is not None:
-            by = by + kappa * self._misfit(self._last.y, self._last_fit[0], self._last.valid)
-            bz = bz + kappa * self._misfit(self._last.z, self._last_fit[1], self._last.valid)
-        return by, bz
 
     def _update_clamp_backoff(self, trial: TrialData, pend: _Prediction) -> None:
         """Where the actuator clamped, double the row's clamp back-off and add kappa times the model's
@@ -925,7 +925,7 @@ class IdentifiedLearner:
         self._r = r
         by, bz = self._budgets(model, r - trial.r, mu_y, mu_z, b)
         self._pending = self._predict(r, backoff=float(np.max(bz)), budget_y=by, budget_z=bz)
-        self._pending.fit_prev = fit
+        self._pending.anchor(fit, trial)
         values["backoff_next"] = repr(b)
         return TrialOutcome(r.copy(), "learning", None, "backtrack",
                             f"the actuator clamped from sample {first}: rows from there not used; the next reference "
