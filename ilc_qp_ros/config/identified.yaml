@@ -16,7 +16,7 @@ ilc:
       backoff_gain: 2.0
     law: quadratic_cost
     constrained: true
-    s: 1.0e-4
+    s: 1.0e-6                 # R = s I (Eq. 14), the default (README, Choices)
     deletion: auto            # from the identified model's sampled zeros (Sec. II.D)
     solver: auto
     max_trials: 0

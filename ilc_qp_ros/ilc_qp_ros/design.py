@@ -3,9 +3,9 @@
 ``build_design`` runs once at start-up: it reads the model of the loop (a plant-format
 YAML, or an identified model file of ``ilc_identify``), builds the closed loop and lifts it
 (``core.models``, ``core.lifting``), makes the desired trajectory (``core.trajectory``),
-the law (``core.laws``, ``make_law``) and the learner (``core.learner``), projecting an
-infeasible first command onto the limits (Fig. 3); with ``model_source: identified`` the
-learner is ``core.identified_learner.IdentifiedLearner`` (``identified.build_learner``).
+the law (``core.laws``, ``make_law``) and the learner (``core.learner``), adjusting an
+infeasible first command to the limits (Fig. 3, ``initial_command``); with ``model_source:
+identified`` the learner is ``core.identified_learner.IdentifiedLearner`` (``identified.build_learner``).
 ``plausibility`` gives the bounds beyond which a trial record is refused.
 ``build_supervisor`` makes the design's ``supervisor.Supervisor`` (stops, divergence,
 stalls, the best reference so far); ``save_state`` / ``load_state`` persist the learning
@@ -29,8 +29,8 @@ import numpy as np
 from . import identified
 from .core.deletion import Deletion
 from .core.identified_learner import IdentifiedLearner
-from .core.laws import (ContractionMappingILC, LearningLaw, Limits, PartialIsometryILC, QuadraticCostILC,
-                        SparseQuadraticCostILC, project_feasible)
+from .core.laws import (ContractionMappingILC, LawInputError, LearningLaw, Limits, PartialIsometryILC,
+                        QuadraticCostILC, SparseQuadraticCostILC, project_feasible)
 from .core.learner import IterativeLearner
 from .core.lifting import LiftedModel, has_unstable_sampled_zero, lift
 from .core.models import REFERENCE_PARAMS, ClosedLoop, ModelError, reference_loop
@@ -42,7 +42,7 @@ from .supervisor import Supervisor
 #: trajectory.kind optimal_rotation builds dense (p, 3, p) matrices: refused above this p.
 OPTIMAL_ROTATION_MAX_P = 2000
 
-#: The reference scenario (DESIGN.md section 4) where the model file says nothing.
+#: The reference scenario (sim_plant's defaults) where the model file says nothing.
 MODEL_DEFAULTS: dict[str, Any] = {**REFERENCE_PARAMS, "p": 100, "u_max": 115.0, "u_min": -115.0}
 
 
@@ -181,13 +181,13 @@ def build_design(settings: IlcSettings, search: tuple[Path, ...] = ()) -> Design
     deletion = _deletion(settings, loop, params)
     solver = settings.solver  # a name from the QP registry (settings validates it); auto chooses by problem
     T = float(params["T"])
-    learner: IterativeLearner | IdentifiedLearner
+    learner: IterativeLearner | IdentifiedLearner | None = None
+    law: LearningLaw | None = None
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         if isinstance(model, SparseLiftedModel):
             law = SparseQuadraticCostILC(model, s=settings.s, Q=settings.q_weight, deletion=deletion,
                                          limits=limits, dt=T, solver=solver)
-            learner = IterativeLearner(law, y_desired, dt=T)
         elif settings.model_source == "identified":
             assert isinstance(model, LiftedModel)
             base = None
@@ -199,7 +199,14 @@ def build_design(settings: IlcSettings, search: tuple[Path, ...] = ()) -> Design
                 base=base, law_factory=lambda m, lim, dele: make_law(settings, m, lim, dele, T, warn=False))
         else:
             law = make_law(settings, model, limits, deletion, T)
-            learner = IterativeLearner(law, y_desired, dt=T)
+        if not isinstance(learner, IdentifiedLearner):
+            assert law is not None
+            try:
+                learner = IterativeLearner(law, y_desired, dt=T, initial_command=settings.initial_command)
+            except LawInputError as exc:
+                if settings.initial_command != "paper":
+                    raise
+                raise SettingsError("initial_command", f"paper: {exc}") from None
     notes += [str(w.message) for w in caught]
     h = hashlib.sha256()
     if formulation == "sparse":  # no dense P: the loop's matrices, x(0), p and y* determine the lifting
