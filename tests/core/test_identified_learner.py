@@ -30,6 +30,10 @@ from sim_plant.physics import simulate_trial
 
 LIMIT = 115.0
 P = 100
+#: Where the exact model tracks (its error after 8 trials 1e-9 or less), the identified model gets to 2e-8 to
+#: 1e-7 rad in as many trials (bench/identification.json): the maps identified from three probes are off by
+#: about 1e-5 relative, which the law's small s (1e-6) amplifies in the slow directions of P_D.
+ABOUT_ZERO = 1e-7
 
 
 def _kept(e):
@@ -104,8 +108,9 @@ def test_identifies_in_3_trials_and_learns_as_the_exact_model_does_without_clamp
     assert all(r["sat"] == 0 for r in rows), [r["sat"] for r in rows]
     assert max(r["demanded"] for r in probes) < 0.5 * LIMIT  # the probes stay well inside the linear range
     exact = _exact(params, learner.y_desired, 8)
-    assert learning[-1]["rms"] <= 2.0 * max(exact[-1], 1e-8), (learning[-1]["rms"], exact[-1])
-    assert learning[-1]["rms"] < 1e-3 * learning[0]["rms"] or exact[-1] > 1e-3  # learnt, or at an infeasible floor
+    # within 2x of the exact model's error; where that is about 0, within ABOUT_ZERO
+    assert learning[-1]["rms"] <= 2.0 * max(exact[-1], ABOUT_ZERO), (learning[-1]["rms"], exact[-1])
+    assert learning[-1]["rms"] < 1e-6 * learning[0]["rms"] or exact[-1] > 1e-3  # learnt, or at an infeasible floor
     # the diagnostics of every learning trial: prediction errors and the back-off
     for r in learning:
         v = r["out"].values
@@ -114,6 +119,19 @@ def test_identifies_in_3_trials_and_learns_as_the_exact_model_does_without_clamp
     ident = probes[-1]["out"]
     assert ident.status == "identified" and ident.values["deletion"] == "every_other"  # the zero near -3.31
     assert int(ident.values["model_zeros_outside"]) >= 1 and learner.deletion.n_kept == P // 2
+
+
+def test_an_exact_prior_learns_as_the_exact_model_does():
+    """The nominal prior on the nominal plant: the identified model is as good as exact, the relative guard
+    vanishes (below MIN_RELATIVE: one guard signal per torque, not two parallel ones the QP cannot refine),
+    and every update is solved."""
+    learner = _learner(**{"identification.prior": "nominal"})
+    rows = _run(learner, PlantParams(), 6, check=_guarantee)
+    learning = [r for r in rows if r["phase"] == "learning"]
+    assert [r["out"].status for r in learning] == ["ok"] * 6, [r["out"].message for r in learning]
+    assert float(learning[-1]["out"].values["backoff_relative_next"]) == 0.0
+    exact = _exact(PlantParams(), learner.y_desired, 6)
+    assert learning[-1]["rms"] <= 2.0 * exact[-1], (learning[-1]["rms"], exact[-1])
 
 
 def test_prediction_errors_are_those_of_the_model_in_force():
@@ -233,3 +251,5 @@ def test_settings_refuse_what_the_identified_mode_does_not_support(tmp_path):
         IlcSettings.from_mapping({"model_source": "identified", "formulation": "sparse"})
     with pytest.raises(SettingsError, match="torque_base"):
         IlcSettings.from_mapping({"model_source": "identified", "torque_base": "measured"})
+    with pytest.raises(SettingsError, match="initial_command"):
+        IlcSettings.from_mapping({"model_source": "identified", "initial_command": "paper"})

@@ -40,16 +40,21 @@ reference r_{j+1} = r_j + delta must keep, at every sample k and for each torque
 
     z~_j(k) + (Pz delta)(k) +/- c |(Pz delta)(k)|  inside  [lower + b + beta(k), upper - b - beta(k)]
 
-    c = min(kappa rho, 0.75)                          the change's relative error, times kappa
+    c = min(kappa rho, 0.75), 0 below 1e-6            the change's relative error, times kappa
     b = kappa (mu + min(rho D / 2, 0.1 margin)) + b_floor     misfit, and the error a change half
                                                       the last one spreads to later samples
     kappa = backoff_gain (2), b at most backoff_max (0.5) of half the limit range,
-    b_floor = 2e-6 of the larger limit magnitude (a torque on its limit reads as clamped without flags)
+    b_floor = 1e-8 of the larger limit magnitude for records with saturation flags (ten times the
+              laws' accepted violation), 2e-6 without them (twice the read-out of a clamp from a
+              torque at its limit)
 
 It is linear: each torque becomes two guard signals z~ + (1 +/- c) Pz delta bound to the
 backed-off limits, which any law takes as its constrained signals, and the zero step stays
 feasible whenever the last trial was (no fixed point, no forced pull-in beyond b). c < 1 keeps
-a torque the model puts past the backed-off limits able to be pulled in.
+a torque the model puts past the backed-off limits able to be pulled in. With c = 0 the guard
+is the torque itself (one signal): two guards with parallel rows, both active where a torque
+sits on its backed-off limit, make a degenerate active set that the QP's refinement cannot
+settle when c is tiny (``MIN_RELATIVE``).
 
 **A trial that saturated.** Its rows from the first clamp on do not enter the model (a clamp
 changes that sample and every later one, never an earlier one). beta(k), the clamp back-off of
@@ -109,6 +114,11 @@ __all__ = ["MAX_RELATIVE", "IdentificationConfig", "IdentifiedLearner", "TrialOu
 #: Largest relative guard kappa rho. Below 1, so that a reference whose torque the model puts past the
 #: backed-off limits can still be pulled in (z + x + c|x| <= u has a solution x < 0 for z > u only if c < 1).
 MAX_RELATIVE = 0.75
+#: A relative guard kappa rho below this is taken as 0 (one guard signal per torque): the two guards
+#: z~ + (1 +/- c) Pz delta have parallel rows, both active where a torque sits on its backed-off limit, and
+#: with c this small the QP's refinement of that degenerate active set fails (measured: c ~ 1e-13 on an
+#: exact prior, four failed updates in a row).
+MIN_RELATIVE = 1e-6
 #: A probe whose largest torque change is below this fraction of the margin has too little excitation.
 MIN_EXCITATION = 0.01
 #: A fit whose predictive standard deviation of the first command's torque exceeds this fraction
@@ -125,8 +135,13 @@ BACKTRACK_FACTOR = 3.0
 SPREAD_CAP = 0.1
 #: The clamp back-off a clamped row gets at least, relative to the larger limit magnitude.
 CLAMP_BACKOFF_MIN = 1e-3
-#: Smallest back-off, relative to the larger limit magnitude.
+#: Smallest back-off, relative to the larger limit magnitude, for records without saturation flags: twice the
+#: read-out of a clamp from the applied torque (within 1e-6 of a limit, ``identification.clamped_rows``), so that
+#: a torque the model puts on its backed-off limit is not read as clamped.
 BACKOFF_FLOOR = 2e-6
+#: The same for records with saturation flags (the clamps are known): ten times the laws' accepted violation of a
+#: limit (``laws.safety``, 1e-9 relative).
+BACKOFF_FLOOR_FLAGGED = 1e-8
 
 #: law_factory(model, limits or None, deletion) -> a LearningLaw on that model.
 LawFactory = Callable[[LiftedModel, "Limits | None", Deletion], LearningLaw]
@@ -295,6 +310,7 @@ class IdentifiedLearner:
         self.clamp_backoff = np.zeros(self.p * self.nz)
         self._r_trusted: np.ndarray | None = None
         self._held: tuple[TrialData, _Prediction] | None = None  # a trial held back on a suspected plant change
+        self.flagged = False  # the last record carried saturation flags (the back-off floor, BACKOFF_FLOOR*)
         self._start_identification()
         self._first = self._r.copy()
 
@@ -342,9 +358,9 @@ class IdentifiedLearner:
         lo, hi = self.torque_limits
         return max(abs(lo), abs(hi))
 
-    def _guard_limits(self, b: float) -> Limits | None:
-        """The law's limits on the guard signals: each torque twice, its limits shrunk by b and by the
-        clamp back-off of each row, per row (p*2nz,)."""
+    def _guard_limits(self, b: float, copies: int = 2) -> Limits | None:
+        """The law's limits on the guard signals: each torque ``copies`` times (two guards, or one when
+        c = 0), its limits shrunk by b and by the clamp back-off of each row, per row (p*copies*nz,)."""
         if self.law_limits is None:
             return None
         L = self.law_limits
@@ -357,7 +373,7 @@ class IdentifiedLearner:
             a = np.asarray(v, dtype=float).reshape(-1)
             per = np.tile(a, (p, 1)) if a.size == nz else a.reshape(p, nz)
             per = per + shift
-            return np.hstack([per, per]).reshape(-1)
+            return np.hstack([per] * copies).reshape(-1)
 
         lo = twice(L.lower, b + beta)
         up = twice(L.upper, -(b + beta))
@@ -366,17 +382,26 @@ class IdentifiedLearner:
         return Limits(lower=np.minimum(lo, mid), upper=np.maximum(up, mid), rate_lower=twice(L.rate_lower, 0.0),
                       rate_upper=twice(L.rate_upper, 0.0), step_bound=L.step_bound)
 
+    @staticmethod
+    def _copies(c: float) -> int:
+        """Guard signals per torque: two (1 +/- c), or one when c = 0."""
+        return 2 if c > 0 else 1
+
     def _guarded(self, model: LiftedModel, anchor: np.ndarray, base: np.ndarray, c: float) -> LiftedModel:
-        """The law's model: the identified P, and per torque two guard signals base + (1 +/- c) Pz (r - anchor)."""
+        """The law's model: the identified P, and per torque the guard signals base + (1 +/- c) Pz (r - anchor)
+        (one, base + Pz (r - anchor), when c = 0)."""
         p, nz, n = self.p, self.nz, self.p * self.m
         Pz = model.Pz.reshape(p, nz, n)
         at = (model.Pz @ anchor).reshape(p, nz)
         b = np.asarray(base, float).reshape(p, nz)
-        Pg = np.concatenate([(1.0 + c) * Pz, (1.0 - c) * Pz], axis=1).reshape(2 * p * nz, n)
-        zf = np.concatenate([b - (1.0 + c) * at, b - (1.0 - c) * at], axis=1).reshape(-1)
-        names = tuple(f"{nm}+" for nm in model.z_names) + tuple(f"{nm}-" for nm in model.z_names)
-        return LiftedModel(p=p, m=self.m, ny=self.ny, nz=2 * nz, P=model.P, Pz=Pg, y_free=model.y_free, z_free=zf,
-                           z_names=names, y_offset=model.y_offset, z_offsets=tuple(model.z_offsets) * 2, dt=model.dt)
+        signs = (1.0, -1.0) if self._copies(c) == 2 else (0.0,)
+        k = len(signs)
+        Pg = np.concatenate([(1.0 + g * c) * Pz for g in signs], axis=1).reshape(k * p * nz, n)
+        zf = np.concatenate([b - (1.0 + g * c) * at for g in signs], axis=1).reshape(-1)
+        names = (tuple(f"{nm}+" for nm in model.z_names) + tuple(f"{nm}-" for nm in model.z_names)
+                 if k == 2 else tuple(model.z_names))
+        return LiftedModel(p=p, m=self.m, ny=self.ny, nz=k * nz, P=model.P, Pz=Pg, y_free=model.y_free, z_free=zf,
+                           z_names=names, y_offset=model.y_offset, z_offsets=tuple(model.z_offsets) * k, dt=model.dt)
 
     def _predict(self, r: np.ndarray, backoff: float = 0.0, budget_y: np.ndarray | float = math.inf,
                  budget_z: np.ndarray | float = math.inf, model: LiftedModel | None = None) -> _Prediction:
@@ -466,6 +491,7 @@ class IdentifiedLearner:
                 default z with an unknown sample 0).
         """
         self.trials_seen += 1
+        self.flagged = saturated is not None
         if reset is not None and self.reset_values is None:
             rv = np.asarray(reset, float).reshape(-1)
             if rv.shape == (self.ny + self.nz,) and np.all(np.isfinite(rv)):
@@ -706,8 +732,9 @@ class IdentifiedLearner:
         return float(np.max(np.abs((s - fit)[sel]), initial=0.0))
 
     def _relative(self) -> float:
-        """c = kappa rho of the torque, capped at MAX_RELATIVE."""
-        return float(min(self.config.backoff_gain * self.rho["z"], MAX_RELATIVE))
+        """c = kappa rho of the torque, capped at MAX_RELATIVE; 0 below MIN_RELATIVE."""
+        c = float(min(self.config.backoff_gain * self.rho["z"], MAX_RELATIVE))
+        return c if c >= MIN_RELATIVE else 0.0
 
     def _spread(self, which: str) -> float:
         """rho D / 2: the error a change half as large as the last one (D, its largest value) spreads to every
@@ -720,7 +747,8 @@ class IdentifiedLearner:
         if self.law_limits is None:
             return 0.0
         lo, hi = self.torque_limits
-        b = self.config.backoff_gain * (misfit + self._spread("z")) + BACKOFF_FLOOR * self._scale_limit()
+        floor = BACKOFF_FLOOR_FLAGGED if self.flagged else BACKOFF_FLOOR
+        b = self.config.backoff_gain * (misfit + self._spread("z")) + floor * self._scale_limit()
         return float(min(b, self.config.backoff_max * 0.5 * (hi - lo)))
 
     def _budgets(self, model: LiftedModel, step: np.ndarray, mu_y: float, mu_z: float,
@@ -734,8 +762,9 @@ class IdentifiedLearner:
     def _safe_reference(self, model: LiftedModel, anchor: np.ndarray, base: np.ndarray, target: np.ndarray,
                         b: float) -> FeasibleReference:
         """The reference closest to ``target`` whose guarded torque (anchored at ``anchor``) meets the backed-off limits."""
-        guard = self._guarded(model, anchor, base, self._relative())
-        limits = self._guard_limits(b)
+        c = self._relative()
+        guard = self._guarded(model, anchor, base, c)
+        limits = self._guard_limits(b, self._copies(c))
         assert limits is not None
         law = self.law_factory(guard, limits, self.deletion)
         self.law = law
@@ -861,9 +890,10 @@ class IdentifiedLearner:
             law = self.law_factory(model, None, self.deletion)
             result = law.update(e, fit[1])
         else:
-            law = self.law_factory(self._guarded(model, trial.r, fit[1], self._relative()), self._guard_limits(b),
-                                   self.deletion)
-            result = law.update(e, np.concatenate([fit[1].reshape(self.p, self.nz)] * 2, axis=1).reshape(-1))
+            c = self._relative()
+            k = self._copies(c)
+            law = self.law_factory(self._guarded(model, trial.r, fit[1], c), self._guard_limits(b, k), self.deletion)
+            result = law.update(e, np.concatenate([fit[1].reshape(self.p, self.nz)] * k, axis=1).reshape(-1))
         self.law = law
         self.last_result = result
         values.update(backoff_next=repr(b), backoff_relative_next=repr(self._relative()))
