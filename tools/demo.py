@@ -11,11 +11,12 @@ stops everything cleanly after the last trial and turns the bag into a report:
 ``bags/<scenario>/<scenario>.mcap`` and ``bags/<scenario>/report/``.
 
 Parameter files: the scenario's (``ilc_qp_ros/config/<scenario>.yaml`` and sim_plant's
-``<scenario>.yaml``, or its ``default.yaml`` when it has none) unless ``--ilc-params`` / ``--plant-params`` name others (either, both or
-neither); the outputs are named after the scenario all the same. Both files are checked
-before any process starts, as the nodes would check them (the ILC's through its whole
-design, model file included), and the ILC's model must have the plant's samples per trial:
-a bad file ends the driver with one line naming the file and the parameter, exit status 2.
+``<scenario>.yaml``, or its ``default.yaml`` when it has none) unless ``--ilc-params`` /
+``--plant-params`` name others (either, both or neither); the outputs are named after the
+scenario all the same. Both files are checked before any process starts, as the nodes would
+check them (the ILC's through its whole design, model file included), and the ILC's model
+must have the plant's samples per trial: a bad file ends the driver with one line naming the
+file and the parameter, exit status 2.
 
 Nothing is left to timing: the ILC holds its first reference until this driver's monitor
 and the recorder are matched on ``/diagnostics`` (``wait_for_observers``), and the plant its
@@ -343,7 +344,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--trials", type=int, default=15, help="trials to run (default 15)")
     ap.add_argument("--timeout", type=float, default=180.0, help="seconds before giving up (default 180)")
     ap.add_argument("--out", type=Path, default=REPO / "bags", help="output root (default bags/)")
-    ap.add_argument("--plant-params", default=None, help="plant params file (default sim_plant's default.yaml)")
+    ap.add_argument("--plant-params", default=None, help="plant params file (default the scenario's, "
+                                                          "sim_plant/config/<scenario>.yaml, else default.yaml)")
     ap.add_argument("--ilc-params", default=None, help="ILC params file (default the scenario's, "
                                                        "ilc_qp_ros/config/<scenario>.yaml)")
     ap.add_argument("--ilc-arg", action="append", default=[], help="extra -p NAME:=VALUE for ilc_node")

@@ -72,7 +72,7 @@ def _guarantee(learner: IdentifiedLearner, r: np.ndarray) -> None:
     """Every learning reference: the identified model in force puts its torque inside the limits less the back-off."""
     if learner.phase != "learning":
         return
-    pend = learner._pending
+    pend = learner.prediction
     _, z = learner.model.predict(r)
     assert np.array_equal(z, pend.z)
     budget = np.broadcast_to(np.asarray(pend.budget_z, float), z.shape) + learner.clamp_backoff
@@ -139,7 +139,7 @@ def test_prediction_errors_are_those_of_the_model_in_force():
     params = PlantParams(I=12.0)
     r = learner.initial_reference()
     for _ in range(4):
-        pred = learner._pending
+        pred = learner.prediction
         res = simulate_trial(params, r)
         out = _observe(learner, res)
         if pred.z is not None:

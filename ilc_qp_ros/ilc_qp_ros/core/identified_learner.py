@@ -109,7 +109,7 @@ from .identification import (IdentificationError, LiftedIdentifier, Realization,
 from .laws import FeasibleReference, LawInputError, LearningLaw, Limits, UpdateResult, check_vector
 from .lifting import LiftedModel
 
-__all__ = ["MAX_RELATIVE", "IdentificationConfig", "IdentifiedLearner", "TrialOutcome"]
+__all__ = ["MAX_RELATIVE", "IdentificationConfig", "IdentifiedLearner", "Prediction", "TrialOutcome"]
 
 #: Largest relative guard kappa rho. Below 1, so that a reference whose torque the model puts past the
 #: backed-off limits can still be pulled in (z + x + c|x| <= u has a solution x < 0 for z > u only if c < 1).
@@ -215,11 +215,17 @@ class TrialOutcome:
 
 
 @dataclass
-class _Prediction:
+class Prediction:
     """The model's prediction for a published reference, and what its trial is held to.
 
-    ``fit_prev``: the same model's fit (y, z) of ``base``, the trial the change is predicted from
-    (the last one learned from when the reference was published).
+    Attributes:
+        r: the reference. y, z: the model's prediction of its output and torque at the lifted
+            rows (None without a model: probe 1 with no prior); the trial's prediction errors
+            (``/diagnostics``) are measured against them.
+        budget_y, budget_z: per row, the errors the model allows itself on this trial (z: the
+            back-off b + c |Pz delta| of the module docstring; the clamp back-off comes on top).
+        backoff: the largest of budget_z. fit_prev: the same model's fit (y, z) of ``base``,
+            the trial the change is predicted from (the last one learned from at publication).
     """
 
     r: np.ndarray
@@ -309,7 +315,7 @@ class IdentifiedLearner:
         #: per row and torque, the clamp back-off (module docstring): where the actuator clamped
         self.clamp_backoff = np.zeros(self.p * self.nz)
         self._r_trusted: np.ndarray | None = None
-        self._held: tuple[TrialData, _Prediction] | None = None  # a trial held back on a suspected plant change
+        self._held: tuple[TrialData, Prediction] | None = None  # a trial held back on a suspected plant change
         self.flagged = False  # the last record carried saturation flags (the back-off floor, BACKOFF_FLOOR*)
         self._start_identification()
         self._first = self._r.copy()
@@ -322,6 +328,11 @@ class IdentifiedLearner:
     @property
     def reference(self) -> np.ndarray:
         return self._r.copy()
+
+    @property
+    def prediction(self) -> Prediction:
+        """The prediction made when the reference in force was published (what its trial is measured against)."""
+        return self._pending
 
     def predict(self, r: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """The model in force's (y, z) for r (default the current reference)."""
@@ -404,12 +415,12 @@ class IdentifiedLearner:
                            z_names=names, y_offset=model.y_offset, z_offsets=tuple(model.z_offsets) * k, dt=model.dt)
 
     def _predict(self, r: np.ndarray, backoff: float = 0.0, budget_y: np.ndarray | float = math.inf,
-                 budget_z: np.ndarray | float = math.inf, model: LiftedModel | None = None) -> _Prediction:
+                 budget_z: np.ndarray | float = math.inf, model: LiftedModel | None = None) -> Prediction:
         model = model or self.model
         if model is None:
-            return _Prediction(r.copy(), backoff=backoff)
+            return Prediction(r.copy(), backoff=backoff)
         y, z = model.predict(r)
-        return _Prediction(r.copy(), y, z, budget_y, budget_z, backoff)
+        return Prediction(r.copy(), y, z, budget_y, budget_z, backoff)
 
     def _identifier(self) -> LiftedIdentifier:
         if self.identifier is None:
@@ -785,7 +796,7 @@ class IdentifiedLearner:
         return proj.r, b, proj
 
     # ------------------------------------------------------------------ learning trials
-    def _check_budget(self, trial: TrialData, pend: _Prediction) -> tuple[bool, bool, bool, float, float]:
+    def _check_budget(self, trial: TrialData, pend: Prediction) -> tuple[bool, bool, bool, float, float]:
         """(within, far, tested, max torque error, max output error) of a trial against the budget of its prediction.
 
         within: every row inside its budget plus the noise level (3 sigma of the channel, at least
@@ -806,7 +817,7 @@ class IdentifiedLearner:
         tested = pend.fit_prev is not None and float(np.max(np.abs(pend.z - pend.fit_prev[1]))) > 10.0 * noise_z
         return within, far, tested, float(np.max(err_z)), float(np.max(err_y))
 
-    def _learn_from(self, trial: TrialData, pend: _Prediction) -> tuple[LiftedModel, tuple[np.ndarray, np.ndarray],
+    def _learn_from(self, trial: TrialData, pend: Prediction) -> tuple[LiftedModel, tuple[np.ndarray, np.ndarray],
                                                                          float, float]:
         """The envelope of this trial's predicted change, then the refinement; (model, fit, mu_y, mu_z)."""
         ident = self.identifier
@@ -915,7 +926,7 @@ class IdentifiedLearner:
                             f"max predicted |u| {peak:.2f} N m, back-off {b:.3g} N m + {self._relative():.3g} x the "
                             f"predicted change (at most {float(np.max(bz)):.3g} N m)", values=values)
 
-    def _far_off(self, trial: TrialData, pend: _Prediction) -> bool:
+    def _far_off(self, trial: TrialData, pend: Prediction) -> bool:
         """The actuator clamped where the model's prediction fell short by more than BACKTRACK_FACTOR budgets."""
         if trial.clamped is None or not trial.clamped.any() or pend.z is None:
             return False
@@ -925,7 +936,7 @@ class IdentifiedLearner:
         noise = 1e-6 * self._scale_limit()
         return bool(np.any(short > BACKTRACK_FACTOR * (budget + noise)))
 
-    def _update_clamp_backoff(self, trial: TrialData, pend: _Prediction) -> None:
+    def _update_clamp_backoff(self, trial: TrialData, pend: Prediction) -> None:
         """Where the actuator clamped, double the row's clamp back-off and add kappa times the model's
         shortfall there (the unclamped torque was at least the limit); elsewhere halve it."""
         beta = self.clamp_backoff
