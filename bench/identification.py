@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Benchmark of learning without an exact model (``model_source: identified``), in-process, ROS-free.
 
-    .venv/bin/python bench/identification.py [--cases NAME ...] [--quick]
+    .venv/bin/python bench/identification.py [--cases NAME ...] [--no-estimators] [--out FILE]
 
 Every case is one simulated plant (``sim_plant.physics``, continuous-time dynamics, clamped
 actuator) off the ILC's nominal model (the reference scenario: I = 10, b = 1, tau = 0.02,
@@ -25,10 +25,10 @@ settings the node's defaults (s included). Per case:
 - nominal: today's behaviour, the nominal model trusted as it is (``model_source: nominal``).
 - identified (prior nominal, prior none): the identification trials, then 10 learning
   trials: the kept-sample error after the 10th, the first learning trial within target
-  (2 x max(floor, exact)), the clamped samples after the third learning trial, the peak
-  demanded torque of the learning trials.
+  (2 x max(floor, exact, TRACKABLE): 1e-8 rad stands for "about 0"), the clamped samples
+  after the third learning trial, the peak demanded torque of the learning trials.
 
-Also, ``--estimators``: the estimator comparison behind the choice of the identified mode's
+Also (unless ``--no-estimators``): the estimator comparison behind the choice of the identified mode's
 estimator (regularised FIR, i.e. kernel-based least squares on the Markov parameters,
 against plain least squares and a low-order ARX fit on the same identification trials).
 

@@ -78,12 +78,15 @@ model kept, and the last well-predicted reference runs again; if that repeat is 
 off, the plant changed and identification starts again (its probes designed with the kept
 model); if not, both trials are learned from.
 
-**What is guaranteed.** Every reference published for a learning trial has its torque, as
-the identified model in force predicts it, inside the limits less the back-off above, at
-every sample time (the laws' safety invariant, ``laws.safety``, on the guard signals); every
-probe designed from a model has its predicted torque change within ``probe_torque`` of the
-margin; no record that is non-finite, clamped (from its first clamp on) or held back as a
-possible plant change enters the model. **Not guaranteed:** that the plant's torque stays
+**What is guaranteed.** Every new reference published for a learning trial has its torque,
+as the identified model in force predicts it, inside the limits less the back-off above, at
+every sample time (the laws' safety invariant, ``laws.safety``, on the guard signals); a
+reference that already ran may be published again as it is (a failed update, a backtrack
+whose midpoint the model finds infeasible, the last trusted reference after a failed
+identification; the node's best reference after a divergence stop), its torque then the one
+that trial measured; every probe designed from a model has its predicted torque change
+within ``probe_torque`` of the margin; no record that is non-finite, clamped (from its first
+clamp on) or held back as a possible plant change enters the model. **Not guaranteed:** that the plant's torque stays
 inside the limits -- it does when the model errs on the next change by at most kappa times
 the error measured on the last one (relative part c, the part b spread over later samples,
 and the misfit), which holds for a linear plant once identified (measured:
