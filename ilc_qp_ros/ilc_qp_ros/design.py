@@ -280,10 +280,15 @@ class Plausibility:
     position: float
     torque: float
 
-    def check(self, position: np.ndarray, applied: np.ndarray, demanded: np.ndarray) -> str:
-        """'' if plausible, else the reason naming the signal, its largest magnitude and sample."""
+    def check(self, position: np.ndarray, applied: np.ndarray, demanded: np.ndarray | None = None) -> str:
+        """'' if plausible, else the reason naming the signal, its largest magnitude and sample.
+
+        ``demanded`` None: the record carries no demanded torque (a robot's), nothing to check.
+        """
         for name, values, bound in (("position", position, self.position), ("applied torque", applied, self.torque),
                                     ("demanded torque", demanded, DEMANDED_FACTOR * self.torque)):
+            if values is None:
+                continue
             a = np.abs(np.asarray(values, dtype=float)).ravel()
             if a.size and a.max() > bound:
                 k = int(np.argmax(a))

@@ -98,6 +98,7 @@ def test_the_node_identifies_a_mismatched_plant_keeps_the_limits_and_reaches_the
               f"{trials} trials", 180.0)
     diags = sorted({d.trial: d for d in obs.learning}.values(), key=lambda d: d.trial)[:trials]
     assert [d.trial for d in diags] == list(range(trials))
+    assert all(float(d.extra["sample_time"]) == 0.01 and d.extra["namespace"] == "/" for d in diags)
     assert [d.extra["phase"] for d in diags] == ["identification"] * PROBES + ["learning"] * LEARNING
     assert [d.qp_status for d in diags[:PROBES]] == ["probe", "probe", "identified"], [d.message for d in diags]
     assert "identified from 3 trials" in diags[PROBES - 1].message
@@ -155,7 +156,7 @@ def _bag_trials(bag) -> dict[int, dict[str, np.ndarray]]:
     from rosbags.highlevel import AnyReader
     from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 
-    from ilc_qp_ros_msgs_py import REFERENCE_TOPIC, TRIAL_RECORD_TOPIC, decode_reference, decode_trial_record
+    from ilc_qp_ros_msgs_py import REFERENCE_TOPIC, TRIAL_RECORD_TOPIC, decode_reference, decode_trial_record, qualified
 
     def message(m) -> Float64MultiArray:
         msg = Float64MultiArray()
@@ -168,10 +169,10 @@ def _bag_trials(bag) -> dict[int, dict[str, np.ndarray]]:
     out: dict[int, dict[str, np.ndarray]] = {}
     with AnyReader([bag]) as reader:
         for conn, _, raw in reader.messages():
-            if conn.topic == REFERENCE_TOPIC:
+            if conn.topic == qualified(REFERENCE_TOPIC):
                 ref = decode_reference(message(reader.deserialize(raw, conn.msgtype)))
                 refs[ref.trial_index] = np.asarray(ref.values, float).reshape(-1)
-            elif conn.topic == TRIAL_RECORD_TOPIC:
+            elif conn.topic == qualified(TRIAL_RECORD_TOPIC):
                 rec = decode_trial_record(message(reader.deserialize(raw, conn.msgtype)))
                 out.setdefault(rec.reference_index, {"position": rec.position[:, 0], "applied": rec.applied_torque[:, 0]})
     for index, rec in out.items():
