@@ -142,7 +142,8 @@ def test_the_node_identifies_a_mismatched_plant_keeps_the_limits_and_reaches_the
     assert rms == pytest.approx([d.rms_error for d in learning], rel=1e-9)
     floor = _true_floor({"I": inertia}, obs.desired)
     target = 2.0 * max(floor, ABOUT_ZERO)
-    print(f"\ninertia {inertia}: floor {floor:.4g} rad; kept RMS per learning trial " + " ".join(f"{x:.3g}" for x in rms))
+    print(f"\ninertia {inertia}: floor {floor:.4g} rad; kept RMS per learning trial "
+          + " ".join(f"{x:.3g}" for x in rms))
     assert rms[-1] <= target, (rms, floor)
     assert (floor > ABOUT_ZERO) == (inertia > 10.0)  # the heavier plant cannot track the move within the limits
     # the supervisor saw the learning trials only, and stopped at the trial limit
@@ -174,7 +175,8 @@ def _bag_trials(bag) -> dict[int, dict[str, np.ndarray]]:
                 refs[ref.trial_index] = np.asarray(ref.values, float).reshape(-1)
             elif conn.topic == qualified(TRIAL_RECORD_TOPIC):
                 rec = decode_trial_record(message(reader.deserialize(raw, conn.msgtype)))
-                out.setdefault(rec.reference_index, {"position": rec.position[:, 0], "applied": rec.applied_torque[:, 0]})
+                out.setdefault(rec.reference_index,
+                               {"position": rec.position[:, 0], "applied": rec.applied_torque[:, 0]})
     for index, rec in out.items():
         rec["reference"] = refs[index]
     return out
