@@ -407,7 +407,8 @@ def test_make_demo_streaming_learns_a_thousandfold_in_12_trials(tmp_path):
     print(f"\nmake demo SCENARIO=streaming: {time.monotonic() - t0:.1f} s; kept rms {['%.4g' % e for e in rms]}")
     assert len(rows) == 15 and rms[11] <= 1e-3 * rms[0]
     assert set(rows[0]) == {"trial", "rms_error", "rms_error_all", "max_abs_torque", "max_abs_torque_demand",
-                            "saturated_samples", "qp_status", "qp_solve_ms", "qp_iterations", "source"}
+                            "saturated_samples", "qp_status", "qp_solve_ms", "qp_iterations", "phase", "source"}
+    assert [row["phase"] for row in rows[:14]] == ["learning"] * 14  # no identification trials (model_source nominal)
     assert max(row["max_abs_torque"] for row in rows) <= LIMIT * (1 + 1e-12)
     assert all(row["max_abs_torque_demand"] is None and row["saturated_samples"] is None for row in rows)
     said = [x for x in proc.stdout.splitlines() if x.startswith(("runner:", "plant:"))]
