@@ -462,7 +462,8 @@ def table(rows: list[dict[str, Any]]) -> str:
 
 
 def estimator_table(rows: list[dict[str, Any]]) -> str:
-    lines = ["| plant | noise (rad) | estimator | rel. error P | rel. error Pz | torque error of a first step (N m) | ms |",
+    lines = ["| plant | noise (rad) | estimator | rel. error P | rel. error Pz "
+             "| torque error of a first step (N m) | ms |",
              "|---|---|---|---|---|---|---|"]
     for r in rows:
         for key, label in (("fir_regularised", "regularised FIR (TC kernel)"), ("fir_least_squares", "FIR, plain LS"),
@@ -491,7 +492,8 @@ def main(argv: list[str] | None = None) -> int:
               f"(none) {s2['reached']:.3e}; {row['seconds']:.1f} s", flush=True)
     est = [] if a.no_estimators else estimators()
     doc = {"machine": {"python": platform.python_version(), "processor": platform.processor() or platform.machine()},
-           "settings": {"law": "quadratic_cost", "s": IlcSettings().s, "deletion": "every_other", "limits": LIMIT, "p": P,
+           "settings": {"law": "quadratic_cost", "s": IlcSettings().s, "deletion": "every_other", "limits": LIMIT,
+                        "p": P,
                         "learning_trials": LEARNING_TRIALS},
            "cases": rows, "estimators": est}
     a.out.write_text(json.dumps(doc, indent=1, default=float) + "\n")

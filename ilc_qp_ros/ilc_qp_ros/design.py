@@ -29,8 +29,16 @@ import numpy as np
 from . import identified
 from .core.deletion import Deletion
 from .core.identified_learner import IdentifiedLearner
-from .core.laws import (ContractionMappingILC, LawInputError, LearningLaw, Limits, PartialIsometryILC,
-                        QuadraticCostILC, SparseQuadraticCostILC, project_feasible)
+from .core.laws import (
+    ContractionMappingILC,
+    LawInputError,
+    LearningLaw,
+    Limits,
+    PartialIsometryILC,
+    QuadraticCostILC,
+    SparseQuadraticCostILC,
+    project_feasible,
+)
 from .core.learner import IterativeLearner
 from .core.lifting import LiftedModel, has_unstable_sampled_zero, lift
 from .core.models import REFERENCE_PARAMS, ClosedLoop, ModelError, reference_loop
@@ -125,7 +133,8 @@ def build_design(settings: IlcSettings, search: tuple[Path, ...] = ()) -> Design
             raise SettingsError("model_file", str(exc)) from None
         poles = np.abs(np.linalg.eigvals(loop.system.A))
         if poles.size and poles.max() >= 1.0 + 1e-9:
-            raise SettingsError("model_file", f"the model's closed loop is unstable (largest pole magnitude {poles.max():.4f})")
+            raise SettingsError("model_file",
+                                f"the model's closed loop is unstable (largest pole magnitude {poles.max():.4f})")
         x0 = np.zeros(loop.n_states)
         for i, name in enumerate(loop.state_names):
             if name in ("q", "qd", "u", "q_prev"):
@@ -142,6 +151,7 @@ def build_design(settings: IlcSettings, search: tuple[Path, ...] = ()) -> Design
     if settings.trajectory__kind == "optimal_rotation" and p > OPTIMAL_ROTATION_MAX_P:
         raise SettingsError("trajectory.kind", f"optimal_rotation builds dense (p, 3, p) matrices; p = {p} is above "
                                                f"{OPTIMAL_ROTATION_MAX_P}: use min_jerk or file for long trials")
+    model: LiftedModel | SparseLiftedModel
     if file_model is not None:
         model = file_model
     elif formulation == "sparse":
@@ -151,7 +161,8 @@ def build_design(settings: IlcSettings, search: tuple[Path, ...] = ()) -> Design
         assert loop is not None
         model = lift(loop, p, x0=x0)
     if model.y_offset != 1:
-        raise SettingsError("model_file", f"the loop's relative degree is {model.y_offset}; the trial record carries y(1..p)")
+        raise SettingsError("model_file",
+                            f"the loop's relative degree is {model.y_offset}; the trial record carries y(1..p)")
 
     tcfg: dict[str, Any] = {"kind": settings.trajectory__kind}
     if settings.trajectory__kind == "optimal_rotation":
@@ -162,7 +173,7 @@ def build_design(settings: IlcSettings, search: tuple[Path, ...] = ()) -> Design
         tcfg.update(path=settings.trajectory__file)
     if settings.trajectory__peak_torque > 0:
         tcfg["peak_torque"] = settings.trajectory__peak_torque
-    plant_keys = {k: params[k] for k in ("I", "b", "tau", "T", "p") if k in params}
+    plant_keys: dict[str, Any] = {k: params[k] for k in ("I", "b", "tau", "T", "p") if k in params}
     try:
         traj = from_config(tcfg, plant=plant_keys)
     except TrajectoryConfigError as exc:
@@ -170,9 +181,10 @@ def build_design(settings: IlcSettings, search: tuple[Path, ...] = ()) -> Design
         raise SettingsError(key, f"{exc} (the model has p = {p} samples per trial)") from None
     y_desired = np.asarray(traj.y_desired(), dtype=float)
     if y_desired.shape != (p,):
-        raise SettingsError("trajectory.kind", f"the desired trajectory has {y_desired.size} samples, the model p = {p}")
+        raise SettingsError("trajectory.kind",
+                            f"the desired trajectory has {y_desired.size} samples, the model p = {p}")
 
-    limits = Limits(lower=u_min, upper=u_max,
+    limits: Limits | None = Limits(lower=u_min, upper=u_max,
                     rate_lower=-settings.rate_limit if settings.rate_limit > 0 else None,
                     rate_upper=settings.rate_limit if settings.rate_limit > 0 else None,
                     step_bound=settings.step_bound if settings.step_bound > 0 else None)
@@ -209,10 +221,10 @@ def build_design(settings: IlcSettings, search: tuple[Path, ...] = ()) -> Design
                 raise SettingsError("initial_command", f"paper: {exc}") from None
     notes += [str(w.message) for w in caught]
     h = hashlib.sha256()
-    if formulation == "sparse":  # no dense P: the loop's matrices, x(0), p and y* determine the lifting
+    if isinstance(model, SparseLiftedModel):  # no dense P: the loop's matrices, x(0), p and y* determine the lifting
         assert loop is not None
         sysm = loop.system
-        parts = (sysm.A, sysm.B, sysm.C, sysm.D, x0, np.array([p, loop.ny, loop.nz]), y_desired)
+        parts: tuple[np.ndarray, ...] = (sysm.A, sysm.B, sysm.C, sysm.D, x0, np.array([p, loop.ny, loop.nz]), y_desired)
     else:
         parts = (model.P, model.Pz, y_desired)
     for part in parts:
@@ -238,11 +250,11 @@ def make_law(settings: IlcSettings, model: LiftedModel, limits: Limits | None, d
              dt: float, *, warn: bool = True) -> LearningLaw:
     """The condensed law of ``settings.law`` on ``model`` (``warn``: the sampled-zero warning of the law)."""
     solver = settings.solver
-    common = dict(deletion=deletion, limits=limits, dt=dt)
     if settings.law == "quadratic_cost":
         kept = deletion.n_kept if isinstance(deletion, Deletion) else _kept(model.p * model.ny, deletion)
         Q = None if settings.q_weight == 1.0 else settings.q_weight * np.eye(kept)
-        return QuadraticCostILC(model, s=settings.s, Q=Q, solver=solver, warn_sampled_zero=warn, **common)
+        return QuadraticCostILC(model, s=settings.s, Q=Q, solver=solver, warn_sampled_zero=warn, deletion=deletion,
+                                limits=limits, dt=dt)
     cls = ContractionMappingILC if settings.law == "contraction" else PartialIsometryILC
     phi = settings.gain
     if phi == 0.0:
@@ -252,7 +264,7 @@ def make_law(settings: IlcSettings, model: LiftedModel, limits: Limits | None, d
             P_D = model.P[1::2] if deletion == "every_other" else model.P
         smax = float(np.linalg.norm(P_D, 2))
         phi = 1.0 / smax**2 if settings.law == "contraction" else 1.0 / smax
-    return cls(model, phi=phi, form=settings.form, solver=solver, **common)
+    return cls(model, phi=phi, form=settings.form, solver=solver, deletion=deletion, limits=limits, dt=dt)
 
 
 def _kept(n: int, deletion: str) -> int:

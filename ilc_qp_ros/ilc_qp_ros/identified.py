@@ -85,7 +85,7 @@ def save_model(path: str | Path, identifier: LiftedIdentifier, *, torque_limits:
     s = identifier.structure
     channels = []
     names = [f"y{i}" for i in range(identifier.ny)] + list(identifier.z_names)
-    for o, ((h, c, f), hyper) in enumerate(zip(identifier.parameters(), identifier.hyperparameters())):
+    for o, ((h, c, f), hyper) in enumerate(zip(identifier.parameters(), identifier.hyperparameters(), strict=True)):
         channels.append({"name": names[o], "markov": _floats(h), "column0": _floats(c), "free": _floats(f),
                          "kernel_scale": float(hyper.beta), "kernel_decay": float(hyper.lam),
                          "noise_sd": float(hyper.sigma)})

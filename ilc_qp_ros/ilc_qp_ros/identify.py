@@ -31,6 +31,7 @@ import numpy as np
 
 from .bag import BagError
 from .core.identification import IdentificationError, LiftedIdentifier, clamped_rows
+from .core.lifting import LiftedModel
 from .identified import save_model
 
 __all__ = ["identify_bag", "main"]
@@ -57,19 +58,25 @@ def identify_bag(bag: str | Path, output: str | Path, *, torque_limits: tuple[fl
         raise IdentificationError("no trial in the bag has its reference recorded")
     S, ny = usable[0].position.shape
     p = S - 1
-    m = usable[0].reference.shape[1]
+    first_reference = usable[0].reference
+    assert first_reference is not None
+    m = first_reference.shape[1]
     nz = usable[0].applied.shape[1]
     prior = None
     if prior_file:
         from .design import build_design
         from .settings import IlcSettings
 
-        prior = build_design(IlcSettings(model_file=str(prior_file))).model
+        prior_model = build_design(IlcSettings(model_file=str(prior_file), formulation="condensed")).model
+        if not isinstance(prior_model, LiftedModel):
+            raise IdentificationError(f"the prior {prior_file} gives no dense lifted model")
+        prior = prior_model
     ident = LiftedIdentifier(p, m, ny, nz, prior=prior, markov_length=markov_length, dt=T,
                              reset=np.concatenate([usable[0].position[0], usable[0].applied[0]]))
     offset = ident.z_offsets[0] if nz else 1
     used, data = [], []
     for t in usable:
+        assert t.reference is not None  # usable trials have theirs
         if t.reference.shape != (p, m) or t.position.shape != (S, ny):
             log(f"ilc_identify: trial {t.index}: shapes {t.reference.shape}, {t.position.shape} differ; skipped")
             continue

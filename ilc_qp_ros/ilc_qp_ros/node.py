@@ -70,6 +70,8 @@ from ilc_qp_ros_msgs_py import (
 )
 from ilc_qp_ros_msgs_py.scaffold import LOG_PERIOD_S, Level, RefusalReporter, declare_all, publish_status, run_node
 
+from .core.identified_learner import IdentifiedLearner
+from .core.learner import IterativeLearner
 from .design import Design, build_design, build_supervisor, load_state, plausibility, save_state
 from .settings import IlcSettings, SettingsError
 
@@ -314,6 +316,8 @@ class IlcNode(Node):
     def _learn(self, rec) -> None:
         if self.design.identified:
             return self._learn_identified(rec)
+        learner = self.learner
+        assert isinstance(learner, IterativeLearner)
         t0 = time.perf_counter()
         d = self.design
         y = rec.position[1:].reshape(-1)
@@ -341,7 +345,7 @@ class IlcNode(Node):
                 level = Level.ERROR
             message = f"learning stopped: {stop}"
         else:
-            r_next, res = self.learner.update(y, z)
+            r_next, res = learner.update(y, z)
             status, iters, ms = str(res.status), int(res.iterations), 1e3 * res.solve_time_s
             if r_next is None:
                 level = Level.WARN
@@ -378,6 +382,7 @@ class IlcNode(Node):
         identification's state go on /diagnostics with the learning status."""
         t0 = time.perf_counter()
         learner = self.learner
+        assert isinstance(learner, IdentifiedLearner)
         p, ny, nz = self.p, self.design.model.ny, self.design.model.nz
         y = rec.position[1:].reshape(-1)
         off = self.design.model.z_offsets[0] if nz else 1
@@ -411,7 +416,8 @@ class IlcNode(Node):
             level = Level(out.level)
             self.supervisor.kept = learner.deletion.row_mask
         lo, hi = self.design.u_limits
-        demanded = math.nan if getattr(rec, "demanded_torque", None) is None else float(np.max(np.abs(rec.demanded_torque)))
+        demanded_torque = getattr(rec, "demanded_torque", None)
+        demanded = math.nan if demanded_torque is None else float(np.max(np.abs(demanded_torque)))
         saturated_n = -1 if saturated is None else int(np.count_nonzero(saturated))
         extra = {"learning": "stopped" if stop else "on", "law": self.settings.law,
                  "constrained": str(self.settings.constrained).lower(), "reference_index": str(trial),
@@ -427,8 +433,9 @@ class IlcNode(Node):
                                             saturated_n, status, iters, ms, int(level), message, extra))
         self.trials_learned += 1
         self.get_logger().info(
-            f"trial {trial} ({phase}): rms error {rms_kept:.3e} rad (kept); max |u| {float(np.max(np.abs(applied))):.2f} "
-            f"N m, {saturated_n} saturated samples; prediction error {values.get('prediction_error_z_max', 'nan')} N m; "
+            f"trial {trial} ({phase}): rms error {rms_kept:.3e} rad (kept); max |u| "
+            f"{float(np.max(np.abs(applied))):.2f} N m, {saturated_n} saturated samples; prediction error "
+            f"{values.get('prediction_error_z_max', 'nan')} N m; "
             f"{status}: {message}")
         if level >= Level.WARN:
             (self.get_logger().error if level >= Level.ERROR else self.get_logger().warning)(message)
@@ -505,7 +512,8 @@ class IlcNode(Node):
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``ilc_node``."""
     # One executor thread; the solve runs on the node's own solver thread. rclpy's
-    # MultiThreadedExecutor added tens of ms to the loop's latency (bench/results.json).
+    # MultiThreadedExecutor made the loop's latency much longer (README, "Speed: solvers,
+    # formulations, benchmark"; bench/results.json).
     return run_node(lambda context: IlcNode(context=context), prog="ilc_node",
                     summary="Iterative learning control: one QP per trial, next reference published.",
                     options=((s.name, s.default, s.text) for s in IlcSettings.specs().values()),

@@ -14,12 +14,13 @@ import scipy.linalg
 import scipy.signal
 import yaml
 
-import scenario
 from ilc_qp_ros.core import identification as I
 from ilc_qp_ros.core.lifting import lift
 from ilc_qp_ros.core.models import reference_loop
 from sim_plant.params import PlantParams
 from sim_plant.physics import simulate_trial
+
+import scenario
 
 P = scenario.P
 
@@ -30,7 +31,7 @@ def _rel(a, b):
 
 def _probes(y_star, gains=(0.1, 0.2, 0.3), seed=0):
     shapes = I.probe_shapes(y_star, P, 1, len(gains), excitation=0.05, seed=seed)
-    return [y_star[0] + g * (s - y_star[0]) for g, s in zip(gains, shapes)]
+    return [y_star[0] + g * (s - y_star[0]) for g, s in zip(gains, shapes, strict=True)]
 
 
 def _identify(params: PlantParams, refs, prior=None, noise=None, seed=1):

@@ -49,7 +49,8 @@ def _learner(**settings) -> IdentifiedLearner:
 def _observe(learner: IdentifiedLearner, res, y=None):
     y = res.measured[1:] if y is None else y
     return learner.observe(y, res.applied_torque[1:], res.saturated,
-                           reset=np.array([res.measured[0], res.applied_torque[0]]), applied=res.applied_torque[:, None])
+                           reset=np.array([res.measured[0], res.applied_torque[0]]),
+                           applied=res.applied_torque[:, None])
 
 
 def _run(learner: IdentifiedLearner, plant: PlantParams, learning: int, *, check=None, max_trials=30):
@@ -81,7 +82,8 @@ def _guarantee(learner: IdentifiedLearner, r: np.ndarray) -> None:
 
 def _exact(plant: PlantParams, y_star: np.ndarray, trials: int) -> list[float]:
     keys = {k: getattr(plant, k) for k in ("I", "b", "tau", "Kp", "Kv", "Kd", "Ki", "T", "controller")}
-    law = QuadraticCostILC(lift(reference_loop(keys), P), s=IlcSettings().s, deletion="every_other", limits=Limits(-LIMIT, LIMIT),
+    law = QuadraticCostILC(lift(reference_loop(keys), P), s=IlcSettings().s, deletion="every_other",
+                           limits=Limits(-LIMIT, LIMIT),
                            dt=plant.T, warn_sampled_zero=False)
     learner = IterativeLearner(law, y_star, dt=plant.T)
     r, out = learner.initial_reference(), []
@@ -222,7 +224,7 @@ def test_a_one_off_disturbance_is_not_a_plant_change():
 def test_deletion_auto_keeps_every_sample_when_the_identified_model_has_no_zero_outside():
     """A loop whose r -> y has no finite zero (x+ = 0.9 x + 0.1 u, u+ = 0.5 u + 0.5 w, w = K (r - x), K = 1):
     deletion auto keeps every sample; the reference loop's own zero near -3.31 gives every_other (above)."""
-    from ilc_qp_ros.core.lifting import LiftedModel, sampled_zeros
+    from ilc_qp_ros.core.lifting import sampled_zeros
     from ilc_qp_ros.core.models import ClosedLoop, StateSpace
 
     K = 1.0

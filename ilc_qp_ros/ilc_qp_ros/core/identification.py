@@ -173,12 +173,13 @@ def clamped_rows(p: int, offset: int, saturated: np.ndarray | None, applied: np.
     first clamped one (``TrialData.valid``).
     """
     a = np.asarray(applied, dtype=float).reshape(p + 1, -1)
+    flags: np.ndarray
     if saturated is not None:
-        flags = np.asarray(saturated, dtype=bool).reshape(p + 1, -1).any(axis=1)
+        flags = np.any(np.asarray(saturated, dtype=bool).reshape(p + 1, -1), axis=1)
     elif limits is not None:
         lo, hi = limits
         tol = at_limit_rtol * max(abs(lo), abs(hi), 1.0)
-        flags = ((a >= hi - tol) | (a <= lo + tol)).any(axis=1)
+        flags = np.any((a >= hi - tol) | (a <= lo + tol), axis=1)
     else:
         flags = np.zeros(p + 1, dtype=bool)
     rows = np.zeros(p, dtype=bool)
@@ -434,7 +435,7 @@ def fit_hyperparameters(structure: MapStructure, trials: Sequence[TrialData], ch
         a2 = (U.T @ res) ** 2
         wmax = max(float(w.max()), 1e-300)
 
-        def objective(lg: float) -> float:
+        def objective(lg: float, a2: np.ndarray = a2, w: np.ndarray = w) -> float:
             g = math.exp(lg)
             beta = float(np.sum(a2 / (w + g))) / N
             return N * math.log(max(beta, 1e-300)) + float(np.sum(np.log(w + g)))

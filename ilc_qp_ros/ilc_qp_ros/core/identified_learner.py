@@ -107,8 +107,15 @@ from typing import Callable
 import numpy as np
 
 from .deletion import Deletion
-from .identification import (IdentificationError, LiftedIdentifier, Realization, TrialData, clamped_rows,
-                             one_blas_thread, probe_shapes)
+from .identification import (
+    IdentificationError,
+    LiftedIdentifier,
+    Realization,
+    TrialData,
+    clamped_rows,
+    one_blas_thread,
+    probe_shapes,
+)
 from .laws import FeasibleReference, LawInputError, LearningLaw, Limits, UpdateResult, check_vector
 from .lifting import LiftedModel
 
@@ -184,7 +191,8 @@ class IdentificationConfig:
     change_factor: float = 10.0
 
     def __post_init__(self) -> None:
-        checks = (("probe_trials", self.probe_trials >= 2), ("max_probe_trials", self.max_probe_trials >= self.probe_trials),
+        checks = (("probe_trials", self.probe_trials >= 2),
+                  ("max_probe_trials", self.max_probe_trials >= self.probe_trials),
                   ("probe_torque", 0 < self.probe_torque < 1), ("probe_start", 0 < self.probe_start <= 1),
                   ("probe_excitation", self.probe_excitation > 0), ("map_drift", self.map_drift >= 0),
                   ("free_drift", self.free_drift >= 0), ("markov_length", self.markov_length >= 0),
@@ -561,7 +569,7 @@ class IdentifiedLearner:
         ey = trial.y - pend.y
         ez = trial.z - pend.z
         v.update(zip(keys, (repr(float(np.max(np.abs(ey)))), repr(float(np.sqrt(np.mean(ey**2)))),
-                            repr(float(np.max(np.abs(ez)))), repr(float(np.sqrt(np.mean(ez**2)))))))
+                            repr(float(np.max(np.abs(ez)))), repr(float(np.sqrt(np.mean(ez**2))))), strict=True))
         return v
 
     # ------------------------------------------------------------------ identification trials
@@ -601,8 +609,8 @@ class IdentifiedLearner:
         self.probe_index += 1
         note = "" if trial.valid.all() else f" (rows from sample {int(np.argmin(trial.valid)) + 1} clamped, not used)"
         if self.probe_index == 1:  # probe 2: the measured response scaled linearly to the target
-            self.probe_gain = min(self.probe_gain * cfg.probe_torque * margin * self._probe_fraction(1) / max(moved, 1e-300),
-                                  MAX_GROWTH * self.probe_gain, self._gain_cap)
+            scaled = self.probe_gain * cfg.probe_torque * margin * self._probe_fraction(1) / max(moved, 1e-300)
+            self.probe_gain = min(scaled, MAX_GROWTH * self.probe_gain, self._gain_cap)
         if self.probe_index < self.probes_needed:
             self._next_probe()
             values["identification"] = "probing"
@@ -775,7 +783,8 @@ class IdentifiedLearner:
 
     def _safe_reference(self, model: LiftedModel, anchor: np.ndarray, base: np.ndarray, target: np.ndarray,
                         b: float) -> FeasibleReference:
-        """The reference closest to ``target`` whose guarded torque (anchored at ``anchor``) meets the backed-off limits."""
+        """The reference closest to ``target`` whose guarded torque (anchored at ``anchor``) meets the backed-off
+        limits."""
         c = self._relative()
         guard = self._guarded(model, anchor, base, c)
         limits = self._guard_limits(b, self._copies(c))
