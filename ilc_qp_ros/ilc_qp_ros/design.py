@@ -229,8 +229,12 @@ def build_design(settings: IlcSettings, search: tuple[Path, ...] = ()) -> Design
         parts = (model.P, model.Pz, y_desired)
     for part in parts:
         h.update(np.ascontiguousarray(part).tobytes())
+    # every setting that shapes the law's steps or its constraints (a saved reference may break a new
+    # rate limit or step bound); not the solver or the supervisor's settings: the
+    # steps are exact whichever backend computes them
     h.update(json.dumps([settings.law, settings.constrained, settings.s, settings.deletion, u_min, u_max,
-                         settings.model_source]).encode())
+                         settings.model_source, settings.q_weight, settings.form, settings.gain,
+                         settings.step_bound, settings.rate_limit, settings.torque_base]).encode())
     return Design(settings, params, loop, model, traj, limits, learner, h.hexdigest()[:16], notes, formulation)
 
 

@@ -357,3 +357,17 @@ def test_saved_state_resumes_the_stall_episode_and_the_growth_run(tmp_path):
     again = build_supervisor(design)
     again.history, again.best_rms, again.best_trial = list(st.history), min(st.history), st.best_trial
     assert again.observe(5, 0.023, r).diverged
+
+
+@pytest.mark.parametrize("change", [{"rate_limit": 5000.0}, {"step_bound": 0.5}, {"q_weight": 2.0},
+                                    {"torque_base": "measured"}, {"s": 1e-5}])
+def test_a_state_file_refuses_a_design_whose_law_changed(tmp_path, change):
+    """The saved reference was learned, and kept feasible, under the old law and constraints."""
+    design = build_design(IlcSettings())
+    sup = build_supervisor(design)
+    r = np.asarray(design.learner.reference, float)
+    path = tmp_path / "state.npz"
+    save_state(path, design, 1, r, sup)
+    assert load_state(path, build_design(IlcSettings(solver="clarabel"))) is not None  # the same exact steps
+    with pytest.raises(ValueError, match="another design"):
+        load_state(path, build_design(IlcSettings(**change)))
