@@ -9,15 +9,14 @@ what the plant waits between two trials -- DDS delivery, decoding, the ILC's upd
 QP), encoding and delivery back. The observer sits on the same host as both nodes, so it
 sees each message when they do, to within DDS fan-out (tens of microseconds).
 
-Every process runs with ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST and its own ROS_DOMAIN_ID.
+Every process runs with ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST and its own ROS_DOMAIN_ID
+(``ILC_BENCH_DOMAIN_ID`` when set, else a random one in 120-220).
 """
 
 from __future__ import annotations
 
 import os
 import random
-import signal
-import subprocess
 import sys
 import tempfile
 import time
@@ -26,6 +25,8 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "tools"))
+from procs import Children, guarded  # noqa: E402  (tools/procs.py: the nodes never outlive the benchmark)
 
 
 def _env(domain: int) -> dict[str, str]:
@@ -38,9 +39,17 @@ def _env(domain: int) -> dict[str, str]:
     return env
 
 
+#: Trials the ILC runs beyond the measured ones (the first records may still arrive before the
+#: probe is matched with the ILC's reference publisher: those trials are not counted).
+WARMUP_TRIALS = 3
+
+
 def measure(p: int = 100, trials: int = 20, solver: str = "auto", timeout_s: float = 120.0,
-            formulation: str = "auto", trajectory: str = "") -> dict:
+            formulation: str = "auto", trajectory: str = "", children: Children | None = None) -> dict:
     """Run the loop for ``trials`` trials of p samples; returns a results.json record.
+
+    The two nodes are started through ``children`` (tools/procs.py; a fresh one if None) and
+    stopped before this returns, also when the benchmark is stopped by SIGINT or SIGTERM.
 
     For p != 100 the ILC gets a model file with that p (the reference loop otherwise);
     ``formulation`` auto means condensed for p <= 2000 and sparse above (settings.py);
@@ -51,7 +60,9 @@ def measure(p: int = 100, trials: int = 20, solver: str = "auto", timeout_s: flo
 
     form = formulation if formulation != "auto" else ("condensed" if p <= CONDENSED_MAX_P else "sparse")
     kind = trajectory or ("optimal_rotation" if p <= CONDENSED_MAX_P else "min_jerk")
-    domain = random.randint(120, 220)
+    # a domain of its own, so that a demo running beside it is not observed: ILC_BENCH_DOMAIN_ID
+    # when set (the tests pass theirs), else a random one
+    domain = int(os.environ.get("ILC_BENCH_DOMAIN_ID") or random.randint(120, 220))
     env = _env(domain)
     os.environ.update({k: env[k] for k in ("ROS_AUTOMATIC_DISCOVERY_RANGE", "ROS_DOMAIN_ID")})
     os.environ.pop("ROS_LOCALHOST_ONLY", None)
@@ -79,7 +90,10 @@ def measure(p: int = 100, trials: int = 20, solver: str = "auto", timeout_s: flo
     if p != 100:
         (logs / "model.yaml").write_text(f"p: {p}\n")
         ilc_args += ["-p", f"model_file:={logs / 'model.yaml'}"]
+    own = children is None
+    kids = Children() if own else children
     procs = []
+    matched = float("inf")
     with rclpy.Context() as ctx:
         node = rclpy.create_node("latency_probe", context=ctx)
 
@@ -99,42 +113,44 @@ def measure(p: int = 100, trials: int = 20, solver: str = "auto", timeout_s: flo
                 return
             t_ref.setdefault(r.trial_index, t)
 
-        node.create_subscription(Float64MultiArray, TRIAL_RECORD_TOPIC, on_record, trial_record_qos())
-        node.create_subscription(Float64MultiArray, REFERENCE_TOPIC, on_reference, reference_qos())
+        sub_rec = node.create_subscription(Float64MultiArray, TRIAL_RECORD_TOPIC, on_record, trial_record_qos())
+        sub_ref = node.create_subscription(Float64MultiArray, REFERENCE_TOPIC, on_reference, reference_qos())
         ex = SingleThreadedExecutor(context=ctx)
         ex.add_node(node)
         cmds = {
             "sim_plant_node": [sys.executable, str(ROOT / "sim_plant" / "scripts" / "sim_plant_node"),
                                "--ros-args", "-p", "real_time_factor:=0.0", "-p", f"p:={p}"],
             "ilc_node": [sys.executable, str(ROOT / "ilc_qp_ros" / "scripts" / "ilc_node"), "--ros-args",
-                         "-p", f"max_trials:={trials + 1}", "-p", f"solver:={solver}", *ilc_args],
+                         "-p", f"max_trials:={trials + 1 + WARMUP_TRIALS}", "-p", f"solver:={solver}", *ilc_args],
         }
         try:
-            for name, cmd in cmds.items():
-                log = open(logs / f"{name}.log", "wb")
-                procs.append(subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env,
-                                              start_new_session=True))
+            # the plant first, and the ILC (whose first reference starts the trials) only once the
+            # probe is matched with the plant's record publisher: at full speed a trial of p = 100
+            # takes ~60 ms, and a probe discovered late (a busy machine) saw none of them
+            for name, sub in (("sim_plant_node", sub_rec), ("ilc_node", sub_ref)):
+                procs.append(kids.start(name, cmds[name], logs / f"{name}.log", env=env))
+                t_match = time.monotonic()
+                while sub.get_publisher_count() < 1 and time.monotonic() - t_match < 60.0 \
+                        and procs[-1].poll() is None:
+                    ex.spin_once(timeout_sec=0.05)
+            # only trials whose record arrived after the probe saw the ILC's publisher count (an
+            # earlier reference may reach the probe late, at its matching)
+            matched = time.monotonic()
             start = time.monotonic()
             while time.monotonic() - start < timeout_s:
                 ex.spin_once(timeout_sec=0.05)
-                done = [j for j in t_rec if j + 1 in t_ref]
+                done = [j for j in t_rec if j + 1 in t_ref and t_rec[j] >= matched]
                 if len(done) >= trials:
                     break
                 if any(pr.poll() is not None for pr in procs):
                     break
         finally:
-            for pr in procs:
-                if pr.poll() is None:
-                    os.killpg(pr.pid, signal.SIGINT)
-            for pr in procs:
-                try:
-                    pr.wait(timeout=15)
-                except subprocess.TimeoutExpired:
-                    os.killpg(pr.pid, signal.SIGKILL)
-                    pr.wait()
+            for pr in procs:   # SIGINT, then SIGTERM, then SIGKILL, each after a grace period
+                kids.stop(pr)
+            kids.items = [(n, pr) for n, pr in kids.items if pr not in procs]
             ex.shutdown()
             node.destroy_node()
-    lat = np.array([t_ref[j + 1] - t_rec[j] for j in sorted(t_rec) if j + 1 in t_ref]) * 1e3
+    lat = np.array([t_ref[j + 1] - t_rec[j] for j in sorted(t_rec) if j + 1 in t_ref and t_rec[j] >= matched]) * 1e3
     lat = lat[lat > 0]  # a reference published before its record arrived is not a loop latency
     rec["trials"] = int(lat.size)
     if lat.size:
@@ -151,6 +167,13 @@ def measure(p: int = 100, trials: int = 20, solver: str = "auto", timeout_s: flo
     return rec
 
 
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    with Children() as children:
+        print(measure(int(argv[0]) if argv else 100, trials=int(argv[1]) if len(argv) > 1 else 20,
+                      children=children))
+    return 0
+
+
 if __name__ == "__main__":
-    print(measure(int(sys.argv[1]) if len(sys.argv) > 1 else 100,
-                  trials=int(sys.argv[2]) if len(sys.argv) > 2 else 20))
+    sys.exit(guarded(main))

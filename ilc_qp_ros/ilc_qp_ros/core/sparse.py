@@ -15,32 +15,74 @@ Eliminating dx gives back exactly the lifted matrices (dy = P dr, dz = Pz dr). E
 here is scipy.sparse with O(p) nonzeros (no dense p x p array is ever formed). The law on
 this formulation is ``laws.SparseQuadraticCostILC``.
 
+The QP's variables (:class:`QPRows`). The states above are the model's own (``response``
+and ``adjoint`` use them); the QP uses a smaller equivalent: the *filtered reference*
+w = a(q)^-1 dr, with a(q) = det(qI - A) the loop's characteristic polynomial. Every
+transfer function of the loop from dr is b(q)/a(q) with the same a, so
+
+    dr(t) = a(q) w(t) = sum_j a_j w(t-j),    dy, dz(t) = b(q) w(t) = sum_j b_j w(t-j)
+
+(b_j = sum_i a_i h_(j-i), h the Markov parameters D, CB, CAB, ...), with w(t) = 0 for
+t < 0 and, after the trial (dr(t) = 0, t = p..K), w(t) = -sum_(j>=1) a_j w(t-j) substituted.
+Every row has at most n + 1 nonzeros: p*m variables and no equality rows instead of
+p*m + K*n variables and K*n dynamics rows, so an exact KKT solve of the QP is about seven
+times smaller for the 4-state reference loop. The map is exact for x(0) = 0 (no ``r0_to_x0``); it is checked
+against the state-space response at set-up and not used (the states are) when it does not
+reproduce it to ``FILTERED_RTOL`` (an ill-conditioned characteristic polynomial). Its rows
+are badly scaled for interior-point and first-order methods (a z row is a high-gain
+difference of w: Clarabel stops with "insufficient progress" on it), so the law uses it for
+the exact active-set backends only and gives the others the states.
+
 Shapes follow lifting.LiftedModel: vectors are time-major (row k*ny + i is output i at
 sample k + d; row k*nz + i is constrained signal i at sample k + o_i).
 
 * :class:`SparseTrialModel` -- the banded structure: ``response`` (= P dr, Pz dr by one
-  banded solve), ``adjoint`` (= P' w, Pz' w), ``free_response``, and the variable's rows
-  (``E_dyn``, ``S_y``, ``S_z``);
+  banded solve), ``adjoint`` (= P' w, Pz' w), ``free_response``, the state rows
+  (``E_dyn``, ``S_y``, ``S_z``) and the QP's rows (``qp_rows``: ``filtered_rows`` or ``state_rows``);
 * :class:`SparseLiftedModel` -- a SparseTrialModel with the free response from x(0): the
   counterpart of ``lifting.LiftedModel`` (``predict(r) = (P r + y_free, Pz r + z_free)``).
 """
 
 from __future__ import annotations
 
+import functools
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 import scipy.sparse as sp
-import scipy.sparse.linalg as spla
 
 from . import lifting
 from .models import ClosedLoop
 
-__all__ = ["SparseFormulationError", "SparseLiftedModel", "SparseTrialModel"]
+__all__ = ["FILTERED_RTOL", "QPRows", "SparseFormulationError", "SparseLiftedModel", "SparseTrialModel"]
+
+#: The filtered-reference rows are used only when they reproduce the state-space response of
+#: a test input to this relative accuracy (measured: 3e-12 on the reference loop, p = 10^3..10^5).
+FILTERED_RTOL = 1e-10
 
 
 class SparseFormulationError(ValueError):
     """Bad input to the sparse formulation's model (loop, p, shapes)."""
+
+
+@dataclass(frozen=True)
+class QPRows:
+    """The rows a sparse QP is built from, in its variable v (see the module docstring).
+
+    kind: "filtered" (v = w, the filtered reference) or "states" (v = [dr; dx]).
+    n_var: variables. E: (n_eq, n_var) equality rows (E v = 0). S_y: (p*ny, n_var),
+    S_z: (p*nz, n_var), S_r: (p*m, n_var): dy = S_y v, dz = S_z v, dr = S_r v.
+    check: relative error of the rows against the state-space response at set-up.
+    """
+
+    kind: str
+    n_var: int
+    E: sp.csr_matrix
+    S_y: sp.csr_matrix
+    S_z: sp.csr_matrix
+    S_r: sp.csr_matrix
+    check: float = 0.0
 
 
 class SparseTrialModel:
@@ -48,8 +90,8 @@ class SparseTrialModel:
 
     The counterpart of ``lifting.lift(cl, p)`` without the dense Toeplitz matrices:
     ``response(dr)`` returns (P dr, Pz dr) and ``adjoint(wy, wz)`` returns P' wy + Pz' wz,
-    both in O(p) by one banded triangular solve (SuperLU of the block-bidiagonal dynamics
-    matrix, factorised once).
+    both in O(p) by one banded triangular solve of the block-bidiagonal dynamics matrix
+    (LAPACK dtbtrs: it is already triangular, nothing to factorise).
 
     Args:
         loop: a ``models.ClosedLoop`` (inputs [r; disturbances], outputs [y; z]).
@@ -98,26 +140,66 @@ class SparseTrialModel:
         self._G = None if G is None or not np.any(G) else np.asarray(G, dtype=float)
 
         # dynamics: x(t) - A x(t-1) - B r(t-1) = 0 for t = 1..K; x(0) = G r(0)
-        Ex = ((sp.identity(K * n, format="csr") - sp.kron(sp.eye(K, k=-1), A, format="csr")) if K
-              else sp.csr_matrix((0, 0)))
         Er = sp.kron(sp.eye(K, p), B, format="csr") if K else sp.csr_matrix((0, p * m))
         if self._G is not None and K:
             Er = Er + sp.kron(_unit(K, p, 0, 0), A @ self._G, format="csr")
-        self.Ex = Ex.tocsc()
         self.Er = Er.tocsr()
-        self.E_dyn = sp.hstack([-self.Er, self.Ex], format="csr")
-        self._lu = spla.splu(self.Ex, permc_spec="NATURAL", diag_pivot_thresh=0.0) if K else None
-
-        self.S_y = self._output_rows(C[:ny], D[:ny], d)
+        # Ex is lower triangular with a unit diagonal and 2n-1 subdiagonals: its solves are
+        # LAPACK banded triangular solves (dtbtrs), no factorisation (and none of its memory);
+        # only its band is kept (Ex itself is rebuilt for E_dyn, which the filtered QP does not use)
+        self._band = self._lower_band(self.Ex, 2 * n - 1) if K else None
+        # the output rows, split into their dr and dx parts (S_y, S_z, E_dyn are built from
+        # them when asked for: the QP in the states needs them, the filtered one does not)
+        Sy = self._output_rows(C[:ny], D[:ny], d)
         if nz:
             per = [self._output_rows(C[ny + i:ny + i + 1], D[ny + i:ny + i + 1], offs[i]) for i in range(nz)]
             stacked = sp.vstack(per, format="csr")            # channel-major rows i*p + k
             perm = (np.arange(p)[:, None] + p * np.arange(nz)[None, :]).reshape(-1)
-            self.S_z = stacked[perm]                           # time-major rows k*nz + i
+            Sz = stacked[perm]                                 # time-major rows k*nz + i
         else:
-            self.S_z = sp.csr_matrix((0, self.n_var))
-        self._Syr, self._Syx = self.S_y[:, :self.n_r].tocsr(), self.S_y[:, self.n_r:].tocsr()
-        self._Szr, self._Szx = self.S_z[:, :self.n_r].tocsr(), self.S_z[:, self.n_r:].tocsr()
+            Sz = sp.csr_matrix((0, self.n_var))
+        self._Syr, self._Syx = Sy[:, :self.n_r].tocsr(), Sy[:, self.n_r:].tocsr()
+        self._Szr, self._Szx = Sz[:, :self.n_r].tocsr(), Sz[:, self.n_r:].tocsr()
+
+    @property
+    def Ex(self) -> sp.csc_matrix:
+        """(K*n, K*n) the state part of the dynamics rows: x(t) - A x(t-1) (built when asked for)."""
+        K, n = self.K, self.n
+        if not K:
+            return sp.csc_matrix((0, 0))
+        A = self.loop.system.A
+        return (sp.identity(K * n, format="csr") - sp.kron(sp.eye(K, k=-1), A, format="csr")).tocsc()
+
+    @functools.cached_property
+    def E_dyn(self) -> sp.csr_matrix:
+        """(K*n, n_var) the dynamics rows [-Er, Ex] (E_dyn v = 0)."""
+        return sp.hstack([-self.Er, self.Ex], format="csr")
+
+    @functools.cached_property
+    def S_y(self) -> sp.csr_matrix:
+        """(p*ny, n_var) output rows: dy = S_y v."""
+        return sp.hstack([self._Syr, self._Syx], format="csr")
+
+    @functools.cached_property
+    def S_z(self) -> sp.csr_matrix:
+        """(p*nz, n_var) constrained-signal rows: dz = S_z v."""
+        return sp.hstack([self._Szr, self._Szx], format="csr")
+
+    @staticmethod
+    def _lower_band(M: sp.spmatrix, kd: int) -> np.ndarray:
+        """M (lower triangular, bandwidth kd) in LAPACK's lower band storage: ab[i - j, j] = M[i, j]."""
+        coo = M.tocoo()
+        ab = np.zeros((kd + 1, M.shape[0]), order="F")
+        ab[coo.row - coo.col, coo.col] = coo.data
+        return ab
+
+    def _solve_ex(self, rhs: np.ndarray, transpose: bool = False) -> np.ndarray:
+        from scipy.linalg import lapack
+
+        x, info = lapack.dtbtrs(self._band, rhs.reshape(-1, 1), uplo="L", trans="T" if transpose else "N")
+        if info != 0:
+            raise SparseFormulationError(f"dynamics solve failed (LAPACK dtbtrs info {info})")
+        return x.reshape(-1)
 
     def _output_rows(self, Co: np.ndarray, Do: np.ndarray, o: int) -> sp.csr_matrix:
         """Rows k = 0..p-1 of C_o x(k+o) + D_o r(k+o) as a (p*q, n_var) sparse matrix."""
@@ -128,13 +210,85 @@ class SparseTrialModel:
         Sx = sp.kron(sp.eye(p, K, k=o - 1), Co, format="csr") if K else sp.csr_matrix((p * Co.shape[0], 0))
         return sp.hstack([Sr, Sx], format="csr")
 
+    # ---- the QP's rows ----------------------------------------------------------------
+    def qp_rows(self, filtered: bool = True) -> QPRows:
+        """The rows of the sparse QP: the filtered reference when asked for and exact, else the states."""
+        rows = self.filtered_rows if filtered else None
+        return rows if rows is not None else self.state_rows
+
+    @functools.cached_property
+    def state_rows(self) -> QPRows:
+        """The QP's rows in the state variables v = [dr; dx(1..K)]."""
+        step = sp.hstack([sp.identity(self.n_r, format="csr"), sp.csr_matrix((self.n_r, self.n_x))], format="csr")
+        return QPRows("states", self.n_var, self.E_dyn, self.S_y, self.S_z, step)
+
+    @functools.cached_property
+    def filtered_rows(self) -> QPRows | None:
+        """The QP's rows in the filtered reference w = a(q)^-1 dr, or None where they do not apply
+        (a reset that depends on r(0)) or do not reproduce the state-space response."""
+        if self._G is not None or self.n == 0:
+            return None
+        s = self.loop.system
+        p, m, n, K = self.p, self.m, self.n, self.K
+        q = self.ny + self.nz
+        A, B, C, D = s.A, s.B[:, :m], s.C, s.D[:, :m]
+        a = np.real(np.poly(A))                           # a_0 = 1
+        h = [D]
+        M = B
+        for _ in range(n):
+            h.append(C @ M)
+            M = A @ M
+        b = [sum(a[i] * h[j - i] for i in range(j + 1)) for j in range(n + 1)]   # (q, m) each
+        N = K + 1                                          # w(0..K)
+        R = sp.csr_matrix((N * m, N * m))
+        Y = sp.csr_matrix((N * q, N * m))
+        for j in range(n + 1):
+            shift = sp.eye(N, N, k=-j, format="csr")
+            R = R + sp.kron(shift, a[j] * np.eye(m), format="csr")
+            if np.any(b[j]):
+                Y = Y + sp.kron(shift, b[j], format="csr")
+        rows_y = ((np.arange(p)[:, None] + self.y_offset) * q + np.arange(self.ny)[None, :]).reshape(-1)
+        rows_z = ((np.arange(p)[:, None] + np.asarray(self.z_offsets, dtype=int)[None, :]) * q
+                  + self.ny + np.arange(self.nz)[None, :]).reshape(-1)
+        # w(t) for t = p..K follows from a(q) w(t) = 0: substituted, so that the variables are
+        # w(0..p-1) only and the QP has no equality rows
+        # (the rows after the trial only involve the last n samples: a small dense recursion)
+        tail = max(0, p - n)
+        last = np.zeros((N * m, (p - tail) * m))          # w(t) in terms of w(tail..p-1)
+        last[tail * m: p * m] = np.eye((p - tail) * m)
+        for t in range(p, N):
+            for j in range(1, n + 1):
+                if t - j >= tail:
+                    last[t * m:(t + 1) * m] -= a[j] * last[(t - j) * m:(t - j + 1) * m]
+        extra = sp.csr_matrix(last[p * m:])
+        extra = sp.hstack([sp.csr_matrix(((N - p) * m, tail * m)), extra], format="csr")
+        sub = sp.vstack([sp.identity(p * m, format="csr"), extra], format="csr")
+        Y = Y.tocsr()
+        R = R.tocsr()
+        rows = QPRows("filtered", p * m, sp.csr_matrix((0, p * m)), (Y[rows_y] @ sub).tocsr(),
+                      (Y[rows_z] @ sub).tocsr() if self.nz else sp.csr_matrix((0, p * m)),
+                      R[: p * m, : p * m].tocsr())
+        # the check: a test input through both maps (w from dr by the recursion a(q) w = dr)
+        dr = np.cos(0.37 * np.arange(p * m)) + np.sin(1.3 * np.arange(p * m) ** 1.1)
+        from scipy.signal import lfilter
+
+        w = lfilter([1.0], a, dr.reshape(p, m), axis=0).reshape(-1)
+        dy, dz = self.response(dr)
+        err = float(np.max(np.abs(rows.S_r @ w - dr))) / float(np.max(np.abs(dr)))
+        for got, ref in ((rows.S_y @ w, dy), (rows.S_z @ w, dz)):
+            if ref.size:
+                err = max(err, float(np.max(np.abs(got - ref))) / max(float(np.max(np.abs(ref))), 1e-300))
+        if not err <= FILTERED_RTOL:
+            return None
+        return QPRows(rows.kind, rows.n_var, rows.E, rows.S_y, rows.S_z, rows.S_r, err)
+
     # ---- maps ------------------------------------------------------------------------
     def states(self, dr: np.ndarray) -> np.ndarray:
         """dx(1..K) stacked (K*n,) for a reference change dr (p*m,): one banded solve."""
         dr = self._vec(dr, self.n_r, "dr")
-        if self._lu is None:
+        if self._band is None:
             return np.zeros(0)
-        return self._lu.solve(self.Er @ dr)
+        return self._solve_ex(self.Er @ dr)
 
     def response(self, dr: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(P dr (p*ny,), Pz dr (p*nz,)), the changes of y and z (Eqs. 6, 27/31/40), O(p)."""
@@ -154,8 +308,8 @@ class SparseTrialModel:
             wz = self._vec(wz, self.p * self.nz, "wz")
             out += self._Szr.T @ wz
             ux += self._Szx.T @ wz
-        if self._lu is not None and np.any(ux):
-            out += self.Er.T @ self._lu.solve(ux, trans="T")
+        if self._band is not None and np.any(ux):
+            out += self.Er.T @ self._solve_ex(ux, transpose=True)
         return out
 
     def free_response(self, x0: np.ndarray | None = None,
