@@ -1,4 +1,5 @@
-"""sim_plant: a simulated one-link robot under digital feedback control with a saturating actuator.
+"""sim_plant: a simulated robot (one link, or an n-link arm) under digital feedback control with
+saturating actuators.
 
 The stand-in for hardware in ilc_qp_ros: continuous-time dynamics integrated
 between samples, a digital controller with a zero-order hold, and an actuator
@@ -7,6 +8,9 @@ that cannot exceed its torque limits at any instant.
 - :mod:`sim_plant.physics` (ROS-free): :func:`simulate_trial`, :class:`Plant`,
   :class:`TrialResult`.
 - :mod:`sim_plant.params` (ROS-free): :class:`PlantParams`, :func:`load_yaml`.
+- :mod:`sim_plant.arm` (ROS-free): the n-link planar arm (:class:`~sim_plant.arm.ArmParams`,
+  :func:`~sim_plant.arm.simulate_arm`, :func:`~sim_plant.arm.linearise`); a parameter file
+  with ``links`` >= 1 selects it (:func:`~sim_plant.arm.load_params`).
 - :mod:`sim_plant.node`: the ROS 2 node ``sim_plant_node`` (imports rclpy; not
   imported here).
 """

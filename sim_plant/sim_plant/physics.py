@@ -224,14 +224,21 @@ def check_reference(reference: ArrayLike, p: int) -> np.ndarray:
 
 
 class _Controller:
-    """The digital controller; call :meth:`output` once per sample k = 0, 1, ..."""
+    """The digital controller of one joint; call :meth:`output` once per sample k = 0, 1, ...
 
-    def __init__(self, params: PlantParams) -> None:
-        self.kind = params.controller
-        self.Kp, self.Kv, self.Kd, self.Ki, self.T = (
-            params.Kp, params.Kv, params.Kd, params.Ki, params.T)
-        self._prev: float | None = None  # y(k-1) for p_rate, e(k-1) for pd/pid
-        self._sum = 0.0
+    Pure arithmetic on r and y, so it also runs on numpy arrays (a batch of perturbed
+    samples, complex ones included: ``sim_plant.arm`` linearises the loop through it)."""
+
+    def __init__(self, kind: str, Kp: float, Kv: float, Kd: float, Ki: float, T: float) -> None:
+        self.kind = kind
+        self.Kp, self.Kv, self.Kd, self.Ki, self.T = Kp, Kv, Kd, Ki, T
+        self._prev: Any = None  # y(k-1) for p_rate, e(k-1) for pd/pid
+        self._sum: Any = 0.0
+
+    @classmethod
+    def of(cls, params: PlantParams) -> "_Controller":
+        """The controller of the one-link plant's parameters."""
+        return cls(params.controller, params.Kp, params.Kv, params.Kd, params.Ki, params.T)
 
     def output(self, r: float, y: float) -> float:
         if self.kind == "open_loop":
@@ -443,7 +450,7 @@ def simulate_trial(params: PlantParams, reference: ArrayLike, *,
     if record_intersample:
         fine = {k: np.empty(p * S + 1) for k in ("q", "v", "u", "ud")}
 
-    ctrl = _Controller(P)
+    ctrl = _Controller.of(P)
     dyn = _Dynamics(P)
     q, v, u, ud = P.q0, P.qd0, P.u0, P.u0
     for k in range(p):
@@ -530,7 +537,7 @@ class StreamingPlant:
         self._params = params if params is not None else PlantParams()
         P = self._params
         self._dyn = _Dynamics(P)
-        self._ctrl = _Controller(P)
+        self._ctrl = _Controller.of(P)
         self._rng = np.random.default_rng(P.noise_seed)
         self.q, self.v, self.u, self.ud = P.q0, P.qd0, P.u0, P.u0
         self.cycles = 0
@@ -548,7 +555,7 @@ class StreamingPlant:
         reseed = params.noise_seed != self._params.noise_seed
         self._params = params
         self._dyn = _Dynamics(params)
-        self._ctrl = _Controller(params)
+        self._ctrl = _Controller.of(params)
         self._ctrl._prev, self._ctrl._sum = memory
         if reseed:
             self._rng = np.random.default_rng(params.noise_seed)
