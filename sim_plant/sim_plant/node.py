@@ -1,10 +1,17 @@
-"""``sim_plant_node``: the simulated one-link robot as a ROS 2 node.
+"""``sim_plant_node``: the simulated robot (the one-link plant, or an n-link arm) as a ROS 2 node.
 
 Run::
 
     ros2 run sim_plant sim_plant_node --ros-args --params-file sim_plant/config/default.yaml
+    ros2 run sim_plant sim_plant_node --ros-args --params-file sim_plant/config/two_link.yaml
 
 Behaviour (topic contract: :mod:`ilc_qp_ros_msgs_py`):
+
+* the parameter ``links`` picks the plant, once at start: 0 (the default) the one-link robot
+  (:mod:`sim_plant.physics`, parameters :class:`~sim_plant.params.PlantParams`); n >= 1 the
+  n-link arm (:mod:`sim_plant.arm`, parameters :class:`~sim_plant.arm.ArmParams`, per-joint
+  lists of n entries). With n joints a reference carries n channels (one per joint, in
+  ``joint_names`` order), every joint state all n joints and the trial record n joints;
 
 * ``mode: streaming`` makes it a robot under ros2_control conventions instead (commands
   sample by sample, state kept, simulated time on ``/clock``): :mod:`sim_plant.streaming`.
@@ -14,7 +21,7 @@ Behaviour (topic contract: :mod:`ilc_qp_ros_msgs_py`):
   still gets the latest reference); every *new* valid reference runs one trial;
 * a reference is rejected, with a rate-limited warning naming the problem and a
   rate-limited WARN status ``sim_plant: input`` on ``/diagnostics``, when it is empty,
-  its layout is wrong, it has the wrong number of samples (not ``p``) or channels (not 1),
+  its layout is wrong, it has the wrong number of samples (not ``p``) or channels (not n),
   holds non-finite values or implausible ones (|r| > ``MAX_ABS_REFERENCE``), or its
   trial index is not above the last accepted one (stale or duplicate); the plant keeps
   the last valid reference. Trial index 0 always starts a new learning run (an ILC that
@@ -89,6 +96,7 @@ from ilc_qp_ros_msgs_py import (
 )
 from ilc_qp_ros_msgs_py.scaffold import LOG_PERIOD_S, RefusalReporter, declare_all, run_node
 
+from .arm import LINKS_SPEC, ArmParams, ArmPlant, ArmTrialResult, arm_param_specs
 from .params import ParameterError, PlantParams, param_specs
 from .physics import Plant, TrialResult
 from .streaming import StreamingLoop, command_topic, trajectory_topic
@@ -117,7 +125,7 @@ ACK_SUSPEND_S = 10.0
 class _Active:
     """A paced trial being published."""
 
-    result: TrialResult
+    result: TrialResult | ArmTrialResult
     reference_index: int
     seq: int
     stamp0_ns: int
@@ -132,7 +140,14 @@ class SimPlantNode(Node):
         super().__init__(node_name, **kwargs)
         self._lock = threading.RLock()
         try:
-            self._plant = Plant(PlantParams.from_dict(declare_all(self, param_specs(), ParameterError)))
+            links = declare_all(self, {LINKS_SPEC.name: LINKS_SPEC}, ParameterError)[LINKS_SPEC.name]
+            if links == 0:
+                self._specs = param_specs()
+                self._plant = Plant(PlantParams.from_dict(declare_all(self, self._specs, ParameterError)))
+            else:
+                self._specs = {k: v for k, v in arm_param_specs().items() if k != LINKS_SPEC.name}
+                values = declare_all(self, self._specs, ParameterError)
+                self._plant = ArmPlant(ArmParams.from_dict({**values, LINKS_SPEC.name: links}))
         except ParameterError:
             self.destroy_node()
             raise
@@ -187,9 +202,14 @@ class SimPlantNode(Node):
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self._update_timer()
         P = self._plant.params
+        if isinstance(P, ArmParams):
+            plant = (f"{P.links}-link arm, joints {', '.join(P.joint_names)}, limits "
+                     + ", ".join(f"[{lo}, {hi}]" for lo, hi in zip(P.u_min, P.u_max))
+                     + f" N m, controllers {', '.join(P.controller)}, rk4 with {P.substeps} substeps")
+        else:
+            plant = f"limits [{P.u_min}, {P.u_max}] N m, controller {P.controller}, integrator {P.method}"
         self.get_logger().info(
-            f"ready: p={P.p}, T={P.T} s, limits [{P.u_min}, {P.u_max}] N m, controller {P.controller}, "
-            f"integrator {P.method}, real_time_factor {P.real_time_factor}, "
+            f"ready: p={P.p}, T={P.T} s, {plant}, real_time_factor {P.real_time_factor}, "
             f"repeat_period {P.repeat_period} s; waiting for {self._sub.topic_name}")
 
     # ------------------------------------------------------------------ parameters
@@ -198,7 +218,8 @@ class SimPlantNode(Node):
         with self._lock:
             base = self._staged or self._plant.params
             try:
-                candidate = base.replace(**{p.name: p.value for p in params if p.name in param_specs()})
+                candidate = base.replace(**{p.name: tuple(p.value) if self._specs[p.name].type is tuple else p.value
+                                            for p in params if p.name in self._specs})
             except ParameterError as exc:
                 return SetParametersResult(successful=False, reason=str(exc))
             if candidate == self._plant.params and self._staged is None:
@@ -223,7 +244,7 @@ class SimPlantNode(Node):
         return self._seq
 
     @property
-    def params(self) -> PlantParams:
+    def params(self) -> PlantParams | ArmParams:
         """The parameters in force (changes made during a paced trial apply at the next one)."""
         return self._plant.params
 
@@ -248,16 +269,17 @@ class SimPlantNode(Node):
 
     def _on_reference(self, msg: Float64MultiArray) -> None:
         with self._lock:
-            p = self._plant.params.p
+            p, joints = self._plant.params.p, _joints(self._plant.params)
             try:
-                ref = decode_reference(msg, samples=p, channels=1)
+                ref = decode_reference(msg, samples=p, channels=joints)
             except ContractError as exc:
                 self._reject(str(exc.kind), str(exc))
                 return
             big = np.abs(ref.values)
             if big.max() > MAX_ABS_REFERENCE:
-                k = int(np.argmax(big))
-                self._reject("implausible", f"implausible value r({k}) = {ref.values[k]:.4g} for trial "
+                i = int(np.argmax(big))
+                where = f"r({i})" if joints == 1 else f"r({i // joints}) of joint {i % joints}"
+                self._reject("implausible", f"implausible value {where} = {ref.values[i]:.4g} for trial "
                                             f"{ref.trial_index} (|r| <= {MAX_ABS_REFERENCE:g})")
                 return
             idx = ref.trial_index
@@ -359,15 +381,16 @@ class SimPlantNode(Node):
         subscribers = self._pub_js.get_subscription_count()
         budget = self._paced_budget(now, subscribers)
         last_k = min(last_k, a.next_k + min(budget, PUBLISH_BURST) - 1)
-        names = [P.joint_name]
+        names = list(P.joint_names) if isinstance(P, ArmParams) else [P.joint_name]
+        S = res.p + 1
+        measured, velocity, applied = (x.reshape(S, -1) for x in (res.measured, res.velocity, res.applied_torque))
         for k in range(a.next_k, last_k + 1):
             # Stamps never run ahead of the clock: paced, the instant the sample is due (at or before
             # its publication); as fast as possible, the instant of publication. Strictly increasing.
             stamp = a.stamp0_ns + round(k * step_ns) if P.real_time_factor > 0.0 else \
                 self.get_clock().now().nanoseconds
             stamp = self._stamp_floor_ns = max(stamp, self._stamp_floor_ns + 1)
-            self._pub_js.publish(encode_joint_state(
-                stamp, names, res.measured[k:k + 1], res.velocity[k:k + 1], res.applied_torque[k:k + 1]))
+            self._pub_js.publish(encode_joint_state(stamp, names, measured[k], velocity[k], applied[k]))
         if subscribers and P.joint_states_rate > 0.0:
             self._tokens -= max(0, last_k + 1 - a.next_k)
         a.next_k = max(a.next_k, last_k + 1)
@@ -410,12 +433,20 @@ class SimPlantNode(Node):
         return f"{self.trials_run} trial(s) run{during}"
 
 
+def _joints(params: PlantParams | ArmParams) -> int:
+    """Joints of the plant (reference channels)."""
+    return params.links if isinstance(params, ArmParams) else 1
+
+
 def main(args: list[str] | None = None) -> int:
     """Entry point of ``sim_plant_node``; returns the process exit code (0 on SIGINT/SIGTERM)."""
     return run_node(lambda context: SimPlantNode(context=context), prog="sim_plant_node",
-                    summary="The simulated one-link robot under feedback control: one trial per reference "
-                            "(mode trial), or a robot streamed sample by sample (mode streaming).",
-                    options=((s.name, s.default, s.text) for s in param_specs().values()),
+                    summary="The simulated robot under feedback control, the one-link plant (links 0) or an "
+                            "n-link arm (links n, per-joint lists): one trial per reference (mode trial), or the "
+                            "one-link plant streamed sample by sample (mode streaming).",
+                    options=((s.name, s.default, s.text) for s in
+                             [LINKS_SPEC, *param_specs().values(),
+                              *(a for k, a in arm_param_specs().items() if k not in param_specs() and k != "links")]),
                     argv=args, startup_errors=(ParameterError,))
 
 
