@@ -22,7 +22,14 @@ Kinds:
   Figs. 3-4 use an infeasible trajectory "similar in shape" that "would require a maximum
   torque of about 140");
 * :func:`min_jerk` -- a smooth point-to-point move; :func:`from_file` -- samples from a
-  CSV or NPY file; :func:`from_config` -- any of these from a YAML-able dict.
+  CSV or NPY file; :func:`from_config` -- any of these from a YAML-able dict;
+* :func:`optimal_move` -- the several-joint generalisation of the optimal rotation for a
+  nonlinear arm (from rest to rest, as far as the torque limits allow along a direction in
+  joint space), by sequential QPs on the arm's linearisation; :func:`from_arm_file` reads
+  such a move (every joint's q and torque) back from the CSV that :func:`write_arm_file` writes.
+
+A trajectory of n >= 2 joints holds its samples as (p+1, n) arrays (one column per joint);
+``y_desired`` stacks them time-major, as the lifted models do.
 """
 
 from __future__ import annotations
@@ -33,7 +40,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import MappingProxyType
-from typing import Any
+from typing import Any, Callable, Sequence
 
 import numpy as np
 import scipy.sparse as sp
@@ -52,6 +59,9 @@ __all__ = [
     "min_jerk",
     "from_file",
     "from_config",
+    "optimal_move",
+    "write_arm_file",
+    "from_arm_file",
 ]
 
 DEFAULT_SMOOTHING: float = 1.3e-4
@@ -145,12 +155,15 @@ def _lifted_states(plant: Plant, p: int) -> np.ndarray:
 # --------------------------------------------------------------------------- trajectory
 
 
-def _frozen(a: np.ndarray | None, n: int, name: str) -> np.ndarray | None:
+def _frozen(a: np.ndarray | None, shape: tuple[int, ...], name: str) -> np.ndarray | None:
     if a is None:
         return None
-    a = np.array(a, dtype=float).reshape(-1)
-    if a.size != n:
-        raise TrajectoryConfigError(f"{name} must have {n} samples, got {a.size}")
+    a = np.array(a, dtype=float)
+    size = int(np.prod(shape))
+    if a.size != size:
+        raise TrajectoryConfigError(f"{name} must have {shape[0]} samples"
+                                    + (f" of {shape[1]} joints" if len(shape) > 1 else "") + f", got {a.size} values")
+    a = a.reshape(shape)
     if not np.all(np.isfinite(a)):
         raise TrajectoryConfigError(f"{name} contains non-finite values")
     a.setflags(write=False)
@@ -163,10 +176,10 @@ class DesiredTrajectory:
 
     Attributes:
         T: sample period, s.
-        q: angle q(0..p), rad, shape (p+1,).
-        qd: angular velocity, rad/s, (p+1,), or None when not known.
-        u: actuator torque at the samples, N m, (p+1,), or None when not known.
-        w: controller output (ZOH input) w(0..p-1), N m, (p,), or None: only trajectories
+        q: angle q(0..p), rad, shape (p+1,), or (p+1, n) for n joints (one column each).
+        qd: angular velocity, rad/s, shaped as q, or None when not known.
+        u: actuator torque at the samples, N m, shaped as q, or None when not known.
+        w: controller output (ZOH input) w(0..p-1), N m, (p,) or (p, n), or None: only trajectories
             generated through the model have one (an arbitrary q cannot be inverted
             exactly: the sampled model w -> q has a zero outside the unit circle).
         kind: how it was made ("optimal_rotation", "min_jerk", "file", ...).
@@ -186,20 +199,27 @@ class DesiredTrajectory:
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "T", _positive("T", self.T))
-        q = np.array(self.q, dtype=float).reshape(-1)
-        if q.size < 2:
-            raise TrajectoryConfigError(f"q must have at least 2 samples, got {q.size}")
-        n = q.size
-        object.__setattr__(self, "q", _frozen(q, n, "q"))
-        object.__setattr__(self, "qd", _frozen(self.qd, n, "qd"))
-        object.__setattr__(self, "u", _frozen(self.u, n, "u"))
-        object.__setattr__(self, "w", _frozen(self.w, n - 1, "w"))
+        q = np.array(self.q, dtype=float)
+        if q.ndim != 2:
+            q = q.reshape(-1)
+        if q.shape[0] < 2:
+            raise TrajectoryConfigError(f"q must have at least 2 samples, got {q.shape[0]}")
+        shape = q.shape
+        object.__setattr__(self, "q", _frozen(q, shape, "q"))
+        object.__setattr__(self, "qd", _frozen(self.qd, shape, "qd"))
+        object.__setattr__(self, "u", _frozen(self.u, shape, "u"))
+        object.__setattr__(self, "w", _frozen(self.w, (shape[0] - 1,) + shape[1:], "w"))
         object.__setattr__(self, "info", MappingProxyType(dict(self.info)))
 
     @property
     def p(self) -> int:
         """Number of tracked samples (q has p+1 samples)."""
-        return self.q.size - 1
+        return self.q.shape[0] - 1
+
+    @property
+    def joints(self) -> int:
+        """Joints n (1 for a one-dimensional q)."""
+        return 1 if self.q.ndim == 1 else self.q.shape[1]
 
     @property
     def k(self) -> np.ndarray:
@@ -212,8 +232,8 @@ class DesiredTrajectory:
         return self.k * self.T
 
     def y_desired(self) -> np.ndarray:
-        """The tracked output y*(1..p) = q(1..p), rad, shape (p,)."""
-        return self.q[1:].copy()
+        """The tracked output y*(1..p) = q(1..p), rad, shape (p,), or time-major (p*n,) for n joints."""
+        return self.q[1:].reshape(-1).copy()
 
     def peak_torque(self) -> float:
         """max_k |u(k)| over the samples, N m (raises if u is unknown)."""
@@ -221,12 +241,13 @@ class DesiredTrajectory:
             raise TrajectoryConfigError(f"trajectory of kind {self.kind!r} has no torque u")
         return float(np.max(np.abs(self.u)))
 
-    def fraction_at_limit(self, u_max: float, rel_tol: float = AT_LIMIT_REL_TOL) -> float:
-        """Fraction of the samples k = 1..p with |u(k)| >= (1 - rel_tol) u_max."""
+    def fraction_at_limit(self, u_max: float | Sequence[float], rel_tol: float = AT_LIMIT_REL_TOL) -> float:
+        """Fraction of the samples k = 1..p with |u(k)| >= (1 - rel_tol) u_max (u_max per joint
+        for n joints; the fraction is over samples and joints)."""
         if self.u is None:
             raise TrajectoryConfigError(f"trajectory of kind {self.kind!r} has no torque u")
-        u_max = _positive("u_max", u_max)
-        return float(np.mean(np.abs(self.u[1:]) >= (1.0 - rel_tol) * u_max))
+        bound = np.array([_positive("u_max", v) for v in np.atleast_1d(np.asarray(u_max, dtype=float))])
+        return float(np.mean(np.abs(self.u[1:]) >= (1.0 - rel_tol) * (bound if self.joints > 1 else bound[0])))
 
     def ideal_reference(self, Kp: float, Kv: float) -> np.ndarray:
         """Reference r(0..p-1), rad, shape (p,), that reproduces this trajectory exactly.
@@ -390,6 +411,220 @@ def scaled(traj: DesiredTrajectory, factor: float) -> DesiredTrajectory:
         T=traj.T, q=mul(traj.q), qd=mul(traj.qd), u=mul(traj.u), w=mul(traj.w),
         kind=traj.kind, model=traj.model, info=info,
     )
+
+
+# --------------------------------------------------------------------------- several joints
+
+#: Anderson acceleration of the sequential QPs of :func:`optimal_move`: earlier iterates mixed in.
+ANDERSON_DEPTH = 3
+
+
+def _ltv_state_map(A: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """G (p+1, nx, p*m) with dx(k) = G[k] dw from dx(0) = 0: the lifted state map of an LTV
+    system x(k+1) = A[k] x(k) + B[k] w(k) (the time-varying Eq. 5 with C = I)."""
+    p, nx, m = B.shape
+    G = np.zeros((p + 1, nx, p * m))
+    for k in range(p):
+        G[k + 1] = A[k] @ G[k]
+        G[k + 1][:, k * m:(k + 1) * m] += B[k]
+    return G
+
+
+def optimal_move(
+    linearise: Callable[[np.ndarray], Any],
+    *,
+    p: int,
+    T: float,
+    u_max: Sequence[float],
+    u_min: Sequence[float] | None = None,
+    direction: Sequence[float],
+    q_index: Sequence[int],
+    qd_index: Sequence[int],
+    u_index: Sequence[int],
+    smoothing: float = DEFAULT_SMOOTHING,
+    margin: float = 0.0,
+    tol: float = 1e-9,
+    max_iterations: int = 100,
+) -> DesiredTrajectory:
+    """:func:`optimal_rotation` for an arm of n joints: as far as the torque limits allow along ``direction``.
+
+    Over the controller outputs w(0..p-1) (N m per joint, the arm driven open loop)::
+
+        maximise   alpha - smoothing * sum_j sum_{k=0}^{p-1} (u_j(k+1) - u_j(k))^2
+        subject to q(p) = q(0) + alpha d,  qd(p) = 0,  u(p) = 0,
+                   u_min_j + margin <= u_j(k) <= u_max_j - margin,  k = 1..p,
+
+    from the arm's rest state (d = ``direction`` scaled to max |d_j| = 1; alpha in rad). With
+    one joint and d = 1 this is the one-link problem of :func:`optimal_rotation`. The arm's
+    mechanics are nonlinear, so the problem is solved by sequential QPs: each linearises
+    the arm along the current w (``linearise``, which differentiates the arm's own sampled
+    map), solves the QP above for the change of w on that linear model with Clarabel
+    (tolerances 1e-12; the torque rows are exact, the lag being linear; the end conditions
+    are linearised), and the iterates are mixed by Anderson acceleration (depth
+    :data:`ANDERSON_DEPTH`; the plain iteration converges only linearly, at about 0.6 per step
+    on the two-link scenario). It stops when the largest change of w is below ``tol`` times
+    the largest limit; the result is the run of the last QP's w (not a mixed one), so every
+    sample torque meets the limits to the QP's tolerance and the end conditions hold to the
+    linearisation's accuracy at that step.
+
+    Args:
+        linearise: w (p, n) -> an object with ``A`` (p, nx, nx), ``B`` (p, nx, n) and
+            ``x_nom`` (p+1, nx): the arm's sampled open-loop map linearised along its run
+            from rest under w (``sim_plant.arm.linearise`` with every controller ``open_loop``).
+        p: samples. T: sample period, s. u_max, u_min: per-joint limits, N m (u_min default
+            -u_max). direction: d (n,), the direction of the move in joint space.
+        q_index, qd_index, u_index: the joints' angle, velocity and torque components of x.
+        smoothing: torque-change penalty, rad/(N m)^2 (:data:`DEFAULT_SMOOTHING`).
+        margin: N m kept off every limit. tol, max_iterations: stopping rule.
+
+    Returns:
+        DesiredTrajectory of kind "optimal_move": q, qd, u (p+1, n), w (p, n); info keys
+        direction, alpha (rad), u_max, u_min, margin, smoothing, iterations, step (the last
+        change of w, N m), end_velocity (max |qd(p)|, rad/s), status, wall_time_s.
+
+    Raises:
+        TrajectorySolveError: a QP was not solved, or no convergence in ``max_iterations``.
+    """
+    t0 = time.perf_counter()
+    p = _samples("p", p)
+    T = _positive("T", T)
+    hi = np.array([_finite("u_max", v) for v in u_max])
+    n = hi.size
+    lo = -hi if u_min is None else np.array([_finite("u_min", v) for v in u_min])
+    d = np.array([_finite("direction", v) for v in direction])
+    if lo.shape != (n,) or d.shape != (n,) or not all(len(ix) == n for ix in (q_index, qd_index, u_index)):
+        raise TrajectoryConfigError(f"u_min, direction and the state indices need {n} entries (one per joint)")
+    if not np.any(d):
+        raise TrajectoryConfigError("direction must not be zero")
+    d = d / np.max(np.abs(d))
+    smoothing = _nonneg("smoothing", smoothing)
+    margin = _nonneg("margin", margin)
+    lo_b, hi_b = lo + margin, hi - margin
+    if np.any(lo_b >= 0.0) or np.any(hi_b <= 0.0):
+        raise TrajectoryConfigError("the limits less the margin must contain 0 N m for every joint")
+    iq, iqd, iu = (np.asarray(ix, dtype=int) for ix in (q_index, qd_index, u_index))
+    N = p * n
+    scale = np.tile(np.maximum(np.abs(lo_b), np.abs(hi_b)), p)  # QP variable: dw / scale (and alpha)
+    w = np.zeros((p, n))
+    mixed_x: list[np.ndarray] = []
+    mixed_g: list[np.ndarray] = []
+    status, alpha, step = "not converged", math.nan, math.inf
+    for it in range(1, max_iterations + 1):
+        lin = linearise(w)
+        x = np.asarray(lin.x_nom, dtype=float)
+        G = _ltv_state_map(np.asarray(lin.A, dtype=float), np.asarray(lin.B, dtype=float)) * scale
+        Gu = G[1:, iu, :].reshape(N, N)        # rows k*n + j: u_j(k+1)
+        un = x[1:, iu].reshape(-1)
+        Du = Gu - np.vstack([np.zeros((n, N)), Gu[:-n]])   # u(k+1) - u(k), k = 0..p-1
+        dun = un - np.concatenate([x[0, iu], un[:-n]])
+        H = np.zeros((N + 1, N + 1))
+        H[:N, :N] = 2.0 * smoothing * (Du.T @ Du)
+        c = np.zeros(N + 1)
+        c[:N] = 2.0 * smoothing * (Du.T @ dun)
+        c[N] = -1.0
+        A_eq = np.zeros((3 * n, N + 1))
+        A_eq[:n, :N], A_eq[n:2 * n, :N], A_eq[2 * n:, :N] = G[p][iqd], G[p][iu], G[p][iq]
+        A_eq[2 * n:, N] = -d
+        b_eq = -np.concatenate([x[p, iqd], x[p, iu], x[p, iq] - x[0, iq]])
+        A_in = np.hstack([np.vstack([Gu, -Gu]), np.zeros((2 * N, 1))])
+        b_in = np.concatenate([np.tile(hi_b, p) - un, un - np.tile(lo_b, p)])
+        try:
+            v, _, sol = _clarabel_solve_eq(H, c, A_eq, b_eq, A_in, b_in)
+        except TrajectorySolveError as exc:
+            raise TrajectorySolveError(f"optimal_move, iteration {it}: {exc}") from None
+        dw = (scale * v[:N]).reshape(p, n)
+        alpha = float(v[N])
+        step = float(np.max(np.abs(dw)))
+        target = (w + dw).reshape(-1)
+        if step <= tol * float(np.max(scale)):
+            w = target.reshape(p, n)
+            status = "converged"
+            break
+        mixed_x.append(w.reshape(-1).copy())
+        mixed_g.append(target)
+        del mixed_x[:-ANDERSON_DEPTH - 1], mixed_g[:-ANDERSON_DEPTH - 1]
+        if len(mixed_x) > 1:  # Anderson: the affine mix of the last QP targets with the smallest residual
+            F = np.array(mixed_g) - np.array(mixed_x)
+            gamma = np.linalg.lstsq(np.diff(F, axis=0).T, F[-1], rcond=None)[0]
+            target = mixed_g[-1] - gamma @ np.diff(np.array(mixed_g), axis=0)
+        w = target.reshape(p, n)
+    if status != "converged":
+        raise TrajectorySolveError(f"optimal_move: no convergence in {max_iterations} iterations "
+                                   f"(last change of w {step:.3g} N m)")
+    x = np.asarray(linearise(w).x_nom, dtype=float)
+    info = {"direction": d.tolist(), "alpha": alpha, "u_max": hi.tolist(), "u_min": lo.tolist(), "margin": margin,
+            "smoothing": smoothing, "iterations": it, "step": step,
+            "end_velocity": float(np.max(np.abs(x[p, iqd]))), "status": status,
+            "wall_time_s": time.perf_counter() - t0, "scale": 1.0}
+    return DesiredTrajectory(T=T, q=x[:, iq], qd=x[:, iqd], u=x[:, iu], w=w, kind="optimal_move", info=info)
+
+
+def _clarabel_solve_eq(P: np.ndarray, c: np.ndarray, A_eq: np.ndarray, b_eq: np.ndarray, A_in: np.ndarray,
+                       b_in: np.ndarray) -> tuple[np.ndarray, np.ndarray, Any]:
+    """min 1/2 x'Px + c'x  s.t.  A_eq x = b_eq, A_in x <= b_in (Clarabel, tolerances 1e-12)."""
+    import clarabel
+
+    A = sp.csc_matrix(np.vstack([A_eq, A_in]))
+    rhs = np.concatenate([b_eq, b_in])
+    settings = clarabel.DefaultSettings()
+    settings.verbose = False
+    settings.max_iter = 200
+    settings.tol_gap_abs = settings.tol_gap_rel = settings.tol_feas = 1e-12
+    settings.tol_ktratio = 1e-10
+    cones = [clarabel.ZeroConeT(A_eq.shape[0]), clarabel.NonnegativeConeT(A_in.shape[0])]
+    sol = clarabel.DefaultSolver(sp.triu(sp.csc_matrix(P)).tocsc(), c, A, rhs, cones, settings).solve()
+    if sol.status not in (clarabel.SolverStatus.Solved, clarabel.SolverStatus.AlmostSolved):
+        raise TrajectorySolveError(f"clarabel status {sol.status} after {sol.iterations} iterations")
+    return np.array(sol.x), np.array(sol.z), sol
+
+
+#: Column names of an arm trajectory file (:func:`write_arm_file`): q, qd, u per joint.
+ARM_FILE_SIGNALS = ("q", "qd", "u")
+
+
+def write_arm_file(traj: DesiredTrajectory, path: str | Path, joint_names: Sequence[str], comment: str = "") -> Path:
+    """Write a several-joint trajectory as CSV: comment lines, a header ``k,q[j],...,qd[j],...,u[j],...``
+    and one row per sample k = 0..p, every value with 17 significant digits (read back exactly)."""
+    if traj.q.ndim != 2 or traj.qd is None or traj.u is None or len(joint_names) != traj.joints:
+        raise TrajectoryConfigError("write_arm_file needs q, qd and u of every named joint")
+    head = ["k"] + [f"{s}[{j}]" for s in ARM_FILE_SIGNALS for j in joint_names]
+    lines = [f"# {ln}" for ln in comment.splitlines()] + [f"# sample period T = {traj.T!r} s", ",".join(head)]
+    data = np.hstack([traj.q, traj.qd, traj.u])
+    lines += [",".join([str(k)] + [repr(float(v)) for v in row]) for k, row in enumerate(data)]
+    path = Path(path)
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def from_arm_file(path: str | Path, T: float, joint_names: Sequence[str], p: int | None = None) -> DesiredTrajectory:
+    """A several-joint trajectory from the CSV of :func:`write_arm_file`: the columns of the named joints'
+    q and, where present, qd and u (columns ``q[<joint>]``, ...; any order, others ignored)."""
+    path = Path(path)
+    T = _positive("T", T)
+    if not path.is_file():
+        raise TrajectoryConfigError(f"path: no such file {path}")
+    cols = {s: [_read_samples(path, f"{s}[{j}]") if f"{s}[{j}]" in _header(path) else None for j in joint_names]
+            for s in ARM_FILE_SIGNALS}
+    if any(c is None for c in cols["q"]):
+        missing = [j for j, c in zip(joint_names, cols["q"]) if c is None]
+        raise TrajectoryConfigError(f"column: {path} has no column q[{missing[0]}] (header {_header(path)})")
+    arrays = {s: None if any(c is None for c in cs) else np.stack(cs, axis=1) for s, cs in cols.items()}
+    q = arrays["q"]
+    if p is not None and _samples("p", p, minimum=1) + 1 != q.shape[0]:
+        raise TrajectoryConfigError(f"p: {path} holds {q.shape[0]} samples q(0..p), expected p+1 = {p + 1}")
+    for s, a in arrays.items():
+        if a is not None and not np.all(np.isfinite(a)):
+            raise TrajectoryConfigError(f"path: {path} holds non-finite {s} samples")
+    return DesiredTrajectory(T=T, q=q, qd=arrays["qd"], u=arrays["u"], kind="file",
+                             info={"path": str(path), "scale": 1.0})
+
+
+def _header(path: Path) -> list[str]:
+    for ln in path.read_text().splitlines():
+        ln = ln.strip()
+        if ln and not ln.startswith("#"):
+            return [tok.strip() for tok in ln.split(",")]
+    return []
 
 
 # --------------------------------------------------------------------------- other kinds
