@@ -15,12 +15,14 @@ concept:
                    rate outputs; the sample alignment of constrained signals
 ``scenario``       the reference scenario of Section VII: :func:`link_plant` (the one
                    model of the link), :func:`reference_loop`, :data:`REFERENCE_PARAMS`
+``ltv``            :class:`LTVSystem` (a loop linearised along a trajectory: matrices per
+                   step) and :func:`lift_ltv`, its ``lifting.LiftedModel``
 =================  ==========================================================================
 
 Every public name is importable from ``ilc_qp_ros.core.models``.
 """
 
-from . import controllers, loops, plant, scenario, statespace
+from . import controllers, loops, ltv, plant, scenario, statespace
 from .controllers import (
     compensator,
     dc_reference_gain,
@@ -47,6 +49,7 @@ from .loops import (
     unity_feedback_loop,
     with_rate_outputs,
 )
+from .ltv import LTVSystem, lift_ltv
 from .plant import Plant, actuated_plant, first_order_lag
 from .scenario import REFERENCE_PARAMS, link_plant, reference_loop
 from .statespace import ModelError, StateSpace, c2d_zoh, series
@@ -56,4 +59,5 @@ __all__ += statespace.__all__
 __all__ += plant.__all__
 __all__ += controllers.__all__
 __all__ += loops.__all__
+__all__ += ltv.__all__
 __all__ += scenario.__all__
