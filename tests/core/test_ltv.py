@@ -249,3 +249,33 @@ def test_quadratic_law_on_an_ltv_model_takes_the_exact_constrained_step():
     assert rel_err(res.step, x) < 1e-8
     zp = z + L.Pz @ res.step
     assert np.all(np.abs(zp.reshape(N, joints)) <= lim * (1 + 1e-9))
+
+
+# ----------------------------------------------------------------------------- the sparse formulation's model
+
+
+@pytest.mark.parametrize("joints, n, feed_z, seed", [(2, 5, (), 0), (3, 6, (1,), 1)])
+def test_sparse_ltv_model_maps_equal_the_lifted_matrices(joints, n, feed_z, seed):
+    from ilc_qp_ros.core.sparse_ltv import SparseLTVModel
+
+    rng = np.random.default_rng(seed)
+    N = 30
+    sys = random_ltv(rng, N, n, joints, joints, joints, feed_z=feed_z)
+    x0 = rng.standard_normal(n)
+    r_nom = rng.standard_normal((N, joints))
+    y_nom, z_nom = rng.standard_normal((N + 1, joints)), rng.standard_normal((N + 1, joints))
+    for kw in ({}, dict(r_nominal=r_nom, y_nominal=y_nom, z_nominal=z_nom)):
+        L = lift_ltv(sys, N, x0, **kw)
+        S = SparseLTVModel(sys, N, x0, **kw)
+        dr = rng.standard_normal(N * joints)
+        dy, dz = S.response(dr)
+        assert rel_err(dy, L.P @ dr) < 1e-12 and rel_err(dz, L.Pz @ dr) < 1e-12
+        wy, wz = rng.standard_normal(N * joints), rng.standard_normal(N * joints)
+        assert rel_err(S.adjoint(wy, wz), L.P.T @ wy + L.Pz.T @ wz) < 1e-12
+        assert rel_err(S.y_free, L.y_free) < 1e-12 and rel_err(S.z_free, L.z_free) < 1e-12
+        # the rows: eliminating the states gives P and Pz
+        X = S.states(dr)
+        v = np.concatenate([dr, X])
+        assert np.max(np.abs(S.E_dyn @ v)) < 1e-12 * max(1.0, np.max(np.abs(X)))
+        assert rel_err(S.S_y @ v, L.P @ dr) < 1e-12 and rel_err(S.S_z @ v, L.Pz @ dr) < 1e-12
+        assert (S.y_offset, S.z_offsets) == (L.y_offset, L.z_offsets)

@@ -25,7 +25,7 @@ Shapes follow the time-major stacking of ``lifting``: r[k*m + j] is channel j at
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Callable
 
 import numpy as np
 
@@ -274,12 +274,7 @@ def lift_ltv(system: LTVSystem, p: int, x0: Any = None, *, relative_degree: int 
     if p > N + 1 - o_max or p > N:
         raise LiftingError(f"lift_ltv: p = {p} needs samples up to {p - 1 + o_max} and steps r(0..{p - 1}); "
                            f"the system has N = {N} steps (p <= {min(N, N + 1 - o_max)})")
-    if x0 is None:
-        x0v = np.zeros(n)
-    else:
-        x0v = np.asarray(x0, dtype=float).reshape(-1)
-        if x0v.shape != (n,) or not np.all(np.isfinite(x0v)):
-            raise LiftingError(f"lift_ltv: x0 has shape {np.shape(x0)}, expected ({n},) and finite")
+    x0v = initial_state(x0, n, LiftingError)
 
     A, B, C, D = system.A, system.B, system.C, system.D
     if d > 0 and np.any(D[:p, :ny] != 0.0):
@@ -293,12 +288,9 @@ def lift_ltv(system: LTVSystem, p: int, x0: Any = None, *, relative_degree: int 
     # XT <- XT A[s]' and the output rows (XT C[s]')' work on contiguous leading rows
     XT = np.zeros((p * m, n))
     XTn = np.zeros((p * m, n))
-    y_all = np.zeros((S + 1, ny + nz))                 # free response
-    x = x0v.copy()
     for s in range(S + 1):
         w = min(s, p) * m                              # columns of the r(j), j < s, that reach sample s
         out = XT[:w] @ C[s].T if w else None           # (w, q): row j*m + l is the effect of r_l(j)
-        y_all[s] = C[s] @ x
         k = s - d
         if 0 <= k < p:
             if w:
@@ -319,30 +311,51 @@ def lift_ltv(system: LTVSystem, p: int, x0: Any = None, *, relative_degree: int 
                 XT, XTn = XTn, XT
             if s < p:
                 XT[s * m:(s + 1) * m] = B[s].T
-            x = A[s] @ x
-    y_free = y_all[d:d + p, :ny].reshape(-1)
-    z_free = np.zeros((p, nz))
-    for i, o in enumerate(z_offs):
-        z_free[:, i] = y_all[o:o + p, ny + i]
-    z_free = z_free.reshape(-1)
-
-    nominal = (r_nominal, y_nominal, z_nominal)
-    if any(v is not None for v in nominal):
-        if r_nominal is None or y_nominal is None or (nz and z_nominal is None):
-            raise LiftingError("lift_ltv: give r_nominal, y_nominal and z_nominal together (the nominal run)")
-        rn = np.asarray(r_nominal, dtype=float).reshape(-1)
-        if rn.shape[0] < p * m or rn.shape[0] % m:
-            raise LiftingError(f"lift_ltv: r_nominal has shape {np.shape(r_nominal)}, expected ({p}, {m})")
-        rn = rn[: p * m]
-        yn = np.asarray(y_nominal, dtype=float).reshape(N + 1, -1) if np.size(y_nominal) == (N + 1) * ny else None
-        if yn is None:
-            raise LiftingError(f"lift_ltv: y_nominal has shape {np.shape(y_nominal)}, expected ({N + 1}, {ny})")
-        y_free = y_free + yn[d:d + p].reshape(-1) - P @ rn
-        if nz:
-            if np.size(z_nominal) != (N + 1) * nz:
-                raise LiftingError(f"lift_ltv: z_nominal has shape {np.shape(z_nominal)}, expected ({N + 1}, {nz})")
-            zn = np.asarray(z_nominal, dtype=float).reshape(N + 1, nz)
-            zrows = np.stack([zn[o:o + p, i] for i, o in enumerate(z_offs)], axis=1).reshape(-1)
-            z_free = z_free + zrows - Pz @ rn
+    y_free, z_free = free_and_nominal(system, p, d, z_offs, x0v, lambda r: (P @ r, Pz @ r), r_nominal, y_nominal,
+                                      z_nominal, error=LiftingError)
     return LiftedModel(p=p, m=m, ny=ny, nz=nz, P=P, Pz=Pz, y_free=y_free, z_free=z_free, z_names=system.z_names,
                        y_offset=d, z_offsets=z_offs, dt=system.dt, x0=x0v)
+
+
+def free_and_nominal(system: LTVSystem, p: int, d: int, z_offsets: tuple[int, ...], x0: Any,
+                     response: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]], r_nominal: Any, y_nominal: Any,
+                     z_nominal: Any, *, error: type[ValueError]) -> tuple[np.ndarray, np.ndarray]:
+    """(y_free (p*ny,), z_free (p*nz,)) of a lifted LTV model, both formulations (``lift_ltv``).
+
+    The response to x0 with r = 0, at the rows' samples (y: d..d+p-1, z channel i:
+    o_i..o_i+p-1), plus, with a nominal run, its samples minus ``response(r_nominal)``
+    (= (P r_nominal, Pz r_nominal)).  ``error`` is the exception raised for bad arguments.
+    """
+    N, n, m, ny, nz = system.N, system.n_states, system.m, system.ny, system.nz
+    out, _ = system.simulate(np.zeros((0, m)), initial_state(x0, n, error))
+
+    def rows(samples: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        zs = np.stack([samples[o:o + p, ny + i] for i, o in enumerate(z_offsets)], axis=1) if nz \
+            else np.zeros((p, 0))
+        return samples[d:d + p, :ny].reshape(-1), zs.reshape(-1)
+
+    y_free, z_free = rows(out)
+    if r_nominal is None and y_nominal is None and z_nominal is None:
+        return y_free, z_free
+    if r_nominal is None or y_nominal is None or (nz and z_nominal is None):
+        raise error("give r_nominal, y_nominal and z_nominal together (the nominal run)")
+    rn = np.asarray(r_nominal, dtype=float)
+    if rn.size != p * m or not np.all(np.isfinite(rn)):
+        raise error(f"r_nominal has shape {rn.shape}, expected ({p}, {m}) and finite")
+    yn = np.asarray(y_nominal, dtype=float)
+    if yn.shape != (N + 1, ny):
+        raise error(f"y_nominal has shape {yn.shape}, expected ({N + 1}, {ny}) (samples 0..N)")
+    zn = np.zeros((N + 1, nz)) if not nz else np.asarray(z_nominal, dtype=float)
+    if zn.shape != (N + 1, nz):
+        raise error(f"z_nominal has shape {zn.shape}, expected ({N + 1}, {nz}) (samples 0..N)")
+    dy, dz = response(rn.reshape(-1))
+    ny_rows, nz_rows = rows(np.concatenate([yn, zn], axis=1))
+    return y_free + ny_rows - dy, z_free + nz_rows - dz
+
+
+def initial_state(x0: Any, n: int, error: type[ValueError]) -> np.ndarray:
+    """x0 as a finite (n,) vector (zeros if None), else ``error``."""
+    x0v = np.zeros(n) if x0 is None else np.asarray(x0, dtype=float).reshape(-1)
+    if x0v.shape != (n,) or not np.all(np.isfinite(x0v)):
+        raise error(f"x0 has shape {np.shape(x0)}, expected ({n},) and finite")
+    return x0v
