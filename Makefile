@@ -14,7 +14,7 @@ PYTHON ?= python3
 VENV ?= .venv
 SCENARIO ?= feasible
 PKGS := ilc_qp_ros_msgs_py sim_plant ilc_qp_ros
-PKG_SOURCES := $(shell find $(PKGS) -type f \( -name '*.py' -o -name '*.xml' -o -name '*.yaml' -o -name '*.cfg' \) -not -path '*/__pycache__/*' 2>/dev/null) $(wildcard $(addsuffix /scripts/*,$(PKGS)) $(addsuffix /resource/*,$(PKGS)))
+PKG_SOURCES := $(shell find $(PKGS) -type f \( -name '*.py' -o -name '*.xml' -o -name '*.yaml' -o -name '*.csv' -o -name '*.cfg' \) -not -path '*/__pycache__/*' 2>/dev/null) $(wildcard $(addsuffix /scripts/*,$(PKGS)) $(addsuffix /resource/*,$(PKGS)))
 RUN := tools/rosenv.sh $(VENV)
 # pip warns once per package about index locations of this machine's pip configuration
 # that do not exist; the warning says nothing about the project, so it is filtered out.

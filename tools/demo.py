@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """The main job: the plant and the ILC node learn a scenario, recorded to MCAP, with figures.
 
-    make demo [SCENARIO=feasible] [PLANT_PARAMS=plant.yaml] [ILC_PARAMS=ilc.yaml]
+    make demo [SCENARIO=feasible|...|two-link] [PLANT_PARAMS=plant.yaml] [ILC_PARAMS=ilc.yaml]
                                        (runs this with the project's ROS environment)
 
 Starts ``trial_recorder``, ``sim_plant_node`` and ``ilc_node`` as three processes, exactly
@@ -17,9 +17,14 @@ limit checks, records from ``joint_states``), every node but the recorder on the
 time (``use_sim_time`` in their parameter files). It also prints what the plant's streaming
 status and the runner's per-trial statuses said (clamped periods, records not published).
 
+``SCENARIO=two-link`` runs the two-link arm of issue 16 (sim_plant's ``two_link.yaml``, the ILC's
+``two-link.yaml``): both joints learnt at once on the coupled loop linearised along each trial's
+reference, 12 trials by default; the table gets each joint's kept-sample error, torque peak and
+clamped samples.
+
 Parameter files: the scenario's (``ilc_qp_ros/config/<scenario>.yaml`` and sim_plant's
-``default.yaml``) unless ``--ilc-params`` / ``--plant-params`` name others (either, both or
-neither); the outputs are named after the scenario all the same. Both files are checked
+``default.yaml``, ``two_link.yaml`` for two-link) unless ``--ilc-params`` / ``--plant-params`` name
+others (either, both or neither); the outputs are named after the scenario all the same. Both files are checked
 before any process starts, as the nodes would check them (the ILC's through its whole
 design, model file included), and the ILC's model must have the plant's samples per trial:
 a bad file ends the driver with one line naming the file and the parameter, exit status 2.
@@ -45,7 +50,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from procs import Children, guarded, ros_defaults  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
-SCENARIOS = ("feasible", "feasible-unconstrained", "infeasible", "contraction", "isometry", "streaming")
+SCENARIOS = ("feasible", "feasible-unconstrained", "infeasible", "contraction", "isometry", "streaming", "two-link")
+#: The plant file of each scenario (sim_plant's config folder); default.yaml where not named.
+PLANT_FILES = {"streaming": "streaming.yaml", "two-link": "two_link.yaml"}
+#: Trials run by default: 15, or the scenario's own number.
+TRIALS = {"two-link": 12}
 
 ros_defaults()
 
@@ -119,18 +128,20 @@ def check_params_files(ilc_yaml: str, plant_yaml: str) -> tuple[int, str]:
     the ILC's model_file)."""
     from ilc_qp_ros_msgs_py import ILC_NODE_NAME, PLANT_NODE_NAME
     from ilc_qp_ros.design import build_design
+    from ilc_qp_ros.node import share_config_dirs
     from ilc_qp_ros.settings import IlcSettings, SettingsError
-    from sim_plant.params import ParameterError, PlantParams
+    from sim_plant.arm import ArmParams, params_from_dict
+    from sim_plant.params import ParameterError
 
     plant_values = node_parameters(plant_yaml, PLANT_NODE_NAME, "plant")
     try:
-        plant = PlantParams.from_dict(plant_values)
+        plant = params_from_dict(plant_values)
     except ParameterError as exc:
         raise ParamsFileError(f"plant parameter file {plant_yaml}: {exc}") from None
     ilc_values = node_parameters(ilc_yaml, ILC_NODE_NAME, "ILC")
     try:
         settings = IlcSettings.from_mapping(ilc_values)
-        design = build_design(settings, search=(Path(config("ilc_qp_ros", f"{SCENARIOS[0]}.yaml")).parent,))
+        design = build_design(settings, search=share_config_dirs())
     except SettingsError as exc:
         raise ParamsFileError(f"ILC parameter file {ilc_yaml}: {exc}") from None
     except ValueError as exc:  # a law or model error that names no parameter
@@ -139,6 +150,11 @@ def check_params_files(ilc_yaml: str, plant_yaml: str) -> tuple[int, str]:
         raise ParamsFileError(f"ILC parameter file {ilc_yaml}: parameter 'model_file': the ILC's model has "
                               f"p = {design.p} samples per trial, the plant (file {plant_yaml}) p = {plant.p}; "
                               "the ILC would refuse every trial record")
+    joints = plant.links if isinstance(plant, ArmParams) else 1
+    if design.joints != joints:
+        raise ParamsFileError(f"ILC parameter file {ilc_yaml}: parameter 'model_file': the ILC's model has "
+                              f"{design.joints} joint(s), the plant (file {plant_yaml}) {joints}; the ILC would refuse "
+                              "every trial record")
     return plant.p + 1, settings.model_file
 
 
@@ -148,7 +164,7 @@ def params_files(scenario: str, plant_params: str | None, ilc_params: str | None
     given and the ILC's model is still the reference scenario's."""
     ilc_yaml = str(Path(ilc_params).resolve()) if ilc_params else config("ilc_qp_ros", f"{scenario}.yaml")
     plant_yaml = (str(Path(plant_params).resolve()) if plant_params
-                  else config("sim_plant", "streaming.yaml" if scenario == "streaming" else "default.yaml"))
+                  else config("sim_plant", PLANT_FILES.get(scenario, "default.yaml")))
     samples, model_file = check_params_files(ilc_yaml, plant_yaml)
     if plant_params and not model_file:
         print(f"note: the ILC's model_file is '' (the reference scenario's model), the plant runs {plant_yaml}; "
@@ -199,6 +215,14 @@ class Monitor:
             f"{demand:>10} {sat:>4} {d.qp_status:>14} {d.qp_solve_ms:>7.2f}",
             flush=True,
         )
+        joints = d.extra.get("joint_names", "").split(",")
+        if len(joints) > 1:  # an arm: each joint's kept error, torque peak (of the record) and clamped samples
+            import json
+
+            rms, peak, sat = (json.loads(d.extra.get(k, "[]")) for k in
+                              ("rms_error_per_joint", "max_abs_torque_per_joint", "saturated_samples_per_joint"))
+            print("      " + "; ".join(f"{name}: rms kept {e:.3e}, max|u| {u:.4f} N m, {c} clamped"
+                                       for name, e, u, c in zip(joints, rms, peak, sat)), flush=True)
         if d.extra.get("learning") == "stopped":
             self.stopped_message = d.message
 
@@ -388,7 +412,7 @@ def run(scenario: str, trials: int, timeout_s: float, out_root: Path, plant_para
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--scenario", default="feasible", choices=SCENARIOS)
-    ap.add_argument("--trials", type=int, default=15, help="trials to run (default 15)")
+    ap.add_argument("--trials", type=int, default=None, help="trials to run (default 15; two-link 12)")
     ap.add_argument("--timeout", type=float, default=180.0, help="seconds before giving up (default 180)")
     ap.add_argument("--out", type=Path, default=REPO / "bags", help="output root (default bags/)")
     ap.add_argument("--plant-params", default=None, help="plant params file (default sim_plant's default.yaml)")
@@ -397,7 +421,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--ilc-arg", action="append", default=[], help="extra -p NAME:=VALUE for ilc_node")
     a = ap.parse_args(argv)
     extra = [x for kv in a.ilc_arg for x in ("-p", kv)]
-    return run(a.scenario, a.trials, a.timeout, a.out, a.plant_params, extra, a.ilc_params)
+    trials = a.trials if a.trials is not None else TRIALS.get(a.scenario, 15)
+    return run(a.scenario, trials, a.timeout, a.out, a.plant_params, extra, a.ilc_params)
 
 
 if __name__ == "__main__":

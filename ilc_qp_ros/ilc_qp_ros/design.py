@@ -4,6 +4,8 @@
 YAML), builds the closed loop and lifts it (``core.models``, ``core.lifting``), makes the
 desired trajectory (``core.trajectory``), the law (``core.laws``) and the learner
 (``core.learner``), adjusting an infeasible first command to the limits (Fig. 3, ``initial_command``).
+A model file with ``links`` >= 1 is an n-link arm: the design is then that of ``arm``
+(the loop linearised along a reference, every joint learnt at once, per-joint settings).
 ``plausibility`` gives the bounds beyond which a trial record is refused.
 ``build_supervisor`` makes the design's ``supervisor.Supervisor`` (stops, divergence,
 stalls, the best reference so far); ``save_state`` / ``load_state`` persist the learning
@@ -30,8 +32,11 @@ from .core.learner import IterativeLearner
 from .core.lifting import LiftedModel, lift
 from .core.models import REFERENCE_PARAMS, ClosedLoop, ModelError, reference_loop
 from .core.sparse import SparseLiftedModel
-from .core.trajectory import DesiredTrajectory, TrajectoryConfigError, from_config
-from .settings import CONDENSED_MAX_P, IlcSettings, SettingsError, load_model_params
+from .core.deletion import Deletion
+from .core.trajectory import (DesiredTrajectory, TrajectoryConfigError, TrajectorySolveError, from_arm_file,
+                              from_config, min_jerk)
+from .settings import (CONDENSED_MAX_P, IlcSettings, SettingsError, entries, load_model_params, per_joint,
+                       read_model_file)
 from .supervisor import Supervisor
 
 #: trajectory.kind optimal_rotation builds dense (p, 3, p) matrices: refused above this p.
@@ -47,17 +52,20 @@ class Design:
 
     Attributes:
         settings: the validated parameters. model_params: the model's plant keys.
-        loop: the closed loop. model: its lifting over one trial (p samples): a LiftedModel
-            (condensed) or a SparseLiftedModel (sparse: no dense P, Pz).
+        loop: the closed loop (None for an arm). model: its lifting over one trial (p samples):
+            a LiftedModel (condensed) or a SparseLiftedModel (sparse: no dense P, Pz); for an arm
+            the lifting along the reference its learner linearises along (``arm``).
         formulation: "condensed" or "sparse" (what ``formulation`` auto resolved to).
-        trajectory: the desired trajectory; y_desired = trajectory q(1..p), (p,) rad.
+        trajectory: the desired trajectory; y_desired = trajectory q(1..p), (p*n,) rad time-major.
         limits: actuator limits (None when unconstrained). learner: the stateful learner.
         fingerprint: a hash of what the learning state depends on (for resuming).
+        joints, joint_names: n and the joints' names. u_lower, u_upper: (n,) torque limits, N m.
+        arm: the ILC's model of an arm (``arm.ArmModel``), or None for the one-link model.
     """
 
     settings: IlcSettings
     model_params: dict[str, Any]
-    loop: ClosedLoop
+    loop: ClosedLoop | None
     model: LiftedModel | SparseLiftedModel
     trajectory: DesiredTrajectory
     limits: Limits | None
@@ -65,6 +73,16 @@ class Design:
     fingerprint: str
     notes: list[str] = field(default_factory=list)
     formulation: str = "condensed"
+    joints: int = 1
+    joint_names: tuple[str, ...] = ("joint1",)
+    u_lower: np.ndarray | None = None
+    u_upper: np.ndarray | None = None
+    arm: Any = None
+
+    def __post_init__(self) -> None:
+        if self.u_lower is None:
+            self.u_lower = np.array([float(self.model_params["u_min"])])
+            self.u_upper = np.array([float(self.model_params["u_max"])])
 
     @property
     def p(self) -> int:
@@ -72,13 +90,20 @@ class Design:
 
     @property
     def u_limits(self) -> tuple[float, float]:
-        return float(self.model_params["u_min"]), float(self.model_params["u_max"])
+        """(the lowest lower, the highest upper) torque limit over the joints, N m."""
+        return float(np.min(self.u_lower)), float(np.max(self.u_upper))
 
 
 def build_design(settings: IlcSettings, search: tuple[Path, ...] = ()) -> Design:
     """Build the design; raises ``SettingsError`` / ``ValueError`` naming what is wrong."""
     settings.validate()
     notes: list[str] = []
+    doc, where = read_model_file(settings.model_file, search)
+    links = doc.get("links", 0)
+    if not isinstance(links, bool) and isinstance(links, int) and links >= 1:
+        return build_arm_design(settings, doc, where, search)
+    for name in ("u_max", "u_min", "rate_limit", "s", "q_weight", "deletion"):
+        per_joint(getattr(settings, name), 1, name)  # the one-link model has one joint
     params = dict(MODEL_DEFAULTS)
     params.update(load_model_params(settings.model_file, search))
     if not math.isnan(settings.u_max):
@@ -151,7 +176,7 @@ def build_design(settings: IlcSettings, search: tuple[Path, ...] = ()) -> Design
                     step_bound=settings.step_bound if settings.step_bound > 0 else None)
     if not settings.constrained:
         limits = None
-    deletion = "every_other" if settings.deletion == "every_other" else "none"
+    deletion = "every_other" if per_joint(settings.deletion, 1, "deletion")[0] == "every_other" else "none"
     solver = settings.solver  # a name from the QP registry (settings validates it); auto chooses by problem
     common = dict(deletion=deletion, limits=limits, dt=float(params["T"]))
     law: LearningLaw
@@ -188,6 +213,128 @@ def build_design(settings: IlcSettings, search: tuple[Path, ...] = ()) -> Design
         h.update(np.ascontiguousarray(part).tobytes())
     h.update(json.dumps([settings.law, settings.constrained, settings.s, settings.deletion, u_min, u_max]).encode())
     return Design(settings, params, loop, model, traj, limits, learner, h.hexdigest()[:16], notes, formulation)
+
+
+def build_arm_design(settings: IlcSettings, doc: dict[str, Any], where: Path | None,
+                     search: tuple[Path, ...] = ()) -> Design:
+    """The design of an n-link arm (model file with ``links`` >= 1): ``arm.ArmLearner`` with the
+    quadratic-cost law (Eqs. 14-17, 28-29) on the arm's loop linearised along a reference, per-joint
+    limits, weights and deletion. Raises ``SettingsError`` naming the parameter."""
+    from sim_plant import ParameterError
+    from sim_plant.arm import ArmParams
+
+    from .arm import ArmLearner, ArmModel, desired_move, working_limits
+
+    try:
+        arm = ArmParams.from_dict(doc, ignore_unknown=True)
+    except ParameterError as exc:
+        raise SettingsError("model_file", f"{where}: {exc}") from None
+    n, p, T = arm.links, arm.p, arm.T
+    if settings.law != "quadratic_cost":
+        raise SettingsError("law", f"an arm's model (links = {n}) learns with quadratic_cost only, "
+                                   f"got {settings.law!r}")
+    if settings.formulation == "sparse" or (settings.formulation == "auto" and p > CONDENSED_MAX_P):
+        raise SettingsError("formulation", f"an arm's model uses the condensed formulation (p = {p}, "
+                                           f"at most {CONDENSED_MAX_P})")
+    if settings.initial_command != "closest":
+        raise SettingsError("initial_command", "an arm's first command is the closest feasible one (closest); "
+                                               "paper solves Eq. (31) for the one-link model")
+    if settings.trajectory__peak_torque > 0:
+        raise SettingsError("trajectory.peak_torque", "scales a one-link trajectory; an arm's torque is not linear "
+                                                      "in its motion (set the limits instead)")
+    hi = np.array([v if not math.isnan(v) else arm.u_max[j]
+                   for j, v in enumerate(per_joint(settings.u_max, n, "u_max"))])
+    lo = np.array([v if not math.isnan(v) else arm.u_min[j]
+                   for j, v in enumerate(per_joint(settings.u_min, n, "u_min"))])
+    u0 = np.asarray(arm.u0, dtype=float)
+    for j in range(n):
+        if not lo[j] < hi[j]:
+            raise SettingsError("u_min", f"entry {j} ({arm.joint_names[j]}): lower limit {lo[j]} is not below "
+                                         f"the upper limit {hi[j]}")
+        if not lo[j] <= u0[j] <= hi[j] or not lo[j] < 0.0 < hi[j]:
+            raise SettingsError("u_max" if hi[j] <= max(u0[j], 0.0) else "u_min",
+                                f"entry {j} ({arm.joint_names[j]}): the limits [{lo[j]:g}, {hi[j]:g}] N m must contain "
+                                f"0 and the model's initial torque u0 = {u0[j]:g} N m")
+    rate = np.array(per_joint(settings.rate_limit, n, "rate_limit"), dtype=float)
+    s_j = np.array(per_joint(settings.s, n, "s"), dtype=float)
+    q_j = np.array(per_joint(settings.q_weight, n, "q_weight"), dtype=float)
+    dels = per_joint(settings.deletion, n, "deletion")
+    model = ArmModel(arm)
+    notes: list[str] = []
+
+    kind = settings.trajectory__kind
+    direction = np.asarray(settings.trajectory__direction or (1.0,) * n, dtype=float)
+    if direction.shape != (n,):
+        raise SettingsError("trajectory.direction", f"has {direction.size} entries for {n} joints")
+    try:
+        if kind == "optimal_move":
+            traj = desired_move(arm, direction=direction, u_max=hi, u_min=lo, smoothing=settings.trajectory__smoothing)
+        elif kind == "file":
+            path = Path(settings.trajectory__file)
+            if not path.is_absolute():
+                path = next((d / path for d in (Path.cwd(), *search) if (d / path).is_file()), path)
+            traj = from_arm_file(path, T, arm.joint_names, p)
+        elif kind == "min_jerk":
+            one = min_jerk(settings.trajectory__amplitude, T, p, q0=0.0)
+            traj = DesiredTrajectory(T=T, q=np.asarray(arm.q0) + np.outer(one.q, direction),
+                                     qd=np.outer(one.qd, direction), kind="min_jerk", info=dict(one.info))
+        else:
+            raise SettingsError("trajectory.kind", f"{kind} is the one-link problem; for an arm use optimal_move, "
+                                                   "min_jerk or file")
+    except TrajectoryConfigError as exc:
+        key = "trajectory.file" if kind == "file" else "trajectory.kind"
+        raise SettingsError(key, f"{exc} (the model has p = {p} samples per trial, joints {list(arm.joint_names)})") \
+            from None
+    except TrajectorySolveError as exc:
+        raise SettingsError("trajectory.kind", f"optimal_move: {exc}") from None
+    if traj.joints != n or traj.p != p:
+        raise SettingsError("trajectory.kind", f"the desired trajectory has {traj.p} samples of {traj.joints} joints, "
+                                               f"the model p = {p} of {n}")
+    if np.max(np.abs(traj.q[0] - np.asarray(arm.q0))) > 1e-9 * max(1.0, float(np.max(np.abs(traj.q)))):
+        notes.append(f"the desired trajectory starts at q(0) = {traj.q[0].tolist()}, the model at q0 = {list(arm.q0)}")
+    y_desired = traj.y_desired()
+
+    mask = np.ones((p, n), dtype=bool)
+    for j, d in enumerate(dels):
+        if d == "every_other":
+            mask[:, j] = (np.arange(p) % 2) == 1  # y(2), y(4), ..., y(p) of joint j (Sec. II.D)
+    deletion = Deletion.from_pattern(mask.reshape(-1), p, n)
+    limits = None
+    if settings.constrained:
+        limits = Limits(lower=lo, upper=hi,
+                        rate_lower=np.where(rate > 0, -rate, -np.inf) if np.any(rate > 0) else None,
+                        rate_upper=np.where(rate > 0, rate, np.inf) if np.any(rate > 0) else None,
+                        step_bound=settings.step_bound if settings.step_bound > 0 else None)
+    R = np.tile(s_j, p)
+    Q = None if np.all(q_j == 1.0) else np.tile(q_j, p)
+    work = working_limits(limits) if limits is not None else None
+    built = [0]
+
+    def make_law(lifted: LiftedModel) -> QuadraticCostILC:
+        built[0] += 1
+        return QuadraticCostILC(lifted, R=R, Q=Q, deletion=deletion, limits=work, dt=T, z_initial=u0,
+                                solver=settings.solver, warn_sampled_zero=built[0] == 1)
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        try:
+            learner = ArmLearner(model, make_law, y_desired, limits=limits, linearise_at=model.reference_for(traj),
+                                 every_trial=settings.model_update == "every_trial", dt=T, z_initial=u0)
+        except LawInputError as exc:
+            raise SettingsError("trajectory.kind", f"the arm's first command: {exc}") from None
+    notes += [str(w.message) for w in caught]
+    lifted = learner.model
+    if lifted.y_offset != 1:
+        raise SettingsError("model_file", f"the arm's loop has relative degree {lifted.y_offset}; the trial record "
+                                          "carries y(1..p)")
+    h = hashlib.sha256()
+    for part in (np.asarray(y_desired), np.asarray(R), np.asarray(mask), lo, hi):
+        h.update(np.ascontiguousarray(part).tobytes())
+    h.update(json.dumps([arm.to_dict(), settings.law, settings.constrained, settings.model_update,
+                         list(entries(settings.q_weight)), settings.step_bound, list(rate)]).encode())
+    params = {"T": T, "p": p, "q0": float(np.max(np.abs(arm.q0))), "u_min": float(lo.min()), "u_max": float(hi.max())}
+    return Design(settings, params, None, lifted, traj, limits, learner, h.hexdigest()[:16], notes, "condensed",
+                  joints=n, joint_names=tuple(arm.joint_names), u_lower=lo, u_upper=hi, arm=model)
 
 
 def _kept(p: int, deletion: str) -> int:
@@ -239,7 +386,8 @@ def plausibility(design: Design, settings: IlcSettings | None = None) -> Plausib
     """
     s = settings or design.settings
     lo, hi = design.u_limits
-    q_scale = max(1.0, float(np.max(np.abs(design.learner.y_desired))), abs(float(design.model_params.get("q0", 0.0))))
+    q_scale = max(1.0, float(np.max(np.abs(design.learner.y_desired))),
+                  float(np.max(np.abs(np.asarray(design.model_params.get("q0", 0.0), dtype=float)))))
     return Plausibility(position=s.plausible_position or 10.0 * q_scale,
                         torque=s.plausible_torque or 10.0 * max(abs(lo), abs(hi)))
 
@@ -252,7 +400,7 @@ def build_supervisor(design: Design, settings: IlcSettings | None = None) -> Sup
     round-off part of the noise allowance from y*, and what the likely cause of a stall needs
     (p, the torque limits when constrained, the kept samples)."""
     return Supervisor.from_settings(settings or design.settings, design.learner.y_desired, p=design.p,
-                                    limits=design.u_limits if design.limits is not None else None,
+                                    limits=(design.u_lower, design.u_upper) if design.limits is not None else None,
                                     kept=design.learner.deletion.row_mask)
 
 

@@ -37,6 +37,7 @@ stop it cleanly (exit status 0) between two steps of the solver thread.
 
 from __future__ import annotations
 
+import json
 import math
 import queue
 import sys
@@ -87,6 +88,20 @@ RECORD_TIMEOUT_TRIALS = 3.0
 RECORD_TIMEOUT_MARGIN_S = 2.0
 #: Period of the housekeeping timer (start gating, record timeout), s.
 TICK_S = 0.05
+
+
+def share_config_dirs() -> tuple[Path, ...]:
+    """The installed config folders of ilc_qp_ros and sim_plant (where relative model and trajectory
+    files are looked for after the working directory); those not installed through ament are left out."""
+    out = []
+    for pkg in ("ilc_qp_ros", "sim_plant"):
+        try:
+            from ament_index_python.packages import get_package_share_directory
+
+            out.append(Path(get_package_share_directory(pkg)) / "config")
+        except Exception:  # noqa: BLE001 - not installed through ament: not searched
+            continue
+    return tuple(out)
 
 
 def auto_record_timeout(p: int, T: float) -> float:
@@ -149,18 +164,15 @@ class IlcNode(Node):
         self._waiting_logged = 0.0
         self._timer = self.create_timer(TICK_S, self._tick)
         self._announce()
-        self.pub_des.publish(encode_desired(self.learner.y_desired, first_sample=1))
+        self.pub_des.publish(encode_desired(self.learner.y_desired, first_sample=1, channels=self.design.joints))
         self._tick()
 
     # ------------------------------------------------------------------ start-up
     @staticmethod
     def _share_config_dir() -> tuple[Path, ...]:
-        try:
-            from ament_index_python.packages import get_package_share_directory
-
-            return (Path(get_package_share_directory("ilc_qp_ros")) / "config",)
-        except Exception:  # noqa: BLE001 - not installed through ament: search nothing
-            return ()
+        """Where relative model and trajectory files are looked for: this package's config folder, then
+        sim_plant's (whose plant files the ILC may take as its model)."""
+        return share_config_dirs()
 
     @property
     def record_timeout(self) -> float:
@@ -192,13 +204,19 @@ class IlcNode(Node):
 
     def _announce(self) -> None:
         s, d = self.settings, self.design
-        lo, hi = d.u_limits
         timeout = f"{self.record_timeout:g} s" if self.record_timeout > 0 else "off"
+        peak = "unknown" if d.trajectory.u is None else f"{d.trajectory.peak_torque():.1f} N m"
+        if d.arm is None:
+            lo, hi = d.u_limits
+            what = f"deletion {s.deletion}, s = {s.s:g}, limits [{lo:g}, {hi:g}] N m"
+        else:
+            what = (f"{d.joints} joints ({', '.join(d.joint_names)}), model linearised "
+                    f"{s.model_update.replace('_', ' ')}, deletion {s.deletion}, s = {s.s}, limits "
+                    + ", ".join(f"[{lo:g}, {hi:g}]" for lo, hi in zip(d.u_lower, d.u_upper)) + " N m")
         self.get_logger().info(
             f"ILC ready: law {s.law}{'' if s.constrained else ' (UNCONSTRAINED)'}, p = {self.p}, "
-            f"T = {d.model_params['T']} s, deletion {s.deletion}, s = {s.s:g}, limits [{lo:g}, {hi:g}] N m, "
-            f"solver {s.solver}, trajectory {s.trajectory__kind} (peak torque {d.trajectory.peak_torque():.1f} N m), "
-            f"record timeout {timeout}")
+            f"T = {d.model_params['T']} s, {what}, solver {s.solver}, trajectory {s.trajectory__kind} "
+            f"(peak torque {peak}), record timeout {timeout}")
         if not s.constrained:
             self.get_logger().warning(
                 "constrained:=false: learning ignores the actuator limits and may command the actuator past them")
@@ -232,7 +250,7 @@ class IlcNode(Node):
     # ------------------------------------------------------------------ helpers
     def _publish_reference(self) -> None:
         """Publish the reference in force under ``self.index`` (the caller holds the lock)."""
-        self.pub_ref.publish(encode_reference(self.index, self.reference))
+        self.pub_ref.publish(encode_reference(self.index, self.reference, channels=self.design.joints))
         self._published_at = time.monotonic()
 
     def _publish_diag(self, diag: TrialDiagnostics) -> None:
@@ -354,6 +372,8 @@ class IlcNode(Node):
                  "torque_lower": repr(lo), "torque_upper": repr(hi),
                  "sample_time": repr(float(d.model_params["T"])), "namespace": self.get_namespace(),
                  "update_ms": f"{1e3 * (time.perf_counter() - t0):.4f}"}
+        if d.joints > 1:
+            extra.update(self._joint_values(e, rec))
         if self._closing:
             return
         self._publish_diag(TrialDiagnostics(trial, rms_kept, rms_all, applied, demanded, saturated, status, iters,
@@ -369,6 +389,24 @@ class IlcNode(Node):
             self.get_logger().error(message)
         # After a stop the plant keeps the last reference; a divergence stop republishes the best one.
         self._advance(trial + 1, reference, publish=not stop or self.supervisor.diverged)
+
+    def _joint_values(self, e: np.ndarray, rec) -> dict[str, str]:
+        """The per-joint diagnostics of an arm (JSON lists, one entry per joint, in ``joint_names`` order)."""
+        d, n = self.design, self.design.joints
+        err = e.reshape(-1, n)
+        kept = self.learner.deletion.row_mask.reshape(-1, n)
+        out = {"joints": str(n), "joint_names": ",".join(d.joint_names),
+               "rms_error_per_joint": json.dumps([float(np.sqrt(np.mean(err[kept[:, j], j] ** 2))) for j in range(n)]),
+               "rms_error_all_per_joint": json.dumps(np.sqrt(np.mean(err**2, axis=0)).tolist()),
+               "max_abs_torque_per_joint": json.dumps(np.max(np.abs(rec.applied_torque), axis=0).tolist()),
+               "saturated_samples_per_joint": json.dumps(
+                   [-1] * n if rec.saturated is None else np.count_nonzero(rec.saturated, axis=0).tolist()),
+               "torque_lower_per_joint": json.dumps([float(v) for v in d.u_lower]),
+               "torque_upper_per_joint": json.dumps([float(v) for v in d.u_upper])}
+        if d.arm is not None:
+            out.update(linearisations=str(d.arm.linearisations), simulations=str(d.arm.simulations),
+                       corrections=str(getattr(self.learner, "corrections", 0)))
+        return out
 
     def _report_stall(self, verdict) -> None:
         """One log line and one STALL_STATUS_NAME status: WARN when a stall starts, OK when it ends."""

@@ -16,7 +16,15 @@ rclpy's own deserialiser and the topic contract's codecs, and writes into ``DIR`
 - ``summary.json``: one object per trial: ``trial``, ``rms_error`` (kept samples),
   ``rms_error_all``, ``max_abs_torque`` (applied), ``max_abs_torque_demand``,
   ``saturated_samples``, ``qp_status``, ``qp_solve_ms``, ``qp_iterations``, and
-  ``source``, which names where each value came from.
+  ``source``, which names where each value came from; with several joints the errors and
+  torques are over every joint (maxima, counts over all), and the same per joint follow as
+  lists in joint order: ``rms_error_per_joint``, ``rms_error_all_per_joint``,
+  ``max_abs_torque_per_joint``, ``max_abs_torque_demand_per_joint``,
+  ``saturated_samples_per_joint`` (``joints`` names them).
+
+Several joints (an arm): ``trajectories.png`` and ``torque.png`` get one panel per joint, each
+with that joint's limits; ``error.png`` adds each joint's kept-sample error to the overall one;
+``overview.png`` puts a joint in each row.
 
 Where the values come from: the RMS errors and the QP figures are the ILC node's
 diagnostics (``/diagnostics``); the torques and saturation counts are measured, from the
@@ -31,9 +39,10 @@ Namespaces: a bag may hold the loops of several robots (``/robot1/ilc/reference`
 loop needs none. The diagnostics used are those whose ``namespace`` key names that loop
 (a status without the key counts for every loop).
 
-Torque limits are taken from ``--torque-limits LO HI``, else from diagnostics keys
-``torque_lower``/``torque_upper`` (N m), else inferred from the samples flagged saturated
-(where the clamp holds the applied torque exactly at a limit), else not drawn.
+Torque limits are taken from ``--torque-limits LO HI`` (for every joint), else from diagnostics keys
+``torque_lower_per_joint``/``torque_upper_per_joint`` or ``torque_lower``/``torque_upper`` (N m), else
+inferred from the samples flagged saturated (where the clamp holds the applied torque exactly at a
+limit), else not drawn. Joint names come from the joint states.
 The sample time comes from ``--sample-time``, else from the diagnostics (key ``sample_time``),
 else from the joint-state stamps.
 """
@@ -107,7 +116,8 @@ class BagContents:
         desired: y*, ``(rows, ny)``, and ``desired_first``: the sample index of row 0.
         sample_time_s: T from the joint-state stamps, or None.
         torque_limits: ``(lower, upper)`` N m and ``limits_source`` ('diagnostics',
-            'saturated samples', 'command line') or None.
+            'saturated samples', 'command line') or None; joint_limits: the same per joint
+            (None where unknown). joint_names: from the joint states (or ``joint<i>``).
         complete: False when the file was cut short (recorder killed).
         warnings: messages that did not follow the contract, skipped (the first 50).
         skipped: how many such messages there were, by topic.
@@ -121,6 +131,8 @@ class BagContents:
     sample_time_s: float | None = None
     torque_limits: tuple[float, float] | None = None
     limits_source: str | None = None
+    joint_limits: list[tuple[float, float] | None] | None = None
+    joint_names: tuple[str, ...] = ()
     complete: bool = True
     warnings: list[str] = field(default_factory=list)
     skipped: dict[str, int] = field(default_factory=dict)
@@ -248,6 +260,7 @@ def read_bag(bag: str | Path, *, torque_limits: tuple[float, float] | None = Non
             loop.desired_first = decoded.trial_index
         else:
             loop.stamps.append(decoded.stamp_ns)
+            loop.names = loop.names or decoded.names
     out.complete = reader.complete
     with_records = sorted(ns for ns, loop in loops.items() if loop.records)
     if namespace is not None:
@@ -272,6 +285,9 @@ def read_bag(bag: str | Path, *, torque_limits: tuple[float, float] | None = Non
         out.trials.append(trial)
     out.sample_time_s = sample_time_s or _diagnosed_sample_time(mine.values()) or _sample_time(loop.stamps)
     out.torque_limits, out.limits_source = _torque_limits(out.trials, torque_limits)
+    joints = out.trials[0].position.shape[1] if out.trials else 1
+    out.joint_names = tuple(loop.names) if len(loop.names) == joints else tuple(f"joint{j + 1}" for j in range(joints))
+    out.joint_limits = _joint_limits(out, joints, torque_limits)
     return out
 
 
@@ -284,6 +300,7 @@ class _Loop:
     desired: np.ndarray | None = None
     desired_first: int = 1
     stamps: list[int] = field(default_factory=list)
+    names: tuple[str, ...] = ()
 
 
 def _diagnosed_sample_time(diagnostics: Iterable[Any]) -> float | None:
@@ -336,6 +353,29 @@ def _torque_limits(trials: Sequence[Trial], given: tuple[float, float] | None):
     return None, None
 
 
+def _joint_limits(contents: BagContents, joints: int, given: tuple[float, float] | None):
+    """Per joint (lower, upper) N m: the command line's for all, else the diagnostics' per-joint keys, else
+    each joint's saturated samples, else the overall limits (None where nothing says)."""
+    if given is not None or joints == 1:
+        return [contents.torque_limits] * joints
+    for t in contents.trials:
+        extra = getattr(t.diagnostics, "extra", None) or {}
+        try:
+            lo = json.loads(extra["torque_lower_per_joint"])
+            hi = json.loads(extra["torque_upper_per_joint"])
+        except (KeyError, ValueError):
+            continue
+        if len(lo) == len(hi) == joints:
+            return [(float(a), float(b)) for a, b in zip(lo, hi)]
+    out: list[tuple[float, float] | None] = []
+    for j in range(joints):
+        one = [Trial(t.index, t.position[:, j:j + 1], t.applied[:, j:j + 1], None,
+                     None if t.saturated is None else t.saturated[:, j:j + 1]) for t in contents.trials]
+        lim, _ = _torque_limits(one, None)
+        out.append(lim if lim is not None else contents.torque_limits)
+    return out
+
+
 # --------------------------------------------------------------------------- summary
 
 
@@ -359,11 +399,35 @@ def _finite_or_none(v: Any) -> float | None:
     return float(v) if v is not None and math.isfinite(float(v)) else None
 
 
+def _per_joint_all(trial: Trial, contents: BagContents) -> list[float] | None:
+    """RMS of y* - y over every covered sample, per joint (rad)."""
+    if contents.desired is None:
+        return None
+    first, rows = contents.desired_first, contents.desired.shape[0]
+    y = trial.position[first:first + rows]
+    if y.shape != contents.desired.shape:
+        return None
+    return np.sqrt(np.mean((contents.desired - y) ** 2, axis=0)).tolist()
+
+
+def _diag_list(d: Any, key: str, joints: int) -> list[float] | None:
+    """A per-joint list from the diagnostics' extra values (JSON), or None."""
+    try:
+        values = json.loads((getattr(d, "extra", None) or {})[key])
+    except (KeyError, ValueError, TypeError):
+        return None
+    return [float(v) for v in values] if isinstance(values, list) and len(values) == joints else None
+
+
 def summarize(contents: BagContents) -> list[dict[str, Any]]:
     """One dict per trial (the ``summary.json`` content; module doc for the sources)."""
     rows = []
     for t in contents.trials:
         d = t.diagnostics
+        n = t.position.shape[1]
+        kept_j = _diag_list(d, "rms_error_per_joint", n)
+        if kept_j is None and n == 1 and d is not None and _finite_or_none(d.rms_error) is not None:
+            kept_j = [float(d.rms_error)]
         row: dict[str, Any] = {
             "trial": t.index,
             "rms_error": _finite_or_none(d.rms_error) if d else None,
@@ -374,6 +438,14 @@ def summarize(contents: BagContents) -> list[dict[str, Any]]:
             "qp_status": d.qp_status if d else None,
             "qp_solve_ms": _finite_or_none(d.qp_solve_ms) if d else None,
             "qp_iterations": int(d.qp_iterations) if d else None,
+            "joints": list(contents.joint_names) or [f"joint{j + 1}" for j in range(n)],
+            "rms_error_per_joint": kept_j,
+            "rms_error_all_per_joint": _diag_list(d, "rms_error_all_per_joint", n) or _per_joint_all(t, contents),
+            "max_abs_torque_per_joint": np.max(np.abs(t.applied), axis=0).tolist(),
+            "max_abs_torque_demand_per_joint": None if t.demanded is None
+            else np.max(np.abs(t.demanded), axis=0).tolist(),
+            "saturated_samples_per_joint": None if t.saturated is None
+            else np.count_nonzero(t.saturated, axis=0).tolist(),
             "source": {
                 "rms_error": "diagnostics" if d else None,
                 "rms_error_all": "diagnostics" if d else ("trial record and desired" if contents.desired is not None else None),
@@ -469,7 +541,7 @@ def draw_trajectories(ax, contents: BagContents, joint: int = 0) -> None:
                 Line2D([], [], color=reds[-1], label=f"output y, trial {last}")]
     ax.set_xlabel(_time_label(contents))
     ax.set_ylabel("joint angle (rad)")
-    ax.set_title(f"Desired, commands and outputs ({_shown_note(contents, shown)})")
+    ax.set_title(f"{_joint_label(contents, joint)}Desired, commands and outputs ({_shown_note(contents, shown)})")
     ax.grid(True, alpha=0.3)
     _legend_below(ax, handles)
     _trial_colorbar(ax, "Reds", shown, "trial j (outputs red, commands green)")
@@ -490,8 +562,9 @@ def draw_torque(ax, contents: BagContents, joint: int = 0) -> None:
                Line2D([], [], color=colours[-1], lw=1.3, label=f"applied u, trial {shown[-1].index}")]
     if any(t.demanded is not None for t in shown):
         handles.append(Line2D([], [], color="0.4", lw=0.9, ls="--", label="demanded (unsaturated)"))
-    if contents.torque_limits is not None:
-        lo, hi = contents.torque_limits
+    limits = contents.joint_limits[joint] if contents.joint_limits else contents.torque_limits
+    if limits is not None:
+        lo, hi = limits
         for v in (lo, hi):
             ax.axhline(v, color="black", lw=1.4, ls=(0, (6, 3)), zorder=6)
         handles.append(Line2D([], [], color="black", lw=1.4, ls=(0, (6, 3)),
@@ -501,7 +574,7 @@ def draw_torque(ax, contents: BagContents, joint: int = 0) -> None:
                 transform=ax.transAxes, ha="right", va="bottom", fontsize=7, color="0.35")
     ax.set_xlabel(_time_label(contents))
     ax.set_ylabel("actuator torque (N m)")
-    ax.set_title(f"Torque per trial ({_shown_note(contents, shown)})")
+    ax.set_title(f"{_joint_label(contents, joint)}Torque per trial ({_shown_note(contents, shown)})")
     ax.grid(True, alpha=0.3)
     _legend_below(ax, handles)
     _trial_colorbar(ax, "viridis_r", shown, "trial j")
@@ -519,6 +592,14 @@ def draw_error(ax, contents: BagContents, summary: Sequence[dict[str, Any]] | No
             x, y = zip(*pts)
             ax.semilogy(x, y, label=label, lw=1.4, ms=4, **style)
             drew = True
+    joints = list(contents.joint_names)
+    if len(joints) > 1:  # each joint's kept-sample error
+        for j, name in enumerate(joints):
+            pts = [(t, r["rms_error_per_joint"][j]) for t, r in zip(trials, rows)
+                   if r.get("rms_error_per_joint") and r["rms_error_per_joint"][j] > 0]
+            if pts:
+                x, y = zip(*pts)
+                ax.semilogy(x, y, label=f"{name}, kept samples", lw=1.0, ms=3, marker="^v<>"[j % 4], ls=":")
     values = [r[k] for r in rows for k in ("rms_error", "rms_error_all") if r[k] is not None and r[k] > 0]
     if values and max(values) / min(values) > 30:  # several decades: label the decades only
         from matplotlib.ticker import NullFormatter
@@ -526,7 +607,7 @@ def draw_error(ax, contents: BagContents, summary: Sequence[dict[str, Any]] | No
         ax.yaxis.set_minor_formatter(NullFormatter())
     ax.set_xlabel("trial j")
     ax.set_ylabel("RMS tracking error (rad)")
-    ax.set_title("Error norm against trial")
+    ax.set_title("Error norm against trial" + (" (every joint, and each)" if len(joints) > 1 else ""))
     ax.grid(True, which="both", alpha=0.3)
     if drew:
         ax.legend(fontsize=8)
@@ -534,6 +615,11 @@ def draw_error(ax, contents: BagContents, summary: Sequence[dict[str, Any]] | No
         ax.text(0.5, 0.5, "no error values in the bag", transform=ax.transAxes, ha="center")
     if trials and max(trials) - min(trials) <= 20:
         ax.set_xticks(range(min(trials), max(trials) + 1, max(1, (max(trials) - min(trials) + 9) // 10)))
+
+
+def _joint_label(contents: BagContents, joint: int) -> str:
+    """'<name>: ' in a several-joint report, '' for one joint."""
+    return f"{contents.joint_names[joint]}: " if len(contents.joint_names) > 1 else ""
 
 
 def _figure(width: float, height: float):
@@ -551,19 +637,40 @@ def write_report(contents: BagContents, out: str | Path, title: str | None = Non
     title = title or contents.path.stem
     note = "" if contents.complete else " (recording cut short)"
     paths: dict[str, Path] = {}
-    for name, draw, size in (("trajectories", draw_trajectories, (7.5, 5.0)),
-                             ("torque", draw_torque, (7.5, 5.0)),
-                             ("error", lambda ax, c: draw_error(ax, c, summary), (6.5, 4.5))):
-        fig = _figure(*size)
-        draw(fig.add_subplot(), contents)
+    n = len(contents.joint_names) or 1
+    if n == 1:
+        for name, draw, size in (("trajectories", draw_trajectories, (7.5, 5.0)),
+                                 ("torque", draw_torque, (7.5, 5.0)),
+                                 ("error", lambda ax, c: draw_error(ax, c, summary), (6.5, 4.5))):
+            fig = _figure(*size)
+            draw(fig.add_subplot(), contents)
+            fig.suptitle(f"{title}{note}", fontsize=11, fontweight="bold")
+            paths[name] = out / f"{name}.png"
+            fig.savefig(paths[name], dpi=dpi)
+        fig = _figure(19.5, 5.2)
+        axes = fig.subplots(1, 3, width_ratios=[1.15, 1.15, 0.9])
+        draw_trajectories(axes[0], contents)
+        draw_torque(axes[1], contents)
+        draw_error(axes[2], contents, summary)
+    else:  # one panel per joint
+        for name, draw in (("trajectories", draw_trajectories), ("torque", draw_torque)):
+            fig = _figure(7.5, 4.6 * n)
+            for j, ax in enumerate(fig.subplots(n, 1, squeeze=False)[:, 0]):
+                draw(ax, contents, j)
+            fig.suptitle(f"{title}{note}", fontsize=11, fontweight="bold")
+            paths[name] = out / f"{name}.png"
+            fig.savefig(paths[name], dpi=dpi)
+        fig = _figure(6.5, 4.5)
+        draw_error(fig.add_subplot(), contents, summary)
         fig.suptitle(f"{title}{note}", fontsize=11, fontweight="bold")
-        paths[name] = out / f"{name}.png"
-        fig.savefig(paths[name], dpi=dpi)
-    fig = _figure(19.5, 5.2)
-    axes = fig.subplots(1, 3, width_ratios=[1.15, 1.15, 0.9])
-    draw_trajectories(axes[0], contents)
-    draw_torque(axes[1], contents)
-    draw_error(axes[2], contents, summary)
+        paths["error"] = out / "error.png"
+        fig.savefig(paths["error"], dpi=dpi)
+        fig = _figure(19.5, 4.6 * n)
+        grid = fig.add_gridspec(n, 3, width_ratios=[1.15, 1.15, 0.9])
+        for j in range(n):
+            draw_trajectories(fig.add_subplot(grid[j, 0]), contents, j)
+            draw_torque(fig.add_subplot(grid[j, 1]), contents, j)
+        draw_error(fig.add_subplot(grid[:, 2]), contents, summary)
     fig.suptitle(f"{title}{note}", fontsize=12, fontweight="bold")
     paths["overview"] = out / "overview.png"
     fig.savefig(paths["overview"], dpi=dpi)

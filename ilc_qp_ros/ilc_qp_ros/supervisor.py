@@ -159,7 +159,8 @@ class Supervisor:
         roundoff_atol: the atol that ``allowance_atol`` 0 (automatic) stands for, rad
             (``default_atol(y*)``).
         p: samples per trial (for the likely cause; 0 = unknown).
-        limits: (lower, upper) of the constrained signal the model predicts (N m), or None.
+        limits: (lower, upper) of the constrained signals the model predicts (N m; numbers, or
+            arrays of one per signal, e.g. per joint), or None.
         kept: (p*ny,) bool, the kept rows of the error vector (the deletion's row mask), or
             None (all kept).
     """
@@ -172,7 +173,7 @@ class Supervisor:
     atol: float = 0.0
     roundoff_atol: float = 0.0
     p: int = 0
-    limits: tuple[float, float] | None = None
+    limits: tuple[Any, Any] | None = None
     kept: np.ndarray | None = None
     history: list[float] = field(default_factory=list)
     best_rms: float = math.inf
@@ -184,7 +185,7 @@ class Supervisor:
 
     @classmethod
     def from_settings(cls, settings: "IlcSettings", y_desired: np.ndarray, *, p: int = 0,
-                      limits: tuple[float, float] | None = None, kept: np.ndarray | None = None) -> "Supervisor":
+                      limits: tuple[Any, Any] | None = None, kept: np.ndarray | None = None) -> "Supervisor":
         """A supervisor with the node's parameters; ``allowance_atol`` 0 stands for ``default_atol(y_desired)``."""
         sup = cls(roundoff_atol=default_atol(y_desired), p=int(p), limits=limits,
                   kept=None if kept is None else np.asarray(kept, dtype=bool))
@@ -296,19 +297,25 @@ class Supervisor:
         """
         if self.limits is None:
             return math.nan
-        lo, hi = self.limits
         z = np.asarray(z_predicted, dtype=float)
         e = np.asarray(error, dtype=float)
         kept = np.ones(e.shape, dtype=bool) if self.kept is None else self.kept
         p = self.p
         if p <= 0 or kept.shape != e.shape or not z.size or not e.size or e.size % p or z.size % p:
             return math.nan
-        tol = AT_LIMIT_RTOL * max(abs(lo), abs(hi))
-        at = ((z >= hi - tol) | (z <= lo + tol)).reshape(p, -1).any(axis=1)
+        at = self._at_limit(z).reshape(p, -1).any(axis=1)
         energy = np.where(kept, e, 0.0).reshape(p, -1)
         energy = np.sum(energy**2, axis=1)
         total = float(energy.sum())
         return float(energy[at].sum() / total) if total > 0 else math.nan
+
+    def _at_limit(self, z: np.ndarray) -> np.ndarray:
+        """Per entry of a time-major z: within AT_LIMIT_RTOL of its signal's limit (limits scalar or per signal)."""
+        assert self.limits is not None
+        lo, hi = (np.atleast_1d(np.asarray(v, dtype=float)) for v in self.limits)
+        tol = AT_LIMIT_RTOL * np.maximum(np.abs(lo), np.abs(hi))
+        zz = z.reshape(-1, lo.size)
+        return ((zz >= hi - tol) | (zz <= lo + tol)).reshape(-1)
 
     def _cause(self, update: Any, error: np.ndarray | None) -> tuple[str, str, float]:
         """(kind, text, limit share) of the likely cause of a stall; ('', '', share) when unknown."""
@@ -321,12 +328,12 @@ class Supervisor:
         share = self.limit_share(z, error)
         if not share >= LIMIT_SHARE:
             return "", "", share
-        lo, hi = self.limits  # limit_share is NaN without limits
+        lo, hi = (np.atleast_1d(np.asarray(v, dtype=float)) for v in self.limits)  # NaN share without limits
         zz = np.asarray(z, dtype=float)
-        tol = AT_LIMIT_RTOL * max(abs(lo), abs(hi))
-        n_at = int(np.count_nonzero((zz >= hi - tol) | (zz <= lo + tol)))
+        n_at = int(np.count_nonzero(self._at_limit(zz)))
+        shown = f"{lo[0]:g}, {hi[0]:g}" if lo.size == 1 else ", ".join(f"[{a:g}, {b:g}]" for a, b in zip(lo, hi))
         return ("torque_limit",
-                f"the model's predicted torque rides its limits ({lo:g}, {hi:g} N m) at {n_at} of {zz.size} samples, "
+                f"the model's predicted torque rides its limits ({shown} N m) at {n_at} of {zz.size} samples, "
                 f"where {100 * share:.0f} % of the squared error lies: the desired trajectory is out of the model's "
                 "reach within the limits (an infeasible trajectory, or a model that needs more torque than the plant)",
                 share)

@@ -32,6 +32,10 @@ class FieldSpec:
         type: ``float``, ``int``, ``bool``, ``str``, or ``tuple`` for an array parameter
             (``tuple[str, ...]`` or ``tuple[float, ...]`` in the dataclass). default: its
             default value. item: the element type of an array (``str`` or ``float``), else None.
+        per_joint: a ``float`` or ``str`` parameter that may also be given as a list, one entry
+            per joint (``float | tuple[float, ...]`` in the dataclass): one value for every
+            joint, or a list; the ROS parameter is dynamically typed (a double or a double
+            array). Each entry is checked as the single value is.
         description: one line. unit: SI unit text ("" if dimensionless).
         low / high: inclusive range of a number (None: unbounded; a float whose default
             is NaN means "take it from elsewhere" and has no range).
@@ -50,6 +54,7 @@ class FieldSpec:
     choices: tuple[str, ...] = ()
     read_only: bool = True
     item: type | None = None
+    per_joint: bool = False
 
     @property
     def text(self) -> str:
@@ -70,7 +75,8 @@ def ros_name(field_name: str) -> str:
 
 _TYPES: dict[str, tuple[type, type | None]] = {
     "float": (float, None), "int": (int, None), "str": (str, None), "bool": (bool, None),
-    "tuple[str, ...]": (tuple, str), "tuple[float, ...]": (tuple, float)}
+    "tuple[str, ...]": (tuple, str), "tuple[float, ...]": (tuple, float),
+    "float | tuple[float, ...]": (float, float), "str | tuple[str, ...]": (str, str)}
 
 
 def specs_of(cls: type) -> dict[str, FieldSpec]:
@@ -81,12 +87,20 @@ def specs_of(cls: type) -> dict[str, FieldSpec]:
         if md is None:
             continue
         typ, item = _TYPES[f.type] if isinstance(f.type, str) else (f.type, None)
-        out[ros_name(f.name)] = FieldSpec(ros_name(f.name), f.name, typ, f.default, item=item, **md)
+        per_joint = typ is not tuple and item is not None
+        out[ros_name(f.name)] = FieldSpec(ros_name(f.name), f.name, typ, f.default, item=None if per_joint else item,
+                                          per_joint=per_joint, **md)
     return out
 
 
 def check_value(spec: FieldSpec, value: Any, error: Callable[[str, str], Exception]) -> None:
     """Raise ``error(name, why)`` unless ``value`` has the spec's type and lies in its range/choices."""
+    if spec.per_joint and isinstance(value, (tuple, list)):
+        if not value:
+            raise error(spec.name, f"must be a {spec.type.__name__} or a non-empty list of them (one per joint)")
+        for j, v in enumerate(value):
+            check_value(spec, v, lambda name, why, j=j: error(name, f"entry {j}: {why}"))
+        return
     if spec.type is bool:
         if not isinstance(value, bool):
             raise error(spec.name, f"must be true or false, got {value!r}")
@@ -121,9 +135,12 @@ def coerce(spec: FieldSpec, value: Any, error: Callable[[str, str], Exception]) 
     """Accept a YAML int for a float and an integral float for an int; check the rest."""
     if isinstance(value, bool) and spec.type is not bool:
         raise error(spec.name, f"must be {spec.type.__name__}, got bool {value!r}")
-    if spec.type is tuple and isinstance(value, (list, tuple)):
-        value = tuple(float(v) if spec.item is float and isinstance(v, int) and not isinstance(v, bool) else v
+    if (spec.type is tuple or spec.per_joint) and isinstance(value, (list, tuple)):
+        item = spec.type if spec.per_joint else spec.item
+        value = tuple(float(v) if item is float and isinstance(v, int) and not isinstance(v, bool) else v
                       for v in value)
+        if spec.per_joint and len(value) == 1:
+            value = value[0]
     elif spec.type is float and isinstance(value, int):
         value = float(value)
     elif spec.type is int and isinstance(value, float) and value.is_integer():

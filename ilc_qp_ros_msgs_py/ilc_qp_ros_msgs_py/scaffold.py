@@ -62,7 +62,8 @@ def descriptor(spec: FieldSpec):
              str: ParameterType.PARAMETER_STRING, bool: ParameterType.PARAMETER_BOOL}
     arrays = {str: ParameterType.PARAMETER_STRING_ARRAY, float: ParameterType.PARAMETER_DOUBLE_ARRAY}
     kind = arrays[spec.item] if spec.type is tuple else types[spec.type]
-    d = ParameterDescriptor(name=spec.name, type=kind, description=spec.text, read_only=spec.read_only)
+    d = ParameterDescriptor(name=spec.name, type=kind, description=spec.text, read_only=spec.read_only,
+                            dynamic_typing=spec.per_joint)  # a value, or a list of one per joint
     if spec.type is float and not math.isnan(spec.default):
         d.floating_point_range = [FloatingPointRange(
             from_value=float(-1e300 if spec.low is None else spec.low),
@@ -94,7 +95,9 @@ def declare_all(node: Any, specs: Mapping[str, FieldSpec], error: Callable[[str,
             default = Parameter.Type.STRING_ARRAY if spec.item is str else Parameter.Type.DOUBLE_ARRAY
         try:
             value = node.declare_parameter(name, default, descriptor(spec)).value
-            values[name] = (tuple(value) if value is not None else ()) if spec.type is tuple else value
+            if spec.type is tuple or (spec.per_joint and not isinstance(value, (str, int, float))):
+                value = tuple(value) if value is not None else ()
+            values[name] = value
         except InvalidParameterTypeException as exc:
             raise error(name, f"wrong type ({exc}); write floats with a decimal point") from None
         except ParameterException as exc:

@@ -497,7 +497,8 @@ class ArmPlant(Plant):
     def __init__(self, params: ArmParams | None = None) -> None:
         super().__init__(params if params is not None else ArmParams())  # type: ignore[arg-type]
 
-    def run_trial(self, reference: ArrayLike, *, record_intersample: bool = False) -> ArmTrialResult:  # type: ignore[override]
+    def run_trial(self, reference: ArrayLike, *,  # type: ignore[override]
+                  record_intersample: bool = False) -> ArmTrialResult:
         """Reset the state, run r (p, n), return the :class:`ArmTrialResult` (no intersample record)."""
         if record_intersample:
             raise ValueError("the arm records no intersample values")

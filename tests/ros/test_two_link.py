@@ -1,0 +1,74 @@
+"""Issue 16 end to end: ``make demo SCENARIO=two-link``, the coupled two-link arm learnt at once.
+
+The demo runs its three processes (recorder, the arm's plant, the ILC on the arm's model) and
+turns the bag into a report. Its trials must show what the issue asks: the kept-sample RMS
+error cut at least 1,000-fold in 12 trials, no joint's applied torque past its own limit, no
+clamped sample after trial 2; the report holds every joint (figures per joint, per-joint lists
+next to today's keys in summary.json).
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+import ros_helpers
+
+REPO = ros_helpers.REPO
+TRIALS = 12
+LIMITS = {"shoulder": 140.0, "elbow": 40.0}
+
+
+@pytest.fixture(scope="module")
+def two_link(tmp_path_factory):
+    out = tmp_path_factory.mktemp("two_link")
+    proc = subprocess.run([sys.executable, str(REPO / "tools" / "demo.py"), "--scenario", "two-link",
+                           "--out", str(out)], capture_output=True, text=True, timeout=600, env=ros_helpers.ros_env(), cwd=REPO)
+    logs = out / "two-link" / "logs"
+    if proc.returncode != 0:
+        tail = [ln for f in sorted(logs.glob("*.log")) for ln in f.read_text(errors="replace").splitlines()
+                if "WARN" in ln or "ERROR" in ln][:20] if logs.is_dir() else []
+        pytest.fail(f"demo two-link exited {proc.returncode}:\n{proc.stdout[-3000:]}\n" + "\n".join(tail)
+                    + proc.stderr[-2000:])
+    return {"stdout": proc.stdout, "report": out / "two-link" / "report", "logs": logs,
+            "summary": json.loads((out / "two-link" / "report" / "summary.json").read_text())}
+
+
+def test_two_link_demo_learns_every_joint_within_its_limits(two_link):
+    rows = two_link["summary"]
+    assert len(rows) == TRIALS, rows
+    assert f"bag: {TRIALS * 101} joint states" in two_link["stdout"], two_link["stdout"][-2000:]
+    rms = [r["rms_error"] for r in rows]
+    assert rms[-1] <= 1e-3 * rms[0], rms
+    for r in rows:
+        assert r["joints"] == list(LIMITS)
+        for name, peak in zip(r["joints"], r["max_abs_torque_per_joint"]):
+            assert peak <= LIMITS[name], (r["trial"], name, peak)
+        assert r["max_abs_torque"] == max(r["max_abs_torque_per_joint"])
+        assert r["saturated_samples"] == sum(r["saturated_samples_per_joint"])
+        if r["trial"] > 2:
+            assert r["saturated_samples_per_joint"] == [0, 0], r
+    # the desired move rides the limits: the learnt torque reaches within 0.01 % of both
+    last = rows[-1]
+    for name, peak in zip(last["joints"], last["max_abs_torque_per_joint"]):
+        assert peak >= LIMITS[name] * (1 - 1e-4), (name, peak)
+    # each joint learns: its own kept-sample error falls too
+    for j in range(2):
+        assert rows[-1]["rms_error_per_joint"][j] <= 1e-3 * rows[0]["rms_error_per_joint"][j], rows
+    assert "ILC: learning stopped: trial limit reached (12 trials)" in two_link["stdout"]
+
+
+def test_two_link_report_and_logs(two_link):
+    for name in ("overview.png", "trajectories.png", "torque.png", "error.png"):
+        assert (two_link["report"] / name).stat().st_size > 20_000, name
+    keys = {"trial", "rms_error", "rms_error_all", "max_abs_torque", "max_abs_torque_demand", "saturated_samples",
+            "qp_status", "qp_solve_ms", "qp_iterations", "source", "rms_error_per_joint", "rms_error_all_per_joint",
+            "max_abs_torque_per_joint", "max_abs_torque_demand_per_joint", "saturated_samples_per_joint", "joints"}
+    assert keys <= set(two_link["summary"][0])
+    ilc = (two_link["logs"] / "ilc_node.log").read_text()
+    assert "2 joints (shoulder, elbow), model linearised every trial" in ilc
+    assert "Traceback" not in ilc and "ERROR" not in ilc
+    assert "shoulder: rms kept" in two_link["stdout"] and "elbow: rms kept" in two_link["stdout"]
