@@ -84,13 +84,33 @@ class Deletion:
         return cls(p=p, ny=ny, row_mask=np.repeat(samples, ny))
 
     @classmethod
+    def per_channel(cls, delete: "np.ndarray | list[bool] | tuple[bool, ...]", p: int) -> "Deletion":
+        """Every other sample (as :meth:`every_other`) for the channels flagged in ``delete``, all
+        samples for the others: per-joint deletion, where only some joints' loops have a sampled
+        zero outside the unit circle (``lifting.unstable_zero_channels``). ny = len(delete)."""
+        flags = np.asarray(delete, dtype=bool).reshape(-1)
+        if flags.size < 1:
+            raise ValueError("Deletion.per_channel: give one flag per output channel")
+        odd = (np.arange(p) % 2) == 1
+        if flags.any() and not odd.any():
+            raise ValueError(f"Deletion.per_channel: p={p} leaves no kept sample of a deleted channel (need p >= 2)")
+        mask = np.where(flags[None, :], odd[:, None], True)
+        return cls(p=p, ny=flags.size, row_mask=mask.reshape(-1))
+
+    @property
+    def channel_mask(self) -> np.ndarray:
+        """(p, ny) bool: True where output channel i is kept at sample k+1."""
+        return self.row_mask.reshape(self.p, self.ny)
+
+    @classmethod
     def none(cls, p: int, ny: int = 1) -> "Deletion":
         """Keep every sample (no deletion)."""
         return cls(p=p, ny=ny, row_mask=np.ones(p * ny, dtype=bool))
 
     @classmethod
     def from_pattern(cls, pattern: np.ndarray, p: int, ny: int = 1) -> "Deletion":
-        """From a boolean pattern: (p,) per sample (all outputs alike) or (p*ny,) per row."""
+        """From a boolean pattern: (p,) per sample (all outputs alike), (p*ny,) per row, or (p, ny)
+        per sample and channel (e.g. a kept-sample mask per joint)."""
         pat = np.asarray(pattern)
         if pat.dtype != bool:
             if pat.size and np.isin(pat, (0, 1)).all():
@@ -101,8 +121,10 @@ class Deletion:
             return cls(p=p, ny=ny, row_mask=np.repeat(pat, ny))
         if pat.shape == (p * ny,):
             return cls(p=p, ny=ny, row_mask=pat)
+        if pat.shape == (p, ny):
+            return cls(p=p, ny=ny, row_mask=pat.reshape(-1))
         raise ValueError(
-            f"Deletion.from_pattern: pattern has shape {pat.shape}, expected ({p},) or ({p * ny},)"
+            f"Deletion.from_pattern: pattern has shape {pat.shape}, expected ({p},), ({p * ny},) or ({p}, {ny})"
         )
 
     # ---- queries --------------------------------------------------------------------

@@ -36,7 +36,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.linalg
 
-from .models import ClosedLoop, StateSpace
+from .models import ClosedLoop, LTVSystem, StateSpace
 
 __all__ = [
     "LiftingError",
@@ -49,6 +49,7 @@ __all__ = [
     "sampled_zeros",
     "smallest_singular_value",
     "has_unstable_sampled_zero",
+    "unstable_zero_channels",
     "warn_if_deletion_needed",
 ]
 
@@ -408,6 +409,30 @@ def has_unstable_sampled_zero(model: StateSpace | ClosedLoop, *, tol: float = 1e
     """True if r -> y has a zero with modulus > 1 + tol (the inverse problem is unstable, Section II.D)."""
     z = sampled_zeros(model)
     return bool(np.any(np.abs(z) > 1.0 + tol))
+
+
+def unstable_zero_channels(model: StateSpace | ClosedLoop | LTVSystem, *, samples: int = 5,
+                           tol: float = 1e-6) -> tuple[bool, ...]:
+    """Per output channel i: does the loop r_i -> y_i have a sampled zero outside the unit circle?
+
+    The per-joint form of Section II.D: a joint whose own loop (its input to its output, the
+    other inputs at zero) has such a zero needs error deletion on that joint
+    (``deletion.Deletion.per_channel``).  Needs as many reference channels as outputs.  For
+    an LTVSystem the frozen-time loops (A[k], B[k], C[k], D[k]) at ``samples`` instants spread
+    over the steps are checked and a channel counts if any of them has such a zero (a
+    time-varying system has no transfer function; along a smooth trajectory the frozen-time
+    zeros move little).
+    """
+    if isinstance(model, LTVSystem):
+        steps = np.unique(np.linspace(0, model.N - 1, max(1, int(samples))).round().astype(int))
+        systems = [model.frozen(int(k)).select(outputs=list(range(model.ny))) for k in steps]
+    else:
+        systems = [model.y_system if isinstance(model, ClosedLoop) else model]
+    m, ny = systems[0].n_inputs, systems[0].n_outputs
+    if m != ny:
+        raise LiftingError(f"unstable_zero_channels: needs one reference per output, got {m} inputs and {ny} outputs")
+    return tuple(any(has_unstable_sampled_zero(s.select(inputs=[i], outputs=[i]), tol=tol) for s in systems)
+                 for i in range(ny))
 
 
 def warn_if_deletion_needed(model: StateSpace | ClosedLoop, deletion_enabled: bool, *,

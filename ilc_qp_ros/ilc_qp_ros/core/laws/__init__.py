@@ -9,6 +9,8 @@
 * ``condensed``   -- what the condensed laws share (dense lifted model);
 * ``quadratic``   -- ``QuadraticCostILC`` (Eqs. 11, 14-17, 28-29), condensed;
 * ``sparse_quadratic`` -- ``SparseQuadraticCostILC``, the same law on the sparse formulation;
+* ``sparse_mimo`` -- ``SparseMIMOQuadraticILC``, that law on a time-varying multi-joint model with
+  the staged (Riccati) KKT solver;
 * ``section_vi``  -- ``ContractionMappingILC`` (Eq. 43), ``PartialIsometryILC`` (Eq. 44), their ``FORMS``.
 """
 
@@ -20,12 +22,13 @@ from .interface import (FeasibleReference, LawInputError, LearningLaw, TrialMode
 from .quadratic import QuadraticCostILC
 from .safety import DEFAULT_SHRINK_MAX, DEFAULT_VIOLATION_RTOL, SafetyCheck
 from .section_vi import FORMS, ContractionMappingILC, PartialIsometryILC, SequentialLaw
+from .sparse_mimo import SparseMIMOQuadraticILC
 from .sparse_quadratic import SparseQuadraticCostILC
 
 __all__ = [
     "DEFAULT_SHRINK_MAX", "DEFAULT_VIOLATION_RTOL", "FORMS", "INITIAL_COMMANDS",
     "CondensedLaw", "ConstraintSet", "ContractionMappingILC", "FeasibleReference", "LawInputError", "LearningLaw",
-    "Limits", "PartialIsometryILC", "QuadraticCostILC", "SafetyCheck", "SequentialLaw", "SparseQuadraticCostILC",
+    "Limits", "PartialIsometryILC", "QuadraticCostILC", "SafetyCheck", "SequentialLaw", "SparseMIMOQuadraticILC", "SparseQuadraticCostILC",
     "TrialModel", "UpdateResult", "UpdateStatus", "check_vector", "clipped_torque_reference", "project_feasible",
     "resolve_deletion",
 ]

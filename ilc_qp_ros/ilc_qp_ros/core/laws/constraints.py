@@ -24,6 +24,12 @@ from .interface import LawInputError, check_vector
 __all__ = ["ConstraintSet", "Limits"]
 
 
+def _frozen(a: np.ndarray) -> np.ndarray:
+    a = np.array(a, dtype=float)
+    a.flags.writeable = False
+    return a
+
+
 def _limit_vector(v: Any, name: str) -> np.ndarray:
     arr = np.atleast_1d(np.asarray(v, dtype=float))
     if arr.ndim != 1:
@@ -42,14 +48,18 @@ class Limits:
             and signal (time-major). Scalars are accepted for nz = 1. May be -inf / +inf.
         rate_lower, rate_upper: limits on (z(k+1) - z(k)) / dt, per second, same shapes, or
             None (no rate limit). Giving one of them alone means the other side is unbounded.
-        step_bound: bound on |delta r| per entry (units of r, e.g. rad), or None.
+        step_bound: bound on |delta r| per entry (units of r, e.g. rad): a scalar, (m,) per
+            reference channel (e.g. per joint), or (p*m,) per sample and channel; or None.
+
+    Per-joint limits of a multi-joint arm: nz = m = joints, lower/upper (and the rates, and the
+    step bound) of length n, each joint's own limit applied at every sample of that joint.
     """
 
     lower: Any
     upper: Any
     rate_lower: Any = None
     rate_upper: Any = None
-    step_bound: float | None = None
+    step_bound: float | np.ndarray | None = None
 
     def __post_init__(self) -> None:
         lo = _limit_vector(self.lower, "Limits.lower")
@@ -72,14 +82,15 @@ class Limits:
             object.__setattr__(self, "rate_lower", rl)
             object.__setattr__(self, "rate_upper", ru)
         if self.step_bound is not None:
-            sb = float(self.step_bound)
-            if not np.isfinite(sb) or sb <= 0:
-                raise LawInputError(f"Limits: step_bound must be a positive finite number, got {self.step_bound!r}")
-            object.__setattr__(self, "step_bound", sb)
+            sb = np.asarray(self.step_bound, dtype=float)
+            if sb.ndim > 1 or sb.size == 0 or not np.all(np.isfinite(sb)) or np.any(sb <= 0):
+                raise LawInputError(f"Limits: step_bound must be a positive finite number or a 1-D array of them, "
+                                    f"got {self.step_bound!r}")
+            object.__setattr__(self, "step_bound", float(sb) if sb.ndim == 0 else _frozen(sb))
 
     @classmethod
     def symmetric(cls, bound: float | np.ndarray, *, rate: float | np.ndarray | None = None,
-                  step_bound: float | None = None) -> "Limits":
+                  step_bound: float | np.ndarray | None = None) -> "Limits":
         """|z| <= bound (and |dz/dt| <= rate if given)."""
         b = np.abs(np.asarray(bound, dtype=float))
         r = None if rate is None else np.abs(np.asarray(rate, dtype=float))
@@ -154,12 +165,12 @@ class ConstraintSet:
                 row += p * nz
         if include_step and limits.step_bound is not None:
             n = p * m
-            sb = limits.step_bound
+            sb = self._step_per_row(limits.step_bound)
             S = sp.eye(n, format="csr") if step_rows is None else sp.csr_matrix(step_rows, dtype=float)
             mats.append(S)
-            lows.append(np.full(n, -sb))
-            ups.append(np.full(n, sb))
-            scales.append(np.full(n, sb))
+            lows.append(-sb)
+            ups.append(sb.copy())
+            scales.append(sb.copy())
             blocks["step"] = slice(row, row + n)
             row += n
         self.blocks = blocks
@@ -186,6 +197,17 @@ class ConstraintSet:
         if v.shape == (p * nz,):
             return v.copy()
         raise LawInputError(f"Limits.{name} has shape {v.shape}; the model needs ({nz},) or ({p * nz},)")
+
+    def _step_per_row(self, sb: float | np.ndarray) -> np.ndarray:
+        p, m = self.p, self.m
+        v = np.asarray(sb, dtype=float)
+        if v.ndim == 0:
+            return np.full(p * m, float(v))
+        if v.shape == (m,):
+            return np.tile(v, p)
+        if v.shape == (p * m,):
+            return v.copy()
+        raise LawInputError(f"Limits.step_bound has shape {v.shape}; the model needs a scalar, ({m},) or ({p * m},)")
 
     @staticmethod
     def _scale(lo: np.ndarray, up: np.ndarray) -> np.ndarray:

@@ -22,7 +22,7 @@ from .constraints import Limits
 from .interface import LawInputError, UpdateResult, check_vector
 from .safety import DEFAULT_SHRINK_MAX, DEFAULT_VIOLATION_RTOL
 
-__all__ = ["QuadraticCostILC", "weight_matrix"]
+__all__ = ["QuadraticCostILC", "channel_weight", "weight_matrix"]
 
 
 def weight_matrix(W: Any, n_full: int, n: int, mask: np.ndarray | None, name: str, *,
@@ -67,6 +67,39 @@ def weight_matrix(W: Any, n_full: int, n: int, mask: np.ndarray | None, name: st
     return 0.5 * (arr + arr.T)
 
 
+def channel_weight(w: Any, channels: int, p: int, name: str) -> float | np.ndarray:
+    """A weight given per channel (e.g. per joint): a scalar (returned as a float) or (channels,),
+    returned as its (p*channels,) time-major diagonal (channel i at every sample)."""
+    arr = np.asarray(w, dtype=float)
+    if arr.ndim == 0:
+        v = float(arr)
+        if not np.isfinite(v) or v < 0:
+            raise LawInputError(f"{name} must be finite and >= 0, got {w!r}")
+        return v
+    if arr.shape != (channels,):
+        raise LawInputError(f"{name} has shape {arr.shape}, expected a scalar or ({channels},) (one per channel)")
+    if not np.all(np.isfinite(arr)) or np.any(arr < 0):
+        raise LawInputError(f"{name} must be finite and >= 0, got {arr.tolist()}")
+    return np.tile(arr, p)
+
+
+def step_and_error_weights(p: int, m: int, ny: int, *, s: Any, R: Any, q: Any, Q: Any,
+                           what: str) -> tuple[Any, Any]:
+    """(R-like, Q-like) arguments for ``weight_matrix`` from the laws' s / R and q / Q (Eq. 14).
+
+    s: gain of R = sI, a scalar or (m,) per reference channel (R = diag of s per channel);
+    q: weight of the error, a scalar or (ny,) per output channel (Q = diag, before deletion).
+    Exactly one of s and R; at most one of q and Q (default Q = I).
+    """
+    if (s is None) == (R is None):
+        raise LawInputError(f"{what}: give exactly one of s (R = sI) and R")
+    if q is not None and Q is not None:
+        raise LawInputError(f"{what}: give at most one of q (per output) and Q")
+    r_arg = channel_weight(s, m, p, "s") if s is not None else R
+    q_arg = channel_weight(q, ny, p, "q") if q is not None else (1.0 if Q is None else Q)
+    return r_arg, q_arg
+
+
 class QuadraticCostILC(CondensedLaw):
     """Quadratic-cost ILC: Eq. (11) unconstrained, Eqs. (14)-(17), (28)-(29) with limits.
 
@@ -76,7 +109,9 @@ class QuadraticCostILC(CondensedLaw):
 
     Args:
         model: a LiftedModel (see ``condensed``).
-        s: scalar gain of Eq. (14) (R = sI, Q = I). Give either s or R.
+        s: gain of Eq. (14) (R = sI): a scalar, or (m,) per reference channel (per joint).
+            Give either s or R.
+        q: weight of the error per output channel (per joint): a scalar or (ny,). Or Q.
         Q: weight on the kept errors: scalar, (n_kept,) diagonal, (n_kept, n_kept), or the
             (p*ny,)/(p*ny, p*ny) full-size version (rows then deleted). Default I.
         R: weight on the step: scalar, (p*m,) diagonal or (p*m, p*m).
@@ -90,26 +125,19 @@ class QuadraticCostILC(CondensedLaw):
 
     law_name = "QuadraticCostILC"
 
-    def __init__(self, model: Any, *, s: float | None = None, Q: Any = None, R: Any = None,
+    def __init__(self, model: Any, *, s: float | np.ndarray | None = None, Q: Any = None, R: Any = None,
+                 q: float | np.ndarray | None = None,
                  deletion: Deletion | str | None = None, limits: Limits | None = None,
                  dt: float | None = None, z_initial: np.ndarray | None = None,
                  solver: str | QPSolver = DEFAULT_SOLVER, violation_rtol: float = DEFAULT_VIOLATION_RTOL,
                  shrink_max_violation: float = DEFAULT_SHRINK_MAX, warn_sampled_zero: bool = True) -> None:
         super().__init__(model, deletion=deletion, limits=limits, dt=dt, z_initial=z_initial,
                          violation_rtol=violation_rtol, shrink_max_violation=shrink_max_violation, solver=solver)
-        if (s is None) == (R is None):
-            raise LawInputError("QuadraticCostILC: give exactly one of s (R = sI) and R")
         n, nk = self.n_var, self.deletion.n_kept
-        if s is not None:
-            s = float(s)
-            if not np.isfinite(s) or s < 0:
-                raise LawInputError(f"QuadraticCostILC: s must be finite and >= 0, got {s}")
-            Rm = s * np.eye(n)
-        else:
-            Rm = np.asarray(weight_matrix(R, n, n, None, "R"))
-        Qm = (np.eye(nk) if Q is None
-              else np.asarray(weight_matrix(Q, self.p * self.ny, nk, self.deletion.row_mask, "Q")))
-        self.s = s
+        r_arg, q_arg = step_and_error_weights(self.p, self.m, self.ny, s=s, R=R, q=q, Q=Q, what="QuadraticCostILC")
+        Rm = r_arg * np.eye(n) if isinstance(r_arg, float) else np.asarray(weight_matrix(r_arg, n, n, None, "R"))
+        Qm = np.asarray(weight_matrix(q_arg, self.p * self.ny, nk, self.deletion.row_mask, "Q"))
+        self.s = s if s is None or np.ndim(s) else float(s)
         self.Q, self.R = Qm, Rm
         self.G = self.P_D.T @ Qm                      # g = -G e_D
         self.H = self.G @ self.P_D + Rm

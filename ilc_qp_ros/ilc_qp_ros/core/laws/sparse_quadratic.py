@@ -28,9 +28,10 @@ from ..deletion import Deletion
 from ..models import ClosedLoop
 from ..qp import DEFAULT_SOLVER, KKTResidual, QPSolver, kkt_residual, make_solver
 from ..sparse import SparseLiftedModel
+from ..sparse_ltv import SparseLTVModel
 from .constraints import ConstraintSet, Limits
 from .interface import FeasibleReference, LawInputError, UpdateResult, UpdateStatus, check_vector, resolve_deletion
-from .quadratic import weight_matrix
+from .quadratic import step_and_error_weights, weight_matrix
 from .safety import DEFAULT_SHRINK_MAX, DEFAULT_VIOLATION_RTOL, SafetyCheck
 
 __all__ = ["SparseQuadraticCostILC"]
@@ -43,9 +44,11 @@ class SparseQuadraticCostILC:
     trial. The step equals ``QuadraticCostILC``'s on the same loop (tests/core/test_sparse.py).
 
     Args:
-        model: a SparseLiftedModel, or a ClosedLoop together with ``p`` (free response from 0).
+        model: a SparseLiftedModel, a ``sparse_ltv.SparseLTVModel`` (time-varying, many joints), or
+            a ClosedLoop together with ``p`` (free response from 0).
         p: trial length when ``model`` is a ClosedLoop.
-        s: gain of Eq. (14) (R = sI, Q = I). Give either s or R.
+        s: gain of Eq. (14) (R = sI, Q = I): a scalar or (m,) per reference channel. Give either s or R.
+        q: weight of the error per output channel: a scalar or (ny,). Or Q.
         Q: weight of the kept errors: scalar, diagonal ((n_kept,) or (p*ny,) before deletion)
             or scipy.sparse. Default 1.
         R: weight of the step: scalar, (p*m,) diagonal or scipy.sparse.
@@ -60,14 +63,16 @@ class SparseQuadraticCostILC:
 
     law_name = "SparseQuadraticCostILC"
 
-    def __init__(self, model: SparseLiftedModel | ClosedLoop, p: int | None = None, *, s: float | None = None,
-                 Q: Any = None, R: Any = None, deletion: Deletion | str | None = None, limits: Limits | None = None,
+    def __init__(self, model: SparseLiftedModel | SparseLTVModel | ClosedLoop, p: int | None = None, *,
+                 s: float | np.ndarray | None = None, Q: Any = None, R: Any = None,
+                 q: float | np.ndarray | None = None, deletion: Deletion | str | None = None,
+                 limits: Limits | None = None,
                  dt: float | None = None, z_initial: np.ndarray | None = None,
                  solver: str | QPSolver = DEFAULT_SOLVER, solver_options: dict[str, Any] | None = None,
                  violation_rtol: float = DEFAULT_VIOLATION_RTOL,
                  shrink_max_violation: float = DEFAULT_SHRINK_MAX) -> None:
         t0 = time.perf_counter()
-        if not isinstance(model, SparseLiftedModel):
+        if not isinstance(model, (SparseLiftedModel, SparseLTVModel)):
             if p is None:
                 raise LawInputError("give p together with a ClosedLoop")
             model = SparseLiftedModel(model, p)
@@ -79,13 +84,10 @@ class SparseQuadraticCostILC:
         p, m, ny, nz = mdl.p, mdl.m, mdl.ny, mdl.nz
         self.p, self.m, self.ny, self.nz = p, m, ny, nz
         self.deletion = resolve_deletion(deletion, p, ny)
-        if (s is None) == (R is None):
-            raise LawInputError("give exactly one of s (R = sI) and R")
-        if s is not None and (not np.isfinite(float(s)) or float(s) < 0):
-            raise LawInputError(f"s must be finite and >= 0, got {s}")
+        r_arg, q_arg = step_and_error_weights(p, m, ny, s=s, R=R, q=q, Q=Q, what=self.law_name)
         nk, mask = self.deletion.n_kept, self.deletion.row_mask
-        self.Qw = weight_matrix(1.0 if Q is None else Q, p * ny, nk, mask, "Q", sparse=True)
-        self.Rw = weight_matrix(s if s is not None else R, p * m, p * m, None, "R", sparse=True)
+        self.Qw = weight_matrix(q_arg, p * ny, nk, mask, "Q", sparse=True)
+        self.Rw = weight_matrix(r_arg, p * m, p * m, None, "R", sparse=True)
         self.safety = SafetyCheck(violation_rtol, shrink_max_violation)
         self.violation_rtol = self.safety.violation_rtol
         self.limits = limits

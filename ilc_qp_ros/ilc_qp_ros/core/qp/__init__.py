@@ -8,6 +8,8 @@
   method itself is ``active_set.pdas`` (the name ``core.qp.pdas`` is the backend module).
 * one module per backend: ``daqp`` (dense active set), ``osqp`` (ADMM), ``clarabel``
   (interior point), ``pdas`` (exact sparse active set), ``auto`` (chooses; the default).
+* ``stage_kkt``  -- ``StageKKT``: the KKT systems of a time-staged QP (the multi-joint sparse
+  formulation) by a Riccati recursion, a drop-in for ``active_set.KKTSolver`` in PDAS.
 * ``registry``   -- the one name -> backend table (``make_solver``, ``solver_names``).
 """
 
@@ -20,11 +22,12 @@ from .interface import (ACCEPT_RTOL, INFEASIBLE_STATUSES, INVALID_BOUNDS, REFUSE
 from .osqp import OSQP_SETTINGS, OSQPSolver
 from .pdas import PDASSolver
 from .registry import DEFAULT_SOLVER, SOLVERS, make_solver, register_solver, solver_names
+from .stage_kkt import StageKKT
 
 __all__ = [
     "ACCEPT_RTOL", "AUTO_DENSE_MAX_N", "CLARABEL_SETTINGS", "DAQP_SETTINGS", "DEFAULT_SOLVER", "INFEASIBLE_STATUSES",
     "INVALID_BOUNDS", "OSQP_SETTINGS", "REFUSED", "SOLVERS",
     "AutoSolver", "BandedKKT", "ClarabelSolver", "DAQPSolver", "KKTResidual", "KKTSolver", "OSQPSolver",
-    "PDASOutcome", "PDASSolver", "QPData", "QPProblem", "QPResult", "QPSetupError", "QPSolver",
+    "PDASOutcome", "PDASSolver", "QPData", "QPProblem", "QPResult", "QPSetupError", "QPSolver", "StageKKT",
     "guess_active", "kkt_residual", "make_solver", "refine_active_set", "register_solver", "solver_names",
 ]

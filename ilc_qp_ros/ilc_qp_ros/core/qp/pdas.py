@@ -11,7 +11,7 @@ condensed problem to ~1e-9 even when H is badly conditioned.
 from __future__ import annotations
 
 import time
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 
@@ -37,13 +37,17 @@ class PDASSolver:
         residual_tol: the acceptance tolerance (``interface.ACCEPT_RTOL``).
         banded: factorise the KKT systems as banded LU in a reverse Cuthill-McKee order fixed
             at set-up (``active_set.BandedKKT``; O(p) for the sparse ILC QP), else by sparse LU.
+        kkt_factory: ``QPData -> KKTSolver``-like object that solves the KKT systems instead
+            (e.g. ``stage_kkt.StageKKT`` for a time-staged QP); None: ``KKTSolver(data, banded)``.
     """
 
     name = "pdas"
 
     def __init__(self, seed: str | QPSolver = "clarabel", max_iter: int = 30, rtol: float = PDAS_RTOL,
-                 residual_tol: float = ACCEPT_RTOL, banded: bool = True) -> None:
+                 residual_tol: float = ACCEPT_RTOL, banded: bool = True,
+                 kkt_factory: Callable[[QPData], Any] | None = None) -> None:
         self._seed_spec = seed
+        self._kkt_factory = kkt_factory
         self.banded = bool(banded)
         self._seed: QPSolver | None = None
         self.max_iter = int(max_iter)
@@ -63,7 +67,7 @@ class PDASSolver:
         self._up = np.zeros(data.m, dtype=bool)
         self._lo = np.zeros(data.m, dtype=bool)
         self._seed = None
-        self._kkt = KKTSolver(data, banded=self.banded)
+        self._kkt = KKTSolver(data, banded=self.banded) if self._kkt_factory is None else self._kkt_factory(data)
         self.setup_time_s = time.perf_counter() - t0
 
     def _seed_solver(self) -> QPSolver:

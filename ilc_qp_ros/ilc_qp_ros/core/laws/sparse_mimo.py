@@ -1,0 +1,58 @@
+"""The quadratic-cost law for many coupled joints over long trials: time-varying, sparse (Eqs. 14-17, 28-29).
+
+The paper's remark that the MIMO generalisation is immediate, made concrete: the lifted
+model of a multi-joint arm linearised along its trajectory is time-varying
+(``models.LTVSystem``), the variables are the n joints' references at p samples, each joint
+has its own torque and rate limits (``Limits`` with length-n arrays), its own weights (``s``
+and ``q`` per joint) and its own error deletion (``Deletion.per_channel``: every other
+sample of the joints whose loop has a sampled zero outside the unit circle). The QP is the
+sparse formulation's (``SparseQuadraticCostILC`` on a ``sparse_ltv.SparseLTVModel``: the
+states as variables, the block-bidiagonal dynamics as equality rows), solved by the exact
+active-set backend (PDAS) whose KKT systems are solved by a Riccati recursion over the
+samples (``qp.stage_kkt.StageKKT``): O(p n_x^3) per solve instead of a banded LU's
+O(p (2 n_x + m)^3), which makes 6 joints x 5,000 samples an update of about a second.
+
+The step equals the condensed law's (``QuadraticCostILC`` on ``lift_ltv``) on the same
+model, and the safety invariant holds per joint: no predicted torque past its own limit.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from ..qp import PDASSolver, QPSolver
+from ..qp.stage_kkt import StageKKT
+from ..sparse_ltv import SparseLTVModel
+from .interface import LawInputError
+from .sparse_quadratic import SparseQuadraticCostILC
+
+__all__ = ["SparseMIMOQuadraticILC", "stage_solver"]
+
+
+def stage_solver(model: SparseLTVModel, **options: Any) -> PDASSolver:
+    """The PDAS backend with the Riccati KKT solver of ``model``'s stages (options: PDASSolver's)."""
+    A, B = model.system.A[: model.K], model.system.B[: model.K]
+    return PDASSolver(kkt_factory=lambda data: StageKKT(data, A, B, model.p), **options)
+
+
+class SparseMIMOQuadraticILC(SparseQuadraticCostILC):
+    """``SparseQuadraticCostILC`` on a time-varying multi-joint model, with the staged KKT solver.
+
+    Args:
+        model: a ``sparse_ltv.SparseLTVModel``.
+        solver: None (default: :func:`stage_solver`), or any backend name / QPSolver.
+        Everything else as ``SparseQuadraticCostILC`` (s, q per joint; Q, R; deletion; limits; ...).
+    """
+
+    law_name = "SparseMIMOQuadraticILC"
+
+    def __init__(self, model: SparseLTVModel, *, solver: str | QPSolver | None = None, **kwargs: Any) -> None:
+        if not isinstance(model, SparseLTVModel):
+            raise LawInputError(f"{self.law_name}: expected a SparseLTVModel, got {type(model).__name__}")
+        super().__init__(model, solver=stage_solver(model) if solver is None else solver, **kwargs)
+
+    @property
+    def stage_kkt(self) -> StageKKT | None:
+        """The staged KKT solver (None with another backend): its fast/general solve counts."""
+        kkt = getattr(self.solver, "_kkt", None)
+        return kkt if isinstance(kkt, StageKKT) else None

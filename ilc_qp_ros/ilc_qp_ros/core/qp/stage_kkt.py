@@ -1,0 +1,342 @@
+"""KKT systems of a time-staged QP solved by a Riccati recursion: the exact active-set solves at scale.
+
+The sparse formulation of a time-varying multi-joint trial (``core.sparse_ltv``) has the
+variables v = [r (p*m); x_1 .. x_K (K*n)] and, first among its rows, the dynamics
+x_{t+1} - A_t x_t - B_t r_t = c_t (t = 0..K-1, x_0 = 0, r_t absent for t >= p). A KKT
+system of the active-set method (``active_set``) for a working set W,
+
+    [H  A_W'] [v]   [f]
+    [A_W  0 ] [y] = [b],
+
+is then a linear-quadratic optimal-control problem with equality constraints. When H is
+separable in the stages (blocks on (r_t, x_t)) and every active inequality row involves one
+stage only once x_{t+1} is written through the dynamics (limit rows on x_{t+1}, rate rows on
+x_{t+1} and x_t, step rows on r_t: the rows of a lagged actuator's torque), dynamic
+programming solves it exactly: backwards, the cost-to-go 1/2 x'P_t x - p_t'x and at each
+stage the small KKT system of the inputs r_t and that stage's active rows (F_t r_t = beta -
+G_t x_t, F_t of full row rank); forwards, the states. The dynamics multipliers follow from
+the state stationarity rows by one banded triangular solve. That costs O(K (n + m)^3) with
+dense n x n blocks -- a general banded LU of the same matrix costs O(K (2n + m + a)^3)
+(about 4.5 s and 1.1 GB for 6 joints x 5,000 samples, n = 24; the recursion ~0.3 s and
+~0.1 GB).
+
+Systems outside that structure (a stage with more active rows than inputs, dependent rows,
+rows with feedthrough across stages, a non-separable H) go to a general sparse LU (SuperLU,
+minimum-degree order on A'+A) and, if that fails, to ``active_set.KKTSolver``. Every answer
+is refined against the exact matrix and returned only if it solves it: exactness is the
+caller's (``verify``'s acceptance rule) as for every KKT solve.
+"""
+
+from __future__ import annotations
+
+import warnings
+from typing import Any
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+from scipy.linalg import lapack
+
+from .active_set import KKTSolver
+from .interface import QPData, QPSetupError
+
+__all__ = ["StageKKT"]
+
+
+class StageKKT:
+    """Solves the KKT systems of one time-staged QP (module docstring); a drop-in ``KKTSolver``.
+
+    Args:
+        data: the QP's fixed data (H (n_var, n_var), A (rows, n_var), sparse).
+        A: (K, n, n), B: (K, n, m): the dynamics x_{t+1} = A[t] x_t + B[t] r_t (B[t] unused for t >= p).
+        p: stages with an input (r_0 .. r_{p-1}).
+
+    ``usable`` is False when H or the first K*n rows of A do not have the staged structure
+    (then every solve goes to the general solvers). ``fast_solves`` / ``general_solves``
+    count which path answered.
+    """
+
+    def __init__(self, data: QPData, A: np.ndarray, B: np.ndarray, p: int) -> None:
+        self.data = data
+        A = np.asarray(A, dtype=float)
+        B = np.asarray(B, dtype=float)
+        K, n, m = A.shape[0], A.shape[1], B.shape[2]
+        self.K, self.n, self.m, self.p = K, n, m, int(p)
+        self.n_r, self.n_x, self.n_dyn = self.p * m, K * n, K * n
+        self.n_var = self.n_r + self.n_x
+        if data.n != self.n_var or data.m < self.n_dyn or B.shape[:2] != (K, n):
+            raise QPSetupError(f"StageKKT: the QP has {data.n} variables and {data.m} rows; the stages need "
+                               f"{self.n_var} variables and {self.n_dyn} dynamics rows")
+        self._A, self._B = A, B.copy()
+        self._B[self.p:] = 0.0
+        self._general: KKTSolver | None = None
+        self._last: tuple[bytes, Any] | None = None
+        self.fast_solves = 0
+        self.general_solves = 0
+        Hs = sp.csr_matrix(data.H)
+        As = sp.csr_matrix(data.A)
+        self._H, self._Acsr = Hs, As
+        self._kmax = 1.0 + max(float(abs(Hs).max()) if Hs.nnz else 0.0, float(abs(As).max()) if As.nnz else 0.0)
+        self.usable = self._dynamics_ok(As[: self.n_dyn]) and self._stages_of_H(Hs)
+        if self.usable:
+            self._rows_of(As[self.n_dyn:])
+            coo = sp.csr_matrix(As[: self.n_dyn, self.n_r:]).tocoo()          # Ex, unit lower triangular
+            self._band = np.zeros((2 * n, self.n_x), order="F")
+            self._band[coo.row - coo.col, coo.col] = coo.data
+
+    # ---- set-up -------------------------------------------------------------------
+    def _dynamics_ok(self, Ad: sp.csr_matrix) -> bool:
+        """The first K*n rows are x_{t+1} - A_t x_t - B_t r_t: same pattern width and the same values on
+        two test vectors (a different row would differ on them)."""
+        K, n, m, p = self.K, self.n, self.m, self.p
+        if Ad.nnz > K * n * (2 * n + m):
+            return False
+        rng = np.random.default_rng(12345)
+        for _ in range(2):
+            v = rng.standard_normal(self.n_var)
+            r = np.zeros((K, m))
+            r[:p] = v[: self.n_r].reshape(p, m)
+            x = np.zeros((K + 1, n))
+            x[1:] = v[self.n_r:].reshape(K, n)
+            want = x[1:] - np.einsum("tab,tb->ta", self._A, x[:K]) - np.einsum("tab,tb->ta", self._B, r)
+            got = (Ad @ v).reshape(K, n)
+            scale = 1.0 + float(np.max(np.abs(want)))
+            if float(np.max(np.abs(got - want))) > 1e-13 * scale:
+                return False
+        return True
+
+    def _stage_of_var(self, cols: np.ndarray) -> np.ndarray:
+        """Stage of each variable: r_t -> t, x_s -> s."""
+        return np.where(cols < self.n_r, cols // self.m, (cols - self.n_r) // self.n + 1)
+
+    def _stages_of_H(self, Hs: sp.csr_matrix) -> bool:
+        coo = Hs.tocoo()
+        st_r, st_c = self._stage_of_var(coo.row), self._stage_of_var(coo.col)
+        if np.any(st_r != st_c):
+            return False
+        K, n, m, p, n_r = self.K, self.n, self.m, self.p, self.n_r
+        self._Q = np.zeros((K + 1, n, n))
+        self._R = np.zeros((K, m, m))
+        self._S = np.zeros((K, m, n))                            # r_t x x_t
+        rr, cc, vv = coo.row, coo.col, coo.data
+        xx = (rr >= n_r) & (cc >= n_r)
+        self._Q[st_r[xx], (rr[xx] - n_r) % n, (cc[xx] - n_r) % n] = vv[xx]
+        ru = (rr < n_r) & (cc < n_r)
+        self._R[st_r[ru], rr[ru] % m, cc[ru] % m] = vv[ru]
+        rx = (rr < n_r) & (cc >= n_r)
+        self._S[st_r[rx], rr[rx] % m, (cc[rx] - n_r) % n] = vv[rx]
+        return bool(p <= K)
+
+    def _rows_of(self, Ai: sp.csr_matrix) -> None:
+        """Per inequality row: its stage t and coefficients on x_{t+1}, x_t and r_t (or invalid)."""
+        n, m, n_r = self.n, self.m, self.n_r
+        rows = Ai.shape[0]
+        coo = Ai.tocoo()
+        r, c, v = coo.row, coo.col, coo.data
+        is_r = c < n_r
+        s_x = np.where(is_r, -1, (c - n_r) // n + 1)
+        smax = np.full(rows, -1)
+        np.maximum.at(smax, r, s_x)
+        t_r = np.where(is_r, c // m, -1)
+        tr_max = np.full(rows, -1)
+        np.maximum.at(tr_max, r, t_r)
+        stage = np.where(smax >= 1, smax - 1, tr_max)
+        ok = stage >= 0
+        bad = np.zeros(rows, dtype=bool)
+        np.logical_or.at(bad, r, np.where(is_r, t_r != stage[r], (s_x != smax[r]) & (s_x != smax[r] - 1)))
+        ok &= ~bad
+        self._row_stage = np.where(ok, stage, -1)
+        self._a_next = np.zeros((rows, n))
+        self._a_cur = np.zeros((rows, n))
+        self._a_r = np.zeros((rows, m))
+        nxt = ~is_r & (s_x == smax[r]) & ok[r]
+        cur = ~is_r & (s_x == smax[r] - 1) & ok[r]
+        rin = is_r & ok[r]
+        self._a_next[r[nxt], (c[nxt] - n_r) % n] = v[nxt]
+        self._a_cur[r[cur], (c[cur] - n_r) % n] = v[cur]
+        self._a_r[r[rin], c[rin] % m] = v[rin]
+
+    # ---- solves -------------------------------------------------------------------
+    def solve(self, W: np.ndarray, rhs: np.ndarray) -> np.ndarray | None:
+        """Solution of the KKT system of rows W (n_var + |W| unknowns), or None if it cannot be solved."""
+        W = np.asarray(W)
+        if self.usable:
+            fac = self._factor(W)
+            if fac is not None:
+                sol = self._refined(W, rhs, lambda b: self._fast(fac, b))
+                if sol is not None:
+                    self.fast_solves += 1
+                    return sol
+        self.general_solves += 1
+        return self._general_solve(W, rhs)
+
+    def _apply(self, W: np.ndarray, s: np.ndarray) -> np.ndarray:
+        """The KKT matrix of rows W times s."""
+        nv = self.n_var
+        v, y = s[:nv], s[nv:]
+        AW = self._Acsr[W]
+        return np.concatenate([self._H @ v + AW.T @ y, AW @ v])
+
+    def _refined(self, W: np.ndarray, rhs: np.ndarray, solve: Any, steps: int = 2) -> np.ndarray | None:
+        sol = solve(rhs)
+        if sol is None or not np.all(np.isfinite(sol)):
+            return None
+        for _ in range(steps):
+            res = rhs - self._apply(W, sol)
+            sol = sol + solve(res)
+        res = rhs - self._apply(W, sol)
+        rnorm = float(np.max(np.abs(rhs), initial=0.0)) + 1e-300
+        kmax = self._kmax
+        if not np.all(np.isfinite(sol)) or float(np.max(np.abs(res), initial=0.0)) > 1e-8 * rnorm * kmax:
+            return None
+        return sol
+
+    def _factor(self, W: np.ndarray) -> dict[str, Any] | None:
+        """The Riccati factorisation of working set W, or None outside the structure.
+
+        Stage t's inputs and active rows (padded to m rows: a padded row reads mu = 0) solve
+        Kt [u; mu] = [-(Qux x + qu); beta - G x], Kt = [[Quu, F'], [F, D]], so u = Ku x + ku,
+        mu = Kmu x + kmu with [Ku; Kmu] = -Kt^-1 [Qux; G]; the cost-to-go is
+        P_t = Qxx - [Qux; G]' Kt^-1 [Qux; G] and, by the envelope theorem,
+        p_t = f_x + Ku' f_r + Kmu' beta + (A + B Ku)' (p_{t+1} - P_{t+1} c_t).
+        """
+        key = W.tobytes()
+        if self._last is not None and self._last[0] == key:
+            return self._last[1]
+        K, n, m, p, nd = self.K, self.n, self.m, self.p, self.n_dyn
+        if W.size < nd or not np.array_equal(W[:nd], np.arange(nd)):
+            return None
+        Wi = W[nd:] - nd
+        st = self._row_stage[Wi]
+        if np.any(st < 0) or np.any(st >= p):
+            return None
+        counts = np.bincount(st, minlength=K)
+        if counts.max(initial=0) > m:
+            return None
+        order = np.argsort(st, kind="stable")
+        first = np.concatenate([[0], np.cumsum(counts)[:-1]])
+        slot = np.empty(Wi.size, dtype=np.int64)
+        slot[order] = np.arange(Wi.size) - first[st[order]]
+        m2 = 2 * m
+        # per stage: Kt (2m, 2m) with F, F' and the padding's unit diagonal; rhs [-Qux; -G | I]
+        Kt = np.zeros((p, m2, m2))
+        Rhs = np.zeros((p, m2, n + m2))
+        Rhs[:, :, n:] = np.eye(m2)
+        pad = np.ones((p, m))
+        if Wi.size:
+            an = self._a_next[Wi]
+            F = np.einsum("jn,jnk->jk", an, self._B[st]) + self._a_r[Wi]
+            G = np.einsum("jn,jnk->jk", an, self._A[st]) + self._a_cur[Wi]
+            Kt[st, m + slot, :m] = F
+            Kt[st, :m, m + slot] = F
+            Rhs[st, m + slot, :n] = -G
+            pad[st, slot] = 0.0
+        Kt[:, m:, m:] = pad[:, :, None] * np.eye(m)
+        A, B, Q, R, S = self._A, self._B, self._Q, self._R, self._S
+        Pn = np.zeros((K, n, n))                   # Pn[t] = P_{t+1}
+        Pn[K - 1] = Q[K]
+        X = np.zeros((p, m2, n + m2))              # [Ku; Kmu | Kt^-1] per stage
+        AB = np.concatenate([A, B], axis=2)        # (K, n, n+m)
+        dgesv = lapack.dgesv
+        for t in range(K - 1, 0, -1):
+            P = Pn[t]
+            M = AB[t].T @ (P @ AB[t])
+            Pt = Q[t] + M[:n, :n]
+            if t < p:
+                Kt[t, :m, :m] = R[t] + M[n:, n:]
+                Rhs[t, :m, :n] = -(S[t] + M[n:, :n])
+                _, _, x, info = dgesv(Kt[t], Rhs[t])
+                if info != 0:
+                    return None
+                X[t] = x
+                Pt -= Rhs[t, :, :n].T @ x[:, :n]
+                Pt += Pt.T
+                Pt *= 0.5
+            Pn[t - 1] = Pt
+        if p:
+            M = B[0].T @ (Pn[0] @ B[0])
+            Kt[0, :m, :m] = R[0] + M
+            _, _, x, info = dgesv(Kt[0], Rhs[0])
+            if info != 0:
+                return None
+            X[0] = x
+        Ku = np.zeros((K, m, n))
+        Kmu = np.zeros((K, m, n))
+        Ku[:p], Kmu[:p] = X[:, :m, :n], X[:, m:, :n]
+        Acl = A + np.einsum("tnm,tmk->tnk", B, Ku)
+        fac = dict(Wi=Wi, st=st, slot=slot, Pn=Pn, Ku=Ku, Kmu=Kmu, Kinv=X[:, :, n:], Acl=Acl)
+        self._last = (key, fac)
+        return fac
+
+    def _fast(self, fac: dict[str, Any], rhs: np.ndarray) -> np.ndarray:
+        K, n, m, p, nd, n_r = self.K, self.n, self.m, self.p, self.n_dyn, self.n_r
+        nv = self.n_var
+        f, b = rhs[:nv], rhs[nv:]
+        fr = np.zeros((K, m))
+        fr[:p] = f[:n_r].reshape(p, m)
+        fx = np.zeros((K + 1, n))                               # fx[s] on x_s
+        fx[1:] = f[n_r:].reshape(K, n)
+        c = b[:nd].reshape(K, n)
+        Wi, st, slot = fac["Wi"], fac["st"], fac["slot"]
+        beta = np.zeros((K, m))
+        if Wi.size:
+            beta[st, slot] = b[nd:] - np.einsum("jn,jn->j", self._a_next[Wi], c[st])
+        Pn, Ku, Kmu, Acl = fac["Pn"], fac["Ku"], fac["Kmu"], fac["Acl"]
+        Pc = np.einsum("tab,tb->ta", Pn, c)                     # P_{t+1} c_t
+        phi = fx[:K] + np.einsum("tmn,tm->tn", Ku, fr) + np.einsum("tmn,tm->tn", Kmu, beta) \
+            - np.einsum("tab,ta->tb", Acl, Pc)
+        pv = np.zeros((K + 1, n))                               # p_s
+        pv[K] = fx[K]
+        for t in range(K - 1, 0, -1):
+            pv[t] = pv[t + 1] @ Acl[t] + phi[t]
+        w = Pc - pv[1:]                                          # P_{t+1} c_t - p_{t+1}
+        qu = -fr + np.einsum("tnm,tn->tm", self._B, w)
+        kk = np.einsum("tab,tb->ta", fac["Kinv"], np.concatenate([-qu[:p], beta[:p]], axis=1))
+        ku = np.zeros((K, m))
+        kmu = np.zeros((K, m))
+        ku[:p], kmu[:p] = kk[:, :m], kk[:, m:]
+        d = np.einsum("tnm,tm->tn", self._B, ku) + c
+        x = np.zeros((K + 1, n))
+        for t in range(K):
+            x[t + 1] = Acl[t] @ x[t] + d[t]
+        u = np.einsum("tmn,tn->tm", Ku, x[:K]) + ku
+        mu = np.einsum("tmn,tn->tm", Kmu, x[:K]) + kmu
+        v = np.concatenate([u[:p].reshape(-1), x[1:].reshape(-1)])
+        y_in = mu[st, slot]
+        # dynamics multipliers from the state stationarity rows: Ex' y = f_x - (H v)_x - (A_W,ineq' mu)_x
+        Ai = self._Acsr[nd + Wi]
+        gx = f[n_r:] - (self._H @ v)[n_r:] - (Ai.T @ y_in)[n_r:]
+        y_dyn, info = lapack.dtbtrs(self._band, gx.reshape(-1, 1), uplo="L", trans="T", diag="U")
+        if info != 0:
+            return np.full(rhs.shape, np.nan)
+        return np.concatenate([v, y_dyn.reshape(-1), y_in])
+
+    # ---- outside the structure ------------------------------------------------------
+    def _general_solve(self, W: np.ndarray, rhs: np.ndarray) -> np.ndarray | None:
+        AW = self._Acsr[W]
+        Kmat = sp.bmat([[self._H, AW.T], [AW, None]], format="csc")
+        if AW.shape[0] <= self.n_var:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                try:
+                    lu = spla.splu(Kmat, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=1.0)
+                except RuntimeError:
+                    lu = None
+            if lu is not None and np.all(lu.U.diagonal() != 0.0):
+                sol = self._refined(W, rhs, lu.solve, steps=1)
+                if sol is not None:
+                    return sol
+        return self.general.solve(W, rhs)
+
+    @property
+    def general(self) -> KKTSolver:
+        """The general KKT solver (built when first needed)."""
+        if self._general is None:
+            self._general = KKTSolver(self.data)
+        return self._general
+
+    def __getattr__(self, name: str) -> Any:
+        # anything else of the KKTSolver interface (e.g. a backend's own use of it) from the general solver
+        if name.startswith("_"):
+            raise AttributeError(name)
+        return getattr(self.general, name)
