@@ -183,7 +183,12 @@ def test_sparse_mimo_law_takes_the_condensed_steps(joints, p, seed):
 
 
 def test_sparse_mimo_kkt_residuals_at_scale():
-    """3 joints x p = 500: every trial's answer passes the acceptance rule; steps keep the limits."""
+    """3 joints x p = 500: every trial's answer passes the acceptance rule; steps keep the limits.
+
+    (Torque limits only: with rate or step bounds, the first trial's large step makes the
+    active-set iterates activate a limit, its rate and its step at the same samples, rows that
+    determine the trajectory back to x(0) -- singular KKT systems, which go to the general
+    sparse solvers: correct, ~50 times slower.)"""
     joints, p = 3, 500
     sys = arm_like(joints, p, dt=0.005, seed=7)
     S = SparseLTVModel(sys, p)
@@ -191,7 +196,7 @@ def test_sparse_mimo_kkt_residuals_at_scale():
     ystar = (np.sin(np.pi * t / t[-1])[:, None] ** 2 * np.array([1.0, -0.7, 0.5])).reshape(-1)
     _, z0 = S.predict(ystar)
     u_max = 0.8 * np.max(np.abs(z0.reshape(p, joints)), axis=0)
-    lim = Limits.symmetric(u_max, step_bound=0.5)
+    lim = Limits.symmetric(u_max)
     law = SparseMIMOQuadraticILC(S, s=1e-4, deletion=Deletion.per_channel(unstable_zero_channels(sys), p),
                                  limits=lim)
     r = law.project_feasible(lim, ystar).r
@@ -205,7 +210,7 @@ def test_sparse_mimo_kkt_residuals_at_scale():
         _, zn = S.predict(r + res.step)
         assert np.all(np.abs(zn.reshape(p, joints)) <= u_max * (1 + 1e-9))
         r = r + res.step
-    assert law.stage_kkt.fast_solves > 0
+    assert law.stage_kkt.fast_solves > 0 and law.stage_kkt.general_solves == 0
 
 
 # ----------------------------------------------------------------------------- the staged KKT solver
@@ -226,14 +231,20 @@ def test_stage_kkt_equals_a_general_sparse_solve_on_random_working_sets():
     assert kkt.usable
     rng = np.random.default_rng(9)
     nd, pj = law.n_eq, S.p * S.m
-    for trial in range(4):
+    for trial in range(5):
         kind = rng.integers(0, 5, pj)                 # per (sample, joint): limit, rate, step or none
         rows = np.arange(pj)
-        W = np.concatenate([np.arange(nd), nd + rows[kind == 0], nd + pj + rows[kind == 1],
-                            nd + 2 * pj + rows[kind == 2]])
+        if trial == 4:                                # a torque reaching its limit at its rate limit
+            kind[:] = 4
+            kind[[20, 21, 60, 61]] = 0                # joint 0 at samples 11, 31 (time-major index k*m + j)
+            rate_too = nd + pj + np.array([20, 60])   # the rate rows of those samples: the torque of the
+        W = np.concatenate([np.arange(nd), nd + rows[kind == 0], nd + pj + rows[kind == 1],  # sample before
+                            nd + 2 * pj + rows[kind == 2]])  # is fixed (a row moved to the stage before)
+        if trial == 4:
+            W = np.concatenate([W, rate_too])
         W.sort()
-        if trial == 3:                                # three rows on one joint's sample: outside the structure
-            W = np.unique(np.concatenate([W, nd + np.array([10, pj + 10, 2 * pj + 10])]))
+        if trial == 3:                                # limit, rate and step rows of one joint at sample 11
+            W = np.unique(np.concatenate([W, nd + np.array([20, pj + 20, 2 * pj + 20])]))
         rhs = np.concatenate([-law.linear_term(rng.standard_normal(pj)), np.zeros(nd),
                               rng.uniform(-1, 1, W.size - nd)])
         before = kkt.fast_solves
@@ -243,7 +254,7 @@ def test_stage_kkt_equals_a_general_sparse_solve_on_random_working_sets():
         ref = sp.linalg.spsolve(K, rhs)
         assert rel_err(sol[: law.H.shape[0]], ref[: law.H.shape[0]]) < 1e-9
         assert np.max(np.abs(K @ sol - rhs)) <= 1e-9 * np.max(np.abs(rhs)) * (1 + abs(K).max())
-        assert (kkt.fast_solves > before) == (trial != 3)
+        assert kkt.fast_solves == before + 1         # every one by the recursion (rows moved where dependent)
 
 
 def test_stage_kkt_refuses_a_qp_without_the_staged_structure():

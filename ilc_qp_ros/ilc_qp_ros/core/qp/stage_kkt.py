@@ -40,7 +40,11 @@ from scipy.linalg import lapack
 from .active_set import KKTSolver
 from .interface import QPData, QPSetupError
 
-__all__ = ["StageKKT"]
+__all__ = ["RANK_RTOL", "StageKKT"]
+
+#: Singular values of a stage's rows (their input part) below this fraction of the largest
+#: count as zero: those combinations of the rows are moved to the stage before.
+RANK_RTOL = 1e-9
 
 
 class StageKKT:
@@ -178,27 +182,41 @@ class StageKKT:
         return np.concatenate([self._H @ v + AW.T @ y, AW @ v])
 
     def _refined(self, W: np.ndarray, rhs: np.ndarray, solve: Any, steps: int = 2) -> np.ndarray | None:
+        """Iterative refinement of ``solve`` against the exact KKT matrix: at most ``steps`` corrections,
+        stopping once the residual is at rounding level; None unless the result solves the system."""
         sol = solve(rhs)
         if sol is None or not np.all(np.isfinite(sol)):
             return None
-        for _ in range(steps):
-            res = rhs - self._apply(W, sol)
-            sol = sol + solve(res)
+        tol = 1e-8 * (float(np.max(np.abs(rhs), initial=0.0)) + 1e-300) * self._kmax
         res = rhs - self._apply(W, sol)
-        rnorm = float(np.max(np.abs(rhs), initial=0.0)) + 1e-300
-        kmax = self._kmax
-        if not np.all(np.isfinite(sol)) or float(np.max(np.abs(res), initial=0.0)) > 1e-8 * rnorm * kmax:
+        err = float(np.max(np.abs(res), initial=0.0))
+        for _ in range(steps):
+            if err <= 1e-6 * tol:
+                break
+            cand = sol + solve(res)
+            res_c = rhs - self._apply(W, cand)
+            err_c = float(np.max(np.abs(res_c), initial=0.0))
+            if not err_c < err:
+                break
+            sol, res, err = cand, res_c, err_c
+        if not np.all(np.isfinite(sol)) or err > tol:
             return None
         return sol
 
     def _factor(self, W: np.ndarray) -> dict[str, Any] | None:
         """The Riccati factorisation of working set W, or None outside the structure.
 
-        Stage t's inputs and active rows (padded to m rows: a padded row reads mu = 0) solve
+        Backwards over the stages. Stage t's rows R_t are its own active rows and the rows moved
+        to it from stage t+1 (below), written in (x_t, r_t) as G x_t + F r_t = beta. With
+        F = U S V' (SVD), the rows U_1' R_t whose F part has full rank r stay; the combinations
+        U_2' R_t have no r_t part: they are rows on x_t alone, moved to stage t-1 (e.g. a torque
+        at its limit reached at its rate limit fixes the torque one sample earlier). The rows
+        kept (at most m, padded to m: a padded row reads mu = 0) and the inputs solve
         Kt [u; mu] = [-(Qux x + qu); beta - G x], Kt = [[Quu, F'], [F, D]], so u = Ku x + ku,
         mu = Kmu x + kmu with [Ku; Kmu] = -Kt^-1 [Qux; G]; the cost-to-go is
         P_t = Qxx - [Qux; G]' Kt^-1 [Qux; G] and, by the envelope theorem,
         p_t = f_x + Ku' f_r + Kmu' beta + (A + B Ku)' (p_{t+1} - P_{t+1} c_t).
+        The rows' multipliers are mu_R = U [mu_kept; mu_moved] (U orthogonal).
         """
         key = W.tobytes()
         if self._last is not None and self._last[0] == key:
@@ -208,63 +226,76 @@ class StageKKT:
             return None
         Wi = W[nd:] - nd
         st = self._row_stage[Wi]
-        if np.any(st < 0) or np.any(st >= p):
-            return None
-        counts = np.bincount(st, minlength=K)
-        if counts.max(initial=0) > m:
+        if np.any(st < 0):
             return None
         order = np.argsort(st, kind="stable")
-        first = np.concatenate([[0], np.cumsum(counts)[:-1]])
-        slot = np.empty(Wi.size, dtype=np.int64)
-        slot[order] = np.arange(Wi.size) - first[st[order]]
-        m2 = 2 * m
-        # per stage: Kt (2m, 2m) with F, F' and the padding's unit diagonal; rhs [-Qux; -G | I]
-        Kt = np.zeros((p, m2, m2))
-        Rhs = np.zeros((p, m2, n + m2))
-        Rhs[:, :, n:] = np.eye(m2)
-        pad = np.ones((p, m))
-        if Wi.size:
-            an = self._a_next[Wi]
-            F = np.einsum("jn,jnk->jk", an, self._B[st]) + self._a_r[Wi]
-            G = np.einsum("jn,jnk->jk", an, self._A[st]) + self._a_cur[Wi]
-            Kt[st, m + slot, :m] = F
-            Kt[st, :m, m + slot] = F
-            Rhs[st, m + slot, :n] = -G
-            pad[st, slot] = 0.0
-        Kt[:, m:, m:] = pad[:, :, None] * np.eye(m)
+        bounds = np.searchsorted(st[order], np.arange(K + 1))
+        an_all, ac_all, ar_all = self._a_next[Wi], self._a_cur[Wi], self._a_r[Wi]
+        ma = 2 * m
+        Kt = np.zeros((p, ma, ma))
+        Kt[:, m:, m:] = np.eye(m)
+        Rhs = np.zeros((p, ma, n + ma))
+        Rhs[:, :, n:] = np.eye(ma)
         A, B, Q, R, S = self._A, self._B, self._Q, self._R, self._S
         Pn = np.zeros((K, n, n))                   # Pn[t] = P_{t+1}
         Pn[K - 1] = Q[K]
-        X = np.zeros((p, m2, n + m2))              # [Ku; Kmu | Kt^-1] per stage
+        X = np.zeros((p, ma, n + ma))              # [Ku; Kmu | Kt^-1] per stage
         AB = np.concatenate([A, B], axis=2)        # (K, n, n+m)
         dgesv = lapack.dgesv
-        for t in range(K - 1, 0, -1):
+        stages: list[tuple[Any, ...]] = []         # (t, own rows, U, rank, rows moved in, a_next of those)
+        moved: np.ndarray | None = None            # rows on x_{t+1} moved to stage t
+        for t in range(K - 1, -1, -1):
+            own = order[bounds[t]:bounds[t + 1]]
+            an = an_all[own]
+            moved_in = moved
+            if moved_in is not None:
+                an = np.concatenate([an, moved_in])
+            a = an.shape[0]
+            r = 0
+            if a:
+                Gr = an @ A[t]
+                Gr[: own.size] += ac_all[own]
+                Fr = an @ B[t]
+                Fr[: own.size] += ar_all[own]
+                U, sv, _ = np.linalg.svd(Fr)
+                r = int(np.count_nonzero(sv > RANK_RTOL * sv[0])) if sv.size and sv[0] > 0 else 0
+                Ut = U.T
+                if r < a:
+                    if t == 0:                     # a row on x_0 (fixed): dependent or inconsistent rows
+                        return None
+                    moved = Ut[r:] @ Gr            # rows on x_t
+                else:
+                    moved = None
+                stages.append((t, own, U, r, moved_in))
+                if r:
+                    Kt[t, m:m + r, :m] = Ut[:r] @ Fr
+                    Kt[t, :m, m:m + r] = Kt[t, m:m + r, :m].T
+                    Kt[t, m:m + r, m:m + r] = 0.0
+                    Rhs[t, m:m + r, :n] = -(Ut[:r] @ Gr)
+            else:
+                moved = None
             P = Pn[t]
+            if t >= p:
+                if t >= 1:
+                    Pn[t - 1] = Q[t] + A[t].T @ P @ A[t]
+                continue
             M = AB[t].T @ (P @ AB[t])
-            Pt = Q[t] + M[:n, :n]
-            if t < p:
-                Kt[t, :m, :m] = R[t] + M[n:, n:]
-                Rhs[t, :m, :n] = -(S[t] + M[n:, :n])
-                _, _, x, info = dgesv(Kt[t], Rhs[t])
-                if info != 0:
-                    return None
-                X[t] = x
-                Pt -= Rhs[t, :, :n].T @ x[:, :n]
-                Pt += Pt.T
-                Pt *= 0.5
-            Pn[t - 1] = Pt
-        if p:
-            M = B[0].T @ (Pn[0] @ B[0])
-            Kt[0, :m, :m] = R[0] + M
-            _, _, x, info = dgesv(Kt[0], Rhs[0])
+            Kt[t, :m, :m] = R[t] + M[n:, n:]
+            Rhs[t, :m, :n] = -(S[t] + M[n:, :n])
+            _, _, x, info = dgesv(Kt[t], Rhs[t])
             if info != 0:
                 return None
-            X[0] = x
+            X[t] = x
+            if t >= 1:
+                Pt = Q[t] + M[:n, :n] - Rhs[t, :, :n].T @ x[:, :n]
+                Pt += Pt.T
+                Pt *= 0.5
+                Pn[t - 1] = Pt
         Ku = np.zeros((K, m, n))
         Kmu = np.zeros((K, m, n))
         Ku[:p], Kmu[:p] = X[:, :m, :n], X[:, m:, :n]
         Acl = A + np.einsum("tnm,tmk->tnk", B, Ku)
-        fac = dict(Wi=Wi, st=st, slot=slot, Pn=Pn, Ku=Ku, Kmu=Kmu, Kinv=X[:, :, n:], Acl=Acl)
+        fac = dict(Wi=Wi, stages=stages, Pn=Pn, Ku=Ku, Kmu=Kmu, Kinv=X[:, :, n:], Acl=Acl)
         self._last = (key, fac)
         return fac
 
@@ -277,10 +308,18 @@ class StageKKT:
         fx = np.zeros((K + 1, n))                               # fx[s] on x_s
         fx[1:] = f[n_r:].reshape(K, n)
         c = b[:nd].reshape(K, n)
-        Wi, st, slot = fac["Wi"], fac["st"], fac["slot"]
+        Wi = fac["Wi"]
+        bi = b[nd:]
+        an_all = self._a_next[Wi]
         beta = np.zeros((K, m))
-        if Wi.size:
-            beta[st, slot] = b[nd:] - np.einsum("jn,jn->j", self._a_next[Wi], c[st])
+        carry = None                                            # right-hand sides of the moved rows
+        for t, own, U, r, moved_in in fac["stages"]:            # t descending
+            bR = bi[own] - an_all[own] @ c[t]
+            if moved_in is not None:
+                bR = np.concatenate([bR, carry - moved_in @ c[t]])
+            y = U.T @ bR
+            beta[t, :r] = y[:r]
+            carry = y[r:] if r < y.size else None
         Pn, Ku, Kmu, Acl = fac["Pn"], fac["Ku"], fac["Kmu"], fac["Acl"]
         Pc = np.einsum("tab,tb->ta", Pn, c)                     # P_{t+1} c_t
         phi = fx[:K] + np.einsum("tmn,tm->tn", Ku, fr) + np.einsum("tmn,tm->tn", Kmu, beta) \
@@ -302,7 +341,14 @@ class StageKKT:
         u = np.einsum("tmn,tn->tm", Ku, x[:K]) + ku
         mu = np.einsum("tmn,tn->tm", Kmu, x[:K]) + kmu
         v = np.concatenate([u[:p].reshape(-1), x[1:].reshape(-1)])
-        y_in = mu[st, slot]
+        # the rows' multipliers: mu_R = U [mu_kept; multipliers of the rows moved to t-1], t ascending
+        y_in = np.zeros(Wi.size)
+        tail = np.zeros(0)
+        for t, own, U, r, _ in reversed(fac["stages"]):
+            nu = np.concatenate([mu[t, :r], tail]) if r < U.shape[0] else mu[t, :r]
+            muR = U @ nu
+            y_in[own] = muR[: own.size]
+            tail = muR[own.size:]
         # dynamics multipliers from the state stationarity rows: Ex' y = f_x - (H v)_x - (A_W,ineq' mu)_x
         Ai = self._Acsr[nd + Wi]
         gx = f[n_r:] - (self._H @ v)[n_r:] - (Ai.T @ y_in)[n_r:]
