@@ -56,6 +56,7 @@ class ArmModel:
     Attributes:
         params: the model's :class:`~sim_plant.arm.ArmParams`. n, p, T: joints, samples, s.
         linearisations, simulations: how many of each were run (for the diagnostics).
+        system: the LTV system of the last linearisation (``core.models.ltv.LTVSystem``), or None.
     """
 
     def __init__(self, params: ArmParams) -> None:
@@ -65,6 +66,7 @@ class ArmModel:
         self._free = params.replace(u_max=big, u_min=tuple(-b for b in big), noise_std=0.0)
         self.linearisations = 0
         self.simulations = 0
+        self.system: LTVSystem | None = None
 
     @property
     def joint_names(self) -> tuple[str, ...]:
@@ -75,8 +77,8 @@ class ArmModel:
         r2 = np.asarray(r, dtype=float).reshape(self.p, self.n)
         lin = linearise(self.params, r2)
         self.linearisations += 1
-        system = LTVSystem.from_arrays(lin.A, lin.B, lin.Cy, lin.Cz, lin.Dz, lin.dt,
-                                       z_names=tuple(f"u[{j}]" for j in self.joint_names))
+        system = self.system = LTVSystem.from_arrays(lin.A, lin.B, lin.Cy, lin.Cz, lin.Dz, lin.dt,
+                                                     z_names=tuple(f"u[{j}]" for j in self.joint_names))
         model = lift_ltv(system, self.p, r_nominal=r2, y_nominal=lin.y_nom, z_nominal=lin.z_nom)
         return model, lin.z_nom[1:].reshape(-1)
 

@@ -29,13 +29,13 @@ import numpy as np
 from .core.laws import (ContractionMappingILC, LawInputError, LearningLaw, Limits, PartialIsometryILC, QuadraticCostILC,
                         SparseQuadraticCostILC)
 from .core.learner import IterativeLearner
-from .core.lifting import LiftedModel, lift
+from .core.lifting import LiftedModel, lift, unstable_zero_channels
 from .core.models import REFERENCE_PARAMS, ClosedLoop, ModelError, reference_loop
 from .core.sparse import SparseLiftedModel
 from .core.deletion import Deletion
 from .core.trajectory import (DesiredTrajectory, TrajectoryConfigError, TrajectorySolveError, from_arm_file,
                               from_config, min_jerk)
-from .settings import (CONDENSED_MAX_P, IlcSettings, SettingsError, entries, load_model_params, per_joint,
+from .settings import (CONDENSED_MAX_P, IlcSettings, SettingsError, load_model_params, per_joint,
                        read_model_file)
 from .supervisor import Supervisor
 
@@ -294,25 +294,19 @@ def build_arm_design(settings: IlcSettings, doc: dict[str, Any], where: Path | N
         notes.append(f"the desired trajectory starts at q(0) = {traj.q[0].tolist()}, the model at q0 = {list(arm.q0)}")
     y_desired = traj.y_desired()
 
-    mask = np.ones((p, n), dtype=bool)
-    for j, d in enumerate(dels):
-        if d == "every_other":
-            mask[:, j] = (np.arange(p) % 2) == 1  # y(2), y(4), ..., y(p) of joint j (Sec. II.D)
-    deletion = Deletion.from_pattern(mask.reshape(-1), p, n)
+    deletion = Deletion.per_channel([d == "every_other" for d in dels], p)  # y(2), y(4), ... per joint (Sec. II.D)
     limits = None
     if settings.constrained:
         limits = Limits(lower=lo, upper=hi,
                         rate_lower=np.where(rate > 0, -rate, -np.inf) if np.any(rate > 0) else None,
                         rate_upper=np.where(rate > 0, rate, np.inf) if np.any(rate > 0) else None,
                         step_bound=settings.step_bound if settings.step_bound > 0 else None)
-    R = np.tile(s_j, p)
-    Q = None if np.all(q_j == 1.0) else np.tile(q_j, p)
     work = working_limits(limits) if limits is not None else None
     built = [0]
 
     def make_law(lifted: LiftedModel) -> QuadraticCostILC:
         built[0] += 1
-        return QuadraticCostILC(lifted, R=R, Q=Q, deletion=deletion, limits=work, dt=T, z_initial=u0,
+        return QuadraticCostILC(lifted, s=s_j, q=q_j, deletion=deletion, limits=work, dt=T, z_initial=u0,
                                 solver=settings.solver, warn_sampled_zero=built[0] == 1)
 
     with warnings.catch_warnings(record=True) as caught:
@@ -324,14 +318,21 @@ def build_arm_design(settings: IlcSettings, doc: dict[str, Any], where: Path | N
             raise SettingsError("trajectory.kind", f"the arm's first command: {exc}") from None
     notes += [str(w.message) for w in caught]
     lifted = learner.model
+    if model.system is not None:  # Sec. II.D per joint: a joint whose own loop has a zero outside the unit circle
+        unstable = unstable_zero_channels(model.system)
+        bare = [arm.joint_names[j] for j in range(n) if unstable[j] and dels[j] == "none"]
+        if bare:
+            notes.append(f"the loops of {', '.join(bare)} have a sampled zero outside the unit circle and no error "
+                         "deletion: zero error at every sample needs a growing, alternating command (Sec. II.D); "
+                         "set deletion every_other for them")
     if lifted.y_offset != 1:
         raise SettingsError("model_file", f"the arm's loop has relative degree {lifted.y_offset}; the trial record "
                                           "carries y(1..p)")
     h = hashlib.sha256()
-    for part in (np.asarray(y_desired), np.asarray(R), np.asarray(mask), lo, hi):
+    for part in (np.asarray(y_desired), s_j, q_j, deletion.row_mask, lo, hi):
         h.update(np.ascontiguousarray(part).tobytes())
     h.update(json.dumps([arm.to_dict(), settings.law, settings.constrained, settings.model_update,
-                         list(entries(settings.q_weight)), settings.step_bound, list(rate)]).encode())
+                         settings.step_bound, list(rate)]).encode())
     params = {"T": T, "p": p, "q0": float(np.max(np.abs(arm.q0))), "u_min": float(lo.min()), "u_max": float(hi.max())}
     return Design(settings, params, None, lifted, traj, limits, learner, h.hexdigest()[:16], notes, "condensed",
                   joints=n, joint_names=tuple(arm.joint_names), u_lower=lo, u_upper=hi, arm=model)
