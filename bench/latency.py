@@ -39,18 +39,23 @@ def _env(domain: int) -> dict[str, str]:
 
 
 def measure(p: int = 100, trials: int = 20, solver: str = "auto", timeout_s: float = 120.0,
-            formulation: str = "auto", trajectory: str = "") -> dict:
+            formulation: str = "auto", trajectory: str = "", joints: int = 1) -> dict:
     """Run the loop for ``trials`` trials of p samples; returns a results.json record.
 
     For p != 100 the ILC gets a model file with that p (the reference loop otherwise);
     ``formulation`` auto means condensed for p <= 2000 and sparse above (settings.py);
     ``trajectory`` '' means the ILC's default (optimal_rotation), min_jerk above p = 2000
-    (optimal_rotation's design is dense in p).
+    (optimal_rotation's design is dense in p). ``joints`` 2: the two-link arm of issue 16
+    (sim_plant's two_link.yaml and the ILC's two-link.yaml, p = 100 only): each update
+    re-linearises the arm along the new reference (ilc_qp_ros/arm.py).
     """
     from ilc_qp_ros.settings import CONDENSED_MAX_P
 
     form = formulation if formulation != "auto" else ("condensed" if p <= CONDENSED_MAX_P else "sparse")
     kind = trajectory or ("optimal_rotation" if p <= CONDENSED_MAX_P else "min_jerk")
+    if joints != 1 and (joints != 2 or p != 100):
+        raise ValueError("the several-joint loop is the two-link scenario: joints = 2, p = 100")
+    kind = "file" if joints == 2 else kind
     domain = random.randint(120, 220)
     env = _env(domain)
     os.environ.update({k: env[k] for k in ("ROS_AUTOMATIC_DISCOVERY_RANGE", "ROS_DOMAIN_ID")})
@@ -62,14 +67,20 @@ def measure(p: int = 100, trials: int = 20, solver: str = "auto", timeout_s: flo
     from ilc_qp_ros_msgs_py import (REFERENCE_TOPIC, TRIAL_RECORD_TOPIC, ContractError, decode_reference,
                                     decode_trial_record, reference_qos, trial_record_qos)
 
-    rec: dict = {"backend": f"ros-loop({solver})", "formulation": form, "p": p, "trajectory": kind,
+    rec: dict = {"backend": f"ros-loop({solver})", "formulation": form, "p": p, "joints": joints, "trajectory": kind,
                  "what": "trial record j arrives -> reference j+1 arrives (observer node, same host)",
                  "median_ms": None, "p90_ms": None, "peak_mb": None, "kkt_residual": None, "max_violation": None}
     t_rec: dict[int, float] = {}
     t_ref: dict[int, float] = {}
     logs = Path(tempfile.mkdtemp(prefix="ilc_latency_"))
     ilc_args = ["-p", f"formulation:={form}", "-p", f"trajectory.kind:={kind}"]
-    if p != 100:
+    plant_args: list[str] = []
+    if joints == 2:  # the scenario's files, with absolute paths for the model and the desired move
+        plant_args = ["--params-file", str(ROOT / "sim_plant" / "config" / "two_link.yaml")]
+        ilc_args = ["--params-file", str(ROOT / "ilc_qp_ros" / "config" / "two-link.yaml"), *ilc_args,
+                    "-p", f"model_file:={ROOT / 'sim_plant' / 'config' / 'two_link.yaml'}",
+                    "-p", f"trajectory.file:={ROOT / 'ilc_qp_ros' / 'config' / 'two_link_move.csv'}"]
+    elif p != 100:
         (logs / "model.yaml").write_text(f"p: {p}\n")
         ilc_args += ["-p", f"model_file:={logs / 'model.yaml'}"]
     procs = []
@@ -98,7 +109,7 @@ def measure(p: int = 100, trials: int = 20, solver: str = "auto", timeout_s: flo
         ex.add_node(node)
         cmds = {
             "sim_plant_node": [sys.executable, str(ROOT / "sim_plant" / "scripts" / "sim_plant_node"),
-                               "--ros-args", "-p", "real_time_factor:=0.0", "-p", f"p:={p}"],
+                               "--ros-args", *plant_args, "-p", "real_time_factor:=0.0", "-p", f"p:={p}"],
             "ilc_node": [sys.executable, str(ROOT / "ilc_qp_ros" / "scripts" / "ilc_node"), "--ros-args",
                          "-p", f"max_trials:={trials + 1}", "-p", f"solver:={solver}", *ilc_args],
         }
@@ -146,4 +157,5 @@ def measure(p: int = 100, trials: int = 20, solver: str = "auto", timeout_s: flo
 
 if __name__ == "__main__":
     print(measure(int(sys.argv[1]) if len(sys.argv) > 1 else 100,
-                  trials=int(sys.argv[2]) if len(sys.argv) > 2 else 20))
+                  trials=int(sys.argv[2]) if len(sys.argv) > 2 else 20,
+                  joints=int(sys.argv[3]) if len(sys.argv) > 3 else 1))

@@ -395,7 +395,8 @@ def spawn(backend: str, formulation: str, p: int, data: Path, write: bool) -> di
 
 
 def loop_latency() -> list[dict]:
-    """Issue 6 point 4: the loop's latency over ROS (bench/latency.py), p = 100 and p = 10,000."""
+    """Issue 6 point 4: the loop's latency over ROS (bench/latency.py), p = 100 and p = 10,000; issue 16:
+    2 joints x p = 100 (the two-link arm)."""
     out = []
     try:
         import latency
@@ -419,6 +420,16 @@ def loop_latency() -> list[dict]:
                "kkt_residual": None, "max_violation": None}
     out.append(rec)
     print(table([rec]).splitlines()[-1], flush=True)
+    try:  # 2 joints x p = 100: the two-link scenario, the arm re-linearised every update
+        rec = latency.measure(100, trials=10, timeout_s=300.0, joints=2)
+    except Exception as exc:  # noqa: BLE001
+        rec = {"backend": "ros-loop(auto)", "formulation": "condensed", "p": 100, "joints": 2, "status": "crashed",
+               "skipped_reason": repr(exc)[:300], "median_ms": None, "p90_ms": None, "peak_mb": None,
+               "kkt_residual": None, "max_violation": None}
+    out.append(rec)
+    print(table([rec]).splitlines()[-1], flush=True)
+    for r in out:
+        r.setdefault("joints", 1)
     return out
 
 

@@ -562,7 +562,8 @@ def draw_torque(ax, contents: BagContents, joint: int = 0) -> None:
                Line2D([], [], color=colours[-1], lw=1.3, label=f"applied u, trial {shown[-1].index}")]
     if any(t.demanded is not None for t in shown):
         handles.append(Line2D([], [], color="0.4", lw=0.9, ls="--", label="demanded (unsaturated)"))
-    limits = contents.joint_limits[joint] if contents.joint_limits else contents.torque_limits
+    several = len(contents.joint_names) > 1 and contents.joint_limits
+    limits = contents.joint_limits[joint] if several else contents.torque_limits
     if limits is not None:
         lo, hi = limits
         for v in (lo, hi):
