@@ -39,7 +39,7 @@ def _env(domain: int) -> dict[str, str]:
 
 
 def measure(p: int = 100, trials: int = 20, solver: str = "auto", timeout_s: float = 120.0,
-            formulation: str = "auto", trajectory: str = "", joints: int = 1) -> dict:
+            formulation: str = "auto", trajectory: str = "", joints: int = 1, model_update: str = "") -> dict:
     """Run the loop for ``trials`` trials of p samples; returns a results.json record.
 
     For p != 100 the ILC gets a model file with that p (the reference loop otherwise);
@@ -47,7 +47,8 @@ def measure(p: int = 100, trials: int = 20, solver: str = "auto", timeout_s: flo
     ``trajectory`` '' means the ILC's default (optimal_rotation), min_jerk above p = 2000
     (optimal_rotation's design is dense in p). ``joints`` 2: the two-link arm of issue 16
     (sim_plant's two_link.yaml and the ILC's two-link.yaml, p = 100 only): each update
-    re-linearises the arm along the new reference (ilc_qp_ros/arm.py).
+    re-linearises the arm along the new reference (ilc_qp_ros/arm.py), or, with ``model_update``
+    once, keeps the model linearised along the desired trajectory.
     """
     from ilc_qp_ros.settings import CONDENSED_MAX_P
 
@@ -75,11 +76,15 @@ def measure(p: int = 100, trials: int = 20, solver: str = "auto", timeout_s: flo
     logs = Path(tempfile.mkdtemp(prefix="ilc_latency_"))
     ilc_args = ["-p", f"formulation:={form}", "-p", f"trajectory.kind:={kind}"]
     plant_args: list[str] = []
+    ilc_file: list[str] = []  # a params file goes first: what -p sets after it wins
     if joints == 2:  # the scenario's files, with absolute paths for the model and the desired move
         plant_args = ["--params-file", str(ROOT / "sim_plant" / "config" / "two_link.yaml")]
-        ilc_args = ["--params-file", str(ROOT / "ilc_qp_ros" / "config" / "two-link.yaml"), *ilc_args,
-                    "-p", f"model_file:={ROOT / 'sim_plant' / 'config' / 'two_link.yaml'}",
+        ilc_file = ["--params-file", str(ROOT / "ilc_qp_ros" / "config" / "two-link.yaml")]
+        ilc_args += ["-p", f"model_file:={ROOT / 'sim_plant' / 'config' / 'two_link.yaml'}",
                     "-p", f"trajectory.file:={ROOT / 'ilc_qp_ros' / 'config' / 'two_link_move.csv'}"]
+        if model_update:
+            ilc_args += ["-p", f"model_update:={model_update}"]
+            rec["model_update"] = model_update
     elif p != 100:
         (logs / "model.yaml").write_text(f"p: {p}\n")
         ilc_args += ["-p", f"model_file:={logs / 'model.yaml'}"]
@@ -110,7 +115,7 @@ def measure(p: int = 100, trials: int = 20, solver: str = "auto", timeout_s: flo
         cmds = {
             "sim_plant_node": [sys.executable, str(ROOT / "sim_plant" / "scripts" / "sim_plant_node"),
                                "--ros-args", *plant_args, "-p", "real_time_factor:=0.0", "-p", f"p:={p}"],
-            "ilc_node": [sys.executable, str(ROOT / "ilc_qp_ros" / "scripts" / "ilc_node"), "--ros-args",
+            "ilc_node": [sys.executable, str(ROOT / "ilc_qp_ros" / "scripts" / "ilc_node"), "--ros-args", *ilc_file,
                          "-p", f"max_trials:={trials + 1}", "-p", f"solver:={solver}", *ilc_args],
         }
         try:

@@ -420,14 +420,15 @@ def loop_latency() -> list[dict]:
                "kkt_residual": None, "max_violation": None}
     out.append(rec)
     print(table([rec]).splitlines()[-1], flush=True)
-    try:  # 2 joints x p = 100: the two-link scenario, the arm re-linearised every update
-        rec = latency.measure(100, trials=10, timeout_s=300.0, joints=2)
-    except Exception as exc:  # noqa: BLE001
-        rec = {"backend": "ros-loop(auto)", "formulation": "condensed", "p": 100, "joints": 2, "status": "crashed",
-               "skipped_reason": repr(exc)[:300], "median_ms": None, "p90_ms": None, "peak_mb": None,
-               "kkt_residual": None, "max_violation": None}
-    out.append(rec)
-    print(table([rec]).splitlines()[-1], flush=True)
+    for update in ("every_trial", "once"):  # 2 joints x p = 100: the two-link scenario (its model updated each way)
+        try:
+            rec = latency.measure(100, trials=10, timeout_s=300.0, joints=2, model_update=update)
+        except Exception as exc:  # noqa: BLE001
+            rec = {"backend": "ros-loop(auto)", "formulation": "condensed", "p": 100, "joints": 2,
+                   "model_update": update, "status": "crashed", "skipped_reason": repr(exc)[:300], "median_ms": None,
+                   "p90_ms": None, "peak_mb": None, "kkt_residual": None, "max_violation": None}
+        out.append(rec)
+        print(table([rec]).splitlines()[-1], flush=True)
     for r in out:
         r.setdefault("joints", 1)
     return out
@@ -446,7 +447,10 @@ def table(rows: list[dict]) -> str:
             lines.append(f"{r['p']:>7} {r['formulation']:<10} {r['backend']:<20} {'skipped':>10}  {r['skipped_reason'][:90]}")
             continue
         name = r["backend"] + (f"({r['chosen']})" if r.get("chosen") and r["backend"] in ("auto", "cvxpy-default") else "")
-        lines.append(f"{r['p']:>7} {r['formulation']:<10} {name:<20} {fmt(r.get('median_ms'), '10.3f')} "
+        if r.get("model_update"):
+            name += f" {r['model_update']}"
+        p_col = f"{r['joints']}x{r['p']}" if r.get("joints", 1) > 1 else str(r["p"])
+        lines.append(f"{p_col:>7} {r['formulation']:<10} {name:<20} {fmt(r.get('median_ms'), '10.3f')} "
                      f"{fmt(r.get('p90_ms'), '10.3f')} {fmt(r.get('setup_ms'), '10.1f')} {fmt(r.get('peak_mb'), '8.0f')} "
                      f"{fmt(r.get('kkt_residual'), '8.1e')} {fmt(r.get('max_violation'), '8.1e')} "
                      f"{fmt(r.get('step_err'), '8.1e')}  {r.get('status', '')[:60]}")
