@@ -271,7 +271,8 @@ class Supervisor:
             kind, cause, share = self._cause(update, error)
             w = self.stall_trials
             message = (f"stalled: the RMS error has not improved by more than the noise allowance "
-                       f"({self.allowance(self._prefix_min(len(h) - w)):.2e} rad) in {w} trials (best {self.best_rms:.4e} rad at trial "
+                       f"({self.allowance(self._prefix_min(len(h) - w)):.2e} rad) in {w} trials "
+                       f"(best {self.best_rms:.4e} rad at trial "
                        f"{self.best_trial}, now {rms:.4e} rad); learning goes on")
             if cause:
                 message += f"; likely cause: {cause}"
@@ -328,7 +329,8 @@ class Supervisor:
         share = self.limit_share(z, error)
         if not share >= LIMIT_SHARE:
             return "", "", share
-        lo, hi = (np.atleast_1d(np.asarray(v, dtype=float)) for v in self.limits)  # NaN share without limits
+        assert self.limits is not None  # limit_share is NaN without limits
+        lo, hi = (np.atleast_1d(np.asarray(v, dtype=float)) for v in self.limits)
         zz = np.asarray(z, dtype=float)
         n_at = int(np.count_nonzero(self._at_limit(zz)))
         shown = f"{lo[0]:g}, {hi[0]:g}" if lo.size == 1 else ", ".join(f"[{a:g}, {b:g}]" for a, b in zip(lo, hi))

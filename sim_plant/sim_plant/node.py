@@ -74,6 +74,7 @@ from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.duration import Duration
 from rclpy.node import Node
 from rclpy.parameter import Parameter
+from rclpy.timer import Timer
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
@@ -158,9 +159,9 @@ class SimPlantNode(Node):
         self._staged: PlantParams | None = None
         self._active: _Active | None = None
         self._seq = 0
-        self._last_start_wall: float | None = None
+        self._last_start_wall = 0.0  # monotonic time of the last trial's start (read once one ran)
         self._stamp_floor_ns = 0
-        self._timer = None
+        self._timer: Timer | None = None
         # Joint-state pacing: a token bucket holding at most one trial's samples (the contract's
         # reader depth), refilled at joint_states_rate.
         self._tokens = float(p + 1)
@@ -343,12 +344,13 @@ class SimPlantNode(Node):
         if self._staged is not None:
             self._plant.params = self._staged
             self._staged = None
-        P = self._plant.params
+        # the clock read at the same instant as wall0, before the simulation: sample k is due at
+        # wall0 + k T / r and stamped stamp0 + k T / r, so no stamp runs ahead of its publication
         wall0 = time.monotonic()
+        stamp0 = max(self.get_clock().now().nanoseconds, self._stamp_floor_ns)
         self._last_start_wall = wall0
         result = self._plant.run_trial(r)
         self._last_valid = (idx, r)
-        stamp0 = max(self.get_clock().now().nanoseconds, self._stamp_floor_ns)
         active = _Active(result, idx, self._seq, stamp0, wall0)
         self._seq += 1
         log = self.get_logger().debug if repeat else self.get_logger().info
