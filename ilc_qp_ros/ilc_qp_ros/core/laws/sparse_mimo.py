@@ -20,6 +20,8 @@ from __future__ import annotations
 
 from typing import Any
 
+import numpy as np
+
 from ..qp import PDASSolver, QPSolver
 from ..qp.stage_kkt import StageKKT
 from ..sparse_ltv import SparseLTVModel
@@ -50,6 +52,11 @@ class SparseMIMOQuadraticILC(SparseQuadraticCostILC):
         if not isinstance(model, SparseLTVModel):
             raise LawInputError(f"{self.law_name}: expected a SparseLTVModel, got {type(model).__name__}")
         super().__init__(model, solver=stage_solver(model) if solver is None else solver, **kwargs)
+
+    def _projection_law(self, limits: Any, dt: float | None, z_initial: np.ndarray | None) -> SparseQuadraticCostILC:
+        """The projection's QP (Fig. 3) with the staged KKT solver too."""
+        return SparseMIMOQuadraticILC(self.model, s=1.0, Q=0.0, deletion="none", limits=limits, dt=dt,
+                                      z_initial=z_initial, violation_rtol=self.violation_rtol)
 
     @property
     def stage_kkt(self) -> StageKKT | None:

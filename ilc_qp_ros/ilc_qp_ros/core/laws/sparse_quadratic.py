@@ -186,10 +186,7 @@ class SparseQuadraticCostILC:
         """
         mdl = self.model
         r_d = check_vector(np.asarray(r_desired, dtype=float).reshape(-1), mdl.p * mdl.m, "r_desired")
-        solver = self._solver_spec if isinstance(self._solver_spec, str) else DEFAULT_SOLVER
-        proj = SparseQuadraticCostILC(mdl, s=1.0, Q=0.0, deletion="none", limits=limits.without_step_bound(),
-                                      dt=dt if dt is not None else self.dt, z_initial=z_initial, solver=solver,
-                                      violation_rtol=self.violation_rtol)
+        proj = self._projection_law(limits.without_step_bound(), dt if dt is not None else self.dt, z_initial)
         _, z_d = mdl.predict(r_d)
         cons = proj.constraints
         assert cons is not None
@@ -205,6 +202,12 @@ class SparseQuadraticCostILC:
         r = r_d + st.step
         return FeasibleReference(True, UpdateStatus.OK, r, mdl.predict(r)[1], True, desired_viol, st.max_violation,
                                  f"adjusted: desired reference broke a limit by {desired_viol:.3g} (relative)", st.qp)
+
+    def _projection_law(self, limits: Limits, dt: float | None, z_initial: np.ndarray | None) -> "SparseQuadraticCostILC":
+        """The law whose step is the projection's correction: R = I, Q = 0, no deletion, this backend's kind."""
+        solver = self._solver_spec if isinstance(self._solver_spec, str) else DEFAULT_SOLVER
+        return SparseQuadraticCostILC(self.model, s=1.0, Q=0.0, deletion="none", limits=limits, dt=dt,
+                                      z_initial=z_initial, solver=solver, violation_rtol=self.violation_rtol)
 
     # ---- accuracy --------------------------------------------------------------------
     def kkt(self, error: np.ndarray, z_measured: np.ndarray | None, x: np.ndarray, y: np.ndarray) -> KKTResidual:
