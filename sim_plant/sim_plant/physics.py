@@ -182,8 +182,8 @@ def _one_blas_thread() -> AbstractContextManager[Any]:
     """A context in which BLAS/LAPACK run on one thread, for the matrix exponentials below.
 
     They are 3x3 and 4x4 (one per clamp instant and intersample point, so up to thousands
-    per trial): OpenBLAS's threads only add overhead to them, which reaches milliseconds per
-    call when the cores are busy; on one thread scipy's expm takes ~20-30 us.
+    per trial): OpenBLAS's threads only add overhead to them, most when the cores are busy
+    (README, "Dependencies").
     """
     return _blas().limit(limits=1, user_api="blas")
 
@@ -264,6 +264,7 @@ class _Interval:
         free_end = w + (u0 - w) * math.exp(-T / tau)
         #: how far the unclamped lag would end beyond the limit, N m (0 when it does not)
         self.excess = max(free_end - hi, lo - free_end, 0.0)
+        self.limit: float | None
         if free_end > hi:
             self.limit = hi
         elif free_end < lo:
@@ -280,8 +281,8 @@ class _Interval:
             self.u_end = self.limit
 
     def u(self, s: float) -> float:
-        if s >= self.t_clamp:
-            return self.limit  # type: ignore[return-value]
+        if s >= self.t_clamp and self.limit is not None:  # t_clamp is inf without a limit
+            return self.limit
         v = self.w + (self.u0 - self.w) * math.exp(-s / self.tau)
         return min(max(v, self.lo), self.hi)
 
