@@ -3,14 +3,13 @@
 from __future__ import annotations
 
 import numpy as np
+import oracle_qp
 import pytest
 
 from ilc_qp_ros.core import lifting as Lf
 from ilc_qp_ros.core import models as M
 from ilc_qp_ros.core.laws import Limits, QuadraticCostILC
 from ilc_qp_ros.core.models import LTVSystem, ModelError, lift_ltv
-
-import oracle_qp
 
 T0 = 0.01
 

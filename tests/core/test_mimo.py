@@ -9,6 +9,7 @@ a general sparse LU (the staged KKT solves).
 from __future__ import annotations
 
 import numpy as np
+import oracle_qp
 import pytest
 import scipy.linalg as sla
 import scipy.sparse as sp
@@ -19,8 +20,6 @@ from ilc_qp_ros.core.lifting import LiftingError, unstable_zero_channels
 from ilc_qp_ros.core.models import LTVSystem, lift_ltv
 from ilc_qp_ros.core.qp import QPData, StageKKT
 from ilc_qp_ros.core.sparse_ltv import SparseLTVModel
-
-import oracle_qp
 
 pytest.importorskip("daqp")
 
@@ -176,7 +175,7 @@ def test_sparse_mimo_law_takes_the_condensed_steps(joints, p, seed):
     # each step to 1e-7 of the first (the steps shrink 1e5-fold as learning converges; rounding
     # of the badly conditioned QP, cond(H) ~ 1e8, is what is left of the later ones)
     size = float(np.max(np.abs(want[0])))
-    for a, b in zip(got, want):
+    for a, b in zip(got, want, strict=True):
         assert float(np.max(np.abs(a - b))) <= 1e-7 * size
     assert rel_err(r0 + sum(got), r0 + sum(want)) < 1e-9
     assert sparse.stage_kkt is not None and sparse.stage_kkt.fast_solves > 0

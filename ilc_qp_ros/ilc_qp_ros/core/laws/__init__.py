@@ -36,7 +36,8 @@ from .sparse_quadratic import SparseQuadraticCostILC
 __all__ = [
     "DEFAULT_SHRINK_MAX", "DEFAULT_VIOLATION_RTOL", "FORMS", "INITIAL_COMMANDS",
     "CondensedLaw", "ConstraintSet", "ContractionMappingILC", "FeasibleReference", "LawInputError", "LearningLaw",
-    "Limits", "PartialIsometryILC", "QuadraticCostILC", "SafetyCheck", "SequentialLaw", "SparseMIMOQuadraticILC", "SparseQuadraticCostILC",
+    "Limits", "PartialIsometryILC", "QuadraticCostILC", "SafetyCheck", "SequentialLaw", "SparseMIMOQuadraticILC",
+    "SparseQuadraticCostILC",
     "TrialModel", "UpdateResult", "UpdateStatus", "check_vector", "clipped_torque_reference", "project_feasible",
     "resolve_deletion",
 ]

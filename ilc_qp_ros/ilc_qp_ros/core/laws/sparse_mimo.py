@@ -55,6 +55,7 @@ class SparseMIMOQuadraticILC(SparseQuadraticCostILC):
 
     def _projection_law(self, limits: Any, dt: float | None, z_initial: np.ndarray | None) -> SparseQuadraticCostILC:
         """The projection's QP (Fig. 3) with the staged KKT solver too."""
+        assert isinstance(self.model, SparseLTVModel)
         return SparseMIMOQuadraticILC(self.model, s=1.0, Q=0.0, deletion="none", limits=limits, dt=dt,
                                       z_initial=z_initial, violation_rtol=self.violation_rtol)
 

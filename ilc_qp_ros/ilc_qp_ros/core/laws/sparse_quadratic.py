@@ -203,7 +203,8 @@ class SparseQuadraticCostILC:
         return FeasibleReference(True, UpdateStatus.OK, r, mdl.predict(r)[1], True, desired_viol, st.max_violation,
                                  f"adjusted: desired reference broke a limit by {desired_viol:.3g} (relative)", st.qp)
 
-    def _projection_law(self, limits: Limits, dt: float | None, z_initial: np.ndarray | None) -> "SparseQuadraticCostILC":
+    def _projection_law(self, limits: Limits, dt: float | None,
+                        z_initial: np.ndarray | None) -> "SparseQuadraticCostILC":
         """The law whose step is the projection's correction: R = I, Q = 0, no deletion, this backend's kind."""
         solver = self._solver_spec if isinstance(self._solver_spec, str) else DEFAULT_SOLVER
         return SparseQuadraticCostILC(self.model, s=1.0, Q=0.0, deletion="none", limits=limits, dt=dt,

@@ -71,7 +71,7 @@ class LTVSystem:
     A: np.ndarray
     B: np.ndarray
     C: np.ndarray
-    D: np.ndarray | None
+    D: np.ndarray  # None accepted: zeros, in __post_init__
     ny: int
     dt: float
     z_names: tuple[str, ...] = ()
@@ -290,7 +290,7 @@ def lift_ltv(system: LTVSystem, p: int, x0: Any = None, *, relative_degree: int 
     XTn = np.zeros((p * m, n))
     for s in range(S + 1):
         w = min(s, p) * m                              # columns of the r(j), j < s, that reach sample s
-        out = XT[:w] @ C[s].T if w else None           # (w, q): row j*m + l is the effect of r_l(j)
+        out = XT[:w] @ C[s].T                          # (w, q): row j*m + l is the effect of r_l(j)
         k = s - d
         if 0 <= k < p:
             if w:
