@@ -222,7 +222,7 @@ class Monitor:
             rms, peak, sat = (json.loads(d.extra.get(k, "[]")) for k in
                               ("rms_error_per_joint", "max_abs_torque_per_joint", "saturated_samples_per_joint"))
             print("      " + "; ".join(f"{name}: rms kept {e:.3e}, max|u| {u:.4f} N m, {c} clamped"
-                                       for name, e, u, c in zip(joints, rms, peak, sat)), flush=True)
+                                       for name, e, u, c in zip(joints, rms, peak, sat, strict=False)), flush=True)
         if d.extra.get("learning") == "stopped":
             self.stopped_message = d.message
 

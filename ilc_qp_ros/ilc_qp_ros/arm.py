@@ -159,7 +159,7 @@ class ArmLearner(IterativeLearner):
     # ---- helpers ---------------------------------------------------------------------
     def _use(self, lifted: LiftedModel) -> None:
         self.law = self.make_law(lifted)
-        self.model = lifted
+        self.model = self.law.model  # the lifted model, as the law holds it
 
     def _violation(self, z: np.ndarray) -> float:
         """Largest limit violation of torques z (p*n,) relative to each limit's magnitude (< 0: inside)."""

@@ -26,6 +26,7 @@ from typing import Any
 
 import numpy as np
 
+from .core.deletion import Deletion
 from .core.laws import (
     ContractionMappingILC,
     LawInputError,
@@ -39,11 +40,15 @@ from .core.learner import IterativeLearner
 from .core.lifting import LiftedModel, lift, unstable_zero_channels
 from .core.models import REFERENCE_PARAMS, ClosedLoop, ModelError, reference_loop
 from .core.sparse import SparseLiftedModel
-from .core.deletion import Deletion
-from .core.trajectory import (DesiredTrajectory, TrajectoryConfigError, TrajectorySolveError, from_arm_file,
-                              from_config, min_jerk)
-from .settings import (CONDENSED_MAX_P, IlcSettings, SettingsError, load_model_params, per_joint,
-                       read_model_file)
+from .core.trajectory import (
+    DesiredTrajectory,
+    TrajectoryConfigError,
+    TrajectorySolveError,
+    from_arm_file,
+    from_config,
+    min_jerk,
+)
+from .settings import CONDENSED_MAX_P, IlcSettings, SettingsError, load_model_params, per_joint, read_model_file
 from .supervisor import Supervisor
 
 #: trajectory.kind optimal_rotation builds dense (p, 3, p) matrices: refused above this p.
@@ -82,12 +87,12 @@ class Design:
     formulation: str = "condensed"
     joints: int = 1
     joint_names: tuple[str, ...] = ("joint1",)
-    u_lower: np.ndarray | None = None
-    u_upper: np.ndarray | None = None
+    u_lower: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    u_upper: np.ndarray = field(default_factory=lambda: np.zeros(0))
     arm: Any = None
 
     def __post_init__(self) -> None:
-        if self.u_lower is None:
+        if not self.u_lower.size:  # the one-link model: its limits
             self.u_lower = np.array([float(self.model_params["u_min"])])
             self.u_upper = np.array([float(self.model_params["u_max"])])
 
@@ -109,14 +114,16 @@ def build_design(settings: IlcSettings, search: tuple[Path, ...] = ()) -> Design
     links = doc.get("links", 0)
     if not isinstance(links, bool) and isinstance(links, int) and links >= 1:
         return build_arm_design(settings, doc, where, search)
-    for name in ("u_max", "u_min", "rate_limit", "s", "q_weight", "deletion"):
-        per_joint(getattr(settings, name), 1, name)  # the one-link model has one joint
+    # the one-link model has one joint: each per-joint setting holds one value
+    set_u_max, set_u_min, rate_limit, s_gain, q_weight, deletion_kind = (
+        per_joint(getattr(settings, name), 1, name)[0]
+        for name in ("u_max", "u_min", "rate_limit", "s", "q_weight", "deletion"))
     params = dict(MODEL_DEFAULTS)
     params.update(load_model_params(settings.model_file, search))
-    if not math.isnan(settings.u_max):
-        params["u_max"] = settings.u_max
-    if not math.isnan(settings.u_min):
-        params["u_min"] = settings.u_min
+    if not math.isnan(set_u_max):
+        params["u_max"] = set_u_max
+    if not math.isnan(set_u_min):
+        params["u_min"] = set_u_min
     u_min, u_max = float(params["u_min"]), float(params["u_max"])
     if not u_min < u_max:
         raise SettingsError("u_min", f"lower limit {u_min} is not below the upper limit {u_max}")
@@ -182,23 +189,23 @@ def build_design(settings: IlcSettings, search: tuple[Path, ...] = ()) -> Design
                             f"the desired trajectory has {y_desired.size} samples, the model p = {p}")
 
     limits: Limits | None = Limits(lower=u_min, upper=u_max,
-                    rate_lower=-settings.rate_limit if settings.rate_limit > 0 else None,
-                    rate_upper=settings.rate_limit if settings.rate_limit > 0 else None,
+                    rate_lower=-rate_limit if rate_limit > 0 else None,
+                    rate_upper=rate_limit if rate_limit > 0 else None,
                     step_bound=settings.step_bound if settings.step_bound > 0 else None)
     if not settings.constrained:
         limits = None
-    deletion = "every_other" if per_joint(settings.deletion, 1, "deletion")[0] == "every_other" else "none"
+    deletion = "every_other" if deletion_kind == "every_other" else "none"
     solver = settings.solver  # a name from the QP registry (settings validates it); auto chooses by problem
     common: dict[str, Any] = dict(deletion=deletion, limits=limits, dt=float(params["T"]))
     law: LearningLaw
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         if isinstance(model, SparseLiftedModel):
-            law = SparseQuadraticCostILC(model, s=settings.s, Q=settings.q_weight, deletion=deletion,
+            law = SparseQuadraticCostILC(model, s=s_gain, Q=q_weight, deletion=deletion,
                                          limits=limits, dt=float(params["T"]), solver=solver)
         elif settings.law == "quadratic_cost":
-            Q = None if settings.q_weight == 1.0 else settings.q_weight * np.eye(_kept(p, deletion))
-            law = QuadraticCostILC(model, s=settings.s, Q=Q, solver=solver, **common)
+            Q = None if q_weight == 1.0 else q_weight * np.eye(_kept(p, deletion))
+            law = QuadraticCostILC(model, s=s_gain, Q=Q, solver=solver, **common)
         else:
             cls = ContractionMappingILC if settings.law == "contraction" else PartialIsometryILC
             phi = settings.gain
@@ -287,6 +294,7 @@ def build_arm_design(settings: IlcSettings, doc: dict[str, Any], where: Path | N
             traj = from_arm_file(path, T, arm.joint_names, p)
         elif kind == "min_jerk":
             one = min_jerk(settings.trajectory__amplitude, T, p, q0=0.0)
+            assert one.qd is not None  # min_jerk knows its velocity
             traj = DesiredTrajectory(T=T, q=np.asarray(arm.q0) + np.outer(one.q, direction),
                                      qd=np.outer(one.qd, direction), kind="min_jerk", info=dict(one.info))
         else:
@@ -329,6 +337,7 @@ def build_arm_design(settings: IlcSettings, doc: dict[str, Any], where: Path | N
             raise SettingsError("trajectory.kind", f"the arm's first command: {exc}") from None
     notes += [str(w.message) for w in caught]
     lifted = learner.model
+    assert isinstance(lifted, LiftedModel)  # the arm's model is condensed
     if model.system is not None:  # Sec. II.D per joint: a joint whose own loop has a zero outside the unit circle
         unstable = unstable_zero_channels(model.system)
         bare = [arm.joint_names[j] for j in range(n) if unstable[j] and dels[j] == "none"]

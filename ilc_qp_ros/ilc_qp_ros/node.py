@@ -212,7 +212,7 @@ class IlcNode(Node):
         else:
             what = (f"{d.joints} joints ({', '.join(d.joint_names)}), model linearised "
                     f"{s.model_update.replace('_', ' ')}, deletion {s.deletion}, s = {s.s}, limits "
-                    + ", ".join(f"[{lo:g}, {hi:g}]" for lo, hi in zip(d.u_lower, d.u_upper)) + " N m")
+                    + ", ".join(f"[{lo:g}, {hi:g}]" for lo, hi in zip(d.u_lower, d.u_upper, strict=True)) + " N m")
         self.get_logger().info(
             f"ILC ready: law {s.law}{'' if s.constrained else ' (UNCONSTRAINED)'}, p = {self.p}, "
             f"T = {d.model_params['T']} s, {what}, solver {s.solver}, trajectory {s.trajectory__kind} "

@@ -369,7 +369,7 @@ def _joint_limits(contents: BagContents, joints: int, given: tuple[float, float]
         except (KeyError, ValueError):
             continue
         if len(lo) == len(hi) == joints:
-            return [(float(a), float(b)) for a, b in zip(lo, hi)]
+            return [(float(a), float(b)) for a, b in zip(lo, hi, strict=True)]
     out: list[tuple[float, float] | None] = []
     for j in range(joints):
         one = [Trial(t.index, t.position[:, j:j + 1], t.applied[:, j:j + 1], None,
@@ -566,8 +566,8 @@ def draw_torque(ax, contents: BagContents, joint: int = 0) -> None:
                Line2D([], [], color=colours[-1], lw=1.3, label=f"applied u, trial {shown[-1].index}")]
     if any(t.demanded is not None for t in shown):
         handles.append(Line2D([], [], color="0.4", lw=0.9, ls="--", label="demanded (unsaturated)"))
-    several = len(contents.joint_names) > 1 and contents.joint_limits
-    limits = contents.joint_limits[joint] if several else contents.torque_limits
+    per_joint = contents.joint_limits if len(contents.joint_names) > 1 else None
+    limits = per_joint[joint] if per_joint else contents.torque_limits
     if limits is not None:
         lo, hi = limits
         for v in (lo, hi):
@@ -600,10 +600,10 @@ def draw_error(ax, contents: BagContents, summary: Sequence[dict[str, Any]] | No
     joints = list(contents.joint_names)
     if len(joints) > 1:  # each joint's kept-sample error
         for j, name in enumerate(joints):
-            pts = [(t, r["rms_error_per_joint"][j]) for t, r in zip(trials, rows)
+            pts = [(t, r["rms_error_per_joint"][j]) for t, r in zip(trials, rows, strict=True)
                    if r.get("rms_error_per_joint") and r["rms_error_per_joint"][j] > 0]
             if pts:
-                x, y = zip(*pts)
+                x, y = zip(*pts, strict=True)
                 ax.semilogy(x, y, label=f"{name}, kept samples", lw=1.0, ms=3, marker="^v<>"[j % 4], ls=":")
     values = [r[k] for r in rows for k in ("rms_error", "rms_error_all") if r[k] is not None and r[k] > 0]
     if values and max(values) / min(values) > 30:  # several decades: label the decades only

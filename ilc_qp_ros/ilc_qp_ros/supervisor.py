@@ -333,7 +333,8 @@ class Supervisor:
         lo, hi = (np.atleast_1d(np.asarray(v, dtype=float)) for v in self.limits)
         zz = np.asarray(z, dtype=float)
         n_at = int(np.count_nonzero(self._at_limit(zz)))
-        shown = f"{lo[0]:g}, {hi[0]:g}" if lo.size == 1 else ", ".join(f"[{a:g}, {b:g}]" for a, b in zip(lo, hi))
+        shown = f"{lo[0]:g}, {hi[0]:g}" if lo.size == 1 else \
+            ", ".join(f"[{a:g}, {b:g}]" for a, b in zip(lo, hi, strict=True))
         return ("torque_limit",
                 f"the model's predicted torque rides its limits ({shown} N m) at {n_at} of {zz.size} samples, "
                 f"where {100 * share:.0f} % of the squared error lies: the desired trajectory is out of the model's "

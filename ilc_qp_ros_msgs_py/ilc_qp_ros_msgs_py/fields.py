@@ -100,7 +100,10 @@ def check_value(spec: FieldSpec, value: Any, error: Callable[[str, str], Excepti
         if not value:
             raise error(spec.name, f"must be a {spec.type.__name__} or a non-empty list of them (one per joint)")
         for j, v in enumerate(value):
-            check_value(spec, v, lambda name, why, j=j: error(name, f"entry {j}: {why}"))
+            def entry(name: str, why: str, j: int = j) -> Exception:
+                return error(name, f"entry {j}: {why}")
+
+            check_value(spec, v, entry)
         return
     if spec.type is bool:
         if not isinstance(value, bool):

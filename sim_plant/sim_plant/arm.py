@@ -56,7 +56,7 @@ from numpy.typing import ArrayLike
 
 from ilc_qp_ros_msgs_py.fields import FieldSpec, check_value, coerce, param, specs_of
 
-from .params import CONTROLLERS, ParameterError, PlantParams, _unwrap, param_specs
+from .params import ParameterError, PlantParams, _unwrap, param_specs
 from .physics import SATURATION_RTOL, InvalidReferenceError, Plant, _Controller, _Interval
 
 __all__ = [
@@ -215,9 +215,14 @@ class ArmParams:
             if len(values) != n:
                 raise ParameterError(name, f"has {len(values)} entr{'y' if len(values) == 1 else 'ies'}, "
                                            f"expected {n}: one per joint (links = {n})")
-            one = dataclasses.replace(spec, type=spec.item, item=None, default=values[0])
+            item = spec.item
+            assert item is not None  # an array parameter has its element type
+            one = dataclasses.replace(spec, type=item, item=None, default=values[0])
             for j, v in enumerate(values):
-                check_value(one, v, lambda _, why, j=j: ParameterError(name, f"entry {j} ({self._label(j)}): {why}"))
+                def entry(_: str, why: str, j: int = j, name: str = name) -> ParameterError:
+                    return ParameterError(name, f"entry {j} ({self._label(j)}): {why}")
+
+                check_value(one, v, entry)
         names = [s.strip() for s in self.joint_names]
         if any(not s for s in names):
             raise ParameterError("joint_names", "must not hold an empty name")
@@ -324,7 +329,7 @@ class Dynamics:
 def _rk4(accel: Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray], torque: Callable[[float], np.ndarray],
          q: np.ndarray, v: np.ndarray, points: list[float]) -> tuple[np.ndarray, np.ndarray]:
     """RK4 steps of q' = v, v' = accel(q, v, torque(s)) from points[0] to points[-1]."""
-    for s0, s1 in zip(points[:-1], points[1:]):
+    for s0, s1 in zip(points[:-1], points[1:], strict=True):
         h = s1 - s0
         sm = s0 + 0.5 * h
         um = torque(sm)
@@ -451,7 +456,10 @@ def simulate_arm(params: ArmParams, reference: ArrayLike, *, noise: ArrayLike | 
         ivs = [_Interval(float(w[j]), float(u[j]), T, float(tau[j]), float(lo[j]), float(hi[j])) for j in range(n)]
         clamps = sorted({iv.t_clamp for iv in ivs if 0.0 < iv.t_clamp < T})
         points = sorted(set(grid) | set(clamps)) if clamps else grid
-        q, v = _rk4(dyn.accel, lambda s: np.array([iv.u(s) for iv in ivs]), q, v, points)
+        def torque(s: float, ivs: list[_Interval] = ivs) -> np.ndarray:
+            return np.array([iv.u(s) for iv in ivs])
+
+        q, v = _rk4(dyn.accel, torque, q, v, points)
         for j, iv in enumerate(ivs):
             sat[k + 1, j] = iv.limit is not None and iv.t_clamp < T and iv.excess > SATURATION_RTOL * sat_scale[j]
         u = np.array([iv.u_end for iv in ivs])
@@ -639,7 +647,10 @@ def linearise(params: ArmParams, r: np.ndarray) -> "ArmLinearisation":
                 mem[:, prev[j]] = c._prev
             if total[j] is not None:
                 mem[:, total[j]] = c._sum
-        qT, vT = _rk4(dyn.accel, lambda s: w + (u - w) * np.exp(-s / tau), q, v, grid)
+        def lag(s: float, w: np.ndarray = w, u: np.ndarray = u) -> np.ndarray:  # the unclamped actuator
+            return w + (u - w) * np.exp(-s / tau)
+
+        qT, vT = _rk4(dyn.accel, lag, q, v, grid)
         uT = w + (u - w) * a_T
         Xn = np.concatenate([qT, vT, uT, mem[:, 3 * n:]], axis=1)
         A[k] = Xn[:nx].imag.T / h

@@ -205,7 +205,7 @@ class SimPlantNode(Node):
         P = self._plant.params
         if isinstance(P, ArmParams):
             plant = (f"{P.links}-link arm, joints {', '.join(P.joint_names)}, limits "
-                     + ", ".join(f"[{lo}, {hi}]" for lo, hi in zip(P.u_min, P.u_max))
+                     + ", ".join(f"[{lo}, {hi}]" for lo, hi in zip(P.u_min, P.u_max, strict=True))
                      + f" N m, controllers {', '.join(P.controller)}, rk4 with {P.substeps} substeps")
         else:
             plant = f"limits [{P.u_min}, {P.u_max}] N m, controller {P.controller}, integrator {P.method}"

@@ -240,7 +240,7 @@ class _Controller:
         """The controller of the one-link plant's parameters."""
         return cls(params.controller, params.Kp, params.Kv, params.Kd, params.Ki, params.T)
 
-    def output(self, r: float, y: float) -> float:
+    def output(self, r: Any, y: Any) -> Any:
         if self.kind == "open_loop":
             return r
         if self.kind == "p_rate":

@@ -18,8 +18,18 @@ import yaml
 from scipy.integrate import solve_ivp
 
 from sim_plant import ParameterError, PlantParams, simulate_trial
-from sim_plant.arm import (ArmParams, ArmPlant, Dynamics, arm_param_specs, check_arm_reference, ideal_reference,
-                           linearise, load_params, params_from_dict, simulate_arm)
+from sim_plant.arm import (
+    ArmParams,
+    ArmPlant,
+    Dynamics,
+    arm_param_specs,
+    check_arm_reference,
+    ideal_reference,
+    linearise,
+    load_params,
+    params_from_dict,
+    simulate_arm,
+)
 from sim_plant.physics import InvalidReferenceError
 
 REPO = Path(__file__).resolve().parents[2]

@@ -15,9 +15,17 @@ from rclpy.parameter import Parameter
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
-from ilc_qp_ros_msgs_py import (JOINT_STATES_TOPIC, REFERENCE_TOPIC, TRIAL_RECORD_TOPIC, decode_joint_state,
-                                decode_trial_record, encode_reference, joint_states_qos, reference_qos,
-                                trial_record_qos)
+from ilc_qp_ros_msgs_py import (
+    JOINT_STATES_TOPIC,
+    REFERENCE_TOPIC,
+    TRIAL_RECORD_TOPIC,
+    decode_joint_state,
+    decode_trial_record,
+    encode_reference,
+    joint_states_qos,
+    reference_qos,
+    trial_record_qos,
+)
 from ilc_qp_ros_msgs_py.fields import flatten, unwrap_params_file
 from sim_plant import ParameterError
 from sim_plant.arm import ArmParams, simulate_arm

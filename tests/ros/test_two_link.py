@@ -26,7 +26,8 @@ LIMITS = {"shoulder": 140.0, "elbow": 40.0}
 def two_link(tmp_path_factory):
     out = tmp_path_factory.mktemp("two_link")
     proc = subprocess.run([sys.executable, str(REPO / "tools" / "demo.py"), "--scenario", "two-link",
-                           "--out", str(out)], capture_output=True, text=True, timeout=600, env=ros_helpers.ros_env(), cwd=REPO)
+                           "--out", str(out)], capture_output=True, text=True, timeout=600, env=ros_helpers.ros_env(),
+                          cwd=REPO)
     logs = out / "two-link" / "logs"
     if proc.returncode != 0:
         tail = [ln for f in sorted(logs.glob("*.log")) for ln in f.read_text(errors="replace").splitlines()
@@ -45,7 +46,7 @@ def test_two_link_demo_learns_every_joint_within_its_limits(two_link):
     assert rms[-1] <= 1e-3 * rms[0], rms
     for r in rows:
         assert r["joints"] == list(LIMITS)
-        for name, peak in zip(r["joints"], r["max_abs_torque_per_joint"]):
+        for name, peak in zip(r["joints"], r["max_abs_torque_per_joint"], strict=True):
             assert peak <= LIMITS[name], (r["trial"], name, peak)
         assert r["max_abs_torque"] == max(r["max_abs_torque_per_joint"])
         assert r["saturated_samples"] == sum(r["saturated_samples_per_joint"])
@@ -53,7 +54,7 @@ def test_two_link_demo_learns_every_joint_within_its_limits(two_link):
             assert r["saturated_samples_per_joint"] == [0, 0], r
     # the desired move rides the limits: the learnt torque reaches within 0.01 % of both
     last = rows[-1]
-    for name, peak in zip(last["joints"], last["max_abs_torque_per_joint"]):
+    for name, peak in zip(last["joints"], last["max_abs_torque_per_joint"], strict=True):
         assert peak >= LIMITS[name] * (1 - 1e-4), (name, peak)
     # each joint learns: its own kept-sample error falls too
     for j in range(2):

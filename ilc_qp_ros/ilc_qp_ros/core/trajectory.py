@@ -435,9 +435,9 @@ def optimal_move(
     *,
     p: int,
     T: float,
-    u_max: Sequence[float],
-    u_min: Sequence[float] | None = None,
-    direction: Sequence[float],
+    u_max: Sequence[float] | np.ndarray,
+    u_min: Sequence[float] | np.ndarray | None = None,
+    direction: Sequence[float] | np.ndarray,
     q_index: Sequence[int],
     qd_index: Sequence[int],
     u_index: Sequence[int],
@@ -603,13 +603,15 @@ def from_arm_file(path: str | Path, T: float, joint_names: Sequence[str], p: int
     T = _positive("T", T)
     if not path.is_file():
         raise TrajectoryConfigError(f"path: no such file {path}")
-    cols = {s: [_read_samples(path, f"{s}[{j}]") if f"{s}[{j}]" in _header(path) else None for j in joint_names]
-            for s in ARM_FILE_SIGNALS}
-    if any(c is None for c in cols["q"]):
-        missing = [j for j, c in zip(joint_names, cols["q"]) if c is None]
-        raise TrajectoryConfigError(f"column: {path} has no column q[{missing[0]}] (header {_header(path)})")
-    arrays = {s: None if any(c is None for c in cs) else np.stack(cs, axis=1) for s, cs in cols.items()}
+    header = _header(path)
+    missing = [j for j in joint_names if f"q[{j}]" not in header]
+    if missing:
+        raise TrajectoryConfigError(f"column: {path} has no column q[{missing[0]}] (header {header})")
+    arrays: dict[str, np.ndarray | None] = {
+        s: np.stack([_read_samples(path, f"{s}[{j}]") for j in joint_names], axis=1)
+        if all(f"{s}[{j}]" in header for j in joint_names) else None for s in ARM_FILE_SIGNALS}
     q = arrays["q"]
+    assert q is not None
     if p is not None and _samples("p", p, minimum=1) + 1 != q.shape[0]:
         raise TrajectoryConfigError(f"p: {path} holds {q.shape[0]} samples q(0..p), expected p+1 = {p + 1}")
     for s, a in arrays.items():
