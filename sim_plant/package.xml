@@ -3,7 +3,7 @@
 <package format="3">
   <name>sim_plant</name>
   <version>0.1.0</version>
-  <description>Simulated one-link robot under digital feedback control with a saturating actuator, publishing joint state every trial.</description>
+  <description>Simulated robot (one link, or an n-link planar arm) under digital feedback control with saturating actuators, publishing joint state every trial.</description>
   <maintainer email="maintainers@ilc-qp-ros.invalid">ilc_qp_ros maintainers</maintainer>
   <license>Apache-2.0</license>
 

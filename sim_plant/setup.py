@@ -27,8 +27,8 @@ setup(
     zip_safe=False,
     maintainer="ilc_qp_ros maintainers",
     maintainer_email="maintainers@ilc-qp-ros.invalid",
-    description="Simulated one-link robot under digital feedback control with a saturating actuator, "
-                "publishing joint state every trial.",
+    description="Simulated robot (one link, or an n-link planar arm) under digital feedback control with "
+                "saturating actuators, publishing joint state every trial.",
     license="Apache-2.0",
     python_requires=">=3.11",
     entry_points={
