@@ -1,5 +1,6 @@
 # ilc_qp_ros: one command for the main job, one for the tests. Each sets itself up.
-#   make demo [SCENARIO=feasible|feasible-unconstrained|infeasible|contraction|isometry|streaming] [DEMO_OUT=dir]
+#   make demo [SCENARIO=feasible|feasible-unconstrained|infeasible|contraction|isometry|streaming|identified]
+#             [DEMO_OUT=dir]
 #             [PLANT_PARAMS=plant.yaml] [ILC_PARAMS=ilc.yaml]   (params files; default: the scenario's)
 #   make test    (ruff check . and mypy (mypy.ini: the three packages) first, then pytest)
 #   make paper   (Figs. 2-4 of the paper through the ROS nodes)

@@ -16,6 +16,9 @@ simulated time on ``/clock`` in lockstep), ``trial_runner`` between it and the I
 limit checks, records from ``joint_states``), every node but the recorder on the simulated
 time (``use_sim_time`` in their parameter files). It also prints what the plant's streaming
 status and the runner's per-trial statuses said (clamped periods, records not published).
+``SCENARIO=identified`` runs a plant off the ILC's model in five parameters
+(``sim_plant/config/identified.yaml``) with ``model_source: identified``: the ILC identifies
+the loop from its own trials (probing trials first, marked in the report).
 
 ``SCENARIO=two-link`` runs the two-link arm of issue 16 (sim_plant's ``two_link.yaml``, the ILC's
 ``two-link.yaml``): both joints learnt at once on the coupled loop linearised along each trial's
@@ -23,11 +26,12 @@ reference, 12 trials by default; the table gets each joint's kept-sample error, 
 clamped samples.
 
 Parameter files: the scenario's (``ilc_qp_ros/config/<scenario>.yaml`` and sim_plant's
-``default.yaml``, ``two_link.yaml`` for two-link) unless ``--ilc-params`` / ``--plant-params`` name
-others (either, both or neither); the outputs are named after the scenario all the same. Both files are checked
-before any process starts, as the nodes would check them (the ILC's through its whole
-design, model file included), and the ILC's model must have the plant's samples per trial:
-a bad file ends the driver with one line naming the file and the parameter, exit status 2.
+``<scenario>.yaml`` (``two_link.yaml`` for two-link), or its ``default.yaml`` when it has none)
+unless ``--ilc-params`` / ``--plant-params`` name others (either, both or neither); the outputs are named after the
+scenario all the same. Both files are checked before any process starts, as the nodes would
+check them (the ILC's through its whole design, model file included), and the ILC's model
+must have the plant's samples per trial: a bad file ends the driver with one line naming the
+file and the parameter, exit status 2.
 
 Nothing is left to timing: the ILC holds its first reference until this driver's monitor
 and the recorder are matched on ``/diagnostics`` (``wait_for_observers``), and the plant its
@@ -50,9 +54,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from procs import Children, guarded, ros_defaults  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
-SCENARIOS = ("feasible", "feasible-unconstrained", "infeasible", "contraction", "isometry", "streaming", "two-link")
-#: The plant file of each scenario (sim_plant's config folder); default.yaml where not named.
-PLANT_FILES = {"streaming": "streaming.yaml", "two-link": "two_link.yaml"}
+SCENARIOS = ("feasible", "feasible-unconstrained", "infeasible", "contraction", "isometry", "streaming",
+             "identified", "two-link")
+#: A scenario's plant file (sim_plant's config folder) where it is not ``<scenario>.yaml``.
+PLANT_FILES = {"two-link": "two_link.yaml"}
 #: Trials run by default: 15, or the scenario's own number.
 TRIALS = {"two-link": 12}
 
@@ -69,10 +74,13 @@ def executable(pkg: str, exe: str) -> list[str]:
     return [sys.executable, str(path)]
 
 
-def config(pkg: str, name: str) -> str:
+def config(pkg: str, name: str, default: str | None = None) -> str:
+    """The installed parameter file ``name`` of ``pkg`` (or its ``default`` file when there is none)."""
     from ament_index_python.packages import get_package_share_directory
 
     path = Path(get_package_share_directory(pkg)) / "config" / name
+    if not path.is_file() and default is not None:
+        path = path.with_name(default)
     if not path.is_file():
         raise SystemExit(f"no parameter file {path}")
     return str(path)
@@ -164,7 +172,8 @@ def params_files(scenario: str, plant_params: str | None, ilc_params: str | None
     given and the ILC's model is still the reference scenario's."""
     ilc_yaml = str(Path(ilc_params).resolve()) if ilc_params else config("ilc_qp_ros", f"{scenario}.yaml")
     plant_yaml = (str(Path(plant_params).resolve()) if plant_params
-                  else config("sim_plant", PLANT_FILES.get(scenario, "default.yaml")))
+                  else config("sim_plant", PLANT_FILES.get(scenario, f"{scenario}.yaml"),
+                              default="default.yaml"))  # a scenario's own plant
     samples, model_file = check_params_files(ilc_yaml, plant_yaml)
     if plant_params and not model_file:
         print(f"note: the ILC's model_file is '' (the reference scenario's model), the plant runs {plant_yaml}; "
@@ -418,7 +427,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--trials", type=int, default=None, help="trials to run (default 15; two-link 12)")
     ap.add_argument("--timeout", type=float, default=180.0, help="seconds before giving up (default 180)")
     ap.add_argument("--out", type=Path, default=REPO / "bags", help="output root (default bags/)")
-    ap.add_argument("--plant-params", default=None, help="plant params file (default sim_plant's default.yaml)")
+    ap.add_argument("--plant-params", default=None, help="plant params file (default the scenario's, "
+                                                          "sim_plant/config/<scenario>.yaml, else default.yaml)")
     ap.add_argument("--ilc-params", default=None, help="ILC params file (default the scenario's, "
                                                        "ilc_qp_ros/config/<scenario>.yaml)")
     ap.add_argument("--ilc-arg", action="append", default=[], help="extra -p NAME:=VALUE for ilc_node")

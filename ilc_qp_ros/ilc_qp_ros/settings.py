@@ -32,7 +32,9 @@ from .core.qp import DEFAULT_SOLVER, solver_names
 from .supervisor import DEFAULT_RTOL, DEFAULT_STALL_TRIALS
 
 LAWS = ("quadratic_cost", "contraction", "isometry")
-DELETIONS = ("every_other", "none")
+DELETIONS = ("every_other", "none", "auto")
+MODEL_SOURCES = ("nominal", "identified")
+PRIORS = ("nominal", "none")
 #: An arm's model (``ilc_qp_ros.arm``): linearised once along the desired trajectory, or along
 #: each trial's reference.
 MODEL_UPDATES = ("every_trial", "once")
@@ -86,10 +88,7 @@ class IlcSettings:
         "per joint (R diagonal, joint j's reference steps weighted s_j)", 0.0, 1e6)
     q_weight: float | tuple[float, ...] = _f(1.0, "weight on the kept errors, Q = q_weight I (Eq. 10); a list: one "
                                                   "per joint", 1e-12, 1e12)
-    deletion: str | tuple[str, ...] = _s(
-        "every_other", "error deletion (Sec. II.D): every_other keeps y(2), y(4), ..., y(p); none keeps all; a "
-        "list: one per joint (every_other where a joint's loop has a sampled zero outside the unit circle)",
-        DELETIONS)
+    deletion: str | tuple[str, ...] = _s("every_other", "error deletion (Sec. II.D): every_other keeps y(2), y(4), ..., y(p); none keeps all; auto = every_other when the model (nominal, or identified with model_source identified) has a sampled zero outside the unit circle, else none; a list: one per joint (every_other where a joint's loop has a sampled zero outside the unit circle)", DELETIONS)
     form: str = _s(FORMS[0], "contraction/isometry with limits: one_qp (the unconstrained step projected onto the limits in one QP), sequential (Sec. VI: p one-variable QPs in time order, each keeping every later sample no worse than now: safe, slow while the torque rides a limit) or sequential_checked (the one-variable QPs keeping only the current sample's limit, a step kept only when the model predicts every limit held and no growth of the kept error, else the sequential step)", FORMS)
     gain: float = _f(0.0, "learning gain phi of contraction/isometry (Eqs. 43-44); 0 = automatic: 1/sigma_max(P_D)^2 for contraction, 1/sigma_max(P_D) for isometry (half of each law's contraction bound)", 0.0, 1e6)
     u_max: float | tuple[float, ...] = _f(math.nan, "upper actuator limit, N m; NaN = u_max of the model file; "
@@ -119,6 +118,21 @@ class IlcSettings:
     torque_base: str = _s("model", "what the limits are imposed on: model = the model's prediction of the next trial, Pz r + z_free, stays within the limits whatever the plant does; measured = the last trial's measured demanded torque plus the model's increment (Eq. 29 with measured u_j: compensates a repeating disturbance, but under model mismatch or saturation the model-predicted torque of a published reference can leave the limits)", TORQUE_BASES)
     plausible_position: float = _f(0.0, "trial records with any |position| above this are refused as implausible, rad; 0 = 10 max(1 rad, max|y*|)", 0.0, 1e9, runtime=True)
     plausible_torque: float = _f(0.0, "trial records with any |applied torque| above this, or |demanded torque| above 100 times this, are refused as implausible, N m; 0 = 10 times the larger limit magnitude", 0.0, 1e12, runtime=True)
+    # ---- learning without an exact model (core.identified_learner; issue: identify the loop from its own trials)
+    model_source: str = _s("nominal", "where the lifted model comes from: nominal = model_file's physical parameters (the model is trusted as it is); identified = estimated from this loop's own trials (probing trials first, refined after every learning trial), the limits bound with a back-off derived from the model's measured prediction error", MODEL_SOURCES)
+    identification__prior: str = _s("nominal", "identified: nominal = model_file's loop is the prior mean and designs the first probe; none = no model beyond T, p and the limits", PRIORS)
+    identification__probe_trials: int = _i(3, "identified: probing trials fitted before learning (2 at least; 3 separate the maps, the column-0 part and the free responses)", 2, 20)
+    identification__max_probe_trials: int = _i(6, "identified: probing trials at most, repeats of bad probes included", 2, 50)
+    identification__probe_torque: float = _f(0.3, "identified: the probes' predicted peak torque change, as a fraction of the torque margin (reset torque to the nearer limit); probes 1..n take 1/n, 2/n, ..., 1 of it", 1e-3, 0.95)
+    identification__probe_start: float = _f(0.02, "identified, prior none: the first probe's scale relative to the desired trajectory (a stated assumption about the plant's gain; later probes scale from the measured response)", 1e-6, 1.0)
+    identification__probe_excitation: float = _f(0.05, "identified: the random part of the probe shapes, relative to max|first command|", 1e-4, 10.0)
+    identification__seed: int = _i(0, "identified: seed of the probe shapes", 0)
+    identification__map_drift: float = _f(1e-2, "identified, forgetting rule: between trials the Markov parameters random-walk by sqrt(map_drift) of their prior spread for a predicted torque change as large as the margin (scaled by the actual change)", 0.0, 1e3)
+    identification__free_drift: float = _f(0.5, "identified, forgetting rule: between trials the free responses random-walk by free_drift times the change the model predicted for the trial", 0.0, 1e3)
+    identification__markov_length: int = _i(0, "identified: Markov parameters estimated per channel pair (the impulse response is taken as zero after them); 0 = p", 0, 100000)
+    identification__backoff_gain: float = _f(2.0, "identified: kappa; the limits bind the model's torque plus kappa times the error it made on the last trial (its misfit, and its relative error on the predicted change at every sample)", 0.0, 100.0)
+    identification__backoff_max: float = _f(0.5, "identified: the largest back-off, as a fraction of half the limit range", 0.0, 0.99)
+    identification__change_factor: float = _f(10.0, "identified: a trusted model's prediction error beyond this many times its budget means the plant may have changed (the trial is held back; confirmed by a repeat, identification starts again)", 1.01, 1e6)
     trajectory__kind: str = _s("optimal_rotation", "desired trajectory: optimal_rotation (Sec. VII), optimal_move "
                                "(an arm's joints as far as the limits allow along trajectory.direction, from rest "
                                "to rest: core.trajectory.optimal_move), min_jerk, or file", TRAJECTORY_KINDS)
@@ -199,6 +213,25 @@ class IlcSettings:
                                                "got solver 'daqp' (dense)")
         if self.law == "quadratic_cost" and 0.0 in entries(self.s) and "none" in entries(self.deletion):
             raise SettingsError("s", "must be > 0 without deletion: P is singular to machine precision (Sec. II.D)")
+        if self.model_source == "identified":
+            if self.formulation == "sparse":
+                raise SettingsError("formulation", "model_source identified needs the condensed formulation (the "
+                                                   "identified maps are dense lifted matrices)")
+            if self.state_file:
+                raise SettingsError("state_file", "is not supported with model_source identified (the identified "
+                                                  "model is not saved): save one with ilc_identify and use it as "
+                                                  "model_file")
+            if self.torque_base != "model":
+                raise SettingsError("torque_base", "must be model with model_source identified: the identified model "
+                                                   "is anchored at every measured trial already")
+            if self.initial_command != INITIAL_COMMANDS[0]:
+                raise SettingsError("initial_command", f"must be {INITIAL_COMMANDS[0]} with model_source identified: "
+                                                       "its first command is the desired reference projected onto "
+                                                       "the identified model's backed-off limits")
+            if self.identification__max_probe_trials < self.identification__probe_trials:
+                raise SettingsError("identification.max_probe_trials",
+                                    f"must be at least identification.probe_trials "
+                                    f"({self.identification__probe_trials})")
 
 
 def entries(value: Any) -> tuple:
@@ -219,7 +252,8 @@ def per_joint(value: Any, n: int, name: str) -> tuple:
 
 
 #: Keys of a plant-format YAML that the ILC's model uses.
-MODEL_KEYS = ("I", "b", "tau", "Kp", "Kv", "Kd", "Ki", "T", "p", "u_max", "u_min", "controller", "q0", "qd0", "u0")
+MODEL_KEYS = ("I", "b", "tau", "Kp", "Kv", "Kd", "Ki", "T", "p", "u_max", "u_min", "controller", "q0", "qd0", "u0",
+              "identified_model")
 
 
 def read_model_file(path: str | Path | None, search: tuple[Path, ...] = ()) -> tuple[dict[str, Any], Path | None]:
@@ -246,7 +280,8 @@ def read_model_file(path: str | Path | None, search: tuple[Path, ...] = ()) -> t
 
 def load_model_params(path: str | Path | None, search: tuple[Path, ...] = ()) -> dict[str, Any]:
     """The one-link model's keys (``MODEL_KEYS``) of a plant-format parameter file (``read_model_file``);
-    ``None`` or ``""`` gives ``{}`` (the reference scenario)."""
+    ``None`` or ``""`` gives ``{}`` (the reference scenario). An identified model file (``ilc_identify``,
+    ``identified.py``) passes its block ``identified_model`` through with T, p and the limits."""
     doc, where = read_model_file(path, search)
     if where is None:
         return {}

@@ -90,6 +90,9 @@ def test_only_a_plant_file_falls_back_to_the_scenarios_ilc_file_and_notes_the_mo
     assert "note: the ILC's model_file is ''" in capsys.readouterr().out
     ilc_yaml, plant_yaml, _ = demo.params_files("isometry", None, None)    # neither: the scenario's pair
     assert ilc_yaml.endswith("/config/isometry.yaml") and plant_yaml.endswith("/config/default.yaml")
+    ilc_yaml, plant_yaml, _ = demo.params_files("identified", None, None)  # a scenario with a plant of its own
+    assert ilc_yaml.endswith("/ilc_qp_ros/config/identified.yaml")
+    assert plant_yaml.endswith("/sim_plant/config/identified.yaml")
     assert capsys.readouterr().out == ""
 
 
