@@ -149,6 +149,56 @@ def test_square_root_posterior_equals_the_regularised_least_squares_solution():
     assert np.allclose(post.mean(), direct, rtol=1e-9, atol=1e-9)  # a random walk does not move the mean
 
 
+def test_the_change_detector_accepts_data_from_the_posterior_and_refuses_a_shift():
+    """consistent(): rows drawn from the posterior predictive pass the chi-square test, the same rows shifted
+    by 20 predictive standard deviations do not."""
+    rng = np.random.default_rng(5)
+    s = I.MapStructure(p=10, m=1, L=10)
+    hyp = I.Hyperparameters(beta=0.7, lam=0.8, sigma=0.05)
+    post = I.ChannelPosterior(s, rng.standard_normal(s.n), hyp, free_sd=3.0)
+    for _ in range(3):
+        r = rng.standard_normal(10)
+        post.measure(s.regressor(r), rng.standard_normal(10))
+    cov = np.linalg.inv(post.R.T @ post.R)
+    Phi = s.regressor(rng.standard_normal(10))
+    accepted = 0
+    for _ in range(20):
+        theta = rng.multivariate_normal(post.mean(), cov)
+        accepted += post.consistent(Phi, Phi @ theta + rng.normal(0, hyp.sigma, 10))
+    assert accepted >= 18
+    sd = np.sqrt(post.predictive_sd(Phi) ** 2 + hyp.sigma**2)
+    assert not post.consistent(Phi, Phi @ post.mean() + 20.0 * sd)
+
+
+def test_the_forgetting_rule_drifts_only_when_a_trial_disagrees_with_the_model(reference_trajectory):
+    """refine(): a learning trial of the identified linear plant adds information without a drift (the
+    prediction sharpens); a trial of a plant with gravity on is a change: the random walk applies."""
+    y_star = np.asarray(reference_trajectory.y_desired())
+    params = PlantParams()
+    ident, _ = _identify(params, _probes(y_star))
+    r = y_star[0] + 0.5 * (y_star - y_star[0])
+    Phi = ident.structure.regressor(r)
+    sd0 = ident.channels[1].predictive_sd(Phi)
+    res = simulate_trial(params, r)
+    model = ident.model()
+    change = np.abs(np.concatenate([model.predict(r)[0] - model.predict(_probes(y_star)[-1])[0],
+                                    model.predict(r)[1] - model.predict(_probes(y_star)[-1])[1]])).reshape(2, -1)
+    ident.refine(ident.check(r, res.measured[1:], res.applied_torque[1:]), change.max(axis=1), 100.0)
+    assert ident.refinements == 1 and ident.drifts == 0
+    assert np.all(ident.channels[1].predictive_sd(Phi) <= sd0 * (1 + 1e-9))
+    changed = simulate_trial(params.replace(gravity_torque=30.0), r)
+    ident.refine(ident.check(r, changed.measured[1:], changed.applied_torque[1:]), change.max(axis=1), 100.0)
+    assert ident.refinements == 2 and ident.drifts == 1
+    # Coulomb friction: the identification data fit a linear loop only to a noise level far above the detector's
+    # precision (LINEAR_SIGMA): every refinement drifts, a consistent trial too
+    rough_plant = params.replace(coulomb_friction=5.0)
+    rough, hypers = _identify(rough_plant, _probes(y_star))
+    assert hypers[1].sigma > I.LINEAR_SIGMA * rough.data_scale(1)
+    res = simulate_trial(rough_plant, r)
+    rough.refine(rough.check(r, res.measured[1:], res.applied_torque[1:]), change.max(axis=1), 100.0)
+    assert rough.refinements == 1 and rough.drifts == 1
+
+
 def test_regressor_reproduces_the_lifted_model():
     true = lift(reference_loop({"controller": "pd", "Kd": 140.0}), 30)
     s = I.MapStructure(30, 1, 30)

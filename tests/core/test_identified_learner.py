@@ -99,7 +99,9 @@ def _exact(plant: PlantParams, y_star: np.ndarray, trials: int) -> list[float]:
     ("none", {}),
     ("nominal", {"I": 12.5, "b": 0.75, "tau": 0.026, "Kp": 800.0, "Kv": 0.168}),
     ("nominal", {"controller": "pd", "Kd": 140.0}),
-], ids=["no model, nominal plant", "nominal prior, five parameters off", "nominal prior, PD plant"])
+    ("nominal", {"controller": "pid", "Kd": 140.0, "Ki": 2000.0}),
+], ids=["no model, nominal plant", "nominal prior, five parameters off", "nominal prior, PD plant",
+        "nominal prior, PID plant"])
 def test_identifies_in_3_trials_and_learns_as_the_exact_model_does_without_clamping(prior, plant):
     params = PlantParams().replace(**plant)
     learner = _learner(**{"identification.prior": prior})
@@ -121,6 +123,35 @@ def test_identifies_in_3_trials_and_learns_as_the_exact_model_does_without_clamp
     ident = probes[-1]["out"]
     assert ident.status == "identified" and ident.values["deletion"] == "every_other"  # the zero near -3.31
     assert int(ident.values["model_zeros_outside"]) >= 1 and learner.deletion.n_kept == P // 2
+
+
+def test_the_spread_back_off_covers_the_step_taken_and_never_exceeds_half_the_last_change():
+    """b = kappa (mu + rho D / 2) + b_floor with D the last change, or, where the step solved again under
+    kappa (mu + rho D') + b_floor (D' twice the first step's largest torque change) stays within D', that
+    smaller b: then rho times the step's own largest torque change is covered."""
+    import ilc_qp_ros.core.identified_learner as IL
+
+    learner = _learner(**{"identification.prior": "none"})
+    kappa = learner.config.backoff_gain
+    r = learner.initial_reference()
+    smaller = 0
+    for _ in range(12):
+        res = simulate_trial(PlantParams(), r)
+        phase = learner.phase
+        out = _observe(learner, res)
+        if phase == "learning" and out.status == "ok":
+            v = out.values
+            b, mu, rho = float(v["backoff_next"]), float(v["misfit_z"]), float(v["trust_ratio_z"])
+            floor = (IL.BACKOFF_FLOOR_FLAGGED if learner.flagged else IL.BACKOFF_FLOOR) * LIMIT
+            cap = IL.SPREAD_CAP * learner.margin
+            rule = kappa * (mu + min(rho * 0.5 * learner._change["z"], cap)) + floor
+            assert b <= rule * (1 + 1e-12), (b, rule)
+            if b < rule * (1 - 1e-9):
+                smaller += 1
+                dz = float(np.max(np.abs(learner.model.Pz @ (out.reference - r))))
+                assert kappa * (mu + min(rho * dz, cap)) + floor <= b * (1 + 1e-9), (dz, b)
+        r = out.reference
+    assert smaller >= 2  # the rule is used, not only stated
 
 
 def test_an_exact_prior_learns_as_the_exact_model_does():

@@ -37,7 +37,12 @@ Recursion and forgetting: the posterior is kept in square-root information form 
 upper-triangular R per channel with R'R the information matrix, by Householder QR:
 noise-free data would make a covariance-form Kalman filter lose positive definiteness).
 Each learning trial is one more measurement.  The forgetting rule is a random walk of the
-parameters from trial to trial whose step grows with how far the trial moved the operating
+parameters from trial to trial, applied only when a change detector finds that trial j
+disagrees with the posterior (in some channel, its innovation whitened by the predictive
+covariance Phi Sigma Phi' + sigma^2 I beyond the ``CHANGE_QUANTILE`` quantile of chi-square),
+or when some channel's fitted noise level exceeds ``LINEAR_SIGMA`` of its scale (a
+nonlinearity taken as noise widens the test until it sees nothing); a linear plant's estimate
+then sharpens with every trial.  Its step grows with how far the trial moved the operating
 point: before trial j's data enter, the covariance grows by
 
     Q_j = map_drift (c_j / margin)^2 * (prior covariance of h, c)  (+)  (free_drift d_oj)^2 I  (of f_o)
@@ -73,6 +78,7 @@ from typing import Any, Callable, Sequence, TypeVar
 import numpy as np
 import scipy.linalg as sla
 import scipy.optimize
+import scipy.stats
 from threadpoolctl import ThreadpoolController
 
 from .lifting import LiftedModel, sampled_zeros, toeplitz
@@ -103,6 +109,13 @@ LAMBDA_GRID = (0.3, 0.5, 0.6, 0.7, 0.75, 0.8, 0.85, 0.88, 0.9, 0.92, 0.94, 0.95,
 #: Smallest noise level, relative to the channel's data scale (the data of a noise-free
 #: simulation are exact to about 1e-13; the floor keeps the information matrix finite).
 SIGMA_FLOOR = 1e-9
+#: The change detector of the forgetting rule: a trial whose innovation (whitened by the posterior's predictive
+#: covariance) exceeds this quantile of chi-square moves the parameters (random-walk drift); otherwise none.
+CHANGE_QUANTILE = 0.999
+#: A channel whose fitted noise level exceeds this fraction of its data scale is not fitted by a linear loop to
+#: the detector's precision (a nonlinearity such as Coulomb friction taken as noise, or a noisy sensor): the
+#: change detector, whose test that noise level widens, is then not used, and every refinement drifts.
+LINEAR_SIGMA = 1e-3
 #: Rows per contrast used by the marginal likelihood (evenly spread): its cost is cubic in the rows.
 ML_ROWS = 240
 
@@ -376,6 +389,22 @@ class ChannelPosterior:
         Rn = sla.qr(np.vstack([top, bottom]), mode="r", check_finite=False)[0]
         self.R, self.zeta = Rn[k:k + n, k:k + n], Rn[k:k + n, k + n]
 
+    def consistent(self, Phi: np.ndarray, d: np.ndarray) -> bool:
+        """Whether rows d agree with the posterior's prediction: the innovation d - Phi theta_mean,
+        whitened by its covariance S = Phi Sigma Phi' + sigma^2 I, has a squared norm within the
+        CHANGE_QUANTILE quantile of chi-square with as many degrees of freedom as rows."""
+        if Phi.shape[0] == 0:
+            return True
+        innov = d - Phi @ self.mean()
+        X = sla.solve_triangular(self.R, Phi.T, trans="T", check_finite=False)
+        S = X.T @ X + self.hyper.sigma**2 * np.eye(Phi.shape[0])
+        try:
+            c = sla.cho_factor(S, check_finite=False)
+        except np.linalg.LinAlgError:
+            return False
+        stat = float(innov @ sla.cho_solve(c, innov, check_finite=False))
+        return bool(np.isfinite(stat) and stat <= scipy.stats.chi2.ppf(CHANGE_QUANTILE, Phi.shape[0]))
+
     def predictive_sd(self, Phi: np.ndarray) -> np.ndarray:
         """Standard deviation of Phi theta under the posterior, per row (parameter uncertainty only)."""
         X = sla.solve_triangular(self.R, Phi.T, trans="T", check_finite=False)  # R^-T Phi'
@@ -494,6 +523,7 @@ class LiftedIdentifier:
         self.trials: list[TrialData] = []
         self.channels: list[ChannelPosterior] = []
         self.refinements = 0
+        self.drifts = 0  # refinements whose trial the change detector found inconsistent (drift applied)
 
     # ---- data
     @property
@@ -570,7 +600,7 @@ class LiftedIdentifier:
                 post.measure(s.regressor(t.r)[t.valid], self.channel_data(t, o)[t.valid])
             self.channels.append(post)
             hypers.append(hyper)
-        self.refinements = 0
+        self.refinements = self.drifts = 0
         return hypers
 
     @property
@@ -601,10 +631,15 @@ class LiftedIdentifier:
             top = float(np.max(ch[self.ny:])) if self.nz else 0.0
             rel = top / margin if margin else (1.0 if top > 0 else 0.0)
             free = [self.free_drift * float(c) for c in ch]
+        data = [self.channel_data(trial, o)[trial.valid] for o in range(self.n_channels)]
+        rough = any(post.hyper.sigma > LINEAR_SIGMA * self.data_scale(o) for o, post in enumerate(self.channels))
+        moved = rough or not all(post.consistent(Phi, d) for post, d in zip(self.channels, data, strict=True))
         for o, post in enumerate(self.channels):
-            post.drift(self.map_drift * rel**2, free[o])
-            post.measure(Phi, self.channel_data(trial, o)[trial.valid])
+            if moved:
+                post.drift(self.map_drift * rel**2, free[o])
+            post.measure(Phi, data[o])
         self.refinements += 1
+        self.drifts += int(moved)
 
     @one_blas_thread
     def measure(self, trial: TrialData) -> None:

@@ -43,6 +43,9 @@ reference r_{j+1} = r_j + delta must keep, at every sample k and for each torque
     c = min(kappa rho, 0.75), 0 below 1e-6            the change's relative error, times kappa
     b = kappa (mu + min(rho D / 2, 0.1 margin)) + b_floor     misfit, and the error a change half
                                                       the last one spreads to later samples
+        or, where smaller, kappa (mu + min(rho D', 0.1 margin)) + b_floor with D' twice the
+        largest torque change of the step solved under the first b, when the step solved again
+        under it has a largest torque change within D' (``_bounded_step``)
     kappa = backoff_gain (2), b at most backoff_max (0.5) of half the limit range,
     b_floor = 1e-8 of the larger limit magnitude for records with saturation flags (ten times the
               laws' accepted violation), 2e-6 without them (twice the read-out of a clamp from a
@@ -758,19 +761,21 @@ class IdentifiedLearner:
         c = float(min(self.config.backoff_gain * self.rho["z"], MAX_RELATIVE))
         return c if c >= MIN_RELATIVE else 0.0
 
-    def _spread(self, which: str) -> float:
+    def _spread(self, which: str, change: float | None = None) -> float:
         """rho D / 2: the error a change half as large as the last one (D, its largest value) spreads to every
-        later sample -- where the predicted change itself may be zero (capped at SPREAD_CAP of the margin)."""
-        value = self.rho[which] * 0.5 * self._change[which]
+        later sample -- where the predicted change itself may be zero (capped at SPREAD_CAP of the margin).
+        With ``change``, rho times that bound on the next change instead (``_bounded_step``)."""
+        value = self.rho[which] * (0.5 * self._change[which] if change is None else change)
         return float(min(value, SPREAD_CAP * self.margin)) if which == "z" else float(value)
 
-    def _backoff(self, misfit: float) -> float:
-        """b = kappa (mu + rho D / 2) + b_floor, capped at backoff_max of half the limit range (0 without limits)."""
+    def _backoff(self, misfit: float, change: float | None = None) -> float:
+        """b = kappa (mu + rho D / 2) + b_floor, capped at backoff_max of half the limit range (0 without limits);
+        with ``change`` (a bound on the next step's largest torque change), rho times it for rho D / 2."""
         if self.law_limits is None:
             return 0.0
         lo, hi = self.torque_limits
         floor = BACKOFF_FLOOR_FLAGGED if self.flagged else BACKOFF_FLOOR
-        b = self.config.backoff_gain * (misfit + self._spread("z")) + floor * self._scale_limit()
+        b = self.config.backoff_gain * (misfit + self._spread("z", change)) + floor * self._scale_limit()
         return float(min(b, self.config.backoff_max * 0.5 * (hi - lo)))
 
     def _budgets(self, model: LiftedModel, step: np.ndarray, mu_y: float, mu_z: float,
@@ -913,10 +918,9 @@ class IdentifiedLearner:
             law = self.law_factory(model, None, self.deletion)
             result = law.update(e, fit[1])
         else:
-            c = self._relative()
-            k = self._copies(c)
-            law = self.law_factory(self._guarded(model, trial.r, fit[1], c), self._guard_limits(b, k), self.deletion)
-            result = law.update(e, np.concatenate([fit[1].reshape(self.p, self.nz)] * k, axis=1).reshape(-1))
+            law, result = self._guarded_step(model, trial, fit, e, b)
+            if result.ok and result.step is not None:
+                law, result, b = self._bounded_step(model, trial, fit, e, mu_z, b, law, result)
         self.law = law
         self.last_result = result
         values.update(backoff_next=repr(b), backoff_relative_next=repr(self._relative()))
@@ -937,6 +941,37 @@ class IdentifiedLearner:
         return TrialOutcome(self._r.copy(), "learning", result, str(result.status),
                             f"max predicted |u| {peak:.2f} N m, back-off {b:.3g} N m + {self._relative():.3g} x the "
                             f"predicted change (at most {float(np.max(bz)):.3g} N m)", values=values)
+
+    def _guarded_step(self, model: LiftedModel, trial: TrialData, fit: tuple[np.ndarray, np.ndarray],
+                      e: np.ndarray, b: float) -> tuple[LearningLaw, UpdateResult]:
+        """The law's step on the guarded model anchored at ``trial``, the torque limits backed off by b."""
+        c = self._relative()
+        k = self._copies(c)
+        law = self.law_factory(self._guarded(model, trial.r, fit[1], c), self._guard_limits(b, k), self.deletion)
+        return law, law.update(e, np.concatenate([fit[1].reshape(self.p, self.nz)] * k, axis=1).reshape(-1))
+
+    def _bounded_step(self, model: LiftedModel, trial: TrialData, fit: tuple[np.ndarray, np.ndarray],
+                      e: np.ndarray, mu_z: float, b: float, law: LearningLaw, result: UpdateResult
+                      ) -> tuple[LearningLaw, UpdateResult, float]:
+        """The spread part of b from the step actually taken instead of half the last change.
+
+        The step under b (rho D / 2, D the last change) has the largest torque change D1. When
+        rho times twice that, D' = 2 D1, is below rho D / 2, the step is solved again with
+        b' = kappa (mu + rho D') + b_floor, and kept only if its own largest torque change is at
+        most D' (so that b' covers the step it constrains); otherwise the first step stands.
+        """
+        assert result.step is not None
+        d1 = float(np.max(np.abs(model.Pz @ result.step), initial=0.0))
+        bound = 2.0 * d1
+        b2 = self._backoff(mu_z, bound)
+        if not b2 < b:
+            return law, result, b
+        law2, result2 = self._guarded_step(model, trial, fit, e, b2)
+        if not result2.ok or result2.step is None:
+            return law, result, b
+        if float(np.max(np.abs(model.Pz @ result2.step), initial=0.0)) > bound:
+            return law, result, b
+        return law2, result2, b2
 
     def _far_off(self, trial: TrialData, pend: Prediction) -> bool:
         """The actuator clamped where the model's prediction fell short by more than BACKTRACK_FACTOR budgets."""
