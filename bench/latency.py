@@ -45,7 +45,8 @@ WARMUP_TRIALS = 3
 
 
 def measure(p: int = 100, trials: int = 20, solver: str = "auto", timeout_s: float = 120.0,
-            formulation: str = "auto", trajectory: str = "", children: Children | None = None) -> dict:
+            formulation: str = "auto", trajectory: str = "", children: Children | None = None, joints: int = 1,
+            model_update: str = "") -> dict:
     """Run the loop for ``trials`` trials of p samples; returns a results.json record.
 
     The two nodes are started through ``children`` (tools/procs.py; a fresh one if None) and
@@ -54,12 +55,18 @@ def measure(p: int = 100, trials: int = 20, solver: str = "auto", timeout_s: flo
     For p != 100 the ILC gets a model file with that p (the reference loop otherwise);
     ``formulation`` auto means condensed for p <= 2000 and sparse above (settings.py);
     ``trajectory`` '' means the ILC's default (optimal_rotation), min_jerk above p = 2000
-    (optimal_rotation's design is dense in p).
+    (optimal_rotation's design is dense in p). ``joints`` 2: the two-link arm of issue 16
+    (sim_plant's two_link.yaml and the ILC's two-link.yaml, p = 100 only): each update
+    re-linearises the arm along the new reference (ilc_qp_ros/arm.py), or, with ``model_update``
+    once, keeps the model linearised along the desired trajectory.
     """
     from ilc_qp_ros.settings import CONDENSED_MAX_P
 
     form = formulation if formulation != "auto" else ("condensed" if p <= CONDENSED_MAX_P else "sparse")
     kind = trajectory or ("optimal_rotation" if p <= CONDENSED_MAX_P else "min_jerk")
+    if joints != 1 and (joints != 2 or p != 100):
+        raise ValueError("the several-joint loop is the two-link scenario: joints = 2, p = 100")
+    kind = "file" if joints == 2 else kind
     # a domain of its own, so that a demo running beside it is not observed: ILC_BENCH_DOMAIN_ID
     # when set (the tests pass theirs), else a random one
     domain = int(os.environ.get("ILC_BENCH_DOMAIN_ID") or random.randint(120, 220))
@@ -80,14 +87,24 @@ def measure(p: int = 100, trials: int = 20, solver: str = "auto", timeout_s: flo
         trial_record_qos,
     )
 
-    rec: dict = {"backend": f"ros-loop({solver})", "formulation": form, "p": p, "trajectory": kind,
+    rec: dict = {"backend": f"ros-loop({solver})", "formulation": form, "p": p, "joints": joints, "trajectory": kind,
                  "what": "trial record j arrives -> reference j+1 arrives (observer node, same host)",
                  "median_ms": None, "p90_ms": None, "peak_mb": None, "kkt_residual": None, "max_violation": None}
     t_rec: dict[int, float] = {}
     t_ref: dict[int, float] = {}
     logs = Path(tempfile.mkdtemp(prefix="ilc_latency_"))
     ilc_args = ["-p", f"formulation:={form}", "-p", f"trajectory.kind:={kind}"]
-    if p != 100:
+    plant_args: list[str] = []
+    ilc_file: list[str] = []  # a params file goes first: what -p sets after it wins
+    if joints == 2:  # the scenario's files, with absolute paths for the model and the desired move
+        plant_args = ["--params-file", str(ROOT / "sim_plant" / "config" / "two_link.yaml")]
+        ilc_file = ["--params-file", str(ROOT / "ilc_qp_ros" / "config" / "two-link.yaml")]
+        ilc_args += ["-p", f"model_file:={ROOT / 'sim_plant' / 'config' / 'two_link.yaml'}",
+                    "-p", f"trajectory.file:={ROOT / 'ilc_qp_ros' / 'config' / 'two_link_move.csv'}"]
+        if model_update:
+            ilc_args += ["-p", f"model_update:={model_update}"]
+            rec["model_update"] = model_update
+    elif p != 100:
         (logs / "model.yaml").write_text(f"p: {p}\n")
         ilc_args += ["-p", f"model_file:={logs / 'model.yaml'}"]
     own = children is None
@@ -119,8 +136,8 @@ def measure(p: int = 100, trials: int = 20, solver: str = "auto", timeout_s: flo
         ex.add_node(node)
         cmds = {
             "sim_plant_node": [sys.executable, str(ROOT / "sim_plant" / "scripts" / "sim_plant_node"),
-                               "--ros-args", "-p", "real_time_factor:=0.0", "-p", f"p:={p}"],
-            "ilc_node": [sys.executable, str(ROOT / "ilc_qp_ros" / "scripts" / "ilc_node"), "--ros-args",
+                               "--ros-args", *plant_args, "-p", "real_time_factor:=0.0", "-p", f"p:={p}"],
+            "ilc_node": [sys.executable, str(ROOT / "ilc_qp_ros" / "scripts" / "ilc_node"), "--ros-args", *ilc_file,
                          "-p", f"max_trials:={trials + 1 + WARMUP_TRIALS}", "-p", f"solver:={solver}", *ilc_args],
         }
         try:
@@ -171,7 +188,7 @@ def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     with Children() as children:
         print(measure(int(argv[0]) if argv else 100, trials=int(argv[1]) if len(argv) > 1 else 20,
-                      children=children))
+                      joints=int(argv[2]) if len(argv) > 2 else 1, children=children))
     return 0
 
 

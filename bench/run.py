@@ -518,7 +518,8 @@ def ratio_table(rows: list[dict]) -> str:
 
 
 def loop_latency(children: Children) -> list[dict]:
-    """Issue 6 point 4: the loop's latency over ROS (bench/latency.py), p = 100 and p = 10,000."""
+    """The loop's latency over ROS (bench/latency.py), p = 100 and p = 10,000; 2 joints x p = 100 (the
+    two-link arm, issue 16)."""
     out = []
     try:
         import latency
@@ -546,6 +547,19 @@ def loop_latency(children: Children) -> list[dict]:
     rec["load_average"] = {"before": load0, "after": load_average()}
     out.append(rec)
     print(table([rec]).splitlines()[-1], flush=True)
+    for update in ("every_trial", "once"):  # 2 joints x p = 100: the two-link scenario (its model updated each way)
+        try:
+            load0 = load_average()
+            rec = latency.measure(100, trials=10, timeout_s=300.0, joints=2, model_update=update, children=children)
+        except Exception as exc:  # noqa: BLE001
+            rec = {"backend": "ros-loop(auto)", "formulation": "condensed", "p": 100, "joints": 2,
+                   "model_update": update, "status": "crashed", "skipped_reason": repr(exc)[:300], "median_ms": None,
+                   "p90_ms": None, "peak_mb": None, "kkt_residual": None, "max_violation": None}
+        rec["load_average"] = {"before": load0, "after": load_average()}
+        out.append(rec)
+        print(table([rec]).splitlines()[-1], flush=True)
+    for r in out:
+        r.setdefault("joints", 1)
     return out
 
 
@@ -564,7 +578,10 @@ def table(rows: list[dict]) -> str:
             continue
         chosen = r.get("chosen") and r["backend"] in ("auto", "cvxpy-default")
         name = r["backend"] + (f"({r['chosen']})" if chosen else "")
-        lines.append(f"{r['p']:>7} {r['formulation']:<10} {name:<20} {fmt(r.get('median_ms'), '10.3f')} "
+        if r.get("model_update"):
+            name += f" {r['model_update']}"
+        p_col = f"{r['joints']}x{r['p']}" if r.get("joints", 1) > 1 else str(r["p"])
+        lines.append(f"{p_col:>7} {r['formulation']:<10} {name:<20} {fmt(r.get('median_ms'), '10.3f')} "
                      f"{fmt(r.get('p90_ms'), '10.3f')} {fmt(r.get('setup_ms'), '10.1f')} "
                      f"{fmt(r.get('peak_mb'), '8.0f')} "
                      f"{fmt(r.get('kkt_residual'), '8.1e')} {fmt(r.get('max_violation'), '8.1e')} "

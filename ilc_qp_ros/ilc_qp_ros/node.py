@@ -37,6 +37,7 @@ stop it cleanly (exit status 0) between two steps of the solver thread.
 
 from __future__ import annotations
 
+import json
 import math
 import queue
 import sys
@@ -70,6 +71,8 @@ from ilc_qp_ros_msgs_py import (
 )
 from ilc_qp_ros_msgs_py.scaffold import LOG_PERIOD_S, Level, RefusalReporter, declare_all, publish_status, run_node
 
+from .core.identified_learner import IdentifiedLearner
+from .core.learner import IterativeLearner
 from .design import Design, build_design, build_supervisor, load_state, plausibility, save_state
 from .settings import IlcSettings, SettingsError
 
@@ -87,6 +90,20 @@ RECORD_TIMEOUT_TRIALS = 3.0
 RECORD_TIMEOUT_MARGIN_S = 2.0
 #: Period of the housekeeping timer (start gating, record timeout), s.
 TICK_S = 0.05
+
+
+def share_config_dirs() -> tuple[Path, ...]:
+    """The installed config folders of ilc_qp_ros and sim_plant (where relative model and trajectory
+    files are looked for after the working directory); those not installed through ament are left out."""
+    out = []
+    for pkg in ("ilc_qp_ros", "sim_plant"):
+        try:
+            from ament_index_python.packages import get_package_share_directory
+
+            out.append(Path(get_package_share_directory(pkg)) / "config")
+        except Exception:  # noqa: BLE001 - not installed through ament: not searched
+            continue
+    return tuple(out)
 
 
 def auto_record_timeout(p: int, T: float) -> float:
@@ -149,18 +166,15 @@ class IlcNode(Node):
         self._waiting_logged = 0.0
         self._timer = self.create_timer(TICK_S, self._tick)
         self._announce()
-        self.pub_des.publish(encode_desired(self.learner.y_desired, first_sample=1))
+        self.pub_des.publish(encode_desired(self.learner.y_desired, first_sample=1, channels=self.design.joints))
         self._tick()
 
     # ------------------------------------------------------------------ start-up
     @staticmethod
     def _share_config_dir() -> tuple[Path, ...]:
-        try:
-            from ament_index_python.packages import get_package_share_directory
-
-            return (Path(get_package_share_directory("ilc_qp_ros")) / "config",)
-        except Exception:  # noqa: BLE001 - not installed through ament: search nothing
-            return ()
+        """Where relative model and trajectory files are looked for: this package's config folder, then
+        sim_plant's (whose plant files the ILC may take as its model)."""
+        return share_config_dirs()
 
     @property
     def record_timeout(self) -> float:
@@ -192,13 +206,19 @@ class IlcNode(Node):
 
     def _announce(self) -> None:
         s, d = self.settings, self.design
-        lo, hi = d.u_limits
         timeout = f"{self.record_timeout:g} s" if self.record_timeout > 0 else "off"
+        peak = "unknown" if d.trajectory.u is None else f"{d.trajectory.peak_torque():.1f} N m"
+        if d.arm is None:
+            lo, hi = d.u_limits
+            what = f"deletion {s.deletion}, s = {s.s:g}, limits [{lo:g}, {hi:g}] N m"
+        else:
+            what = (f"{d.joints} joints ({', '.join(d.joint_names)}), model linearised "
+                    f"{s.model_update.replace('_', ' ')}, deletion {s.deletion}, s = {s.s}, limits "
+                    + ", ".join(f"[{lo:g}, {hi:g}]" for lo, hi in zip(d.u_lower, d.u_upper, strict=True)) + " N m")
         self.get_logger().info(
             f"ILC ready: law {s.law}{'' if s.constrained else ' (UNCONSTRAINED)'}, p = {self.p}, "
-            f"T = {d.model_params['T']} s, deletion {s.deletion}, s = {s.s:g}, limits [{lo:g}, {hi:g}] N m, "
-            f"solver {s.solver}, trajectory {s.trajectory__kind} (peak torque {d.trajectory.peak_torque():.1f} N m), "
-            f"record timeout {timeout}")
+            f"T = {d.model_params['T']} s, {what}, solver {s.solver}, trajectory {s.trajectory__kind} "
+            f"(peak torque {peak}), record timeout {timeout}")
         if not s.constrained:
             self.get_logger().warning(
                 "constrained:=false: learning ignores the actuator limits and may command the actuator past them")
@@ -232,7 +252,7 @@ class IlcNode(Node):
     # ------------------------------------------------------------------ helpers
     def _publish_reference(self) -> None:
         """Publish the reference in force under ``self.index`` (the caller holds the lock)."""
-        self.pub_ref.publish(encode_reference(self.index, self.reference))
+        self.pub_ref.publish(encode_reference(self.index, self.reference, channels=self.design.joints))
         self._published_at = time.monotonic()
 
     def _publish_diag(self, diag: TrialDiagnostics) -> None:
@@ -312,6 +332,10 @@ class IlcNode(Node):
                 self._publish_reference()
 
     def _learn(self, rec) -> None:
+        if self.design.identified:
+            return self._learn_identified(rec)
+        learner = self.learner
+        assert isinstance(learner, IterativeLearner)
         t0 = time.perf_counter()
         d = self.design
         y = rec.position[1:].reshape(-1)
@@ -339,7 +363,7 @@ class IlcNode(Node):
                 level = Level.ERROR
             message = f"learning stopped: {stop}"
         else:
-            r_next, res = self.learner.update(y, z)
+            r_next, res = learner.update(y, z)
             status, iters, ms = str(res.status), int(res.iterations), 1e3 * res.solve_time_s
             if r_next is None:
                 level = Level.WARN
@@ -361,6 +385,8 @@ class IlcNode(Node):
                  "torque_lower": repr(lo), "torque_upper": repr(hi),
                  "sample_time": repr(float(d.model_params["T"])), "namespace": self.get_namespace(),
                  "update_ms": f"{update_ms:.4f}"}
+        if d.joints > 1:
+            extra.update(self._joint_values(e, rec))
         self._publish_diag(TrialDiagnostics(trial, rms_kept, rms_all, applied, demanded, saturated, status, iters,
                                             ms, int(level), message, extra))
         self.trials_learned += 1
@@ -372,6 +398,89 @@ class IlcNode(Node):
             self.get_logger().warning(message) if level else self.get_logger().info(message)
         elif level:
             self.get_logger().error(message)
+
+    def _joint_values(self, e: np.ndarray, rec) -> dict[str, str]:
+        """The per-joint diagnostics of an arm (JSON lists, one entry per joint, in ``joint_names`` order)."""
+        d, n = self.design, self.design.joints
+        err = e.reshape(-1, n)
+        kept = self.learner.deletion.row_mask.reshape(-1, n)
+        out = {"joints": str(n), "joint_names": ",".join(d.joint_names),
+               "rms_error_per_joint": json.dumps([float(np.sqrt(np.mean(err[kept[:, j], j] ** 2))) for j in range(n)]),
+               "rms_error_all_per_joint": json.dumps(np.sqrt(np.mean(err**2, axis=0)).tolist()),
+               "max_abs_torque_per_joint": json.dumps(np.max(np.abs(rec.applied_torque), axis=0).tolist()),
+               "saturated_samples_per_joint": json.dumps(
+                   [-1] * n if rec.saturated is None else np.count_nonzero(rec.saturated, axis=0).tolist()),
+               "torque_lower_per_joint": json.dumps([float(v) for v in d.u_lower]),
+               "torque_upper_per_joint": json.dumps([float(v) for v in d.u_upper])}
+        if d.arm is not None:
+            out.update(linearisations=str(d.arm.linearisations), simulations=str(d.arm.simulations),
+                       corrections=str(getattr(self.learner, "corrections", 0)))
+        return out
+
+    def _learn_identified(self, rec) -> None:
+        """One trial of ``model_source: identified`` (``core.identified_learner``): probing trials are not
+        supervised (their error says nothing about learning); the prediction errors, the back-off and the
+        identification's state go on /diagnostics with the learning status."""
+        t0 = time.perf_counter()
+        learner = self.learner
+        assert isinstance(learner, IdentifiedLearner)
+        p, ny, nz = self.p, self.design.model.ny, self.design.model.nz
+        y = rec.position[1:].reshape(-1)
+        off = self.design.model.z_offsets[0] if nz else 1
+        applied = np.asarray(rec.applied_torque, dtype=float).reshape(p + 1, -1)[:, :nz]
+        z = applied[off:off + p].reshape(-1)
+        saturated = getattr(rec, "saturated", None)
+        reset = np.concatenate([rec.position[0].reshape(-1)[:ny], applied[0]])
+        e = learner.error(y)
+        rms_kept = learner.rms_kept(e)
+        rms_all = float(np.sqrt(np.mean(e**2)))
+        trial, reference = self.index, self.reference
+        phase = learner.phase
+        stop, level = "", Level.OK
+        if phase == "learning":
+            verdict = self.supervisor.observe(trial, rms_kept, reference, learner.last_result, e)
+            stop = verdict.stop
+            if verdict.new_stall or verdict.stall_over:
+                self._report_stall(verdict)
+        elif self.settings.max_trials and trial + 1 >= self.settings.max_trials:
+            stop = self.supervisor.stopped = f"trial limit reached ({self.settings.max_trials} trials)"
+        if stop:
+            values = learner.prediction_errors(y, z)  # of the reference that ran, before a restore replaces it
+            if self.supervisor.diverged and self.supervisor.best_reference is not None:
+                reference = self.supervisor.best_reference
+                learner.restore(reference, learner.j)
+                level = Level.ERROR
+            status, message, result = "not_solved", f"learning stopped: {stop}", None
+        else:
+            out = learner.observe(y, z, saturated, reset=reset, applied=applied)
+            reference, status, message, values, result = out.reference, out.status, out.message, out.values, out.result
+            level = Level(out.level)
+            self.supervisor.kept = learner.deletion.row_mask
+        lo, hi = self.design.u_limits
+        demanded_torque = getattr(rec, "demanded_torque", None)
+        demanded = math.nan if demanded_torque is None else float(np.max(np.abs(demanded_torque)))
+        saturated_n = -1 if saturated is None else int(np.count_nonzero(saturated))
+        extra = {"learning": "stopped" if stop else "on", "law": self.settings.law,
+                 "constrained": str(self.settings.constrained).lower(), "reference_index": str(trial),
+                 "torque_lower": repr(lo), "torque_upper": repr(hi),
+                 "sample_time": repr(float(self.design.model_params["T"])), "namespace": self.get_namespace(),
+                 "model_source": "identified", "identification_prior": self.settings.identification__prior,
+                 "update_ms": f"{1e3 * (time.perf_counter() - t0):.4f}", **values}
+        if self._closing:
+            return
+        iters = int(result.iterations) if result is not None else 0
+        ms = 1e3 * result.solve_time_s if result is not None else 0.0
+        self._publish_diag(TrialDiagnostics(trial, rms_kept, rms_all, float(np.max(np.abs(applied))), demanded,
+                                            saturated_n, status, iters, ms, int(level), message, extra))
+        self.trials_learned += 1
+        self.get_logger().info(
+            f"trial {trial} ({phase}): rms error {rms_kept:.3e} rad (kept); max |u| "
+            f"{float(np.max(np.abs(applied))):.2f} N m, {saturated_n} saturated samples; prediction error "
+            f"{values.get('prediction_error_z_max', 'nan')} N m; "
+            f"{status}: {message}")
+        if level >= Level.WARN:
+            (self.get_logger().error if level >= Level.ERROR else self.get_logger().warning)(message)
+        self._advance(trial + 1, reference, publish=not stop or self.supervisor.diverged)
 
     def _report_stall(self, verdict) -> None:
         """One log line and one STALL_STATUS_NAME status: WARN when a stall starts, OK when it ends."""
