@@ -22,9 +22,9 @@ HERE = Path(__file__).resolve().parent
 BASELINES = ("cvxpy-default", "osqp-default")
 
 
-def find(rows: list[dict], backend: str, formulation: str, p) -> dict:
+def find(rows: list[dict], backend: str, formulation: str, p, joints: int = 1) -> dict:
     return next((r for r in rows if r.get("backend") == backend and r.get("formulation") == formulation
-                 and r.get("p") == p), {})
+                 and r.get("p") == p and r.get("joints", 1) == joints), {})
 
 
 def fmt(v, spec: str = ".3g") -> str:
@@ -46,7 +46,14 @@ def name(r: dict) -> str:
     b = r["backend"]
     if r.get("chosen") and b in ("auto", "cvxpy-default"):
         b += f" ({r['chosen']})"
+    if r.get("model_update"):
+        b += f", model {r['model_update'].replace('_', ' ')}"
     return b
+
+
+def p_cell(r: dict) -> str:
+    """p, or joints x p for a loop of several joints."""
+    return f"{r['joints']} x {r['p']:,}" if r.get("joints", 1) > 1 else f"{r['p']:,}"
 
 
 def cases_table(rows: list[dict]) -> str:
@@ -56,10 +63,10 @@ def cases_table(rows: list[dict]) -> str:
         if not is_case(r) or r.get("status") == "skipped":
             continue
         if r.get("median_ms") is None:
-            out.append(f"| {r['p']:,} | {r['formulation']} | {name(r)} | - | | | | | | | "
+            out.append(f"| {p_cell(r)} | {r['formulation']} | {name(r)} | - | | | | | | | "
                        f"{r.get('status', '')}: {(r.get('skipped_reason') or '')[:80]} |")
             continue
-        out.append(f"| {r['p']:,} | {r['formulation']} | {name(r)} | {ms(r['median_ms'])} | {ms(r.get('p90_ms'))} "
+        out.append(f"| {p_cell(r)} | {r['formulation']} | {name(r)} | {ms(r['median_ms'])} | {ms(r.get('p90_ms'))} "
                    f"| {ms(r.get('setup_ms'))} | {fmt(r.get('peak_mb'), '.0f')} | {fmt(r.get('kkt_residual'), '.1e')} "
                    f"| {fmt(r.get('max_violation'), '.1e')} | {fmt(r.get('step_err'), '.1e')} "
                    f"| {r.get('status', '')[:60]} |")
