@@ -121,6 +121,9 @@ def check_value(spec: FieldSpec, value: Any, error: Callable[[str, str], Excepti
                 raise error(spec.name, f"must hold finite numbers, got {v!r}")
         return
     if isinstance(value, bool) or not isinstance(value, spec.type):
+        if spec.per_joint:  # a dynamically typed ROS parameter: rclpy took any type
+            raise error(spec.name, f"wrong type: must be a {spec.type.__name__} or a list of one per joint, "
+                                   f"got {type(value).__name__} {value!r}")
         raise error(spec.name, f"must be {spec.type.__name__}, got {type(value).__name__} {value!r}")
     if spec.type is float:
         nan_default = isinstance(spec.default, float) and math.isnan(spec.default)

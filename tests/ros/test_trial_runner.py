@@ -422,8 +422,13 @@ def test_make_demo_streaming_learns_a_thousandfold_in_12_trials(tmp_path):
     rms = [row["rms_error"] for row in rows]
     print(f"\nmake demo SCENARIO=streaming: {time.monotonic() - t0:.1f} s; kept rms {['%.4g' % e for e in rms]}")
     assert len(rows) == 15 and rms[11] <= 1e-3 * rms[0]
+    per_joint = {"joints", "rms_error_per_joint", "rms_error_all_per_joint", "max_abs_torque_per_joint",
+                 "max_abs_torque_demand_per_joint", "saturated_samples_per_joint"}  # one entry each: one joint
     assert set(rows[0]) == {"trial", "rms_error", "rms_error_all", "max_abs_torque", "max_abs_torque_demand",
-                            "saturated_samples", "qp_status", "qp_solve_ms", "qp_iterations", "phase", "source"}
+                            "saturated_samples", "qp_status", "qp_solve_ms", "qp_iterations", "phase",
+                            "source"} | per_joint
+    assert rows[0]["joints"] == ["joint1"] and rows[0]["max_abs_torque_per_joint"] == [rows[0]["max_abs_torque"]]
+    assert rows[0]["rms_error_per_joint"] == [rows[0]["rms_error"]]
     assert [row["phase"] for row in rows[:14]] == ["learning"] * 14  # no identification trials (model_source nominal)
     assert max(row["max_abs_torque"] for row in rows) <= LIMIT * (1 + 1e-12)
     assert all(row["max_abs_torque_demand"] is None and row["saturated_samples"] is None for row in rows)
