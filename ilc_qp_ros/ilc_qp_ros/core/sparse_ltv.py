@@ -31,6 +31,7 @@ from scipy.linalg import lapack
 
 from .models import LTVSystem, ModelError
 from .models.ltv import free_and_nominal
+from .sparse import QPRows
 
 __all__ = ["SparseLTVFormulationError", "SparseLTVModel"]
 
@@ -124,8 +125,18 @@ class SparseLTVModel:
         self.S_y = sp.hstack([Syr, Syx], format="csr")
         self.S_z = sp.hstack([Szr, Szx], format="csr") if nz else sp.csr_matrix((0, self.n_var))
         self.E_dyn = sp.hstack([-self.Er, self.Ex], format="csr")
+        self._rows: QPRows | None = None
         self.y_free, self.z_free = free_and_nominal(system, p, d, offs, x0, self.response, r_nominal, y_nominal,
                                                     z_nominal, error=SparseLTVFormulationError)
+
+    def qp_rows(self, filtered: bool = True) -> QPRows:
+        """The rows of the sparse QP, in the state variables v = [dr; dx(1..K)] whatever ``filtered``
+        says: the filtered reference of ``sparse.SparseTrialModel`` (w = a(q)^-1 dr, one characteristic
+        polynomial for every sample) has no time-varying counterpart."""
+        if self._rows is None:
+            step = sp.hstack([sp.identity(self.n_r, format="csr"), sp.csr_matrix((self.n_r, self.n_x))], format="csr")
+            self._rows = QPRows("states", self.n_var, self.E_dyn, self.S_y, self.S_z, step)
+        return self._rows
 
     def _output_rows(self, Co: np.ndarray, Do: np.ndarray, offsets: np.ndarray) -> tuple[sp.csr_matrix, ...]:
         """(dr part (p*q, p*m), dx part (p*q, K*n)) of rows k*q + i = Co[s, i] x(s) + Do[s, i] r(s), s = k + o_i."""

@@ -10,10 +10,17 @@ solved here directly (LU with partial pivoting and iterative refinement). The pr
 active-set method (:func:`pdas`) moves rows the new x violates into W and rows whose
 multiplier has the wrong sign out of it, until neither happens: then x is feasible, every
 multiplier has the right sign and stationarity holds to rounding error -- the optimum,
-whatever the conditioning of H. When it cycles (degenerate rows), the primal active-set
-method (:func:`primal_active_set`: one row in or out per KKT solve, from a feasible point)
-finishes the job. Why it matters here: the ILC Hessian H = sI + P_D'P_D has
-lambda_min(H) = s (P_D has only p/2 rows), so a stationarity error e of an iterative
+whatever the conditioning of H. When its block changes stop making progress (a cold start
+on a heavily constrained QP, degenerate rows), its globalised phase takes over
+(``proximal``: a proximal augmented Lagrangian whose iterates give the block iteration new
+starting sets; a degenerate optimum is reduced to independent rows with sign-correct
+multipliers by nonnegative least squares; if that has not converged after
+``GLOBAL_PRIMAL_AFTER`` outer iterations, the primal active-set method finishes from the
+feasible point nearest its iterate on the segment from a feasible start). :func:`verify`, the refinement of another
+backend's answer, uses the block iteration alone and then the primal active-set method
+(:func:`primal_active_set`: one row in or out per KKT solve, from a feasible point). Why it
+matters here: the ILC Hessian H = sI + P_D'P_D has lambda_min(H) = s (P_D has only p/2
+rows), so a stationarity error e of an iterative
 solver becomes a step error of about e / s; an interior-point answer accurate to 1e-8 is
 1e-2 away from the step at s = 1e-6.
 
@@ -27,6 +34,7 @@ active set, otherwise refuse it.
 
 from __future__ import annotations
 
+import math
 import time
 import warnings
 from dataclasses import dataclass
@@ -77,6 +85,7 @@ class PDASOutcome:
     converged: bool
     reason: str
     factor_time_s: float = 0.0
+    best: tuple[np.ndarray, np.ndarray] | None = None   # the (x, y) iterate with the fewest wrong rows
 
 
 # --------------------------------------------------------------------------- KKT systems
@@ -98,60 +107,94 @@ class BandedKKT:
         K = sp.bmat([[Hs, As.T], [As, None]], format="csr")
         self.n, self.m = n, m
         perm = reverse_cuthill_mckee(K, symmetric_mode=True)
-        pos = np.empty(n + m, dtype=np.int64)
-        pos[perm] = np.arange(n + m)
+        pos = np.empty(n + m, dtype=np.int32)
+        pos[perm] = np.arange(n + m, dtype=np.int32)
         coo = K.tocoo()
-        self._r, self._c, self._v = coo.row, coo.col, coo.data
         self._pos = pos
         band = int(np.max(np.abs(pos[coo.row] - pos[coo.col]), initial=0))
         self.usable = band <= max_band
+        # the entries of H and of A, kept apart: a subset W of rows takes A's entries of rows W
+        # (and their transposes); the residual of a solve uses H and A themselves (as given:
+        # no copies of them)
+        self._H = Hs
+        self._A = As if As.format == "csr" else sp.csr_matrix(As)
+        hc = self._H.tocoo()
+        ac = self._A.tocoo()
+        self._hr, self._hc, self._hv = hc.row.astype(np.int32), hc.col.astype(np.int32), hc.data
+        self._ar, self._ac, self._av = ac.row.astype(np.int32), ac.col.astype(np.int32), ac.data
+        self._last: tuple[Any, ...] | None = None
+
+    def _apply(self, W: np.ndarray, s: np.ndarray) -> np.ndarray:
+        """[H A_W'; A_W 0] s, from H and A (no assembled matrix)."""
+        n = self.n
+        x = s[:n]
+        yW = np.zeros(self.m)
+        yW[W] = s[n:]
+        return np.concatenate([self._H @ x + self._A.T @ yW, (self._A @ x)[W]])
 
     def solve(self, W: np.ndarray, rhs: np.ndarray, delta: float = 0.0) -> np.ndarray | None:
         """Solve the KKT system of rows W for rhs (n + |W|,) with iterative refinement; None if singular.
 
         ``delta`` > 0 factorises the matrix with -delta I in the multiplier block instead (for
         dependent active rows, where the exact one is singular) and refines against the exact
-        matrix; the result is returned only if it solves the exact system.
+        matrix; the result is returned only if it solves the exact system. The factors of the
+        last exact matrix are kept: the next trial's first KKT system usually has the same
+        active rows (then it costs no factorisation at all).
         """
         from scipy.linalg import lapack
 
         n, m = self.n, self.m
-        keep = np.zeros(n + m, dtype=bool)
-        keep[:n] = True
-        keep[n + W] = True
-        order_keep = np.zeros(n + m, dtype=bool)
-        order_keep[self._pos[keep]] = True
-        newpos_in_order = np.cumsum(order_keep) - 1
-        newpos = np.full(n + m, -1, dtype=np.int64)
-        newpos[keep] = newpos_in_order[self._pos[keep]]
-        sel = keep[self._r] & keep[self._c]
-        r, c, v = newpos[self._r[sel]], newpos[self._c[sel]], self._v[sel]
-        N = n + W.size
-        kl = int(np.max(np.abs(r - c), initial=0))
-        ab = np.zeros((3 * kl + 1, N), order="F")
-        ab[2 * kl + r - c, c] = v
-        if delta:
-            mult = newpos[n + W]
-            ab[2 * kl, mult] -= delta
-        lub, piv, info = lapack.dgbtrf(ab, kl, kl, overwrite_ab=True)
+        key = W.tobytes()
+        cached = self._last if (not delta and self._last is not None and self._last[0] == key) else None
+        if cached is not None:
+            _, lub, piv, kl, order = cached
+        else:
+            self._last = None     # (its factors are not kept beside the new ones)
+            keep = np.zeros(n + m, dtype=bool)
+            keep[:n] = True
+            keep[n + W] = True
+            order_keep = np.zeros(n + m, dtype=bool)
+            order_keep[self._pos[keep]] = True
+            rank = np.cumsum(order_keep, dtype=np.int32) - 1
+            newpos = rank[self._pos]                  # valid where keep
+            inW = np.zeros(m, dtype=bool)
+            inW[W] = True
+            sel = inW[self._ar]
+            ar, ac, av = self._ar[sel], self._ac[sel], self._av[sel]
+            pm, pv = newpos[n + ar], newpos[ac]
+            r = np.concatenate([newpos[self._hr], pm, pv])
+            c = np.concatenate([newpos[self._hc], pv, pm])
+            v = np.concatenate([self._hv, av, av])
+            N = n + W.size
+            kl = int(np.max(np.abs(r - c), initial=0))
+            ab = np.zeros((3 * kl + 1, N), order="F")
+            ab[2 * kl + r - c, c] = v
+            if delta:
+                ab[2 * kl, newpos[n + W]] -= delta
+            lub, piv, info = lapack.dgbtrf(ab, kl, kl, overwrite_ab=True)
+            if info != 0:
+                return None
+            order = newpos[np.concatenate([np.arange(n), n + W])]   # KKT unknown -> band position
+            if not delta:
+                self._last = (key, lub, piv, kl, order)
+        b = np.empty(order.size)
+        b[order] = rhs
+        z, info = lapack.dgbtrs(lub, kl, kl, b, piv)
         if info != 0:
             return None
-        idx = np.concatenate([np.arange(n), n + W])
-        b = np.empty(N)
-        b[newpos[idx]] = rhs
-        x, info = lapack.dgbtrs(lub, kl, kl, b, piv)
-        if info != 0:
-            return None
-        Kloc = sp.csr_matrix((v, (r, c)), shape=(N, N))
+        x = z[order]
         for _ in range(10 if delta else 1):
-            dx, _ = lapack.dgbtrs(lub, kl, kl, b - Kloc @ x, piv)
-            x = x + dx
+            res = np.empty(order.size)
+            res[order] = rhs - self._apply(W, x)
+            dz, _ = lapack.dgbtrs(lub, kl, kl, res, piv)
+            x = x + dz[order]
         if not np.all(np.isfinite(x)):
             return None
-        if delta and np.max(np.abs(Kloc @ x - b)) > 1e-8 * (float(np.max(np.abs(b), initial=0.0)) + 1e-300) \
-                * (1 + float(np.max(np.abs(v), initial=0.0))):
+        size = (float(np.max(np.abs(rhs), initial=0.0)) + 1e-300) \
+            * (1 + float(np.max(np.abs(self._hv), initial=0.0)) + float(np.max(np.abs(self._av), initial=0.0)))
+        if delta and np.max(np.abs(self._apply(W, x) - rhs)) > 1e-8 * size:
             return None
-        return x[newpos[idx]]
+        return x
 
 
 def _regularised(solve_reg: Callable[[np.ndarray], np.ndarray], K_apply: Callable[[np.ndarray], np.ndarray],
@@ -191,6 +234,19 @@ class KKTSolver:
             self._As = sp.csr_matrix(data.A)
         self._banded = BandedKKT(self._Hs, self._As) if (banded and not self.dense) else None
         self._delta_scale = max(1.0, float(np.max(data.a_row, initial=0.0))) ** 2
+        self._newton: Any = None
+
+    def newton(self) -> Any:
+        """The design's ``proximal.NewtonMatrix`` (the globalised phase's linear systems), built once.
+
+        Dense (a dense Cholesky) whenever the KKT systems are (a mostly full design handed over
+        as sparse, e.g. the condensed QP with its ``ConstraintSet`` rows), else banded.
+        """
+        if self._newton is None:
+            from .proximal import NewtonMatrix
+
+            self._newton = NewtonMatrix(self._H, self._A) if self.dense else NewtonMatrix(self._Hs, self._As)
+        return self._newton
 
     def solve(self, W: np.ndarray, rhs: np.ndarray) -> np.ndarray | None:
         """Solution of the KKT system of rows W (n + |W| unknowns), or None if it cannot be solved."""
@@ -307,19 +363,67 @@ def _prepared(H: Any, g: np.ndarray, A: Any, l: np.ndarray, u: np.ndarray,
 
 
 def _pdas(kkt: KKTSolver, problem: QPProblem, up: np.ndarray, lo: np.ndarray, *, max_iter: int,
-          rtol: float, accept_rtol: float) -> PDASOutcome:
+          rtol: float, accept_rtol: float, globalise: bool = True) -> PDASOutcome:
+    """Block iteration from (up, lo); when it stops making progress, the globalised phase."""
+    out = _block(kkt, problem, up, lo, max_iter=max_iter, rtol=rtol, accept_rtol=accept_rtol,
+                 single_changes=not globalise)
+    if out.converged or not globalise or out.best is None:
+        return out
+    return _globalised(kkt, problem, out, rtol=rtol, accept_rtol=accept_rtol)
+
+
+#: The block iteration hands over to the globalised phase after this many iterations without
+#: fewer wrong rows than its best (or on a repeated active set).
+BLOCK_PATIENCE = 3
+
+#: Outer iterations of the proximal augmented Lagrangian (each followed by block iterations
+#: from the active set it identifies) before the solve is given up.
+GLOBAL_MAX_OUTER = 60
+
+#: Initial penalty of every row, relative to max ||H_i||_1 / ||A_i||_2^2 (raised per row by 10
+#: when its violation does not fall by a quarter). On 200 cold trials of bench/stress.py: with
+#: 1e2, 2 trials ended in the seed backend (the outer iteration too slow to identify the
+#: active set in 60 iterations); with 1e3 none; 1e4 and 1e6 were worse (harder inner problems).
+GLOBAL_RHO0 = 1e3
+
+#: The globalised phase reduces a degenerate set by nonnegative least squares (dense) up to
+#: this many variables.
+NNLS_MAX_N = 2000
+
+#: Block iterations after each outer iteration of the globalised phase.
+GLOBAL_BLOCK_ITER = 4
+
+#: Inner-problem budgets (``proximal_step``'s Newton steps) without reaching the tolerance
+#: before the multipliers are updated anyway.
+GLOBAL_UNSOLVED_BUDGETS = 2
+
+#: The globalised phase tries the primal active-set method (once, for at most 3 m + 50
+#: working-set changes) after this many outer iterations without convergence. Measured on
+#: the first 40 cold trials of bench/stress.py: 5-47 outer iterations, 35 of 40 within 20; on
+#: the reference QP with a 0.1 rad step bound (tests/core/test_qp_accuracy.py), condensed, the
+#: outer iteration did not converge in 60 at s <= 1e-6 while the primal method from there did.
+GLOBAL_PRIMAL_AFTER = 20
+
+
+def _block(kkt: KKTSolver, problem: QPProblem, up: np.ndarray, lo: np.ndarray, *, max_iter: int,
+           rtol: float, accept_rtol: float, patience: int = BLOCK_PATIENCE,
+           single_changes: bool = False) -> PDASOutcome:
+    """The block iteration; after ``patience`` iterations without progress it stops, or with
+    ``single_changes`` goes on changing one row per iteration (the Judice-Pires safeguard:
+    Murty's fixed-order rule, finite when H is positive definite on the rows' span)."""
     d, g, l, u = problem.data, problem.g, problem.l, problem.u
     n, m = d.n, d.m
     fin_u, fin_l, eq, bmag, up, lo = _rows(problem, up, lo)
     seen: set[bytes] = set()
     tf = 0.0
     best, stall = m + 1, 0
+    best_xy: tuple[np.ndarray, np.ndarray] | None = None
     for it in range(1, max_iter + 1):
         key = np.packbits(up).tobytes() + np.packbits(lo).tobytes()
-        if key in seen and stall < 3:
-            stall = 3  # a repeated set: switch to single changes (below)
+        if key in seen and single_changes and stall < patience:
+            stall = patience  # a repeated set: switch to single changes (below)
         elif key in seen:
-            return PDASOutcome(None, None, up, lo, it - 1, False, "cycling (active set repeated)", tf)
+            return PDASOutcome(None, None, up, lo, it - 1, False, "cycling (active set repeated)", tf, best_xy)
         seen.add(key)
         W = np.flatnonzero(up | lo)
         t0 = time.perf_counter()
@@ -327,7 +431,8 @@ def _pdas(kkt: KKTSolver, problem: QPProblem, up: np.ndarray, lo: np.ndarray, *,
         sol = kkt.solve(W, rhs)
         tf += time.perf_counter() - t0
         if sol is None:
-            return PDASOutcome(None, None, up, lo, it, False, "singular KKT system (dependent active rows)", tf)
+            return PDASOutcome(None, None, up, lo, it, False, "singular KKT system (dependent active rows)", tf,
+                               best_xy)
         x = sol[:n]
         y = np.zeros(m)
         y[W] = sol[n:]
@@ -341,25 +446,145 @@ def _pdas(kkt: KKTSolver, problem: QPProblem, up: np.ndarray, lo: np.ndarray, *,
         if not (over.any() or under.any() or wrong_up.any() or wrong_lo.any()):
             why = problem.residuals(x, y).inaccuracy(accept_rtol)
             if why:
-                return PDASOutcome(None, None, up, lo, it, False, f"KKT solve inaccurate ({why})", tf)
+                return PDASOutcome(None, None, up, lo, it, False, f"KKT solve inaccurate ({why})", tf, (x, y))
             return PDASOutcome(x, y, up, lo, it, True, "converged", tf)
         bad = over | under | wrong_up | wrong_lo
         count = int(np.count_nonzero(bad))
         if count < best:
-            best, stall = count, 0
+            best, stall, best_xy = count, 0, (x, y)
         else:
             stall += 1
-        if stall >= 3:
-            # Judice-Pires safeguard: block changes stopped reducing the number of wrong rows,
-            # so change one row only (the last wrong one, Murty's fixed-order rule, which is
-            # finite when H is positive definite on the rows' span)
+            if stall >= patience and not single_changes:
+                return PDASOutcome(None, None, up, lo, it, False,
+                                   f"no progress in {patience} iterations ({best} rows wrong)", tf, best_xy)
+        if stall >= patience:
             i = int(np.flatnonzero(bad)[-1])
             keep = np.zeros(m, dtype=bool)
             keep[i] = True
             over, under, wrong_up, wrong_lo = over & keep, under & keep, wrong_up & keep, wrong_lo & keep
         up = (up & ~wrong_up) | over
         lo = ((lo & ~wrong_lo) | under) & ~up
-    return PDASOutcome(None, None, up, lo, max_iter, False, f"no convergence in {max_iter} iterations", tf)
+    return PDASOutcome(None, None, up, lo, max_iter, False, f"no convergence in {max_iter} iterations", tf, best_xy)
+
+
+def _globalised(kkt: KKTSolver, problem: QPProblem, block: PDASOutcome, *, rtol: float,
+                accept_rtol: float) -> PDASOutcome:
+    """The proximal augmented Lagrangian (``proximal``) from the block phase's best iterate; after
+    each outer iteration, block iterations from the active set it identifies (exact answer);
+    after ``GLOBAL_PRIMAL_AFTER`` of them, once, the primal active-set method."""
+    from .proximal import proximal_step
+
+    d, g, l, u = problem.data, problem.g, problem.l, problem.u
+    assert block.best is not None
+    # from the feasible point x = 0 when there is one (delta = 0 from a feasible trial), else
+    # from the block phase's best iterate; multipliers from 0 (a wrong active set's can be off
+    # by orders of magnitude)
+    start = _feasible_start(problem, np.zeros(d.n))
+    x = start.copy() if start is not None else block.best[0].copy()
+    y = np.zeros(d.m)
+    iters, tf = block.iterations, block.factor_time_s
+    newton = kkt.newton()
+    hmax = max(float(np.max(d.h_row, initial=0.0)), 1e-300)
+    a2 = np.maximum(d.a_row2, 1e-300)
+    rho = GLOBAL_RHO0 * hmax / a2
+    rho_max = 1e12 * hmax / a2
+    sigma = 1e-12 * hmax
+    viol_old: np.ndarray | None = None
+    last = block
+    solved_outer = unsolved = 0
+    for outer in range(1, GLOBAL_MAX_OUTER + 1):
+        t0 = time.perf_counter()
+        tol = max(1e-9, 1e-4 * 0.1 ** solved_outer)
+        x, y_new, steps, solved = proximal_step(d.H, g, d.A, l, u, x, y, rho, sigma, newton, grad_rtol=tol)
+        tf += time.perf_counter() - t0
+        iters += steps
+        last = _block(kkt, problem, y_new > 0, y_new < 0, max_iter=GLOBAL_BLOCK_ITER, rtol=rtol,
+                      accept_rtol=accept_rtol, patience=1)
+        iters += last.iterations
+        tf += last.factor_time_s
+        if not last.converged and d.n <= NNLS_MAX_N:
+            # degenerate optimum (more rows at their bounds than the step has freedom, or
+            # dependent ones): the rows near their bounds at x, reduced to a set with
+            # multipliers of the right signs by nonnegative least squares
+            guess = _sign_correct_set(problem, x)
+            if guess is not None:
+                last = _block(kkt, problem, guess[0], guess[1], max_iter=GLOBAL_BLOCK_ITER, rtol=rtol,
+                              accept_rtol=accept_rtol, patience=1)
+                iters += last.iterations
+                tf += last.factor_time_s
+        if not last.converged and outer == GLOBAL_PRIMAL_AFTER:
+            # slow progress (the inner problems of a dense, degenerate QP can stay unsolved; the
+            # block iteration cycles among rows at their bounds with multipliers near zero): the
+            # primal active-set method (its working set stays independent: no cycling among
+            # dependent rows) from the feasible point nearest x on the segment from a feasible
+            # start, with the rows the multipliers point at as its first working set
+            start = _feasible_start(problem, x)
+            if start is not None:
+                start = _toward(problem, start, x)
+                last = _primal(kkt, problem, start, y_new > 0, y_new < 0, max_iter=3 * d.m + 50,
+                               rtol=rtol, accept_rtol=accept_rtol)
+                iters += last.iterations
+                tf += last.factor_time_s
+        if last.converged:
+            last.iterations, last.factor_time_s = iters, tf
+            last.reason = f"converged (globalised: {outer} augmented-Lagrangian iterations)"
+            return last
+        if not solved:
+            unsolved += 1
+            if unsolved < GLOBAL_UNSOLVED_BUDGETS:
+                continue      # the inner problem goes on from x with the same multipliers
+        unsolved = 0          # (after two budgets without reaching the tolerance: update anyway)
+        solved_outer += 1
+        Ax = np.asarray(d.A @ x).reshape(-1)
+        viol = np.abs(Ax - np.clip(Ax, l, u))
+        if viol_old is not None:
+            slow = viol > 0.25 * viol_old
+            rho = np.where(slow, np.minimum(10.0 * rho, rho_max), rho)
+        viol_old = viol
+        y = y_new
+    return PDASOutcome(None, None, last.up, last.lo, iters, False,
+                       f"{block.reason}; globalised phase: no convergence in {GLOBAL_MAX_OUTER} outer iterations", tf)
+
+
+def _sign_correct_set(problem: QPProblem, x: np.ndarray, near_rtol: float = 1e-7
+                      ) -> tuple[np.ndarray, np.ndarray] | None:
+    """Rows at their bounds at x (to ``near_rtol`` of their size) reduced to a subset whose
+    multipliers have the right signs, by nonnegative least squares on stationarity:
+    min |A_S' y + H x + g| with y_i >= 0 at an upper bound, <= 0 at a lower one. Lawson and
+    Hanson's method returns a solution on linearly independent rows (Caratheodory), which is
+    what an exact KKT solve needs. (up, lo) masks, or None when no row is near a bound."""
+    from scipy.optimize import nnls
+
+    d, g, l, u = problem.data, problem.g, problem.l, problem.u
+    Ax = np.asarray(d.A @ x).reshape(-1)
+    size = d.a_row * float(np.max(np.abs(x), initial=0.0)) + problem.bound_size + 1e-300
+    eq = np.isfinite(u) & (l == u)
+    near_u = np.isfinite(u) & (np.abs(u - Ax) <= near_rtol * size)
+    near_l = np.isfinite(l) & (np.abs(Ax - l) <= near_rtol * size) & ~near_u
+    S = np.flatnonzero(near_u | near_l)
+    if S.size == 0:
+        return None
+    sign = np.where(near_u[S], 1.0, -1.0)
+    rows_S: Any = d.A[S]
+    AS = rows_S.toarray() if sp.issparse(rows_S) else np.asarray(rows_S)
+    rhs = -(np.asarray(d.H @ x).reshape(-1) + g)
+    eqS = eq[S]
+    # equality rows take either sign: a column for each
+    cols = np.vstack([(AS * sign[:, None]), -AS[eqS]]).T
+    try:
+        coef, _ = nnls(cols, rhs, maxiter=50 * cols.shape[1])
+    except RuntimeError:
+        return None
+    k = S.size
+    yS = coef[:k] * sign
+    yS[np.flatnonzero(eqS)] -= coef[k:]
+    up = np.zeros(d.m, dtype=bool)
+    lo = np.zeros(d.m, dtype=bool)
+    on = yS != 0
+    up[S[on & (yS > 0)]] = True
+    lo[S[on & (yS < 0)]] = True
+    up |= eq
+    return up, lo & ~up
 
 
 def guess_active(problem: QPProblem, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -511,7 +736,8 @@ def verify(problem: QPProblem, x: np.ndarray, y: np.ndarray, *, kkt: KKTSolver |
     refinement (the answer is accepted or refused as it is). A refused answer has
     x = y = None and ``reason`` says why.
     """
-    if np.all(np.isfinite(x)) and np.all(np.isfinite(y)):
+    if math.isfinite(float(np.add.reduce(x)) + float(np.add.reduce(y))) or (
+            np.all(np.isfinite(x)) and np.all(np.isfinite(y))):
         why = problem.residuals(x, y).inaccuracy(rtol)
         if not why:
             return Verified(x, y, False, 0, "")
@@ -524,7 +750,7 @@ def verify(problem: QPProblem, x: np.ndarray, y: np.ndarray, *, kkt: KKTSolver |
         raise ValueError("verify: kkt was built for another QP than problem")
     up, lo = guess_active(problem, x0, y0)
     prtol = PDAS_RTOL  # feasibility and signs stay tight whatever the acceptance tolerance
-    out = _pdas(kkt, problem, up, lo, max_iter=max_iter, rtol=prtol, accept_rtol=rtol)
+    out = _pdas(kkt, problem, up, lo, max_iter=max_iter, rtol=prtol, accept_rtol=rtol, globalise=False)
     iters = out.iterations
     if not out.converged and primal:
         start = _feasible_start(problem, x0)
@@ -551,11 +777,21 @@ def _feasible_start(problem: QPProblem, x: np.ndarray, rtol: float = 1e-9) -> np
     return None
 
 
+def _toward(problem: QPProblem, x0: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """The point of the segment from the feasible x0 towards x farthest from x0 that is still
+    feasible (x itself when it is feasible): the feasible set is convex."""
+    d, l, u = problem.data, problem.l, problem.u
+    a0 = np.asarray(d.A @ x0).reshape(-1)
+    da = np.asarray(d.A @ (x - x0)).reshape(-1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        room = np.where(da > 0, (u - a0) / da, np.where(da < 0, (l - a0) / da, np.inf))
+    alpha = float(np.clip(np.min(np.where(np.isnan(room), np.inf, room), initial=1.0), 0.0, 1.0))
+    return x0 + alpha * (x - x0)
+
+
 def _bmag(problem: QPProblem) -> np.ndarray:
     """|l_i| + |u_i| over the finite bounds: the bound part of each row's size."""
-    l, u = problem.l, problem.u
-    return np.where(np.isfinite(u), np.abs(np.where(np.isfinite(u), u, 0.0)), 0.0) + \
-        np.where(np.isfinite(l), np.abs(np.where(np.isfinite(l), l, 0.0)), 0.0)
+    return problem.bound_size
 
 
 def _rows(problem: QPProblem, up: np.ndarray, lo: np.ndarray) -> tuple[np.ndarray, ...]:
