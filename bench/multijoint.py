@@ -10,9 +10,9 @@ per joint: angle, rate, torque, last angle (n = 4 J); y = angles, z = applied to
 states, offset 1). Every joint's loop has a sampled zero near -3.4 (pole excess 3): per-joint
 deletion of every other sample (lifting.unstable_zero_channels).
 
-Law: quadratic cost, s = 1e-6 per joint, |torque_i| <= its own limit (90 % of the largest
-torque the first command would ask of that joint, so every joint rides its limit for part of
-the trial) and
+Law: quadratic cost, s = 1e-6 per joint, |torque_i| <= its own limit (LIMIT_SHARE = 1: the
+largest torque the first command asks of that joint, so the first command is feasible and
+touches every limit; the learning's corrections then push some torques onto their limits) and
 |delta r| <= 1 rad (Sec. VII's step bound); learning on the model itself from the closest
 feasible first command (project_feasible), TRIALS trials. Sparse: SparseMIMOQuadraticILC
 (PDAS with the staged Riccati KKT solver); condensed reference (QuadraticCostILC on lift_ltv,
@@ -55,7 +55,7 @@ ROWS = [(2, 100, 0.01), (2, 1000, 0.002), (6, 5000, 0.001)]      # joints, p, sa
 TRIALS = 12
 S_GAIN = 1e-6
 STEP_BOUND = 1.0
-LIMIT_SHARE = 0.9    # each joint's torque limit: this share of the largest torque its first command asks for
+LIMIT_SHARE = 1.0    # each joint's torque limit: the largest torque its first command asks for
 CONDENSED_MAX_VARS = 2000
 
 
