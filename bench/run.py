@@ -8,8 +8,8 @@ time) played forward and back alternately, p/100 times -- at p = 100 it is the p
 Law: quadratic cost with s = 1e-6, every-other-sample deletion, |u| <= 115 N m at every
 sample and |delta r| <= 1 rad (the paper's step bounds): 2p two-sided rows on p variables.
 
-Learning on the model: r_0 = y*, y_j = P r_j + y_free, z_j = Pz r_j + z_free (by the banded
-forward solve of core/sparse.py, identical to the lifted matrices). The sequence of trials
+Learning on the model: r_0 = y*, y_j = P r_j + y_free, z_j = Pz r_j + z_free (by stepping
+the loop's difference equation, identical to the lifted matrices; O(p) memory). The sequence of trials
 (e_j, z_j) is produced once per p by the exact reference backend (DAQP on the condensed QP
 for p <= 1000, the active-set backend on the sparse QP above) and every case replays the
 same trials, so steps can be compared with the reference step.
@@ -25,7 +25,11 @@ Each case runs in its own process (clean peak memory, and a hard time cap):
                of a limit by the returned step, relative to the limit, from an independent
                forward solve; step_err: max |step - reference step| / max |reference step|.
 
-Writes bench/results.json (a list of objects) and prints a table.
+The machine is shared (2 cores): each row records the 1-, 5- and 15-minute load averages
+before and after its case (``load_average``), the run its first and last (``machine``).
+
+Writes bench/results.json (a list of objects) and prints a table; bench/summary.py prints
+the README's tables from it.
 """
 
 from __future__ import annotations
@@ -47,16 +51,21 @@ import numpy as np
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
 sys.path.insert(0, str(HERE))
+sys.path.insert(0, str(ROOT / "tools"))
 for pkg in ("ilc_qp_ros", "sim_plant", "ilc_qp_ros_msgs_py"):
     sys.path.insert(0, str(ROOT / pkg))
+
+from procs import Children, guarded  # noqa: E402  (tools/procs.py: no child outlives the benchmark)
 
 S_GAIN = 1e-6
 U_MAX = 115.0
 STEP_BOUND = 1.0
 P_VALUES = (100, 1000, 10_000, 100_000)
-TRIALS = {100: 15, 1000: 15, 10_000: 15, 100_000: 5}
+TRIALS = {100: 15, 1000: 15, 10_000: 15, 100_000: 15}   # the same at every p: medians comparable
 CASE_TIMEOUT_S = {100: 300.0, 1000: 300.0, 10_000: 400.0, 100_000: 600.0}  # hard cap per case (killed)
 CASE_BUDGET_S = {100: 60.0, 1000: 60.0, 10_000: 90.0, 100_000: 240.0}     # no new trial after this
+STRESS_TRIALS = 200
+STRESS_TIMEOUT_S = 1800.0
 
 # (backend, formulation, largest p it is run at, reason when skipped above)
 CASES = [
@@ -284,6 +293,41 @@ def make_case(backend: str, formulation: str, p: int):
     return Condensed(backend, p)
 
 
+class Forward:
+    """The trial's outputs by stepping the loop's difference equation (models.StateSpace.simulate):
+    independent of the QP's matrices, and O(p) memory (no banded model beside the law's own)."""
+
+    def __init__(self, p: int):
+        from ilc_qp_ros.core.lifting import relative_degree
+        from ilc_qp_ros.core.models import reference_loop
+
+        self.loop = reference_loop()
+        self.p, self.m, self.ny = p, self.loop.m, self.loop.ny
+        self.d = relative_degree(self.loop.y_system)
+        self.offs = tuple(self.loop.z_offsets)
+        self.N = max((p + self.d,) + tuple(p + o for o in self.offs))
+        self._free = self._outputs(None)
+
+    def _outputs(self, dr: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+        w = np.zeros((self.N, self.m + self.loop.n_disturbances))
+        if dr is not None:
+            w[:self.p, :self.m] = np.asarray(dr, dtype=float).reshape(self.p, self.m)
+        yall, _ = self.loop.system.simulate(w)
+        p, d, ny = self.p, self.d, self.ny
+        z = np.stack([yall[o:o + p, ny + i] for i, o in enumerate(self.offs)], axis=1)
+        return yall[d:d + p, :ny].reshape(-1), z.reshape(-1)
+
+    def free_response(self) -> tuple[np.ndarray, np.ndarray]:
+        """(y_free, z_free): the outputs with r = 0."""
+        return self._free
+
+    def response(self, dr: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(P dr, Pz dr): the outputs' changes."""
+        y, z = self._outputs(dr)
+        y0, z0 = self.free_response()
+        return y - y0, z - z0
+
+
 def violation(step: np.ndarray, z: np.ndarray, model) -> float:
     """Largest limit violation of z + Pz step and of the step bound, relative to the limit."""
     _, dz = model.response(step)
@@ -294,11 +338,8 @@ def violation(step: np.ndarray, z: np.ndarray, model) -> float:
 
 def run_case(backend: str, formulation: str, p: int, data_path: Path, write_data: bool) -> dict:
     """One (backend, formulation, p): set up, then the trials; returns the result record."""
-    from ilc_qp_ros.core.models import reference_loop
-    from ilc_qp_ros.core.sparse import SparseTrialModel
-
     rss0 = rss_mb()
-    model = SparseTrialModel(reference_loop(), p)
+    model = Forward(p)
     y_free, z_free = model.free_response()
     ystar = desired(p)
     n_trials = TRIALS[p]
@@ -367,6 +408,9 @@ def run_case(backend: str, formulation: str, p: int, data_path: Path, write_data
     })
     if "budget" in statuses:
         rec["status"] += f"; stopped after {len(times)} trials (time budget {CASE_BUDGET_S[p]:.0f} s)"
+    solver = getattr(getattr(case, "q", None), "solver", None)
+    if solver is not None and hasattr(solver, "seed_uses"):
+        rec["seed_uses"] = int(solver.seed_uses)     # pdas: trials handed to its seed backend
     chosen = getattr(case, "chosen", "")
     if chosen:
         rec["chosen"] = chosen
@@ -374,30 +418,108 @@ def run_case(backend: str, formulation: str, p: int, data_path: Path, write_data
 
 
 # --------------------------------------------------------------------------- driver
-def spawn(backend: str, formulation: str, p: int, data: Path, write: bool) -> dict:
-    cmd = [sys.executable, str(Path(__file__).resolve()), "--case", backend, formulation, str(p), str(data)]
-    if write:
-        cmd.append("--write-data")
+def _child(children: Children, name: str, cmd: list[str], timeout_s: float) -> tuple[str, str, float] | None:
+    """Run one child to its end (stopped with the benchmark); (stdout, stderr, wall s) or None on timeout."""
     env = dict(os.environ, OMP_NUM_THREADS=os.environ.get("OMP_NUM_THREADS", "1"))
     t0 = time.perf_counter()
     try:
-        out = subprocess.run(cmd, capture_output=True, text=True, timeout=CASE_TIMEOUT_S[p], env=env)
+        out = children.run(name, cmd, timeout_s=timeout_s, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                           text=True, env=env)
     except subprocess.TimeoutExpired:
-        return {"backend": backend, "formulation": formulation, "p": p, "status": "timeout",
-                "skipped_reason": f"killed after {CASE_TIMEOUT_S[p]:.0f} s"}
-    wall = time.perf_counter() - t0
-    for line in out.stdout.splitlines()[::-1]:
+        return None
+    return out.stdout or "", out.stderr or "", time.perf_counter() - t0
+
+
+def _result_line(stdout: str) -> dict | None:
+    for line in stdout.splitlines()[::-1]:
         if line.startswith("RESULT "):
-            rec = json.loads(line[7:])
-            rec["case_wall_s"] = wall
-            return rec
-    tail = (out.stderr or out.stdout).strip().splitlines()[-3:]
+            return json.loads(line[7:])
+    return None
+
+
+def spawn(children: Children, backend: str, formulation: str, p: int, data: Path, write: bool) -> dict:
+    cmd = [sys.executable, str(Path(__file__).resolve()), "--case", backend, formulation, str(p), str(data)]
+    if write:
+        cmd.append("--write-data")
+    load0 = load_average()
+    got = _child(children, f"case {backend} {formulation} {p}", cmd, CASE_TIMEOUT_S[p])
+    load = {"before": load0, "after": load_average()}
+    if got is None:
+        return {"backend": backend, "formulation": formulation, "p": p, "status": "timeout",
+                "skipped_reason": f"killed after {CASE_TIMEOUT_S[p]:.0f} s", "load_average": load}
+    stdout, stderr, wall = got
+    rec = _result_line(stdout)
+    if rec is not None:
+        rec["case_wall_s"] = wall
+        rec["load_average"] = load
+        return rec
+    tail = (stderr or stdout).strip().splitlines()[-3:]
     return {"backend": backend, "formulation": formulation, "p": p, "status": "crashed",
-            "skipped_reason": " | ".join(tail)[:300]}
+            "skipped_reason": " | ".join(tail)[:300], "load_average": load}
 
 
-def loop_latency() -> list[dict]:
-    """Issue 6 point 4: the loop's latency over ROS (bench/latency.py), p = 100 and p = 10,000."""
+def load_average() -> list[float]:
+    """The machine's 1-, 5- and 15-minute load averages (other users' work included)."""
+    return [round(v, 2) for v in os.getloadavg()]
+
+
+def pdas_stress(children: Children, trials: int = STRESS_TRIALS) -> dict:
+    """bench/stress.py in a child: cold, heavily constrained trials of the pdas backend."""
+    got = _child(children, "pdas stress", [sys.executable, str(HERE / "stress.py"), "--trials", str(trials),
+                                           "--json"], STRESS_TIMEOUT_S)
+    rec: dict = {"backend": "pdas-stress", "formulation": "sparse", "p": "100-300",
+                 "what": "cold, heavily constrained trials (bench/stress.py): fallbacks to the seed backend"}
+    if got is None:
+        return {**rec, "status": "timeout", "skipped_reason": f"killed after {STRESS_TIMEOUT_S:.0f} s"}
+    res = _result_line(got[0])
+    if res is None:
+        return {**rec, "status": "crashed", "skipped_reason": " | ".join(got[1].strip().splitlines()[-3:])[:300]}
+    rec.update(res)
+    rec["status"] = "ok" if res["fallbacks"] == 0 and res["kkt_failures"] == 0 and res["ok"] == res["trials"] else \
+        f"{res['trials'] - res['ok']} not solved, {res['fallbacks']} fallbacks, {res['kkt_failures']} KKT failures"
+    return rec
+
+
+def update_profile(children: Children) -> dict:
+    """bench/profile_update.py in a child: the split of the p = 100 update."""
+    got = _child(children, "profile", [sys.executable, str(HERE / "profile_update.py")], 600.0)
+    res = _result_line(got[0]) if got is not None else None
+    if res is None:
+        return {"backend": "profile(auto)", "formulation": "condensed", "p": 100, "status": "failed",
+                "skipped_reason": "" if got is None else " | ".join(got[1].strip().splitlines()[-3:])[:300]}
+    res["status"] = "ok"
+    return res
+
+
+BASELINES = ("cvxpy-default", "osqp-default")
+
+
+def add_ratios(rows: list[dict]) -> None:
+    """Each row's speed-up over the baselines at the same p: baseline median / row median."""
+    for r in rows:
+        if str(r.get("backend", "")).startswith("ros-loop"):
+            continue      # a loop latency, not an update: no ratio to a solver
+        for b in BASELINES:
+            base = next((x for x in rows if x.get("backend") == b and x.get("p") == r.get("p")
+                         and x.get("median_ms")), None)
+            if base is not None and r.get("median_ms"):
+                r[f"speedup_vs_{b}"] = base["median_ms"] / r["median_ms"]
+
+
+def ratio_table(rows: list[dict]) -> str:
+    head = f"{'p':>7} {'formulation':<10} {'backend':<20} " + " ".join(f"{'x ' + b:>18}" for b in BASELINES)
+    lines = [head, "-" * len(head)]
+    for r in rows:
+        if any(f"speedup_vs_{b}" in r for b in BASELINES) and r.get("backend") not in BASELINES \
+                and "split_us" not in r:
+            cells = " ".join(fmt(r.get(f"speedup_vs_{b}"), "18.3g") for b in BASELINES)
+            lines.append(f"{r['p']:>7} {r['formulation']:<10} {r['backend']:<20} {cells}")
+    return "\n".join(lines)
+
+
+def loop_latency(children: Children) -> list[dict]:
+    """The loop's latency over ROS (bench/latency.py), p = 100 and p = 10,000; 2 joints x p = 100 (the
+    two-link arm, issue 16)."""
     out = []
     try:
         import latency
@@ -405,22 +527,39 @@ def loop_latency() -> list[dict]:
         return [{"backend": "ros-loop", "formulation": "condensed", "p": 100, "status": "skipped",
                  "skipped_reason": f"rclpy not importable: {exc}", "median_ms": None, "p90_ms": None,
                  "peak_mb": None, "kkt_residual": None, "max_violation": None}]
+    load0 = load_average()
     try:
-        rec = latency.measure(100, trials=20)
+        rec = latency.measure(100, trials=20, children=children)
     except Exception as exc:  # noqa: BLE001 - report, do not lose the solver results
         rec = {"backend": "ros-loop(auto)", "formulation": "condensed", "p": 100, "status": "crashed",
                "skipped_reason": repr(exc)[:300], "median_ms": None, "p90_ms": None, "peak_mb": None,
                "kkt_residual": None, "max_violation": None}
+    rec["load_average"] = {"before": load0, "after": load_average()}
     out.append(rec)
     print(table([rec]).splitlines()[-1], flush=True)
+    load0 = load_average()
     try:  # p = 10,000: ilc_node on the sparse formulation (formulation auto), min_jerk desired trajectory
-        rec = latency.measure(10_000, trials=5, timeout_s=600.0)
+        rec = latency.measure(10_000, trials=5, timeout_s=600.0, children=children)
     except Exception as exc:  # noqa: BLE001
         rec = {"backend": "ros-loop(auto)", "formulation": "sparse", "p": 10_000, "status": "crashed",
                "skipped_reason": repr(exc)[:300], "median_ms": None, "p90_ms": None, "peak_mb": None,
                "kkt_residual": None, "max_violation": None}
+    rec["load_average"] = {"before": load0, "after": load_average()}
     out.append(rec)
     print(table([rec]).splitlines()[-1], flush=True)
+    for update in ("every_trial", "once"):  # 2 joints x p = 100: the two-link scenario (its model updated each way)
+        try:
+            load0 = load_average()
+            rec = latency.measure(100, trials=10, timeout_s=300.0, joints=2, model_update=update, children=children)
+        except Exception as exc:  # noqa: BLE001
+            rec = {"backend": "ros-loop(auto)", "formulation": "condensed", "p": 100, "joints": 2,
+                   "model_update": update, "status": "crashed", "skipped_reason": repr(exc)[:300], "median_ms": None,
+                   "p90_ms": None, "peak_mb": None, "kkt_residual": None, "max_violation": None}
+        rec["load_average"] = {"before": load0, "after": load_average()}
+        out.append(rec)
+        print(table([rec]).splitlines()[-1], flush=True)
+    for r in out:
+        r.setdefault("joints", 1)
     return out
 
 
@@ -439,7 +578,10 @@ def table(rows: list[dict]) -> str:
             continue
         chosen = r.get("chosen") and r["backend"] in ("auto", "cvxpy-default")
         name = r["backend"] + (f"({r['chosen']})" if chosen else "")
-        lines.append(f"{r['p']:>7} {r['formulation']:<10} {name:<20} {fmt(r.get('median_ms'), '10.3f')} "
+        if r.get("model_update"):
+            name += f" {r['model_update']}"
+        p_col = f"{r['joints']}x{r['p']}" if r.get("joints", 1) > 1 else str(r["p"])
+        lines.append(f"{p_col:>7} {r['formulation']:<10} {name:<20} {fmt(r.get('median_ms'), '10.3f')} "
                      f"{fmt(r.get('p90_ms'), '10.3f')} {fmt(r.get('setup_ms'), '10.1f')} "
                      f"{fmt(r.get('peak_mb'), '8.0f')} "
                      f"{fmt(r.get('kkt_residual'), '8.1e')} {fmt(r.get('max_violation'), '8.1e')} "
@@ -447,35 +589,29 @@ def table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def main() -> int:
+def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--case", nargs=4, metavar=("BACKEND", "FORMULATION", "P", "DATA"))
     ap.add_argument("--write-data", action="store_true")
     ap.add_argument("--p", type=int, nargs="*", default=list(P_VALUES), help="trial lengths to run")
     ap.add_argument("--out", default=str(HERE / "results.json"))
     ap.add_argument("--no-latency", action="store_true", help="skip the ROS loop latency (point 4)")
-    ap.add_argument("--latency-only", action="store_true",
-                    help="run only the ROS loop latency and replace its rows in --out (the solver rows are kept)")
-    args = ap.parse_args()
-    if args.latency_only:
-        out = Path(args.out)
-        old = json.loads(out.read_text()) if out.is_file() else []
-        new = loop_latency()
-        mach = machine()
-        for r in new:
-            r["machine"] = mach
-        rows = [r for r in old if not str(r.get("backend", "")).startswith("ros-loop")] + new
-        out.write_text(json.dumps(rows, indent=1) + "\n")
-        print(table(new))
-        print(f"wrote {out}")
-        return 0
+    ap.add_argument("--no-stress", action="store_true", help="skip the pdas stress (bench/stress.py)")
+    ap.add_argument("--stress-trials", type=int, default=STRESS_TRIALS)
+    args = ap.parse_args(argv)
     if args.case:
         b, f, p, data = args.case
         rec = run_case(b, f, int(p), Path(data), args.write_data)
         print("RESULT " + json.dumps(rec))
         return 0
+    with Children() as children:
+        return _drive(args, children)
 
+
+def _drive(args: argparse.Namespace, children: Children) -> int:
     mach = machine()
+    mach["load_average_start"] = load_average()
+    print(f"load average at the start: {mach['load_average_start']} (1, 5, 15 min; {mach['cores']} cores)")
     print(f"machine: {mach['cpu']}, {mach['cores']} cores, Python {mach['python']}, numpy BLAS {mach['numpy_blas']}")
     print("versions: " + ", ".join(f"{k} {v}" for k, v in mach["versions"].items()))
     print(f"scenario: reference loop, T = 0.01 s over p/100 s; desired = Section VII optimal rotation forward/back; "
@@ -497,17 +633,40 @@ def main() -> int:
                            "median_ms": None, "p90_ms": None, "peak_mb": None, "kkt_residual": None,
                            "max_violation": None}
                 else:
-                    rec = spawn(b, f, p, data, write=(b, f) == ref)
+                    rec = spawn(children, b, f, p, data, write=(b, f) == ref)
                     if (b, f) == ref and rec.get("status") in ("timeout", "crashed"):
                         print(f"reference case failed at p = {p}: {rec.get('skipped_reason')}", file=sys.stderr)
                 for key in ("median_ms", "p90_ms", "peak_mb", "kkt_residual", "max_violation"):
                     rec.setdefault(key, None)
                 rows.append(rec)
                 print(table([rec]).splitlines()[-1], flush=True)
+    if 100 in args.p:
+        load0 = load_average()
+        prof = update_profile(children)
+        prof["load_average"] = {"before": load0, "after": load_average()}
+        rows.append(prof)
+        if prof.get("split_us"):
+            print("p = 100 update, split of the update of median time (bench/profile_update.py):")
+            for k, v in prof["split_us"].items():
+                print(f"  {k:<20} {v:8.1f} us  {100 * prof['split_share'][k]:5.1f} %")
+    if not args.no_stress:
+        load0 = load_average()
+        st = pdas_stress(children, args.stress_trials)
+        st["load_average"] = {"before": load0, "after": load_average()}
+        rows.append(st)
+        print(f"pdas stress: {st.get('trials')} cold trials, {st.get('fallbacks')} fallbacks, "
+              f"{st.get('kkt_failures')} KKT failures, globalised {st.get('globalised')}; {st.get('status')}",
+              flush=True)
     if not args.no_latency:
-        rows.extend(loop_latency())
+        rows.extend(loop_latency(children))
+    add_ratios(rows)
     print(f"\nall cases in {time.perf_counter() - t_all:.0f} s\n")
-    print(table(rows))
+    print(table([r for r in rows if r.get("backend") not in ("pdas-stress",) and "split_us" not in r]))
+    print("\nspeed-up over the baselines measured in this run (baseline median / median):")
+    print(ratio_table(rows))
+    mach["load_average_end"] = load_average()
+    mach["wall_s"] = time.perf_counter() - t_all
+    print(f"load average at the end: {mach['load_average_end']}")
     for r in rows:
         r["machine"] = mach
     Path(args.out).write_text(json.dumps(rows, indent=1) + "\n")
@@ -516,4 +675,4 @@ def main() -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(guarded(main))

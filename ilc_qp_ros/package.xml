@@ -21,7 +21,7 @@
   <exec_depend>python3-yaml</exec_depend>
   <exec_depend>python3-matplotlib</exec_depend>
   <exec_depend>python3-rosbags-pip</exec_depend>
-  <!-- No rosdep key: osqp, daqp, clarabel, mcap, zstandard, lz4 (pip: requirements-workspace.txt, pinned by requirements-lock.txt) -->
+  <!-- No rosdep key: osqp, daqp, clarabel, mcap, zstandard, lz4, threadpoolctl (pip: requirements-workspace.txt, pinned by requirements-lock.txt) -->
 
   <test_depend>python3-pytest</test_depend>
   <test_depend>python3-hypothesis</test_depend>

@@ -11,7 +11,7 @@ from glob import glob
 from setuptools import find_packages, setup
 
 PACKAGE = "ilc_qp_ros"
-EXECUTABLES = ["ilc_node", "trial_recorder", "trial_runner", "ilc_report"]
+EXECUTABLES = ["ilc_node", "trial_recorder", "trial_runner", "ilc_report", "ilc_identify"]
 
 setup(
     name=PACKAGE,
@@ -20,7 +20,7 @@ setup(
     data_files=[
         ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
         (f"share/{PACKAGE}", ["package.xml"]),
-        (f"share/{PACKAGE}/config", sorted(glob("config/*.yaml"))),
+        (f"share/{PACKAGE}/config", sorted(glob("config/*.yaml") + glob("config/*.csv"))),
         (f"lib/{PACKAGE}", [f"scripts/{exe}" for exe in EXECUTABLES]),
     ],
     install_requires=["setuptools"],
@@ -36,7 +36,8 @@ setup(
             "ilc_node = ilc_qp_ros.node:main",
             "trial_recorder = ilc_qp_ros.recorder:main",
             "trial_runner = ilc_qp_ros.trial_runner:main",
-            "ilc_report = ilc_qp_ros.report:main"
+            "ilc_report = ilc_qp_ros.report:main",
+            "ilc_identify = ilc_qp_ros.identify:main",
         ],
     },
 )

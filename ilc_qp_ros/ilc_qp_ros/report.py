@@ -15,8 +15,19 @@ rclpy's own deserialiser and the topic contract's codecs, and writes into ``DIR`
 - ``overview.png``: the three side by side;
 - ``summary.json``: one object per trial: ``trial``, ``rms_error`` (kept samples),
   ``rms_error_all``, ``max_abs_torque`` (applied), ``max_abs_torque_demand``,
-  ``saturated_samples``, ``qp_status``, ``qp_solve_ms``, ``qp_iterations``, and
-  ``source``, which names where each value came from.
+  ``saturated_samples``, ``qp_status``, ``qp_solve_ms``, ``qp_iterations``, ``phase``
+  (``identification`` for the probing trials of ``model_source: identified``, ``learning``
+  for the others, null without diagnostics), and ``source``, which names where each value
+  came from. Identification trials are drawn dotted in the trajectory and torque figures
+  and shaded in the error figure. With several joints the errors and
+  torques are over every joint (maxima, counts over all), and the same per joint follow as
+  lists in joint order: ``rms_error_per_joint``, ``rms_error_all_per_joint``,
+  ``max_abs_torque_per_joint``, ``max_abs_torque_demand_per_joint``,
+  ``saturated_samples_per_joint`` (``joints`` names them).
+
+Several joints (an arm): ``trajectories.png`` and ``torque.png`` get one panel per joint, each
+with that joint's limits; ``error.png`` adds each joint's kept-sample error to the overall one;
+``overview.png`` puts a joint in each row.
 
 Where the values come from: the RMS errors and the QP figures are the ILC node's
 diagnostics (``/diagnostics``); the torques and saturation counts are measured, from the
@@ -31,9 +42,10 @@ Namespaces: a bag may hold the loops of several robots (``/robot1/ilc/reference`
 loop needs none. The diagnostics used are those whose ``namespace`` key names that loop
 (a status without the key counts for every loop).
 
-Torque limits are taken from ``--torque-limits LO HI``, else from diagnostics keys
-``torque_lower``/``torque_upper`` (N m), else inferred from the samples flagged saturated
-(where the clamp holds the applied torque exactly at a limit), else not drawn.
+Torque limits are taken from ``--torque-limits LO HI`` (for every joint), else from diagnostics keys
+``torque_lower_per_joint``/``torque_upper_per_joint`` or ``torque_lower``/``torque_upper`` (N m), else
+inferred from the samples flagged saturated (where the clamp holds the applied torque exactly at a
+limit), else not drawn. Joint names come from the joint states.
 The sample time comes from ``--sample-time``, else from the diagnostics (key ``sample_time``),
 else from the joint-state stamps.
 """
@@ -107,7 +119,8 @@ class BagContents:
         desired: y*, ``(rows, ny)``, and ``desired_first``: the sample index of row 0.
         sample_time_s: T from the joint-state stamps, or None.
         torque_limits: ``(lower, upper)`` N m and ``limits_source`` ('diagnostics',
-            'saturated samples', 'command line') or None.
+            'saturated samples', 'command line') or None; joint_limits: the same per joint
+            (None where unknown). joint_names: from the joint states (or ``joint<i>``).
         complete: False when the file was cut short (recorder killed).
         warnings: messages that did not follow the contract, skipped (the first 50).
         skipped: how many such messages there were, by topic.
@@ -121,6 +134,8 @@ class BagContents:
     sample_time_s: float | None = None
     torque_limits: tuple[float, float] | None = None
     limits_source: str | None = None
+    joint_limits: list[tuple[float, float] | None] | None = None
+    joint_names: tuple[str, ...] = ()
     complete: bool = True
     warnings: list[str] = field(default_factory=list)
     skipped: dict[str, int] = field(default_factory=dict)
@@ -251,6 +266,7 @@ def read_bag(bag: str | Path, *, torque_limits: tuple[float, float] | None = Non
             loop.desired_first = decoded.trial_index
         else:
             loop.stamps.append(decoded.stamp_ns)
+            loop.names = loop.names or decoded.names
     out.complete = reader.complete
     with_records = sorted(ns for ns, loop in loops.items() if loop.records)
     if namespace is not None:
@@ -275,6 +291,9 @@ def read_bag(bag: str | Path, *, torque_limits: tuple[float, float] | None = Non
         out.trials.append(trial)
     out.sample_time_s = sample_time_s or _diagnosed_sample_time(mine.values()) or _sample_time(loop.stamps)
     out.torque_limits, out.limits_source = _torque_limits(out.trials, torque_limits)
+    joints = out.trials[0].position.shape[1] if out.trials else 1
+    out.joint_names = tuple(loop.names) if len(loop.names) == joints else tuple(f"joint{j + 1}" for j in range(joints))
+    out.joint_limits = _joint_limits(out, joints, torque_limits)
     return out
 
 
@@ -287,6 +306,7 @@ class _Loop:
     desired: np.ndarray | None = None
     desired_first: int = 1
     stamps: list[int] = field(default_factory=list)
+    names: tuple[str, ...] = ()
 
 
 def _diagnosed_sample_time(diagnostics: Iterable[Any]) -> float | None:
@@ -339,6 +359,29 @@ def _torque_limits(trials: Sequence[Trial], given: tuple[float, float] | None):
     return None, None
 
 
+def _joint_limits(contents: BagContents, joints: int, given: tuple[float, float] | None):
+    """Per joint (lower, upper) N m: the command line's for all, else the diagnostics' per-joint keys, else
+    each joint's saturated samples, else the overall limits (None where nothing says)."""
+    if given is not None or joints == 1:
+        return [contents.torque_limits] * joints
+    for t in contents.trials:
+        extra = getattr(t.diagnostics, "extra", None) or {}
+        try:
+            lo = json.loads(extra["torque_lower_per_joint"])
+            hi = json.loads(extra["torque_upper_per_joint"])
+        except (KeyError, ValueError):
+            continue
+        if len(lo) == len(hi) == joints:
+            return [(float(a), float(b)) for a, b in zip(lo, hi, strict=True)]
+    out: list[tuple[float, float] | None] = []
+    for j in range(joints):
+        one = [Trial(t.index, t.position[:, j:j + 1], t.applied[:, j:j + 1], None,
+                     None if t.saturated is None else t.saturated[:, j:j + 1]) for t in contents.trials]
+        lim, _ = _torque_limits(one, None)
+        out.append(lim if lim is not None else contents.torque_limits)
+    return out
+
+
 # --------------------------------------------------------------------------- summary
 
 
@@ -362,11 +405,51 @@ def _finite_or_none(v: Any) -> float | None:
     return float(v) if v is not None and math.isfinite(float(v)) else None
 
 
+def _per_joint_all(trial: Trial, contents: BagContents) -> list[float] | None:
+    """RMS of y* - y over every covered sample, per joint (rad)."""
+    if contents.desired is None:
+        return None
+    first, rows = contents.desired_first, contents.desired.shape[0]
+    y = trial.position[first:first + rows]
+    if y.shape != contents.desired.shape:
+        return None
+    return np.sqrt(np.mean((contents.desired - y) ** 2, axis=0)).tolist()
+
+
+def _diag_list(d: Any, key: str, joints: int) -> list[float] | None:
+    """A per-joint list from the diagnostics' extra values (JSON), or None."""
+    try:
+        values = json.loads((getattr(d, "extra", None) or {})[key])
+    except (KeyError, ValueError, TypeError):
+        return None
+    return [float(v) for v in values] if isinstance(values, list) and len(values) == joints else None
+
+
+#: The diagnostics' phase of an identification (probing) trial (``core.identified_learner``).
+IDENTIFICATION = "identification"
+
+
+def _phase(trial: Trial) -> str | None:
+    """``identification`` or ``learning`` from the trial's diagnostics (None without them)."""
+    d = trial.diagnostics
+    if d is None:
+        return None
+    return (getattr(d, "extra", None) or {}).get("phase", "learning")
+
+
+def _probing(trial: Trial) -> bool:
+    return _phase(trial) == IDENTIFICATION
+
+
 def summarize(contents: BagContents) -> list[dict[str, Any]]:
     """One dict per trial (the ``summary.json`` content; module doc for the sources)."""
     rows = []
     for t in contents.trials:
         d = t.diagnostics
+        n = t.position.shape[1]
+        kept_j = _diag_list(d, "rms_error_per_joint", n)
+        if kept_j is None and n == 1 and d is not None and _finite_or_none(d.rms_error) is not None:
+            kept_j = [float(d.rms_error)]
         row: dict[str, Any] = {
             "trial": t.index,
             "rms_error": _finite_or_none(d.rms_error) if d else None,
@@ -377,6 +460,15 @@ def summarize(contents: BagContents) -> list[dict[str, Any]]:
             "qp_status": d.qp_status if d else None,
             "qp_solve_ms": _finite_or_none(d.qp_solve_ms) if d else None,
             "qp_iterations": int(d.qp_iterations) if d else None,
+            "phase": _phase(t),
+            "joints": list(contents.joint_names) or [f"joint{j + 1}" for j in range(n)],
+            "rms_error_per_joint": kept_j,
+            "rms_error_all_per_joint": _diag_list(d, "rms_error_all_per_joint", n) or _per_joint_all(t, contents),
+            "max_abs_torque_per_joint": np.max(np.abs(t.applied), axis=0).tolist(),
+            "max_abs_torque_demand_per_joint": None if t.demanded is None
+            else np.max(np.abs(t.demanded), axis=0).tolist(),
+            "saturated_samples_per_joint": None if t.saturated is None
+            else np.count_nonzero(t.saturated, axis=0).tolist(),
             "source": {
                 "rms_error": "diagnostics" if d else None,
                 "rms_error_all": "diagnostics" if d else ("trial record and desired" if contents.desired is not None
@@ -455,11 +547,12 @@ def draw_trajectories(ax, contents: BagContents, joint: int = 0) -> None:
     shown = _shown(contents.trials)
     greens, reds = _shades("Greens", len(shown)), _shades("Reds", len(shown))
     for t, g, r in zip(shown, greens, reds, strict=True):
+        ls = ":" if _probing(t) else "-"
         if t.reference is not None:
             ax.plot(_time(contents, t.reference.shape[0]), t.reference[:, min(joint, t.reference.shape[1] - 1)],
-                    color=g, lw=1.1)
-        ax.plot(_time(contents, t.position.shape[0]), t.position[:, joint], color=r, lw=1.1)
-    handles = []
+                    color=g, lw=1.1, ls=ls)
+        ax.plot(_time(contents, t.position.shape[0]), t.position[:, joint], color=r, lw=1.1, ls=ls)
+    handles = _identification_handle(shown)
     if contents.desired is not None:
         ax.plot(_time(contents, contents.desired.shape[0], contents.desired_first),
                 contents.desired[:, min(joint, contents.desired.shape[1] - 1)], color=DESIRED_COLOUR, lw=3.2,
@@ -473,10 +566,21 @@ def draw_trajectories(ax, contents: BagContents, joint: int = 0) -> None:
                 Line2D([], [], color=reds[-1], label=f"output y, trial {last}")]
     ax.set_xlabel(_time_label(contents))
     ax.set_ylabel("joint angle (rad)")
-    ax.set_title(f"Desired, commands and outputs ({_shown_note(contents, shown)})")
+    ax.set_title(f"{_joint_label(contents, joint)}Desired, commands and outputs ({_shown_note(contents, shown)})")
     ax.grid(True, alpha=0.3)
     _legend_below(ax, handles)
     _trial_colorbar(ax, "Reds", shown, "trial j (outputs red, commands green)")
+
+
+def _identification_handle(shown: Sequence[Trial]) -> list:
+    """A legend entry for the dotted identification trials, when any is shown."""
+    from matplotlib.lines import Line2D
+
+    probes = [t.index for t in shown if _probing(t)]
+    if not probes:
+        return []
+    return [Line2D([], [], color="0.35", lw=1.1, ls=":", label=f"identification trials {probes[0]}-{probes[-1]}"
+                   if len(probes) > 1 else f"identification trial {probes[0]}")]
 
 
 def draw_torque(ax, contents: BagContents, joint: int = 0) -> None:
@@ -489,13 +593,16 @@ def draw_torque(ax, contents: BagContents, joint: int = 0) -> None:
         time_s = _time(contents, t.applied.shape[0])
         if t.demanded is not None:
             ax.plot(time_s, t.demanded[:, joint], color=col, lw=0.9, ls="--", alpha=0.8)
-        ax.plot(time_s, t.applied[:, joint], color=col, lw=1.3)
-    handles = [Line2D([], [], color=colours[0], lw=1.3, label=f"applied u, trial {shown[0].index}"),
-               Line2D([], [], color=colours[-1], lw=1.3, label=f"applied u, trial {shown[-1].index}")]
+        ax.plot(time_s, t.applied[:, joint], color=col, lw=1.3, ls=":" if _probing(t) else "-")
+    handles = _identification_handle(shown) + [
+        Line2D([], [], color=colours[0], lw=1.3, label=f"applied u, trial {shown[0].index}"),
+        Line2D([], [], color=colours[-1], lw=1.3, label=f"applied u, trial {shown[-1].index}")]
     if any(t.demanded is not None for t in shown):
         handles.append(Line2D([], [], color="0.4", lw=0.9, ls="--", label="demanded (unsaturated)"))
-    if contents.torque_limits is not None:
-        lo, hi = contents.torque_limits
+    per_joint = contents.joint_limits if len(contents.joint_names) > 1 else None
+    limits = per_joint[joint] if per_joint else contents.torque_limits
+    if limits is not None:
+        lo, hi = limits
         for v in (lo, hi):
             ax.axhline(v, color="black", lw=1.4, ls=(0, (6, 3)), zorder=6)
         handles.append(Line2D([], [], color="black", lw=1.4, ls=(0, (6, 3)),
@@ -505,7 +612,7 @@ def draw_torque(ax, contents: BagContents, joint: int = 0) -> None:
                 transform=ax.transAxes, ha="right", va="bottom", fontsize=7, color="0.35")
     ax.set_xlabel(_time_label(contents))
     ax.set_ylabel("actuator torque (N m)")
-    ax.set_title(f"Torque per trial ({_shown_note(contents, shown)})")
+    ax.set_title(f"{_joint_label(contents, joint)}Torque per trial ({_shown_note(contents, shown)})")
     ax.grid(True, alpha=0.3)
     _legend_below(ax, handles)
     _trial_colorbar(ax, "viridis_r", shown, "trial j")
@@ -515,7 +622,11 @@ def draw_error(ax, contents: BagContents, summary: Sequence[dict[str, Any]] | No
     """RMS error against trial, log scale: kept samples and all samples."""
     rows = list(summary if summary is not None else summarize(contents))
     trials = [r["trial"] for r in rows]
-    drew = False
+    probes = [r["trial"] for r in rows if r.get("phase") == IDENTIFICATION]
+    for k in probes:
+        ax.axvspan(k - 0.5, k + 0.5, color="0.85", zorder=0, lw=0,
+                   label="identification trials" if k == probes[0] else None)
+    drew = bool(probes)
     for key, label, style in (("rms_error", "kept samples (learning objective)", dict(marker="o", ls="-")),
                               ("rms_error_all", "all samples", dict(marker="s", ls="--", mfc="none"))):
         pts = [(t, r[key]) for t, r in zip(trials, rows, strict=True) if r[key] is not None and r[key] > 0]
@@ -523,6 +634,14 @@ def draw_error(ax, contents: BagContents, summary: Sequence[dict[str, Any]] | No
             x, y = zip(*pts, strict=True)
             ax.semilogy(x, y, label=label, lw=1.4, ms=4, **style)
             drew = True
+    joints = list(contents.joint_names)
+    if len(joints) > 1:  # each joint's kept-sample error
+        for j, name in enumerate(joints):
+            pts = [(t, r["rms_error_per_joint"][j]) for t, r in zip(trials, rows, strict=True)
+                   if r.get("rms_error_per_joint") and r["rms_error_per_joint"][j] > 0]
+            if pts:
+                x, y = zip(*pts, strict=True)
+                ax.semilogy(x, y, label=f"{name}, kept samples", lw=1.0, ms=3, marker="^v<>"[j % 4], ls=":")
     values = [r[k] for r in rows for k in ("rms_error", "rms_error_all") if r[k] is not None and r[k] > 0]
     if values and max(values) / min(values) > 30:  # several decades: label the decades only
         from matplotlib.ticker import NullFormatter
@@ -530,7 +649,7 @@ def draw_error(ax, contents: BagContents, summary: Sequence[dict[str, Any]] | No
         ax.yaxis.set_minor_formatter(NullFormatter())
     ax.set_xlabel("trial j")
     ax.set_ylabel("RMS tracking error (rad)")
-    ax.set_title("Error norm against trial")
+    ax.set_title("Error norm against trial" + (" (every joint, and each)" if len(joints) > 1 else ""))
     ax.grid(True, which="both", alpha=0.3)
     if drew:
         ax.legend(fontsize=8)
@@ -538,6 +657,11 @@ def draw_error(ax, contents: BagContents, summary: Sequence[dict[str, Any]] | No
         ax.text(0.5, 0.5, "no error values in the bag", transform=ax.transAxes, ha="center")
     if trials and max(trials) - min(trials) <= 20:
         ax.set_xticks(range(min(trials), max(trials) + 1, max(1, (max(trials) - min(trials) + 9) // 10)))
+
+
+def _joint_label(contents: BagContents, joint: int) -> str:
+    """'<name>: ' in a several-joint report, '' for one joint."""
+    return f"{contents.joint_names[joint]}: " if len(contents.joint_names) > 1 else ""
 
 
 def _figure(width: float, height: float):
@@ -555,19 +679,40 @@ def write_report(contents: BagContents, out: str | Path, title: str | None = Non
     title = title or contents.path.stem
     note = "" if contents.complete else " (recording cut short)"
     paths: dict[str, Path] = {}
-    for name, draw, size in (("trajectories", draw_trajectories, (7.5, 5.0)),
-                             ("torque", draw_torque, (7.5, 5.0)),
-                             ("error", lambda ax, c: draw_error(ax, c, summary), (6.5, 4.5))):
-        fig = _figure(*size)
-        draw(fig.add_subplot(), contents)
+    n = len(contents.joint_names) or 1
+    if n == 1:
+        for name, draw, size in (("trajectories", draw_trajectories, (7.5, 5.0)),
+                                 ("torque", draw_torque, (7.5, 5.0)),
+                                 ("error", lambda ax, c: draw_error(ax, c, summary), (6.5, 4.5))):
+            fig = _figure(*size)
+            draw(fig.add_subplot(), contents)
+            fig.suptitle(f"{title}{note}", fontsize=11, fontweight="bold")
+            paths[name] = out / f"{name}.png"
+            fig.savefig(paths[name], dpi=dpi)
+        fig = _figure(19.5, 5.2)
+        axes = fig.subplots(1, 3, width_ratios=[1.15, 1.15, 0.9])
+        draw_trajectories(axes[0], contents)
+        draw_torque(axes[1], contents)
+        draw_error(axes[2], contents, summary)
+    else:  # one panel per joint
+        for name, draw in (("trajectories", draw_trajectories), ("torque", draw_torque)):
+            fig = _figure(7.5, 4.6 * n)
+            for j, ax in enumerate(fig.subplots(n, 1, squeeze=False)[:, 0]):
+                draw(ax, contents, j)
+            fig.suptitle(f"{title}{note}", fontsize=11, fontweight="bold")
+            paths[name] = out / f"{name}.png"
+            fig.savefig(paths[name], dpi=dpi)
+        fig = _figure(6.5, 4.5)
+        draw_error(fig.add_subplot(), contents, summary)
         fig.suptitle(f"{title}{note}", fontsize=11, fontweight="bold")
-        paths[name] = out / f"{name}.png"
-        fig.savefig(paths[name], dpi=dpi)
-    fig = _figure(19.5, 5.2)
-    axes = fig.subplots(1, 3, width_ratios=[1.15, 1.15, 0.9])
-    draw_trajectories(axes[0], contents)
-    draw_torque(axes[1], contents)
-    draw_error(axes[2], contents, summary)
+        paths["error"] = out / "error.png"
+        fig.savefig(paths["error"], dpi=dpi)
+        fig = _figure(19.5, 4.6 * n)
+        grid = fig.add_gridspec(n, 3, width_ratios=[1.15, 1.15, 0.9])
+        for j in range(n):
+            draw_trajectories(fig.add_subplot(grid[j, 0]), contents, j)
+            draw_torque(fig.add_subplot(grid[j, 1]), contents, j)
+        draw_error(fig.add_subplot(grid[:, 2]), contents, summary)
     fig.suptitle(f"{title}{note}", fontsize=12, fontweight="bold")
     paths["overview"] = out / "overview.png"
     fig.savefig(paths["overview"], dpi=dpi)

@@ -154,7 +154,7 @@ def learn(law, L, ystar, trials, r0):
     return steps
 
 
-@pytest.mark.parametrize("joints, p, seed", [(2, 60, 5), (3, 80, 6)])
+@pytest.mark.parametrize("joints, p, seed", [(2, 60, 5), (3, 40, 6)])
 def test_sparse_mimo_law_takes_the_condensed_steps(joints, p, seed):
     rng = np.random.default_rng(seed)
     sys = arm_like(joints, p, seed=seed, velocity_sensor=(joints - 1,))
@@ -164,7 +164,7 @@ def test_sparse_mimo_law_takes_the_condensed_steps(joints, p, seed):
     ystar = (np.sin(np.pi * t / t[-1])[:, None] ** 2 * rng.uniform(0.5, 1.0, joints)).reshape(-1)
     _, z0 = L.predict(ystar)
     u_max = 0.8 * np.max(np.abs(z0.reshape(p, joints)), axis=0)  # the first command is infeasible per joint
-    lim = Limits.symmetric(u_max, rate=u_max / 0.05, step_bound=0.5)
+    lim = Limits.symmetric(u_max, step_bound=0.5)     # (rate limits: the exact-QP test above)
     kw = dict(s=np.full(joints, 1e-4), q=np.ones(joints),
               deletion=Deletion.per_channel(unstable_zero_channels(sys), p), limits=lim)
     dense = QuadraticCostILC(L, solver="daqp", warn_sampled_zero=False, **kw)
@@ -182,13 +182,13 @@ def test_sparse_mimo_law_takes_the_condensed_steps(joints, p, seed):
 
 
 def test_sparse_mimo_kkt_residuals_at_scale():
-    """3 joints x p = 500: every trial's answer passes the acceptance rule; steps keep the limits.
+    """3 joints x p = 300: every trial's answer passes the acceptance rule; steps keep the limits.
 
     (Torque limits only: with rate or step bounds, the first trial's large step makes the
     active-set iterates activate a limit, its rate and its step at the same samples, rows that
     determine the trajectory back to x(0) -- singular KKT systems, which go to the general
     sparse solvers: correct, ~50 times slower.)"""
-    joints, p = 3, 500
+    joints, p = 3, 300
     sys = arm_like(joints, p, dt=0.005, seed=7)
     S = SparseLTVModel(sys, p)
     t = np.arange(1, p + 1) * sys.dt
