@@ -22,9 +22,9 @@ HERE = Path(__file__).resolve().parent
 BASELINES = ("cvxpy-default", "osqp-default")
 
 
-def find(rows: list[dict], backend: str, formulation: str, p) -> dict:
+def find(rows: list[dict], backend: str, formulation: str, p, joints: int = 1) -> dict:
     return next((r for r in rows if r.get("backend") == backend and r.get("formulation") == formulation
-                 and r.get("p") == p), {})
+                 and r.get("p") == p and r.get("joints", 1) == joints), {})
 
 
 def fmt(v, spec: str = ".3g") -> str:
@@ -46,24 +46,41 @@ def name(r: dict) -> str:
     b = r["backend"]
     if r.get("chosen") and b in ("auto", "cvxpy-default"):
         b += f" ({r['chosen']})"
+    if r.get("model_update"):
+        b += f", model {r['model_update'].replace('_', ' ')}"
     return b
+
+
+def p_cell(r: dict) -> str:
+    """p, or joints x p for a loop of several joints."""
+    return f"{r['joints']} x {r['p']:,}" if r.get("joints", 1) > 1 else f"{r['p']:,}"
 
 
 def cases_table(rows: list[dict]) -> str:
     out = ["| p | formulation | backend | median ms | p90 ms | set-up ms | peak MB | KKT rel | viol rel | step err "
            "| status |", "|---:|---|---|---:|---:|---:|---:|---:|---:|---:|---|"]
     for r in rows:
-        if not is_case(r):
+        if not is_case(r) or r.get("status") == "skipped":
             continue
         if r.get("median_ms") is None:
-            out.append(f"| {r['p']:,} | {r['formulation']} | {name(r)} | skipped | | | | | | | "
-                       f"{(r.get('skipped_reason') or r.get('status', ''))[:80]} |")
+            out.append(f"| {p_cell(r)} | {r['formulation']} | {name(r)} | - | | | | | | | "
+                       f"{r.get('status', '')}: {(r.get('skipped_reason') or '')[:80]} |")
             continue
-        out.append(f"| {r['p']:,} | {r['formulation']} | {name(r)} | {ms(r['median_ms'])} | {ms(r.get('p90_ms'))} "
+        out.append(f"| {p_cell(r)} | {r['formulation']} | {name(r)} | {ms(r['median_ms'])} | {ms(r.get('p90_ms'))} "
                    f"| {ms(r.get('setup_ms'))} | {fmt(r.get('peak_mb'), '.0f')} | {fmt(r.get('kkt_residual'), '.1e')} "
                    f"| {fmt(r.get('max_violation'), '.1e')} | {fmt(r.get('step_err'), '.1e')} "
                    f"| {r.get('status', '')[:60]} |")
     return "\n".join(out)
+
+
+def skipped(rows: list[dict]) -> str:
+    """The cases not run, one line per reason."""
+    why: dict[str, list[str]] = {}
+    for r in rows:
+        if is_case(r) and r.get("status") == "skipped":
+            why.setdefault(r.get("skipped_reason", ""), []).append(f"{r['backend']} ({r['formulation']}) "
+                                                                   f"at p = {r['p']:,}")
+    return "\n".join(f"- {', '.join(cases)}: {reason}" for reason, cases in why.items())
 
 
 def ratio_table(rows: list[dict]) -> str:
@@ -144,13 +161,15 @@ def main(argv: list[str] | None = None) -> int:
               f"(start {mach.get('load_average_start')}, end {mach.get('load_average_end')}; 1, 5, 15 min); "
               f"the run took {fmt((mach.get('wall_s') or 0) / 60, '.0f')} min.")
     print("\n" + cases_table(rows))
+    print("\nNot run:\n")
+    print(skipped(rows))
     print("\nSpeed-up over the baselines of the same run (baseline median / median):\n")
     print(ratio_table(rows))
     prof = next((r for r in rows if "split_us" in r), None)
     if prof:
         print(f"\nThe p = 100 update, split (bench/profile_update.py, {prof['updates']} updates; unwrapped median "
               f"{prof['median_ms'] * 1e3:.0f} us, p90 {prof['p90_ms'] * 1e3:.0f} us; the wrappers add "
-              f"{prof['overhead_us']:.0f} us per update):\n")
+              f"{prof['overhead_us']:.0f} us per update on average):\n")
         print(split_table(prof))
     st = next((r for r in rows if r.get("backend") == "pdas-stress"), None)
     if st:
