@@ -39,9 +39,16 @@ def _env(domain: int) -> dict[str, str]:
     return env
 
 
-#: Trials the ILC runs beyond the measured ones (the first records may still arrive before the
-#: probe is matched with the ILC's reference publisher: those trials are not counted).
+#: Trials the ILC runs beyond the measured ones (the first ones may pass before the probe is
+#: matched with the ILC's reference publisher: those trials are not counted).
 WARMUP_TRIALS = 3
+
+
+def _pairs(t_rec: dict[int, float], t_ref: dict[int, float]) -> list[int]:
+    """Trials j whose record and the reference for j+1 the probe both saw, that reference before
+    the record of j+1 (a reference delivered late -- the last one, latched, at the probe's
+    matching -- is no loop latency)."""
+    return [j for j in sorted(t_rec) if j + 1 in t_ref and (j + 1 not in t_rec or t_ref[j + 1] <= t_rec[j + 1])]
 
 
 def measure(p: int = 100, trials: int = 20, solver: str = "auto", timeout_s: float = 120.0,
@@ -110,7 +117,6 @@ def measure(p: int = 100, trials: int = 20, solver: str = "auto", timeout_s: flo
     own = children is None
     kids = Children() if own else children
     procs = []
-    matched = float("inf")
     with rclpy.Context() as ctx:
         node = rclpy.create_node("latency_probe", context=ctx)
 
@@ -150,13 +156,10 @@ def measure(p: int = 100, trials: int = 20, solver: str = "auto", timeout_s: flo
                 while sub.get_publisher_count() < 1 and time.monotonic() - t_match < 60.0 \
                         and procs[-1].poll() is None:
                     ex.spin_once(timeout_sec=0.05)
-            # only trials whose record arrived after the probe saw the ILC's publisher count (an
-            # earlier reference may reach the probe late, at its matching)
-            matched = time.monotonic()
             start = time.monotonic()
             while time.monotonic() - start < timeout_s:
                 ex.spin_once(timeout_sec=0.05)
-                done = [j for j in t_rec if j + 1 in t_ref and t_rec[j] >= matched]
+                done = _pairs(t_rec, t_ref)
                 if len(done) >= trials:
                     break
                 if any(pr.poll() is not None for pr in procs):
@@ -167,7 +170,7 @@ def measure(p: int = 100, trials: int = 20, solver: str = "auto", timeout_s: flo
             kids.items = [(n, pr) for n, pr in kids.items if pr not in procs]
             ex.shutdown()
             node.destroy_node()
-    lat = np.array([t_ref[j + 1] - t_rec[j] for j in sorted(t_rec) if j + 1 in t_ref and t_rec[j] >= matched]) * 1e3
+    lat = np.array([t_ref[j + 1] - t_rec[j] for j in _pairs(t_rec, t_ref)]) * 1e3
     lat = lat[lat > 0]  # a reference published before its record arrived is not a loop latency
     rec["trials"] = int(lat.size)
     if lat.size:
