@@ -691,6 +691,19 @@ class LiftedIdentifier:
         sz = np.column_stack(sd[self.ny:]).reshape(-1) if self.nz else np.zeros(0)
         return sy, sz
 
+    @one_blas_thread
+    def change_spread(self, delta: np.ndarray) -> tuple[float, float]:
+        """(y, z): the largest posterior standard deviation of the predicted change P delta (tracked
+        outputs) and Pz delta (constrained signals), over rows and channels (parameter uncertainty of the
+        maps only: the free response cancels in a change, Eq. 6)."""
+        if not self.fitted:
+            raise IdentificationError("change_spread before fit")
+        s = self.structure
+        Phi = s.regressor(delta)
+        Phi[:, s.n_map:] = 0.0
+        sd = [float(np.max(post.predictive_sd(Phi))) for post in self.channels]
+        return max(sd[:self.ny]), (max(sd[self.ny:]) if self.nz else 0.0)
+
     def markov_y(self) -> np.ndarray:
         """(L', ny, m) the identified Markov parameters of r -> y (h[0] = the diagonal).
 

@@ -105,7 +105,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Callable
+from typing import Callable, TypeVar
 
 import numpy as np
 
@@ -155,6 +155,11 @@ BACKOFF_FLOOR = 2e-6
 #: The same for records with saturation flags (the clamps are known): ten times the laws' accepted violation of a
 #: limit (``laws.safety``, 1e-9 relative).
 BACKOFF_FLOOR_FLAGGED = 1e-8
+
+#: Re-solves at most of a step under the trust ratios carried over to the refined model (``IdentifiedLearner._carry``).
+CARRY_ROUNDS = 3
+
+_T = TypeVar("_T")
 
 #: law_factory(model, limits or None, deletion) -> a LearningLaw on that model.
 LawFactory = Callable[[LiftedModel, "Limits | None", Deletion], LearningLaw]
@@ -331,6 +336,7 @@ class IdentifiedLearner:
         self._r_trusted: np.ndarray | None = None
         self._held: tuple[TrialData, Prediction] | None = None  # a trial held back on a suspected plant change
         self.flagged = False  # the last record carried saturation flags (the back-off floor, BACKOFF_FLOOR*)
+        self._probe_fit: LiftedIdentifier | None = None  # the fit that predicted the probe in force
         self._start_identification()
         self._first = self._r.copy()
 
@@ -492,6 +498,7 @@ class IdentifiedLearner:
             else:
                 self.probe_gain = cfg.probe_start
         self._r = self.r_hold + self.probe_gain * unit
+        self._probe_fit = fitted
         if fitted is not None:
             M = fitted.model()
             self._pending = self._predict(self._r, model=M)
@@ -641,6 +648,9 @@ class IdentifiedLearner:
             return self._give_up(f"{number}: the fit failed ({exc})", values)
         if not (np.all(np.isfinite(model.P)) and np.all(np.isfinite(model.Pz))):
             return self._give_up(f"{number}: the fit is not finite", values)
+        self._tested = None
+        if self._probe_fit is not None and pend.fit_prev is not None:
+            self._tested = self._relative_spread(self._probe_fit, last.r - ident.trials[-2].r)
         # too little excitation: the model cannot predict the first command's torque
         _, sd = ident.predictive_sd(self.base)
         sd_max = float(np.max(sd))
@@ -748,8 +758,42 @@ class IdentifiedLearner:
         return excess / top if top > 0 else (0.0 if excess == 0 else 1.0)
 
     def _decayed(self, which: str, new: float) -> float:
-        """The trust ratio in force: the new one, but at least half the last one."""
+        """The trust ratio measured: the new one, but at least half the last one."""
         return max(new, 0.5 * self.rho[which])
+
+    def _relative_spread(self, ident: LiftedIdentifier, delta: np.ndarray) -> tuple[float, float] | None:
+        """(y, z): the posterior spread of the change ``delta`` predicts, relative to its largest value
+        (``LiftedIdentifier.change_spread`` over max |P delta|, max |Pz delta| of ident's model); None when
+        the change is zero or a spread is not finite."""
+        M = ident.model()
+        top = (float(np.max(np.abs(M.P @ delta), initial=0.0)), float(np.max(np.abs(M.Pz @ delta), initial=0.0)))
+        sd = ident.change_spread(delta)
+        if not all(t > 0 and math.isfinite(t) and math.isfinite(v) for t, v in zip(top, sd, strict=True)):
+            return None
+        return sd[0] / top[0], sd[1] / top[1]
+
+    def _carried(self, step: np.ndarray) -> dict[str, float] | None:
+        """The trust ratios carried over to the refined model for ``step``, or None (nothing to carry).
+
+        rho measures the model that made the last prediction; the step is taken with the model refined
+        by that trial. Its relative error on the step is taken to shrink as its posterior spread does:
+        rho' = rho phi, phi = (the refined posterior's spread of the step, relative to the step's largest
+        change) / (the predicting posterior's spread of the tested change, relative to that change),
+        per signal, phi <= 1 (``_carried_step``). Measured on the linear plants of
+        ``bench/identification.py``: the largest error of a learning change is 0.3 ... 1.2 times its
+        largest posterior spread, so the measured rho stays the anchor and phi only transfers it.
+        """
+        ident = self.identifier
+        if self._tested is None or ident is None:
+            return None
+        now = self._relative_spread(ident, step)
+        if now is None:
+            return None
+        phi = {w: min(now[i] / self._tested[i], 1.0) if self._tested[i] > 0 else 1.0
+               for i, w in enumerate(("y", "z"))}
+        if all(v >= 1.0 for v in phi.values()):
+            return None
+        return {w: self.rho[w] * phi[w] for w in ("y", "z")}
 
     @staticmethod
     def _misfit(s: np.ndarray, fit: np.ndarray, rows: np.ndarray) -> float:
@@ -810,6 +854,12 @@ class IdentifiedLearner:
         proj = self._safe_reference(model, r_last, fit_last, self.r_desired, b)
         if not proj.ok or proj.r is None:
             raise LawInputError(f"projection {proj.status}: {proj.message}")
+        def solve(b_: float) -> tuple[np.ndarray | None, tuple[FeasibleReference, LearningLaw | None]]:
+            pr = self._safe_reference(model, r_last, fit_last, self.r_desired, b_)
+            return (pr.r - r_last if pr.ok and pr.r is not None else None), (pr, self.law)
+
+        b, (proj, self.law) = self._carry(solve, proj.r - r_last, (proj, self.law), b, mu_z)
+        assert proj.r is not None
         return proj.r, b, proj
 
     # ------------------------------------------------------------------ learning trials
@@ -854,6 +904,8 @@ class IdentifiedLearner:
             dz = np.abs(pend.z - pend.fit_prev[1]).reshape(self.p, self.nz).max(axis=0)
             change = np.concatenate([dy, dz])
             self._change = {"y": float(np.max(dy)), "z": float(np.max(dz))}
+        self._tested = (self._relative_spread(ident, trial.r - prev.r)
+                        if prev is not None and pend.fit_prev is not None else None)
         ident.refine(trial, change, self.margin)
         model = ident.model()
         self.model = model
@@ -920,6 +972,8 @@ class IdentifiedLearner:
         else:
             law, result = self._guarded_step(model, trial, fit, e, b)
             if result.ok and result.step is not None:
+                law, result, b = self._carried_step(model, trial, fit, e, mu_z, b, law, result)
+            if result.ok and result.step is not None:
                 law, result, b = self._bounded_step(model, trial, fit, e, mu_z, b, law, result)
         self.law = law
         self.last_result = result
@@ -949,6 +1003,49 @@ class IdentifiedLearner:
         k = self._copies(c)
         law = self.law_factory(self._guarded(model, trial.r, fit[1], c), self._guard_limits(b, k), self.deletion)
         return law, law.update(e, np.concatenate([fit[1].reshape(self.p, self.nz)] * k, axis=1).reshape(-1))
+
+    def _carried_step(self, model: LiftedModel, trial: TrialData, fit: tuple[np.ndarray, np.ndarray],
+                      e: np.ndarray, mu_z: float, b: float, law: LearningLaw, result: UpdateResult
+                      ) -> tuple[LearningLaw, UpdateResult, float]:
+        """The step solved again with the trust ratios carried over to the refined model (``_carry``)."""
+        assert result.step is not None
+
+        def solve(b_: float) -> tuple[np.ndarray | None, tuple[LearningLaw, UpdateResult]]:
+            lw, res = self._guarded_step(model, trial, fit, e, b_)
+            return (res.step if res.ok else None), (lw, res)
+
+        b, (law, result) = self._carry(solve, result.step, (law, result), b, mu_z)
+        return law, result, b
+
+    def _carry(self, solve: Callable[[float], tuple[np.ndarray | None, _T]], step: np.ndarray, first: _T,
+               b: float, mu_z: float, rounds: int = CARRY_ROUNDS) -> tuple[float, _T]:
+        """The trust ratios carried over to the refined model (``_carried``) for the step ``solve`` takes.
+
+        ``solve(b)`` solves the step under the trust ratios in force and back-off b; ``step``, ``first``
+        the step solved under the measured ones. phi is evaluated on the step, the step solved again
+        under rho phi, and kept once its own phi is at most the one it was solved under (the carried
+        rho then covers the step it constrains); otherwise rho phi is raised to the new step's phi and
+        solved again, at most ``rounds`` times; if that does not settle, the first step and the measured
+        rho stand. Returns (b, what ``solve`` returned for the step kept) and leaves self.rho in force.
+        """
+        measured = dict(self.rho)
+        carried = self._carried(step)
+        for _ in range(rounds):
+            if carried is None:
+                break
+            self.rho = carried
+            b2 = self._backoff(mu_z)
+            step2, out = solve(b2)
+            self.rho = measured
+            again = self._carried(step2) if step2 is not None else None
+            if again is None:
+                break
+            if all(again[w] <= carried[w] * (1.0 + 1e-9) for w in carried):
+                self.rho = carried
+                return b2, out
+            carried = {w: max(carried[w], again[w]) for w in carried}
+        self.rho = measured
+        return b, first
 
     def _bounded_step(self, model: LiftedModel, trial: TrialData, fit: tuple[np.ndarray, np.ndarray],
                       e: np.ndarray, mu_z: float, b: float, law: LearningLaw, result: UpdateResult
