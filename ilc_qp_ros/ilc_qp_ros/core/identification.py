@@ -607,6 +607,13 @@ class LiftedIdentifier:
     def fitted(self) -> bool:
         return bool(self.channels)
 
+    @property
+    def linear(self) -> bool:
+        """Whether every channel's fitted noise level is within ``LINEAR_SIGMA`` of its scale: the identification
+        trials fit a linear loop to the change detector's precision (False: a nonlinearity taken as noise)."""
+        return self.fitted and all(post.hyper.sigma <= LINEAR_SIGMA * self.data_scale(o)
+                                   for o, post in enumerate(self.channels))
+
     @one_blas_thread
     def refine(self, trial: TrialData, change: np.ndarray | None = None, margin: float | None = None) -> None:
         """One learning trial: the random-walk drift (the forgetting rule), then its valid rows.
@@ -632,7 +639,7 @@ class LiftedIdentifier:
             rel = top / margin if margin else (1.0 if top > 0 else 0.0)
             free = [self.free_drift * float(c) for c in ch]
         data = [self.channel_data(trial, o)[trial.valid] for o in range(self.n_channels)]
-        rough = any(post.hyper.sigma > LINEAR_SIGMA * self.data_scale(o) for o, post in enumerate(self.channels))
+        rough = not self.linear
         moved = rough or not all(post.consistent(Phi, d) for post, d in zip(self.channels, data, strict=True))
         for o, post in enumerate(self.channels):
             if moved:

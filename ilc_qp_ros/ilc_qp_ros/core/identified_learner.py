@@ -156,6 +156,9 @@ BACKOFF_FLOOR = 2e-6
 #: limit (``laws.safety``, 1e-9 relative).
 BACKOFF_FLOOR_FLAGGED = 1e-8
 
+#: The carry-over of the trust ratios to a refined model (``IdentifiedLearner._carried``) is used for a signal only when
+#: the last tested change's measured relative error was within this many times its relative posterior spread.
+CALIBRATION = 10.0
 #: Re-solves at most of a step under the trust ratios carried over to the refined model (``IdentifiedLearner._carry``).
 CARRY_ROUNDS = 3
 
@@ -337,6 +340,8 @@ class IdentifiedLearner:
         self._held: tuple[TrialData, Prediction] | None = None  # a trial held back on a suspected plant change
         self.flagged = False  # the last record carried saturation flags (the back-off floor, BACKOFF_FLOOR*)
         self._probe_fit: LiftedIdentifier | None = None  # the fit that predicted the probe in force
+        #: per signal, the relative posterior spread of the last tested change where it bounded its error (``_calibration``)
+        self._tested: dict[str, float | None] | None = None
         self._start_identification()
         self._first = self._r.copy()
 
@@ -650,7 +655,7 @@ class IdentifiedLearner:
             return self._give_up(f"{number}: the fit is not finite", values)
         self._tested = None
         if self._probe_fit is not None and pend.fit_prev is not None:
-            self._tested = self._relative_spread(self._probe_fit, last.r - ident.trials[-2].r)
+            self._tested = self._calibration(self._probe_fit, last.r - ident.trials[-2].r, self.rho)
         # too little excitation: the model cannot predict the first command's torque
         _, sd = ident.predictive_sd(self.base)
         sd_max = float(np.max(sd))
@@ -772,6 +777,16 @@ class IdentifiedLearner:
             return None
         return sd[0] / top[0], sd[1] / top[1]
 
+    def _calibration(self, ident: LiftedIdentifier, delta: np.ndarray, measured: dict[str, float]
+                     ) -> dict[str, float | None] | None:
+        """Per signal, the relative posterior spread of the tested change ``delta`` under the posterior that
+        predicted it (``_relative_spread``), or None where the measured relative error exceeded
+        ``CALIBRATION`` times it (that posterior had not earned the carry-over on this change)."""
+        rel = self._relative_spread(ident, delta)
+        if rel is None:
+            return None
+        return {w: (rel[i] if measured[w] <= CALIBRATION * rel[i] else None) for i, w in enumerate(("y", "z"))}
+
     def _carried(self, step: np.ndarray) -> dict[str, float] | None:
         """The trust ratios carried over to the refined model for ``step``, or None (nothing to carry).
 
@@ -779,17 +794,21 @@ class IdentifiedLearner:
         by that trial. Its relative error on the step is taken to shrink as its posterior spread does:
         rho' = rho phi, phi = (the refined posterior's spread of the step, relative to the step's largest
         change) / (the predicting posterior's spread of the tested change, relative to that change),
-        per signal, phi <= 1 (``_carried_step``). Measured on the linear plants of
+        per signal, phi <= 1 (``_carry``). Only where the identification trials fit a linear loop
+        (``LiftedIdentifier.linear``): a nonlinearity taken as noise is not in the posterior's spread, which
+        then says nothing of the error (measured: Coulomb friction clamped 13 samples after the third learning
+        trial with the carry-over, none without). Measured on the linear plants of
         ``bench/identification.py``: the largest error of a learning change is 0.3 ... 1.2 times its
         largest posterior spread, so the measured rho stays the anchor and phi only transfers it.
         """
         ident = self.identifier
-        if self._tested is None or ident is None:
+        if self._tested is None or ident is None or not ident.linear:
             return None
         now = self._relative_spread(ident, step)
         if now is None:
             return None
-        phi = {w: min(now[i] / self._tested[i], 1.0) if self._tested[i] > 0 else 1.0
+        tested = self._tested
+        phi = {w: min(now[i] / t, 1.0) if (t := tested[w]) is not None and t > 0 else 1.0
                for i, w in enumerate(("y", "z"))}
         if all(v >= 1.0 for v in phi.values()):
             return None
@@ -894,18 +913,18 @@ class IdentifiedLearner:
         if prev is not None and pend.fit_prev is not None and pend.z is not None and pend.y is not None:
             rows = (trial.valid | clamped) & prev.valid
             noise = math.sqrt(2.0)
-            self.rho["z"] = self._decayed("z", self._ratio(trial.z, prev.z, pend.z, pend.fit_prev[1], rows,
-                                                           noise * self._mu["z"]))
-            self.rho["y"] = self._decayed("y", self._ratio(trial.y, prev.y, pend.y, pend.fit_prev[0], rows,
-                                                           noise * self._mu["y"]))
+            new = {"z": self._ratio(trial.z, prev.z, pend.z, pend.fit_prev[1], rows, noise * self._mu["z"]),
+                   "y": self._ratio(trial.y, prev.y, pend.y, pend.fit_prev[0], rows, noise * self._mu["y"])}
+            self._tested = self._calibration(ident, trial.r - prev.r, new)
+            self.rho = {w: self._decayed(w, new[w]) for w in ("y", "z")}
+        else:
+            self._tested = None
         change = None
         if pend.fit_prev is not None and pend.y is not None and pend.z is not None:
             dy = np.abs(pend.y - pend.fit_prev[0]).reshape(self.p, self.ny).max(axis=0)
             dz = np.abs(pend.z - pend.fit_prev[1]).reshape(self.p, self.nz).max(axis=0)
             change = np.concatenate([dy, dz])
             self._change = {"y": float(np.max(dy)), "z": float(np.max(dz))}
-        self._tested = (self._relative_spread(ident, trial.r - prev.r)
-                        if prev is not None and pend.fit_prev is not None else None)
         ident.refine(trial, change, self.margin)
         model = ident.model()
         self.model = model
