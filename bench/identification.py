@@ -57,7 +57,7 @@ for pkg in ("ilc_qp_ros", "sim_plant", "ilc_qp_ros_msgs_py"):
 
 from ilc_qp_ros.core.deletion import Deletion  # noqa: E402
 from ilc_qp_ros.core.identification import LiftedIdentifier, lifted_from_markov, probe_shapes  # noqa: E402
-from ilc_qp_ros.core.laws import Limits, QuadraticCostILC, project_feasible  # noqa: E402
+from ilc_qp_ros.core.laws import Limits, QuadraticCostILC, constrained_floor, project_feasible  # noqa: E402
 from ilc_qp_ros.core.learner import IterativeLearner  # noqa: E402
 from ilc_qp_ros.core.lifting import LiftedModel, lift  # noqa: E402
 from ilc_qp_ros.core.models import reference_loop  # noqa: E402
@@ -147,25 +147,8 @@ def floor_linear(model: LiftedModel, y_star: np.ndarray) -> dict[str, float]:
 
 
 def _floor_clarabel(model: LiftedModel, y_star: np.ndarray) -> float:
-    """The same floor by one interior-point solve (Clarabel, tolerances 1e-12), as a cross-check."""
-    import clarabel
-    import scipy.sparse as sp
-
-    D = Deletion.every_other(P)
-    A = D.rows(model.P)
-    b = D.apply(y_star - model.y_free)
-    n = A.shape[1]
-    H = sp.csc_matrix(A.T @ A + 1e-12 * np.eye(n))
-    q = -(A.T @ b)
-    C = sp.csc_matrix(np.vstack([model.Pz, -model.Pz]))
-    h = np.concatenate([LIMIT - model.z_free, LIMIT + model.z_free])
-    settings = clarabel.DefaultSettings()
-    settings.verbose = False
-    settings.tol_gap_abs = settings.tol_gap_rel = settings.tol_feas = 1e-12
-    settings.max_iter = 400
-    sol = clarabel.DefaultSolver(H, q, C, h, [clarabel.NonnegativeConeT(2 * n)], settings).solve()
-    r = np.asarray(sol.x)
-    return kept_rms(y_star - model.predict(r)[0])
+    """The same floor by one interior-point solve (``laws.constrained_floor``), as a cross-check."""
+    return constrained_floor(model, Limits(-LIMIT, LIMIT), y_star, Deletion.every_other(P))[0]
 
 
 def floor_nonlinear(pp: PlantParams, y_star: np.ndarray, r0: np.ndarray, iterations: int = 30) -> dict[str, float]:

@@ -24,7 +24,6 @@ from __future__ import annotations
 import argparse
 import math
 import sys
-import warnings
 from pathlib import Path
 
 import numpy as np
@@ -33,6 +32,7 @@ from .bag import BagError
 from .core.identification import IdentificationError, LiftedIdentifier, clamped_rows
 from .core.lifting import LiftedModel
 from .identified import save_model
+from .report import parse_bag_arguments, read_bag_arguments
 
 __all__ = ["identify_bag", "main"]
 
@@ -42,11 +42,7 @@ def identify_bag(bag: str | Path, output: str | Path, *, torque_limits: tuple[fl
                  prior_file: str | None = None, trials: list[int] | None = None,
                  log=print) -> dict:
     """Identify from ``bag`` and write ``output``; returns the mapping written. Raises IdentificationError/BagError."""
-    from .report import read_bag
-
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", DeprecationWarning)
-        contents = read_bag(bag, torque_limits=torque_limits, sample_time_s=sample_time)
+    contents = read_bag_arguments(argparse.Namespace(bag=bag, torque_limits=torque_limits, sample_time=sample_time))
     limits = contents.torque_limits
     if limits is None:
         raise IdentificationError("the bag has no torque limits (diagnostics) and none were given (--torque-limits)")
@@ -71,7 +67,9 @@ def identify_bag(bag: str | Path, output: str | Path, *, torque_limits: tuple[fl
         if not isinstance(prior_model, LiftedModel):
             raise IdentificationError(f"the prior {prior_file} gives no dense lifted model")
         prior = prior_model
-    ident = LiftedIdentifier(p, m, ny, nz, prior=prior, markov_length=markov_length, dt=T,
+    # the constrained signals are the joints' applied torques (efforts), named as the models name them
+    names = tuple(f"u[{n}]" for n in contents.joint_names) if len(contents.joint_names) == nz else None
+    ident = LiftedIdentifier(p, m, ny, nz, prior=prior, markov_length=markov_length, dt=T, z_names=names,
                              reset=np.concatenate([usable[0].position[0], usable[0].applied[0]]))
     offset = ident.z_offsets[0] if nz else 1
     used, data = [], []
@@ -147,16 +145,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--ml-trials", type=int, default=4, help="trials the hyperparameters are fitted on (>= 2)")
     parser.add_argument("--prior", metavar="MODEL_FILE", help="a model file whose loop is the prior mean")
     parser.add_argument("--trials", type=int, nargs="*", help="trial indices to use (default: every trial)")
-    argv = sys.argv[1:] if argv is None else argv
-    try:
-        from rclpy.utilities import remove_ros_args
-
-        argv = remove_ros_args(["ilc_identify", *argv])[1:]
-    except ImportError:
-        pass
-    args = parser.parse_args(argv)
-    if args.sample_time is not None and not args.sample_time > 0:
-        parser.error(f"--sample-time must be > 0, got {args.sample_time}")
+    args = parse_bag_arguments(parser, argv)
     if args.ml_trials < 2 or args.markov_length < 0:
         parser.error("--ml-trials must be >= 2 and --markov-length >= 0")
     try:

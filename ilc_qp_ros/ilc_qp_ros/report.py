@@ -733,6 +733,31 @@ def _table(summary: Iterable[dict[str, Any]]) -> str:
     return "\n".join(lines)
 
 
+def parse_bag_arguments(parser: argparse.ArgumentParser, argv: list[str] | None) -> argparse.Namespace:
+    """The arguments of a CLI that reads a bag (``ilc_report``, ``ilc_identify``): ROS arguments removed,
+    parsed, and ``--sample-time`` (when given) checked to be > 0."""
+    argv = sys.argv[1:] if argv is None else argv
+    try:
+        from rclpy.utilities import remove_ros_args
+
+        argv = remove_ros_args([parser.prog, *argv])[1:]
+    except ImportError:
+        pass
+    args = parser.parse_args(argv)
+    if args.sample_time is not None and not args.sample_time > 0:
+        parser.error(f"--sample-time must be > 0, got {args.sample_time}")
+    return args
+
+
+def read_bag_arguments(args: argparse.Namespace, **kwargs: Any) -> BagContents:
+    """``read_bag`` of the parsed arguments ``bag``, ``torque_limits`` and ``sample_time`` (the bag
+    library's deprecation warnings silenced)."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)
+        return read_bag(args.bag, torque_limits=tuple(args.torque_limits) if args.torque_limits else None,
+                        sample_time_s=args.sample_time, **kwargs)
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``ilc_report``; returns the process exit status."""
     parser = argparse.ArgumentParser(
@@ -749,21 +774,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--namespace", help="the loop to report on, for a bag of several (e.g. /robot1)")
     parser.add_argument("--dpi", type=int, default=130, help="PNG resolution (default 130)")
     parser.add_argument("--quiet", action="store_true", help="do not print the table")
-    argv = sys.argv[1:] if argv is None else argv
+    args = parse_bag_arguments(parser, argv)
     try:
-        from rclpy.utilities import remove_ros_args
-
-        argv = remove_ros_args(["ilc_report", *argv])[1:]
-    except ImportError:
-        pass
-    args = parser.parse_args(argv)
-    if args.sample_time is not None and not args.sample_time > 0:
-        parser.error(f"--sample-time must be > 0, got {args.sample_time}")
-    try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", DeprecationWarning)
-            contents = read_bag(args.bag, torque_limits=tuple(args.torque_limits) if args.torque_limits else None,
-                                sample_time_s=args.sample_time, namespace=args.namespace)
+        contents = read_bag_arguments(args, namespace=args.namespace)
         paths = write_report(contents, args.out, args.title, args.dpi)
     except (BagError, OSError) as exc:
         print(f"ilc_report: error: {exc}", file=sys.stderr)

@@ -20,7 +20,6 @@ import sys
 
 import numpy as np
 import pytest
-import scipy.sparse as sp
 import yaml
 
 import ros_helpers
@@ -41,26 +40,17 @@ def _kept_rms(e: np.ndarray) -> float:
 
 def _true_floor(plant: dict, y_star: np.ndarray) -> float:
     """min over r of the kept-sample RMS error with |Pz r + z_free| <= LIMIT, on the true plant's exact lifted
-    model, by one interior-point solve (Clarabel at 1e-12 tolerances; a tiny ridge makes it strictly convex)."""
-    import clarabel
-
+    model (``laws.constrained_floor``, one interior-point solve), its torque checked here."""
+    from ilc_qp_ros.core.deletion import Deletion
+    from ilc_qp_ros.core.laws import Limits, constrained_floor
     from ilc_qp_ros.core.lifting import lift
     from ilc_qp_ros.core.models import reference_loop
 
     model = lift(reference_loop(plant), P)
-    A, b = model.P[1::2], (y_star - model.y_free)[1::2]
-    n = A.shape[1]
-    H = sp.csc_matrix(A.T @ A + 1e-12 * np.eye(n))
-    C = sp.csc_matrix(np.vstack([model.Pz, -model.Pz]))
-    h = np.concatenate([LIMIT - model.z_free, LIMIT + model.z_free])
-    settings = clarabel.DefaultSettings()
-    settings.verbose = False
-    settings.tol_gap_abs = settings.tol_gap_rel = settings.tol_feas = 1e-12
-    settings.max_iter = 400
-    sol = clarabel.DefaultSolver(H, -(A.T @ b), C, h, [clarabel.NonnegativeConeT(2 * n)], settings).solve()
-    r = np.asarray(sol.x)
+    rms, r = constrained_floor(model, Limits(-LIMIT, LIMIT), y_star, Deletion.every_other(P))
     assert np.max(np.abs(model.Pz @ r + model.z_free)) <= LIMIT * (1 + 1e-8)
-    return _kept_rms(y_star - model.predict(r)[0])
+    assert rms == pytest.approx(_kept_rms(y_star - model.predict(r)[0]), rel=1e-12)
+    return rms
 
 
 def _capture_predictions(ilc) -> dict[int, tuple]:
@@ -209,6 +199,10 @@ def test_demo_identified_marks_the_identification_trials_and_ilc_identify_predic
     doc = yaml.safe_load(model_file.read_text())
     assert doc["p"] == P and doc["T"] == 0.01 and (doc["u_min"], doc["u_max"]) == (-LIMIT, LIMIT)
     assert held_out not in doc["identified_model"]["trials"]
+    from ilc_qp_ros.report import read_bag
+
+    joints = read_bag(bag).joint_names  # the torque channel is named after the bag's joint (not z0)
+    assert joints and doc["identified_model"]["z_names"] == [f"u[{j}]" for j in joints], doc["identified_model"]
     from ilc_qp_ros.design import build_design
     from ilc_qp_ros.settings import IlcSettings
 

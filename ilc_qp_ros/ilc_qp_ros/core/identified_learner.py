@@ -120,6 +120,7 @@ from .identification import (
     probe_shapes,
 )
 from .laws import FeasibleReference, LawInputError, LearningLaw, Limits, UpdateResult, check_vector
+from .learner import TrialState
 from .lifting import LiftedModel
 
 __all__ = ["MAX_RELATIVE", "IdentificationConfig", "IdentifiedLearner", "Prediction", "TrialOutcome"]
@@ -264,7 +265,7 @@ class Prediction:
         self.fit_prev, self.base = fit, base
 
 
-class IdentifiedLearner:
+class IdentifiedLearner(TrialState):
     """Probing, identification and learning on the identified model (module docstring).
 
     Args:
@@ -351,10 +352,6 @@ class IdentifiedLearner:
         return self._first.copy()
 
     @property
-    def reference(self) -> np.ndarray:
-        return self._r.copy()
-
-    @property
     def prediction(self) -> Prediction:
         """The prediction made when the reference in force was published (what its trial is measured against)."""
         return self._pending
@@ -365,16 +362,9 @@ class IdentifiedLearner:
             raise LawInputError("IdentifiedLearner.predict: no model yet (no prior, identification not done)")
         return self.model.predict(self._r if r is None else check_vector(r, self.p * self.m, "r"))
 
-    def error(self, y_measured: np.ndarray) -> np.ndarray:
-        return self.y_desired - check_vector(y_measured, self.p * self.ny, "y_measured")
-
-    def rms_kept(self, e: np.ndarray) -> float:
-        return float(np.sqrt(np.mean(self.deletion.apply(e) ** 2)))
-
     def restore(self, reference: np.ndarray, j: int) -> None:
-        """Set the reference in force (a divergence stop republishes the best one) and the update count."""
-        self._r = check_vector(reference, self.p * self.m, "reference").copy()
-        self.j = int(j)
+        """Set the reference in force (a divergence stop republishes the best one), j, and its prediction."""
+        super().restore(reference, j)
         self._pending = self._predict(self._r)
 
     # ------------------------------------------------------------------ helpers
@@ -794,15 +784,18 @@ class IdentifiedLearner:
         by that trial. Its relative error on the step is taken to shrink as its posterior spread does:
         rho' = rho phi, phi = (the refined posterior's spread of the step, relative to the step's largest
         change) / (the predicting posterior's spread of the tested change, relative to that change),
-        per signal, phi <= 1 (``_carry``). Only where the identification trials fit a linear loop
-        (``LiftedIdentifier.linear``): a nonlinearity taken as noise is not in the posterior's spread, which
-        then says nothing of the error (measured: Coulomb friction clamped 13 samples after the third learning
-        trial with the carry-over, none without). Measured on the linear plants of
+        per signal, phi <= 1 (``_carry``). Only where the posterior has been consistent with the data: the
+        identification trials fit a linear loop (``LiftedIdentifier.linear``), the change detector has found
+        no learning trial inconsistent with it (``LiftedIdentifier.drifts`` = 0), and the last tested change's
+        error was within ``CALIBRATION`` relative spreads (``_calibration``). A nonlinearity taken as noise, or
+        a linearisation that moves, is not in the posterior's spread, which then says nothing of the error
+        (measured, bench/identification.py: with the carry-over alone, Coulomb friction clamped 13 samples
+        and gravity 37 after the third learning trial; with these conditions none). Measured on the linear plants of
         ``bench/identification.py``: the largest error of a learning change is 0.3 ... 1.2 times its
         largest posterior spread, so the measured rho stays the anchor and phi only transfers it.
         """
         ident = self.identifier
-        if self._tested is None or ident is None or not ident.linear:
+        if self._tested is None or ident is None or not ident.linear or ident.drifts:
             return None
         now = self._relative_spread(ident, step)
         if now is None:

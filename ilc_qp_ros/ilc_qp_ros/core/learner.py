@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from .deletion import Deletion
 from .laws import (
     DEFAULT_VIOLATION_RTOL,
     INITIAL_COMMANDS,
@@ -24,10 +25,41 @@ from .laws import (
     clipped_torque_reference,
 )
 
-__all__ = ["IterativeLearner"]
+__all__ = ["IterativeLearner", "TrialState"]
 
 
-class IterativeLearner:
+class TrialState:
+    """What every learner keeps between trials: y*, the reference in force r_j and j, and the deletion
+    whose kept samples measure the error (``IterativeLearner``, ``identified_learner.IdentifiedLearner``)."""
+
+    p: int
+    m: int
+    ny: int
+    y_desired: np.ndarray
+    deletion: Deletion
+    j: int
+    _r: np.ndarray
+
+    @property
+    def reference(self) -> np.ndarray:
+        """The current reference r_j, (p*m,) (a copy)."""
+        return self._r.copy()
+
+    def error(self, y_measured: np.ndarray) -> np.ndarray:
+        """e = y* - y, (p*ny,)."""
+        return self.y_desired - check_vector(y_measured, self.p * self.ny, "y_measured")
+
+    def rms_kept(self, e: np.ndarray) -> float:
+        """RMS of the error at the samples the deletion keeps."""
+        return float(np.sqrt(np.mean(self.deletion.apply(e) ** 2)))
+
+    def restore(self, reference: np.ndarray, j: int) -> None:
+        """Resume from a saved state (or a divergence stop's best reference): set r_j (p*m,) and j."""
+        self._r = check_vector(reference, self.p * self.m, "reference").copy()
+        self.j = int(j)
+
+
+class IterativeLearner(TrialState):
     """Holds the design (model, law, deletion, limits), y*, the current reference and j.
 
     Args:
@@ -93,28 +125,10 @@ class IterativeLearner:
         return (self.projection.r if self.projection is not None and self.projection.r is not None
                 else self._r_desired_initial).copy()
 
-    @property
-    def reference(self) -> np.ndarray:
-        """The current reference r_j, (p*m,) (a copy)."""
-        return self._r.copy()
-
     def predict(self, r: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Model prediction (y, z) = (P r + y_free, Pz r + z_free) for r (default r_j)."""
         rr = self._r if r is None else check_vector(r, self.p * self.m, "r")
         return self.model.predict(rr)
-
-    def error(self, y_measured: np.ndarray) -> np.ndarray:
-        """e = y* - y, (p*ny,)."""
-        return self.y_desired - check_vector(y_measured, self.p * self.ny, "y_measured")
-
-    def rms_kept(self, e: np.ndarray) -> float:
-        """RMS of the error at the samples the deletion keeps."""
-        return float(np.sqrt(np.mean(self.deletion.apply(e) ** 2)))
-
-    def restore(self, reference: np.ndarray, j: int) -> None:
-        """Resume from a saved state: set r_j (p*m,) and the update count j."""
-        self._r = check_vector(reference, self.p * self.m, "reference").copy()
-        self.j = int(j)
 
     # ---- the trial update ---------------------------------------------------------
     def update(self, y_measured: np.ndarray, z_measured: np.ndarray | None = None

@@ -16,7 +16,7 @@
 
 from .condensed import CondensedLaw
 from .constraints import ConstraintSet, Limits
-from .feasibility import INITIAL_COMMANDS, clipped_torque_reference, project_feasible
+from .feasibility import INITIAL_COMMANDS, clipped_torque_reference, constrained_floor, project_feasible
 from .interface import (
     FeasibleReference,
     LawInputError,
@@ -38,6 +38,7 @@ __all__ = [
     "CondensedLaw", "ConstraintSet", "ContractionMappingILC", "FeasibleReference", "LawInputError", "LearningLaw",
     "Limits", "PartialIsometryILC", "QuadraticCostILC", "SafetyCheck", "SequentialLaw", "SparseMIMOQuadraticILC",
     "SparseQuadraticCostILC",
-    "TrialModel", "UpdateResult", "UpdateStatus", "check_vector", "clipped_torque_reference", "project_feasible",
+    "TrialModel", "UpdateResult", "UpdateStatus", "check_vector", "clipped_torque_reference", "constrained_floor",
+    "project_feasible",
     "resolve_deletion",
 ]

@@ -98,6 +98,40 @@ def project_feasible(model: Any, limits: Limits, r_desired: np.ndarray, *, dt: f
                              f"adjusted: desired reference broke a limit by {desired_viol:.3g} (relative)", res)
 
 
+def constrained_floor(model: Any, limits: Limits, y_desired: np.ndarray, deletion: Any, *,
+                      solver: str | QPSolver = "clarabel", ridge: float = 1e-10) -> tuple[float, np.ndarray]:
+    """The constrained floor of a lifted model: (kept-sample RMS error, reference) of
+
+        minimise |D (y* - P r - y_free)|^2  s.t.  lower <= Pz r + z_free <= upper (and the rate limits)
+
+    over every reference r (Eqs. 13-14 with s -> 0: the smallest error any reference reaches with the
+    constrained signals inside the limits at the sample times). One QP by a backend of ``core.qp``
+    (default the interior-point one; every backend's answer is accepted by the relative KKT check or
+    refined by an exact solve of its active set); ``ridge`` (relative to the largest diagonal of
+    P_D' P_D) makes the Hessian positive definite where P_D has a null space. Raises LawInputError when
+    the QP is not solved. ``deletion`` is a ``deletion.Deletion`` (its kept rows define D).
+    """
+    p, m, ny, nz = check_model(model)
+    if nz == 0:
+        raise LawInputError("constrained_floor: the model has no constrained signal (nz = 0)")
+    y_d = check_vector(y_desired, p * ny, "y_desired")
+    A = deletion.rows(np.asarray(model.P, dtype=float))
+    b = deletion.apply(y_d - np.asarray(model.y_free, dtype=float))
+    H = A.T @ A
+    H = 0.5 * (H + H.T) + ridge * max(float(np.max(np.diag(H))), 1e-300) * np.eye(p * m)
+    cons = ConstraintSet(np.asarray(model.Pz, dtype=float), p, nz, m, limits, dt=getattr(model, "dt", None),
+                         include_step=False)
+    l, u = cons.bounds(check_vector(model.z_free, p * nz, "model.z_free"))
+    qp = make_solver(solver)
+    qp.setup(H, cons.A, l, u)
+    res = qp.solve(-(A.T @ b), l, u)
+    if not res.ok or res.x is None:
+        raise LawInputError(f"constrained_floor: QP not solved: {res.status} ({res.message})")
+    r = np.asarray(res.x, dtype=float)
+    e = deletion.apply(y_d - model.predict(r)[0]) if hasattr(model, "predict") else b - A @ r
+    return float(np.sqrt(np.mean(np.asarray(e) ** 2))), r
+
+
 def clipped_torque_reference(model: Any, limits: Limits, r_desired: np.ndarray, *, dt: float | None = None,
                              z_initial: np.ndarray | None = None,
                              violation_rtol: float = DEFAULT_VIOLATION_RTOL) -> FeasibleReference:
