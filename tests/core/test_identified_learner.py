@@ -30,10 +30,12 @@ from sim_plant.physics import simulate_trial
 
 LIMIT = 115.0
 P = 100
-#: Where the exact model tracks (its error after 8 trials 1e-9 or less), the identified model gets to 2e-8 to
-#: 1e-7 rad in as many trials (bench/identification.json): the maps identified from three probes are off by
-#: about 1e-5 relative, which the law's small s (1e-6) amplifies in the slow directions of P_D.
+#: Where the exact model tracks (its error after 8 trials 1e-9 or less), the identified model gets to 1e-9 to
+#: 5e-8 rad in as many trials (bench/identification.json): the back-off of the first learning steps leaves errors
+#: in the slow directions of P_D (singular values near sqrt(s)), which the law removes at its own slow rate.
 ABOUT_ZERO = 1e-7
+#: The benchmark's "about 0" (bench/identification.py, TRACKABLE), rad.
+TRACKABLE = 1e-8
 
 
 def _kept(e):
@@ -128,7 +130,8 @@ def test_identifies_in_3_trials_and_learns_as_the_exact_model_does_without_clamp
 def test_the_spread_back_off_covers_the_step_taken_and_never_exceeds_half_the_last_change():
     """b = kappa (mu + rho D / 2) + b_floor with D the last change, or, where the step solved again under
     kappa (mu + rho D') + b_floor (D' twice the first step's largest torque change) stays within D', that
-    smaller b: then rho times the step's own largest torque change is covered."""
+    smaller b: then rho times the step's own largest torque change is covered. rho is the trust ratio in
+    force for the step (``trust_ratio_z_next``: the measured one, or carried over to the refined model)."""
     import ilc_qp_ros.core.identified_learner as IL
 
     learner = _learner(**{"identification.prior": "none"})
@@ -141,7 +144,8 @@ def test_the_spread_back_off_covers_the_step_taken_and_never_exceeds_half_the_la
         out = _observe(learner, res)
         if phase == "learning" and out.status == "ok":
             v = out.values
-            b, mu, rho = float(v["backoff_next"]), float(v["misfit_z"]), float(v["trust_ratio_z"])
+            b, mu, rho = float(v["backoff_next"]), float(v["misfit_z"]), float(v["trust_ratio_z_next"])
+            assert rho <= float(v["trust_ratio_z"]) * (1 + 1e-12)  # a carry-over only lowers it
             floor = (IL.BACKOFF_FLOOR_FLAGGED if learner.flagged else IL.BACKOFF_FLOOR) * LIMIT
             cap = IL.SPREAD_CAP * learner.margin
             rule = kappa * (mu + min(rho * 0.5 * learner._change["z"], cap)) + floor
@@ -286,3 +290,27 @@ def test_settings_refuse_what_the_identified_mode_does_not_support(tmp_path):
         IlcSettings.from_mapping({"model_source": "identified", "torque_base": "measured"})
     with pytest.raises(SettingsError, match="initial_command"):
         IlcSettings.from_mapping({"model_source": "identified", "initial_command": "paper"})
+
+
+def test_the_trust_ratio_carries_over_to_the_refined_model_where_the_posterior_has_earned_it():
+    """A plant that rides the limit (Kp -30 %): the first learning steps' trust ratio is carried over to the
+    refined model by the shrink of its posterior spread (trust_ratio_z_next below the measured one), the
+    carried budget still covers every next trial (within budget, no clamped sample), and the error gets
+    within 2x of max(the exact model's, about 0) in 10 learning trials. Coulomb friction (a nonlinearity the
+    posterior does not hold): never carried over."""
+    params = PlantParams().replace(Kp=700.0)
+    learner = _learner(**{"identification.prior": "nominal"})
+    rows = _run(learner, params, 10, check=_guarantee)
+    learning = [r for r in rows if r["phase"] == "learning"]
+    assert all(r["sat"] == 0 for r in rows), [r["sat"] for r in rows]
+    v = [r["out"].values for r in learning]
+    assert float(v[0]["trust_ratio_z_next"]) < 0.5 * float(v[0]["trust_ratio_z"]), v[0]
+    assert all(x["within_budget"] == "true" for x in v[1:]), [x["within_budget"] for x in v]
+    exact = _exact(params, learner.y_desired, 10)
+    assert learning[-1]["rms"] <= 2.0 * max(exact[-1], TRACKABLE), (learning[-1]["rms"], exact[-1])
+
+    friction = _learner(**{"identification.prior": "nominal"})
+    rows = _run(friction, PlantParams().replace(coulomb_friction=5.0), 4)
+    learning = [r for r in rows if r["phase"] == "learning" and r["out"].status == "ok"]
+    assert learning and all(r["out"].values["trust_ratio_z_next"] == r["out"].values["trust_ratio_z"]
+                            for r in learning)

@@ -672,6 +672,7 @@ class IdentifiedLearner(TrialState):
         mu_y = self._misfit(last.y, fit[0], last.valid)
         self._mu = {"y": mu_y, "z": mu_z}
         try:
+            measured = dict(self.rho)
             r0, b, proj = self._first_command(last.r, fit[1], mu_z)
         except LawInputError as exc:
             return self._give_up(f"{number}: no first command within the backed-off limits ({exc})", values)
@@ -682,7 +683,8 @@ class IdentifiedLearner(TrialState):
         self._pending.anchor(fit, last)
         values.update(self._model_values(hypers))
         values.update(identification="identified", backoff_next=repr(b), backoff_relative_next=repr(self._relative()),
-                      trust_ratio_z=repr(self.rho["z"]), trust_ratio_y=repr(self.rho["y"]))
+                      trust_ratio_z_next=repr(self.rho["z"]), trust_ratio_y_next=repr(self.rho["y"]),
+                      trust_ratio_z=repr(measured["z"]), trust_ratio_y=repr(measured["y"]))
         zeros = self.realization.outside if self.realization is not None else np.zeros(0)
         msg = (f"{number}: identified from {len(ident.trials)} trials; sampled zeros outside the unit circle "
                f"{np.round(zeros, 3).tolist() if zeros.size else 'none'}, deletion {self._deletion_name()}; "
@@ -805,7 +807,13 @@ class IdentifiedLearner(TrialState):
                for i, w in enumerate(("y", "z"))}
         if all(v >= 1.0 for v in phi.values()):
             return None
-        return {w: self.rho[w] * phi[w] for w in ("y", "z")}
+        out = {w: self.rho[w] * phi[w] for w in ("y", "z")}
+        # never below the level where the relative guard switches off (MIN_RELATIVE): only a measurement does that
+        # (measured: b -30 % clamped one sample of the first command when the carried rho switched it off)
+        kappa = self.config.backoff_gain
+        if kappa > 0:
+            out["z"] = max(out["z"], min(self.rho["z"], MIN_RELATIVE / kappa))
+        return out
 
     @staticmethod
     def _misfit(s: np.ndarray, fit: np.ndarray, rows: np.ndarray) -> float:
@@ -989,7 +997,8 @@ class IdentifiedLearner(TrialState):
                 law, result, b = self._bounded_step(model, trial, fit, e, mu_z, b, law, result)
         self.law = law
         self.last_result = result
-        values.update(backoff_next=repr(b), backoff_relative_next=repr(self._relative()))
+        values.update(backoff_next=repr(b), backoff_relative_next=repr(self._relative()),
+                      trust_ratio_z_next=repr(self.rho["z"]), trust_ratio_y_next=repr(self.rho["y"]))
         if not result.ok or result.step is None:
             self.failures += 1
             by, bz = self._budgets(model, np.zeros(self.p * self.m), mu_y, mu_z, b)
