@@ -451,3 +451,34 @@ def test_the_runner_stops_cleanly_on_sigterm(processes):
     assert ros_helpers.stop_process(proc, signal.SIGTERM) == 0
     log = processes.log("runner")
     assert log.count("stopped (SIGTERM)") == 1 and "Traceback" not in log, log
+
+
+def test_the_identified_mode_learns_on_the_streaming_robot(ros_context):
+    """model_source identified through trial_runner (records of measured signals only, no saturation
+    flags, no demanded torque): three probing trials, then learning, the prediction errors on /diagnostics,
+    and no torque asked beyond the limits."""
+    trials = 6  # three probes, three learning trials (about 10 s of wall time each on a loaded machine)
+    ilc_params = [Parameter("max_trials", value=trials), Parameter("start_delay", value=0.0),
+                  Parameter("model_source", value="identified"),
+                  Parameter("record_timeout", value=60.0)]  # the robot's timing is the other tests' subject
+    spy = Spy(ros_context, "identified_spy")
+    ros_helpers.track(ros_context, spy.node)
+    plant, runner, ilc = _loop(ros_context, ilc=ilc_params + SIM)
+    ex = ros_helpers.make_executor(ros_context, [plant, runner, ilc, spy.node])
+    try:  # every trial's status, the identification trials' included
+        res = ros_helpers.spin_until(ex, lambda: len(spy.named("ilc_qp_ros: learning")) >= trials, 240.0,
+                                     f"{trials} trials")
+        assert res, str(res)
+    finally:
+        ex.shutdown()
+    learning = [s[3] for s in spy.named("ilc_qp_ros: learning")][:trials]
+    rms = [float(v["rms_error"]) for v in learning]
+    print(f"\nidentified on the streaming robot: {['%.3g' % e for e in rms]}; phases {[v['phase'] for v in learning]}")
+    assert [v["phase"] for v in learning] == ["identification"] * 3 + ["learning"] * (trials - 3)
+    for v in learning[3:]:  # the prediction of every learning trial was measured against it
+        assert math.isfinite(float(v["prediction_error_z_max"])) and math.isfinite(float(v["prediction_error_y_max"]))
+    assert rms[-1] <= 1e-3 * rms[3], rms  # learnt a thousandfold from the first learning trial
+    assert all(r.measured_only and r.demanded_torque is None for r in spy.records)
+    assert all(np.max(np.abs(r.applied_torque)) <= LIMIT * (1 + 1e-12) for r in spy.records)
+    assert plant.streaming.plant.max_excess <= 1e-7 * LIMIT
+    assert runner.records_published >= trials and runner.records_refused == 0

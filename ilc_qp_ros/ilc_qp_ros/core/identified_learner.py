@@ -51,6 +51,21 @@ reference r_{j+1} = r_j + delta must keep, at every sample k and for each torque
               laws' accepted violation), 2e-6 without them (twice the read-out of a clamp from a
               torque at its limit)
 
+**Carry-over.** rho measures the model that predicted trial j; the step is taken with the model
+refined by trial j. Where the posterior has earned it (``_carried``: the identification trials fit a
+linear loop, the change detector found no learning trial inconsistent, and trial j's relative error
+was within ``CALIBRATION`` of the relative posterior spread of its change), rho is multiplied by
+
+    phi = (sd'(Pz delta) / max|Pz delta|) / (sd(Pz c_j) / max|Pz c_j|)   <= 1
+
+(sd: the largest posterior standard deviation of a predicted change, ``LiftedIdentifier.change_spread``;
+' the refined posterior, c_j the change trial j tested, delta the step), evaluated on the step solved
+under the measured rho and kept once the step solved again under rho phi has no larger phi
+(``_carry``, at most ``CARRY_ROUNDS`` re-solves); c never drops below MIN_RELATIVE through it. The
+same for the first command (phi from the last probe's cross-validation). Without it rho halves at
+most per trial from the two-probe fit's error, and the first learning steps of a plant that rides
+the limit are solved far inside it, which leaves errors in the slow directions of P_D.
+
 It is linear: each torque becomes two guard signals z~ + (1 +/- c) Pz delta bound to the
 backed-off limits, which any law takes as its constrained signals, and the zero step stays
 feasible whenever the last trial was (no fixed point, no forced pull-in beyond b). c < 1 keeps
@@ -109,16 +124,9 @@ from typing import Callable, TypeVar
 
 import numpy as np
 
+from . import identification as idn
 from .deletion import Deletion
-from .identification import (
-    IdentificationError,
-    LiftedIdentifier,
-    Realization,
-    TrialData,
-    clamped_rows,
-    one_blas_thread,
-    probe_shapes,
-)
+from .identification import IdentificationError, LiftedIdentifier, Realization, TrialData
 from .laws import FeasibleReference, LawInputError, LearningLaw, Limits, UpdateResult, check_vector
 from .learner import TrialState
 from .lifting import LiftedModel
@@ -310,7 +318,7 @@ class IdentifiedLearner(TrialState):
         self.base = check_vector(base, self.p * self.m, "base")
         self.r_desired = self.y_desired if self.m == self.ny else self.base
         self.r_hold = np.tile(self.base.reshape(self.p, self.m)[0], self.p)
-        self.shapes = probe_shapes(self.base, self.p, self.m, self.config.max_probe_trials,
+        self.shapes = idn.probe_shapes(self.base, self.p, self.m, self.config.max_probe_trials,
                                    excitation=self.config.probe_excitation, seed=self.config.seed)
         self.phase = "identification"
         self.model: LiftedModel | None = prior
@@ -341,7 +349,8 @@ class IdentifiedLearner(TrialState):
         self._held: tuple[TrialData, Prediction] | None = None  # a trial held back on a suspected plant change
         self.flagged = False  # the last record carried saturation flags (the back-off floor, BACKOFF_FLOOR*)
         self._probe_fit: LiftedIdentifier | None = None  # the fit that predicted the probe in force
-        #: per signal, the relative posterior spread of the last tested change where it bounded its error (``_calibration``)
+        #: per signal, the relative posterior spread of the last tested change, where it bounded the error
+        #: (``_calibration``)
         self._tested: dict[str, float | None] | None = None
         self._start_identification()
         self._first = self._r.copy()
@@ -503,7 +512,7 @@ class IdentifiedLearner(TrialState):
             self._pending = self._predict(self._r, model=design)
 
     # ------------------------------------------------------------------ one trial
-    @one_blas_thread
+    @idn.one_blas_thread
     def observe(self, y: np.ndarray, z: np.ndarray, saturated: np.ndarray | None = None, *,
                 reset: np.ndarray | None = None, applied: np.ndarray | None = None) -> TrialOutcome:
         """Learn from the trial of the reference in force; returns the next reference and the diagnostics.
@@ -548,7 +557,7 @@ class IdentifiedLearner(TrialState):
         applied = np.asarray(applied, float)
         if applied.size != (self.p + 1) * self.nz or not np.all(np.isfinite(applied)):
             raise IdentificationError("the applied torque is misshapen or not finite")
-        clamped = clamped_rows(self.p, self.z_offset, saturated, applied, self.torque_limits)
+        clamped = idn.clamped_rows(self.p, self.z_offset, saturated, applied, self.torque_limits)
         return self._identifier().check(self._r, y, z, clamped)
 
     def _rejected(self, why: str) -> TrialOutcome:
@@ -653,11 +662,10 @@ class IdentifiedLearner(TrialState):
         if sd_max > MAX_PREDICTIVE_SD * self.margin and self.probe_attempts < cfg.max_probe_trials:
             self.probes_needed += 1
             self._next_probe()
-            values["identification"] = "more probing"
-            return TrialOutcome(self._r.copy(), "identification", None, "probe",
-                                f"{number}: too little excitation: the identified model predicts the first "
-                                f"command's torque only to +/- {sd_max:.3g} N m (1 sd, more than "
-                                f"{MAX_PREDICTIVE_SD:g} of the margin); one more probe", level=1, values=values)
+            return self._note("identification", "probe", "more probing", values,
+                              f"{number}: too little excitation: the identified model predicts the first command's "
+                              f"torque only to +/- {sd_max:.3g} N m (1 sd, more than {MAX_PREDICTIVE_SD:g} of the "
+                              f"margin); one more probe")
         self.model = model
         self.trusted = ident.copy()
         self.identifications += 1
@@ -1142,8 +1150,13 @@ class IdentifiedLearner(TrialState):
         self.suspect = 0
         self.model = self.trusted.model() if self.trusted is not None else self.prior
         self._start_identification()
-        values["identification"] = "re-identifying"
-        return TrialOutcome(self._r.copy(), "learning", None, "reidentify",
-                            f"prediction errors ({err_z:.3g} N m, {err_y:.3g} rad) far beyond the model's budget two "
-                            f"trials in a row: the plant changed; identifying it again (the last trusted model is "
-                            f"kept until then)", level=1, values=values)
+        return self._note("learning", "reidentify", "re-identifying", values,
+                          f"prediction errors ({err_z:.3g} N m, {err_y:.3g} rad) far beyond the model's budget two "
+                          f"trials in a row: the plant changed; identifying it again (the last trusted model is "
+                          f"kept until then)")
+
+    def _note(self, phase: str, status: str, identification: str, values: dict[str, str], message: str
+              ) -> TrialOutcome:
+        """A WARN outcome without a learning step: the reference in force runs next."""
+        values["identification"] = identification
+        return TrialOutcome(self._r.copy(), phase, None, status, message, level=1, values=values)
