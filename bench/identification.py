@@ -16,7 +16,7 @@ settings the node's defaults (s included). Per case:
   plant's exact lifted model (``core.models.reference_loop`` with the plant's own parameters,
   ``core.lifting.lift``), the constrained least-squares problem solved by the proximal
   iteration of the quadratic-cost law on the model itself (s = 1e-9, to a relative change
-  below 1e-12), checked against an independent solve by Clarabel at tight tolerances.
+  below 1e-12), checked against an independent interior-point solve (``laws.constrained_floor``).
   Plants that are not linear (gravity, friction) have no exact lifted model: Gauss-Newton
   on the plant simulation itself (finite-difference Jacobians of the position and of the
   torque, the same QP per iteration), a local optimum.
@@ -118,7 +118,7 @@ def kept_rms(e: np.ndarray) -> float:
 def floor_linear(model: LiftedModel, y_star: np.ndarray) -> dict[str, float]:
     """min ||e_D|| s.t. |Pz r + z_free| <= LIMIT: the proximal iteration of the law on the exact model.
 
-    Checked by an independent interior-point solve (Clarabel) where the floor is not zero; where it
+    Checked by an independent interior-point solve (``laws.constrained_floor``) where the floor is not zero; where it
     is (the plant can track), the reference found is its own certificate: zero error, torque
     inside the limits (``floor_peak_torque``).
     """

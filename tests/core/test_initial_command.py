@@ -113,3 +113,33 @@ def test_a_rate_limit_the_clipped_torque_breaks_is_a_settings_error_naming_initi
     ok = design(initial_command="closest", rate_limit=800.0)
     z = ok.learner.projection.z_predicted
     assert np.max(np.abs(np.diff(np.r_[0.0, z]))) <= 800.0 * 0.01 * (1 + 1e-9)
+
+
+def test_constrained_floor_is_the_exact_solution_of_its_qp():
+    """``laws.constrained_floor`` (interior point + the backends' acceptance) against the exact active-set
+    oracle on the same QP: min |D (y* - P r - y_free)|^2 + ridge |r|^2, |Pz r + z_free| <= 1, where the limits
+    bind (the unconstrained optimum asks for up to several times the limit)."""
+    from oracle_qp import exact_qp
+
+    from ilc_qp_ros.core.deletion import Deletion
+    from ilc_qp_ros.core.laws import constrained_floor
+
+    L = small_model(p=16, seed=3)
+    D = Deletion.every_other(L.p)
+    y_star = np.sin(np.linspace(0.0, 3.0, L.p)) * 4.0
+    A, b = D.rows(L.P), D.apply(y_star - L.y_free)
+    free = np.linalg.lstsq(A, b, rcond=None)[0]
+    assert np.max(np.abs(L.Pz @ free + L.z_free)) > 2.0  # the limits bind
+    rms, r = constrained_floor(L, Limits(-1.0, 1.0), y_star, D)
+    H = A.T @ A
+    H = H + 1e-10 * np.max(np.diag(H)) * np.eye(L.p)
+    x, _ = exact_qp(H, -(A.T @ b), L.Pz, -1.0 - L.z_free, 1.0 - L.z_free)
+    def cost(v):
+        return 0.5 * v @ H @ v - (A.T @ b) @ v
+
+    # the same optimum (the last samples of r, which the kept outputs barely see, are fixed only by the ridge)
+    assert cost(r) == pytest.approx(cost(x), rel=1e-10)
+    np.testing.assert_allclose(r[:-2], x[:-2], rtol=0, atol=1e-8 * np.max(np.abs(x)))
+    assert np.max(np.abs(L.Pz @ r + L.z_free)) <= 1.0 + 1e-9
+    assert rms == pytest.approx(float(np.sqrt(np.mean((b - A @ x) ** 2))), rel=1e-9)
+    assert rms < float(np.sqrt(np.mean(b**2)))  # and it is a floor below doing nothing

@@ -11,6 +11,8 @@
   gives the same record as the forward one.
 - In real time, in-process: a joint state delayed past the deadline makes a late command,
   and the record is withheld, saying so.
+- In-process, ``model_source: identified`` on the streaming robot: three probes, then learning from records
+  of measured signals only, the prediction errors on the diagnostics, no torque asked past the limits.
 - As processes: ``make demo SCENARIO=streaming`` (the driver) learns >= 1,000-fold in 12 trials
   with no torque past the limits; the runner stops cleanly on SIGTERM.
 """
