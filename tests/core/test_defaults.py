@@ -67,7 +67,8 @@ def learn(settings: IlcSettings, trials: int, exact: bool = False) -> list[dict]
         row = dict(rms=learner.rms_kept(e), rms_all=float(np.sqrt(np.mean(e ** 2))), applied=res.peak_applied,
                    demanded=res.peak_demanded, saturated=res.saturated_samples)
         r_next, result = learner.update(y, None)          # torque_base model, the node's default
-        row.update(ok=result.ok, status=str(result.status), refined=bool(result.qp and result.qp.info.get("refined")))
+        row.update(ok=result.ok, status=str(result.status), refined=bool(result.qp and result.qp.info.get("refined")),
+                   last_set=bool(result.qp and result.qp.info.get("last_active_set")))
         if exact and result.ok:
             l = np.concatenate([-LIMIT - z] + ([np.full(p, -sb)] if sb else []))
             u = np.concatenate([LIMIT - z] + ([np.full(p, sb)] if sb else []))
@@ -115,14 +116,20 @@ def test_refinements_of_daqps_answers_per_weight(s, at_most, at_least):
 
 
 def test_the_infeasible_scenario_at_the_default_needs_no_refinement():
-    """With the former default s = 1e-4 DAQP's answers on the infeasible scenario are refined in
-    most trials (measured with this scenario's file: 14 of 15, the update then taking 150 ms median and
-    up to 0.66 s); at 1e-6, none (0.56 ms median)."""
-    for s, lo, hi in ((DEFAULT_S, 0, 0), (1e-4, 10, 15)):
-        log = learn(scenario_settings("infeasible", s=s), 15)
-        assert all(t["ok"] for t in log[:-1])
-        assert lo <= sum(t["refined"] for t in log) <= hi, (s, [t["refined"] for t in log])
-        assert log[-1]["rms"] == pytest.approx(0.02483, rel=1e-3)
+    """With the former default s = 1e-4 DAQP's answers on the infeasible scenario are inaccurate in
+    most trials (measured with this scenario's file: 14 of 15 refined when DAQP is asked every trial,
+    the update then taking 150 ms median and up to 0.66 s); the default backend now asks DAQP only
+    when the last trial's active rows do not give the optimum, and those trials are answered
+    exactly from them instead. At 1e-6 no answer needs refining."""
+    log = learn(scenario_settings("infeasible", s=DEFAULT_S), 15)
+    assert all(t["ok"] for t in log[:-1])
+    assert not any(t["refined"] for t in log), [t["refined"] for t in log]
+    assert log[-1]["rms"] == pytest.approx(0.02483, rel=1e-3)
+    log = learn(scenario_settings("infeasible", s=1e-4), 15)
+    assert all(t["ok"] for t in log[:-1])
+    not_daqps_own = sum(t["refined"] or t["last_set"] for t in log)
+    assert 10 <= not_daqps_own <= 15, [(t["refined"], t["last_set"]) for t in log]
+    assert log[-1]["rms"] == pytest.approx(0.02483, rel=1e-3)
 
 
 def test_the_all_sample_error_is_bounded_by_the_deleted_samples():

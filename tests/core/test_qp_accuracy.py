@@ -35,7 +35,7 @@ from oracle_qp import EPS, exact_qp, kkt_holds
 
 from ilc_qp_ros.core.laws import Limits, QuadraticCostILC, SparseQuadraticCostILC, project_feasible
 from ilc_qp_ros.core.models import REFERENCE_PARAMS, reference_loop
-from ilc_qp_ros.core.qp import REFUSED, DAQPSolver
+from ilc_qp_ros.core.qp import ACCEPT_RTOL, REFUSED, DAQPSolver
 
 import scenario as shared
 
@@ -153,12 +153,19 @@ def test_an_inaccurate_answer_is_detected_and_refined():
     H, A, kappa, trials = scenario(s, None)
     lim = Limits.symmetric(LIMIT)
     raw = QuadraticCostILC(lifted(), s=s, deletion="every_other", limits=lim, solver=DAQPSolver(refine=False))
-    refined = QuadraticCostILC(lifted(), s=s, deletion="every_other", limits=lim, solver=DAQPSolver())
-    refused = 0
+    refined = QuadraticCostILC(lifted(), s=s, deletion="every_other", limits=lim,
+                               solver=DAQPSolver(last_active_set=False))
+    default = QuadraticCostILC(lifted(), s=s, deletion="every_other", limits=lim, solver=DAQPSolver())
+    refused = from_last = 0
     for e, z, _g, _l, _u, x, _y in trials:
-        a, b = raw.update(e, z), refined.update(e, z)
+        a, b, c = raw.update(e, z), refined.update(e, z), default.update(e, z)
         assert b.ok, b.message
         assert np.max(np.abs(b.step - x)) <= tolerance(kappa) * np.max(np.abs(x))
+        # the default first solves on the last trial's active rows; exact either way
+        assert c.ok, c.message
+        assert np.max(np.abs(c.step - x)) <= tolerance(kappa) * np.max(np.abs(x))
+        from_last += bool(c.qp.info["last_active_set"])
+        assert c.qp.info["last_active_set"] or c.qp.info["refined"] or c.qp.residuals().relative <= ACCEPT_RTOL
         if not a.ok:
             refused += 1
             assert a.qp.status == REFUSED and a.step is None and "stationarity" in a.qp.message
@@ -166,3 +173,4 @@ def test_an_inaccurate_answer_is_detected_and_refined():
         else:
             assert np.max(np.abs(a.step - x)) <= tolerance(kappa) * np.max(np.abs(x))
     assert refused >= 2, "DAQP's answers on later trials are known to be inaccurate here"
+    assert from_last >= 1, "consecutive trials share their active set: some answered without DAQP"

@@ -230,8 +230,19 @@ class ConstraintSet:
 
     def bounds(self, z_base: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(l, u) with l <= A v <= u  <=>  every limit holds for z_base + dz (Eq. 29)."""
-        off = self.offsets(z_base)
-        return self._lo_abs - off, self._up_abs - off
+        # (lower - offsets, upper - offsets, with the step rows' zero offsets not subtracted)
+        l, u = self._lo_abs.copy(), self._up_abs.copy()
+        if "limit" in self.blocks:
+            lim = self.blocks["limit"]
+            l[lim] -= z_base
+            u[lim] -= z_base
+        if self._D is not None:
+            rate0 = self._D @ z_base
+            rate0[: self.nz] -= self.z_initial
+            rate = self.blocks["rate"]
+            l[rate] -= rate0
+            u[rate] -= rate0
+        return l, u
 
     def row_values(self, dz: np.ndarray, step: np.ndarray) -> np.ndarray:
         """The rows (dz; D dz; step) from a change dz of z and a step, e.g. by an independent

@@ -51,6 +51,7 @@ __all__ = [
     "PDAS_RTOL",
     "BandedKKT",
     "KKTSolver",
+    "LastActiveSet",
     "PDASOutcome",
     "Verified",
     "guess_active",
@@ -235,6 +236,7 @@ class KKTSolver:
         self._banded = BandedKKT(self._Hs, self._As) if (banded and not self.dense) else None
         self._delta_scale = max(1.0, float(np.max(data.a_row, initial=0.0))) ** 2
         self._newton: Any = None
+        self._dense_last: tuple[Any, ...] | None = None   # (W's bytes, K, LU factors, pivots, max |K|)
 
     def newton(self) -> Any:
         """The design's ``proximal.NewtonMatrix`` (the globalised phase's linear systems), built once.
@@ -248,10 +250,13 @@ class KKTSolver:
             self._newton = NewtonMatrix(self._H, self._A) if self.dense else NewtonMatrix(self._Hs, self._As)
         return self._newton
 
-    def solve(self, W: np.ndarray, rhs: np.ndarray) -> np.ndarray | None:
-        """Solution of the KKT system of rows W (n + |W| unknowns), or None if it cannot be solved."""
+    def solve(self, W: np.ndarray, rhs: np.ndarray, *, checked: bool = True) -> np.ndarray | None:
+        """Solution of the KKT system of rows W (n + |W| unknowns), or None if it cannot be solved.
+
+        ``checked`` False: a dense solve skips its own residual check (see ``_solve_dense``).
+        """
         if self.dense:
-            return self._solve_dense(W, rhs)
+            return self._solve_dense(W, rhs, checked=checked)
         if self._banded is not None and self._banded.usable:
             # a singular banded LU (dependent active rows) goes straight to the regularised
             # matrix: SuperLU would only fail on it too, printing BLAS errors on the way
@@ -263,31 +268,59 @@ class KKTSolver:
                 return sol if sol is not None else self._solve_sparse(W, rhs, direct=False)
         return self._solve_sparse(W, rhs)
 
-    def _solve_dense(self, W: np.ndarray, rhs: np.ndarray) -> np.ndarray | None:
+    def _solve_dense(self, W: np.ndarray, rhs: np.ndarray, *, checked: bool = True) -> np.ndarray | None:
+        """Dense LU with partial pivoting (LAPACK getrf/getrs) and one step of iterative refinement.
+
+        The factors of the last nonsingular matrix are kept: the next trial's first KKT system
+        usually has the same rows W (then it costs two triangular solves and one product).
+        ``checked`` False skips the check of the refined residual against the matrix's size
+        (for a caller that applies the stricter acceptance rule to the answer itself).
+        """
+        from scipy.linalg import lapack
+
         n, k = self._H.shape[0], W.size
-        AW = self._A[W]
-        K = np.zeros((n + k, n + k))
-        K[:n, :n] = self._H
-        K[:n, n:] = AW.T
-        K[n:, :n] = AW
         rnorm = float(np.max(np.abs(rhs), initial=0.0)) + 1e-300
         if k <= n:
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore", sla.LinAlgWarning)
-                lu = sla.lu_factor(K, check_finite=False)
-            if np.all(np.abs(np.diag(lu[0])) > 0):
-                sol = sla.lu_solve(lu, rhs, check_finite=False)
-                sol = sol + sla.lu_solve(lu, rhs - K @ sol, check_finite=False)
-                if np.all(np.isfinite(sol)) and np.max(np.abs(K @ sol - rhs)) <= 1e-8 * rnorm * (1 + np.abs(K).max()):
+            key = W.tobytes()
+            last = self._dense_last
+            if last is not None and last[0] == key:
+                _, K, lu, piv, kmax = last
+            else:
+                self._dense_last = None
+                K = self._kkt_matrix(W)
+                lu, piv, info = lapack.dgetrf(K)
+                kmax = float(np.abs(K).max())
+                if info != 0 or not np.all(np.abs(np.diag(lu)) > 0):
+                    lu = None
+                else:
+                    self._dense_last = (key, K, lu, piv, kmax)
+            if lu is not None:
+                sol = lapack.dgetrs(lu, piv, rhs)[0]
+                sol += lapack.dgetrs(lu, piv, rhs - K @ sol)[0]
+                if not checked:
                     return sol
+                if np.all(np.isfinite(sol)) and np.max(np.abs(K @ sol - rhs)) <= 1e-8 * rnorm * (1 + kmax):
+                    return sol
+        else:
+            K = self._kkt_matrix(W)
         if k == 0:
             return None
         Kd = K.copy()
         Kd[n:, n:] -= 1e-10 * self._delta_scale * np.eye(k)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", sla.LinAlgWarning)
-            lu = sla.lu_factor(Kd, check_finite=False)
-        return _regularised(lambda b: sla.lu_solve(lu, b, check_finite=False), lambda s: K @ s, rhs)
+            lu_d = sla.lu_factor(Kd, check_finite=False)
+        return _regularised(lambda b: sla.lu_solve(lu_d, b, check_finite=False), lambda s: K @ s, rhs)
+
+    def _kkt_matrix(self, W: np.ndarray) -> np.ndarray:
+        """[H A_W'; A_W 0], dense."""
+        n, k = self._H.shape[0], W.size
+        AW = self._A[W]
+        K = np.zeros((n + k, n + k))
+        K[:n, :n] = self._H
+        K[:n, n:] = AW.T
+        K[n:, :n] = AW
+        return K
 
     def _solve_sparse(self, W: np.ndarray, rhs: np.ndarray, direct: bool = True) -> np.ndarray | None:
         Hs, AW = self._Hs, self._As[W]
@@ -763,6 +796,61 @@ def verify(problem: QPProblem, x: np.ndarray, y: np.ndarray, *, kkt: KKTSolver |
     if out.converged:
         return Verified(out.x, out.y, True, iters, "")
     return Verified(None, None, False, iters, f"{why}; active-set refinement: {out.reason}")
+
+
+class LastActiveSet:
+    """The rows with a nonzero multiplier in the last accepted answer of one design, tried first.
+
+    Consecutive ILC trials mostly have the same active set (after the first few trials one
+    or two rows change, most trials none). :meth:`solve` solves the equality-constrained QP
+    of those rows held at this trial's bounds -- one exact KKT solve, with the factors the
+    ``KKTSolver`` kept from the last time -- and returns it only when it passes the
+    acceptance rule; it is then the exact optimum of this trial's QP (feasible, multipliers
+    of the right signs, stationary: the KKT conditions of a convex QP). Otherwise None, and
+    the backend solves as it would have.
+    """
+
+    def __init__(self, kkt: KKTSolver) -> None:
+        self.kkt = kkt
+        self._rows: np.ndarray | None = None
+        self._upper = np.zeros(0, dtype=bool)
+        self.answered = 0          # trials answered here
+
+    @property
+    def rows(self) -> np.ndarray | None:
+        """The rows tried first (indices into A), or None."""
+        return self._rows
+
+    def remember(self, y: np.ndarray | None) -> None:
+        """Keep the rows with y_i != 0 of an accepted answer (None: forget)."""
+        if y is None:
+            self._rows = None
+            return
+        rows = np.flatnonzero(y)
+        self._rows, self._upper = rows, y[rows] > 0
+
+    def solve(self, problem: QPProblem, rtol: float = ACCEPT_RTOL) -> tuple[np.ndarray, np.ndarray] | None:
+        """(x, y) from the kept rows if it passes the acceptance rule at ``rtol``, else None."""
+        rows = self._rows
+        if rows is None or problem.data is not self.kkt.data:
+            return None
+        b = np.where(self._upper, problem.u[rows], problem.l[rows])
+        if not math.isfinite(float(np.add.reduce(b))):
+            return None        # a kept row lost its bound
+        d = problem.data
+        rhs = np.empty(d.n + rows.size)
+        np.negative(problem.g, out=rhs[:d.n])
+        rhs[d.n:] = b
+        sol = self.kkt.solve(rows, rhs, checked=False)
+        if sol is None or not math.isfinite(float(np.add.reduce(sol))):
+            return None
+        x = sol[:d.n]
+        y = np.zeros(d.m)
+        y[rows] = sol[d.n:]
+        if problem.residuals(x, y).inaccuracy(rtol):
+            return None
+        self.answered += 1
+        return x, y
 
 
 def _feasible_start(problem: QPProblem, x: np.ndarray, rtol: float = 1e-9) -> np.ndarray | None:

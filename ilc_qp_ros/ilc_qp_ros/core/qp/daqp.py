@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from .active_set import KKTSolver, verify
+from .active_set import KKTSolver, LastActiveSet, verify
 from .interface import ACCEPT_RTOL, REFUSED, QPData, QPResult, QPSetupError
 from .registry import register_solver
 
@@ -57,12 +57,17 @@ class DAQPSolver:
     Args:
         residual_tol: the acceptance tolerance (``interface.ACCEPT_RTOL``).
         refine: refine an inaccurate answer on its active set (else refuse it at once).
+        last_active_set: solve each trial first on the rows active in the last accepted answer
+            (``active_set.LastActiveSet``: one exact KKT solve with kept factors, accepted only
+            when it passes the acceptance rule; DAQP is asked only when it does not). Needs
+            ``refine`` (the same exact KKT solves).
         **settings: DAQP settings overriding :data:`DAQP_SETTINGS`.
     """
 
     name = "daqp"
 
-    def __init__(self, residual_tol: float = ACCEPT_RTOL, refine: bool = True, **settings: Any) -> None:
+    def __init__(self, residual_tol: float = ACCEPT_RTOL, refine: bool = True, last_active_set: bool = True,
+                 **settings: Any) -> None:
         import daqp  # noqa: F401  (imported here so the package imports without daqp)
 
         known = set(DAQP_SETTINGS) | {"zero_tol", "pivot_tol", "eps_prox", "eta_prox", "sing_tol",
@@ -73,9 +78,11 @@ class DAQPSolver:
         self.settings = {**DAQP_SETTINGS, **settings}
         self.residual_tol = float(residual_tol)
         self.refine = bool(refine)
+        self.use_last_active_set = bool(last_active_set)
         self._model: Any = None
         self._data: QPData | None = None
         self._kkt: KKTSolver | None = None
+        self._last: LastActiveSet | None = None
         self.setup_time_s = 0.0
         self.refinements = 0
 
@@ -125,6 +132,7 @@ class DAQPSolver:
         self._eq0 = sense == 5          # the equality rows DAQP was given (its sense array is its own)
         self._data = data
         self._kkt = KKTSolver(data) if self.refine else None
+        self._last = LastActiveSet(self._kkt) if self._kkt is not None and self.use_last_active_set else None
 
     def _bounds(self, l: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """DAQP's (bupper, blower, sense): n simple bounds first, then the scaled general rows."""
@@ -167,9 +175,19 @@ class DAQPSolver:
         problem = self._data.trial(g, l, u, self._l, self._u)
         if isinstance(problem, QPResult):
             return problem
+        t0 = time.perf_counter()
+        if self._last is not None:
+            got = self._last.solve(problem, self.residual_tol)
+            if got is not None:
+                self._l, self._u = problem.l, problem.u
+                rows = self._last.rows
+                return QPResult(got[0], got[1], "solved", True, iterations=1, solve_time_s=time.perf_counter() - t0,
+                                message=f"the last trial's active set ({0 if rows is None else rows.size} rows): "
+                                        "one exact KKT solve",
+                                info={"exitflag": None, "retried_cold": False, "refined": False, "last_active_set": True},
+                                problem=problem)
         gv = np.ascontiguousarray(problem.g)
         bu, bl, sense = self._bounds(problem.l, problem.u)
-        t0 = time.perf_counter()
         if (sense is not self._no_eq or self._eq0.any()) and not np.array_equal(sense == 5, self._eq0):
             self._eq0 = sense == 5
             self._model.update(f=gv, bupper=bu, blower=bl, sense=sense.copy())
@@ -186,7 +204,8 @@ class DAQPSolver:
             retried = True
         self._l, self._u = problem.l, problem.u
         status = _STATUS.get(int(flag), f"exit flag {flag}")
-        meta: dict[str, Any] = {"exitflag": int(flag), "retried_cold": retried, "refined": False}
+        meta: dict[str, Any] = {"exitflag": int(flag), "retried_cold": retried, "refined": False,
+                                "last_active_set": False}
         if flag != 1:
             return QPResult(None, None, status, False, iterations=iters, solve_time_s=time.perf_counter() - t0,
                             message=f"DAQP exit flag {flag} ({status}) after {iters} iterations"
@@ -202,6 +221,8 @@ class DAQPSolver:
                             message=f"DAQP's answer refused: {out.reason}{note}", info=meta, problem=problem)
         if out.refined:
             self.refinements += 1
+        if self._last is not None:
+            self._last.remember(out.y)
         how = f"; refined by {out.iterations} exact active-set solve(s)" if out.refined else ""
         return QPResult(out.x, out.y, "solved", True, iterations=iters + out.iterations, solve_time_s=dt,
                         message=f"{iters} iterations{how}{note}", info=meta, problem=problem)

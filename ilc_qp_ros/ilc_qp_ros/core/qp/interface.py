@@ -96,11 +96,17 @@ def as_vector(v: Any, n: int, name: str, *, allow_inf: bool = False) -> np.ndarr
     return _vector(v, n, name, allow_inf)[0]
 
 
+_F64 = np.dtype(np.float64)
+
+
 def _vector(v: Any, n: int, name: str, allow_inf: bool) -> tuple[np.ndarray, bool]:
     """(as_vector's vector, whether every entry is finite)."""
-    arr = np.asarray(v, dtype=float).reshape(-1) if np.ndim(v) else np.full(n, float(v))
-    if arr.shape != (n,):
-        raise QPSetupError(f"{name} has shape {arr.shape}, expected ({n},)")
+    if type(v) is np.ndarray and v.dtype == _F64 and v.shape == (n,):
+        arr = v     # (the common case, a float vector of the right shape: no conversion, no copy)
+    else:
+        arr = np.asarray(v, dtype=float).reshape(-1) if np.ndim(v) else np.full(n, float(v))
+        if arr.shape != (n,):
+            raise QPSetupError(f"{name} has shape {arr.shape}, expected ({n},)")
     # a finite sum proves every entry finite (one reduction); otherwise look entry by entry
     if math.isfinite(float(np.add.reduce(arr))):
         return arr, True
@@ -267,26 +273,54 @@ class KKTResidual:
         return "" if not bad else "relative KKT residuals too large: " + ", ".join(bad)
 
 
+_maxr = np.maximum.reduce
+_TINY = 1e-300
+
+
+def _amax(v: np.ndarray) -> float:
+    """max(v) (0 for an empty v): the ufunc's reduction, without ndarray.max's Python wrapper."""
+    return float(_maxr(v, initial=0.0))
+
+
 def _residuals(problem: QPProblem, x: np.ndarray, y: np.ndarray) -> KKTResidual:
+    # (the per-update cost at small n is numpy's per-call overhead, so each measure is made in
+    # as few calls as possible, in place where a temporary is not needed afterwards)
     d, g, l, u = problem.data, problem.g, problem.l, problem.u
     A = d.A
     Hx = np.asarray(d.H @ x, dtype=float).reshape(-1)
     Ax = np.asarray(A @ x, dtype=float).reshape(-1)
     Aty = np.asarray(A.T @ y, dtype=float).reshape(-1)
-    xn = float(np.abs(x).max(initial=0.0))
-    yn = float(np.abs(y).max(initial=0.0))
-    tiny = 1e-300
-    r = np.abs(Hx + g + Aty)
+    ay = np.abs(y)
+    xn = float(_maxr(np.abs(x), initial=0.0))
+    yn = float(_maxr(ay, initial=0.0))
     abs_g = np.abs(g)
+    scale = max(1.0, float(_maxr(np.abs(Hx), initial=0.0)), float(_maxr(abs_g, initial=0.0)),
+                float(_maxr(np.abs(Aty), initial=0.0)))
+    r = Hx + g
+    r += Aty
+    np.abs(r, out=r)
     # r_i / den_i; a zero row of zero data has r_i = 0 (then 0 / tiny = 0)
-    rel_s = float((r / (d.h_row * xn + abs_g + d.a_col * yn + tiny)).max(initial=0.0))
-    den_p = d.a_row * xn + problem.bound_size
+    den = d.h_row * xn
+    den += abs_g
+    den += d.a_col * yn
+    den += _TINY
+    stat = _amax(r)
+    r /= den
+    rel_s = _amax(r)
+    den_p = d.a_row * xn
+    den_p += problem.bound_size
     if problem.bounds_finite:
         lo_gap, up_gap = Ax - l, u - Ax
-        viol = np.maximum(-np.minimum(lo_gap, up_gap), 0.0)
-        # |y_i| times the slack on the side y_i points at (y_i = 0: no term)
-        comp = np.abs(y) * np.abs(np.where(y > 0, up_gap, lo_gap))
-        sign = np.zeros(0)
+        # violation: max(-min(lo_gap, up_gap), 0); |y_i| times the slack on the side y_i points at
+        worst = np.minimum(lo_gap, up_gap)
+        np.negative(worst, out=worst)
+        prim = _amax(worst)
+        comp = np.where(y > 0, up_gap, lo_gap)
+        np.abs(comp, out=comp)
+        comp *= ay
+        worst /= den_p + _TINY
+        rel_p = _amax(worst)
+        top = 0.0
     else:
         with np.errstate(invalid="ignore"):
             viol = np.maximum(np.maximum(l - Ax, Ax - u), 0.0)
@@ -296,14 +330,16 @@ def _residuals(problem: QPProblem, x: np.ndarray, y: np.ndarray) -> KKTResidual:
         slack_lo = np.where(lo_fin, np.abs(Ax - np.where(lo_fin, l, 0.0)), 0.0)
         comp = np.maximum(np.where(up_fin, y_up * slack_up, 0.0), np.where(lo_fin, y_lo * slack_lo, 0.0))
         sign = np.maximum(np.where(up_fin, 0.0, y_up), np.where(lo_fin, 0.0, y_lo))
-    rel_p = float((viol / (den_p + tiny)).max(initial=0.0))
-    rel_c = float((comp / (yn * den_p + tiny)).max(initial=0.0))
-    scale = max(1.0, float(np.abs(Hx).max(initial=0.0)), float(abs_g.max(initial=0.0)),
-                float(np.abs(Aty).max(initial=0.0)))
-    top = float(sign.max(initial=0.0))
+        prim = _amax(viol)
+        rel_p = _amax(viol / (den_p + _TINY))
+        top = _amax(sign)
+    comp_max = _amax(comp)
+    den_p *= yn
+    den_p += _TINY
+    comp /= den_p
+    rel_c = _amax(comp)
     return KKTResidual(
-        stationarity=float(r.max(initial=0.0)), primal=float(viol.max(initial=0.0)),
-        complementarity=float(comp.max(initial=0.0)), dual_sign=top, scale=scale,
+        stationarity=stat, primal=prim, complementarity=comp_max, dual_sign=top, scale=scale,
         rel_stationarity=rel_s, rel_primal=rel_p, rel_complementarity=rel_c,
         rel_dual_sign=top / yn if yn > 0 else 0.0)
 
