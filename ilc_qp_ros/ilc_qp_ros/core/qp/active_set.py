@@ -798,6 +798,15 @@ def verify(problem: QPProblem, x: np.ndarray, y: np.ndarray, *, kkt: KKTSolver |
     return Verified(None, None, False, iters, f"{why}; active-set refinement: {out.reason}")
 
 
+#: ``LastActiveSet`` factorises the KKT matrix of new rows at once up to this many unknowns
+#: (n + |W|), up to ``LAST_SET_MAX_UNKNOWNS`` only once the rows have settled (the same in the
+#: last two accepted answers), and never above: the dense LU costs O((n + |W|)^3), measured
+#: 0.2 ms at 133 unknowns (p = 100) and 0.5 s at 1,330 (p = 1,000), more than DAQP's whole
+#: warm-started trial there.
+LAST_SET_EAGER_UNKNOWNS = 300
+LAST_SET_MAX_UNKNOWNS = 1000
+
+
 class LastActiveSet:
     """The rows with a nonzero multiplier in the last accepted answer of one design, tried first.
 
@@ -807,13 +816,15 @@ class LastActiveSet:
     ``KKTSolver`` kept from the last time -- and returns it only when it passes the
     acceptance rule; it is then the exact optimum of this trial's QP (feasible, multipliers
     of the right signs, stationary: the KKT conditions of a convex QP). Otherwise None, and
-    the backend solves as it would have.
+    the backend solves as it would have. Dense problems only (a sparse design's backend,
+    ``pdas``, warm-starts from the last active set itself).
     """
 
     def __init__(self, kkt: KKTSolver) -> None:
         self.kkt = kkt
         self._rows: np.ndarray | None = None
         self._upper = np.zeros(0, dtype=bool)
+        self._settled = False
         self.answered = 0          # trials answered here
 
     @property
@@ -824,15 +835,29 @@ class LastActiveSet:
     def remember(self, y: np.ndarray | None) -> None:
         """Keep the rows with y_i != 0 of an accepted answer (None: forget)."""
         if y is None:
-            self._rows = None
+            self._rows, self._settled = None, False
             return
         rows = np.flatnonzero(y)
-        self._rows, self._upper = rows, y[rows] > 0
+        upper = y[rows] > 0
+        self._settled = (self._rows is not None and np.array_equal(rows, self._rows)
+                         and np.array_equal(upper, self._upper))
+        self._rows, self._upper = rows, upper
+
+    def _usable(self, rows: np.ndarray) -> bool:
+        """Factors kept for these rows, or worth computing now (module constants above)."""
+        kkt = self.kkt
+        if not kkt.dense:
+            return False
+        last = kkt._dense_last
+        if last is not None and last[0] == rows.tobytes():
+            return True
+        size = kkt.data.n + rows.size
+        return size <= LAST_SET_EAGER_UNKNOWNS or (self._settled and size <= LAST_SET_MAX_UNKNOWNS)
 
     def solve(self, problem: QPProblem, rtol: float = ACCEPT_RTOL) -> tuple[np.ndarray, np.ndarray] | None:
         """(x, y) from the kept rows if it passes the acceptance rule at ``rtol``, else None."""
         rows = self._rows
-        if rows is None or problem.data is not self.kkt.data:
+        if rows is None or problem.data is not self.kkt.data or not self._usable(rows):
             return None
         b = np.where(self._upper, problem.u[rows], problem.l[rows])
         if not math.isfinite(float(np.add.reduce(b))):
