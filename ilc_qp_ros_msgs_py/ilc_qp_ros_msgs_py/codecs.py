@@ -99,7 +99,7 @@ def _finite(values: np.ndarray, what: str) -> np.ndarray:
 
 def _layout(dims: Sequence[tuple[str, int]], offset: int) -> MultiArrayLayout:
     sizes = [int(s) for _, s in dims]
-    strides = [int(np.prod(sizes[i:])) for i in range(len(sizes))]
+    strides = [math.prod(sizes[i:]) for i in range(len(sizes))]
     return MultiArrayLayout(
         dim=[
             MultiArrayDimension(label=label, size=size, stride=stride)
@@ -127,7 +127,7 @@ def _check_layout(
         )
     sizes = tuple(int(d.size) for d in dims)
     for i, d in enumerate(dims):
-        expect = int(np.prod(sizes[i:]))
+        expect = math.prod(sizes[i:])
         if d.stride != expect:
             raise ContractError(
                 f"{what}: dim '{d.label}' stride must be {expect}, got {d.stride}"
@@ -135,7 +135,7 @@ def _check_layout(
     if any(s == 0 for s in sizes):
         raise ContractError(f"{what}: empty dimension in sizes {sizes}", ErrorKind.LENGTH)
     data = np.asarray(msg.data, dtype=np.float64)
-    expect_len = offset + int(np.prod(sizes))
+    expect_len = offset + math.prod(sizes)
     if data.size != expect_len:
         raise ContractError(
             f"{what}: data length must be {expect_len} (offset {offset} + {'x'.join(map(str, sizes))}),"

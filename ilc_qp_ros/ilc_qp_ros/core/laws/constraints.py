@@ -23,6 +23,8 @@ from .interface import LawInputError, check_vector
 
 __all__ = ["ConstraintSet", "Limits"]
 
+_minr = np.minimum.reduce
+
 
 def _frozen(a: np.ndarray) -> np.ndarray:
     a = np.array(a, dtype=float)
@@ -262,10 +264,14 @@ class ConstraintSet:
         ``active`` here marks the rows within ``rtol`` of the limit magnitude of a bound or
         beyond it, which equals :meth:`active` whenever the violation is below ``rtol``.
         """
-        up_gap = (u - Ax) * self._inv_scale
-        lo_gap = (Ax - l) * self._inv_scale
-        worst = -min(float(up_gap.min(initial=np.inf)), float(lo_gap.min(initial=np.inf)))
-        return max(worst, 0.0), (up_gap <= rtol) | (lo_gap <= rtol)
+        up_gap = u - Ax
+        up_gap *= self._inv_scale
+        lo_gap = Ax - l
+        lo_gap *= self._inv_scale
+        worst = -min(float(_minr(up_gap, initial=np.inf)), float(_minr(lo_gap, initial=np.inf)))
+        active = up_gap <= rtol
+        active |= lo_gap <= rtol
+        return max(worst, 0.0), active
 
     def violation(self, Ax: np.ndarray, l: np.ndarray, u: np.ndarray) -> np.ndarray:
         """Per-row violation relative to the limit magnitude (0 where satisfied)."""

@@ -184,7 +184,8 @@ class DAQPSolver:
                 return QPResult(got[0], got[1], "solved", True, iterations=1, solve_time_s=time.perf_counter() - t0,
                                 message=f"the last trial's active set ({0 if rows is None else rows.size} rows): "
                                         "one exact KKT solve",
-                                info={"exitflag": None, "retried_cold": False, "refined": False, "last_active_set": True},
+                                info={"exitflag": None, "retried_cold": False, "refined": False,
+                                      "last_active_set": True},
                                 problem=problem)
         gv = np.ascontiguousarray(problem.g)
         bu, bl, sense = self._bounds(problem.l, problem.u)
