@@ -4,7 +4,7 @@
 #             [PLANT_PARAMS=plant.yaml] [ILC_PARAMS=ilc.yaml]   (params files; default: the scenario's)
 #   make test    (ruff check . and mypy (mypy.ini: the three packages) first, then pytest)
 #   make paper   (Figs. 2-4 of the paper through the ROS nodes)
-#   make bench   (solver benchmarks -> bench/results.json)
+#   make bench   (solver benchmarks -> bench/results.json, and their tables into README.md)
 #   make soak    (10,000 trials at full speed with a recorder: stalls, memory, time per trial)
 # Every ROS process runs with ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST and a domain id
 # (see tools/rosenv.sh); set ROS_AUTOMATIC_DISCOVERY_RANGE=SUBNET yourself to span machines.
@@ -55,6 +55,7 @@ $(VENV)/.bench: $(VENV)/.deps requirements-bench.txt
 
 bench: $(VENV)/.pkgs $(VENV)/.bench
 	$(RUN) $(VENV)/bin/python bench/run.py
+	$(VENV)/bin/python bench/summary.py --readme README.md
 
 soak: $(VENV)/.pkgs
 	$(RUN) $(VENV)/bin/python tools/soak.py

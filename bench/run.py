@@ -35,6 +35,7 @@ the README's tables from it.
 from __future__ import annotations
 
 import argparse
+import gc
 import importlib.util
 import json
 import os
@@ -151,7 +152,7 @@ class Condensed:
         self.chosen = getattr(solver, "chosen", "")
 
     def update(self, e, z):
-        res = self.law.update(e, z)
+        res = self.last = self.law.update(e, z)
         x = res.qp.x if res.qp is not None else None
         y = res.qp.y if res.qp is not None else None
         return res.ok, res.status if res.ok else f"{res.status}: {res.message}", res.step, x, y
@@ -274,7 +275,7 @@ class Sparse:
         self.chosen = ""
 
     def update(self, e, z):
-        res = self.q.update(e, z)
+        res = self.last = self.q.update(e, z)
         x = res.qp.x if res.qp is not None else None
         y = res.qp.y if res.qp is not None else None
         return res.ok, res.status if res.ok else f"{res.status}: {res.message}", res.step, x, y
@@ -355,7 +356,21 @@ def run_case(backend: str, formulation: str, p: int, data_path: Path, write_data
         d = np.load(data_path)
         E, Z, STEPS = list(d["E"]), list(d["Z"]), list(d["STEPS"])
         n_trials = min(n_trials, len(E))
-    times, kkts, viols, errs, statuses = [], [], [], [], []
+    times, kkts, viols, errs, statuses, hows, iters = [], [], [], [], [], [], []
+    gc_in_update = [0, 0.0]      # garbage collections that ran inside an update, and their time (s)
+    gc_start: list[float] = []
+    in_update = [False]
+
+    def on_gc(phase: str, info: dict) -> None:
+        if not in_update[0]:
+            return
+        if phase == "start":
+            gc_start.append(time.perf_counter())
+        elif gc_start:
+            gc_in_update[0] += 1
+            gc_in_update[1] += time.perf_counter() - gc_start.pop()
+
+    gc.callbacks.append(on_gc)
     start = time.perf_counter()
     for j in range(n_trials):
         if time.perf_counter() - start > CASE_BUDGET_S[p]:
@@ -366,10 +381,20 @@ def run_case(backend: str, formulation: str, p: int, data_path: Path, write_data
             e, z = ystar - (dy + y_free), dz + z_free
         else:
             e, z = E[j], Z[j]
+        in_update[0] = True
         t = time.perf_counter()
         ok, status, step, x, y = case.update(e, z)
         times.append(time.perf_counter() - t)
+        in_update[0] = False
         statuses.append("ok" if ok else status)
+        last = getattr(case, "last", None)
+        if last is not None and last.qp is not None:
+            info = last.qp.info
+            hows.append("last active set" if info.get("last_active_set") else
+                        f"seed {info.get('seed')}" if info.get("seeded") else
+                        "refined" if info.get("refined") and "pdas_iterations" not in info else
+                        str(info.get("backend", backend)))
+            iters.append(int(last.iterations))
         if x is not None and y is not None:
             k = case.kkt(e, z, x, y)
             kkts.append(max(k.stationarity, k.complementarity, k.dual_sign) / k.scale)
@@ -390,8 +415,14 @@ def run_case(backend: str, formulation: str, p: int, data_path: Path, write_data
         np.savez(data_path, E=np.array(E), Z=np.array(Z), STEPS=np.array(STEPS))
         rec["rms_error_kept_first_last"] = [float(np.sqrt(np.mean(E[0][1::2] ** 2))),
                                             float(np.sqrt(np.mean(E[-1][1::2] ** 2)))]
+    gc.callbacks.remove(on_gc)
     ms = np.array(times) * 1e3
     n_ok = sum(s == "ok" for s in statuses)
+    rec["trial_ms"] = [round(float(v), 4) for v in ms]
+    if hows:
+        rec["trial_answer"] = hows          # per trial: "last active set", "refined", or the backend's own
+        rec["trial_iterations"] = iters
+    rec["gc_in_updates"] = {"collections": gc_in_update[0], "seconds": gc_in_update[1]}
     fails = [s for s in statuses if s not in ("ok", "budget")]
     rec.update({
         "trials": len(times), "trials_ok": n_ok,

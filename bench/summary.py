@@ -1,7 +1,12 @@
 #!/usr/bin/env python3
 """The README's speed tables, printed as Markdown from one bench/results.json (every figure from one run).
 
-    bench/summary.py [bench/results.json]
+    bench/summary.py [bench/results.json] [--readme README.md]
+
+``--readme``: write the tables into that file between the lines ``BEGIN`` and ``END`` below
+(the README's section "Speed: solvers, formulations, benchmark") instead of printing them;
+``make bench`` runs bench/run.py and then this, so the README's figures are always those of
+the last run.
 
 Prints: the machine and its load averages during the run; the cases (median, p90, set-up,
 peak memory, accuracy); the speed-up over the two baselines measured in the same run
@@ -13,11 +18,15 @@ targets next to the measured values. Exits 1 if the rows are not all from one ru
 
 from __future__ import annotations
 
+import contextlib
+import io
 import json
 import sys
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
+BEGIN = "<!-- begin: tables written by bench/summary.py from bench/results.json (make bench) -->"
+END = "<!-- end: tables written by bench/summary.py -->"
 
 BASELINES = ("cvxpy-default", "osqp-default")
 
@@ -98,6 +107,29 @@ def ratio_table(rows: list[dict]) -> str:
     return "\n".join(out)
 
 
+def trials_table(rows: list[dict]) -> str:
+    """Per trial of the rows with targets (condensed auto, sparse pdas): where the median and
+    the p90 come from -- the slowest trials with their iterations and how they were answered,
+    how many trials the last trial's active set answered, garbage collections inside updates."""
+    out = ["| p | formulation | backend | answered from the last active set | slowest trials: trial (ms, "
+           "iterations, answer) | GC collections in updates |", "|---:|---|---|---:|---|---:|"]
+    for backend, form, ps in (("auto", "condensed", (100, 1000)), ("pdas", "sparse", (10_000, 100_000))):
+        for p in ps:
+            r = find(rows, backend, form, p)
+            t = r.get("trial_ms")
+            if not t:
+                continue
+            how = r.get("trial_answer") or [""] * len(t)
+            it = r.get("trial_iterations") or [None] * len(t)
+            last = sum(h == "last active set" for h in how)
+            slow = sorted(range(len(t)), key=lambda j: -t[j])[:3]
+            cells = "; ".join(f"{j} ({ms(t[j])}, {it[j] if it[j] is not None else '-'}, {how[j] or '-'})"
+                              for j in slow)
+            gcs = (r.get("gc_in_updates") or {}).get("collections")
+            out.append(f"| {p:,} | {form} | {name(r)} | {last} of {len(t)} | {cells} | {fmt(gcs, 'd')} |")
+    return "\n".join(out)
+
+
 def split_table(prof: dict) -> str:
     out = ["| part | update of median time, us | share | median over updates, us | mean, us |",
            "|---|---:|---:|---:|---:|"]
@@ -146,8 +178,31 @@ def targets_table(rows: list[dict]) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    argv = sys.argv[1:] if argv is None else argv
+    argv = list(sys.argv[1:] if argv is None else argv)
+    readme: Path | None = None
+    if "--readme" in argv:
+        i = argv.index("--readme")
+        readme = Path(argv[i + 1])
+        del argv[i:i + 2]
     path = Path(argv[0]) if argv else HERE / "results.json"
+    if readme is None:
+        return report(path)
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        status = report(path)
+    text = readme.read_text()
+    if text.count(BEGIN) != 1 or text.count(END) != 1 or text.index(BEGIN) > text.index(END):
+        print(f"{readme}: needs one line {BEGIN!r} and, after it, one line {END!r}", file=sys.stderr)
+        return 1
+    head, rest = text.split(BEGIN, 1)
+    _, tail = rest.split(END, 1)
+    readme.write_text(f"{head}{BEGIN}\n{buf.getvalue().strip()}\n{END}{tail}")
+    print(f"wrote the tables of {path} into {readme}")
+    return status
+
+
+def report(path: Path) -> int:
+    """Print the tables of one results.json; 1 if its rows are not all from one run."""
     rows = json.loads(path.read_text())
     runs = {json.dumps(r.get("machine"), sort_keys=True) for r in rows}
     mach = rows[0].get("machine", {}) if rows else {}
@@ -165,6 +220,10 @@ def main(argv: list[str] | None = None) -> int:
     print(skipped(rows))
     print("\nSpeed-up over the baselines of the same run (baseline median / median):\n")
     print(ratio_table(rows))
+    if any(r.get("trial_ms") for r in rows):
+        print("\nWhere the tails come from (the trials of the rows with targets; trial 0 starts from the desired "
+              "trajectory):\n")
+        print(trials_table(rows))
     prof = next((r for r in rows if "split_us" in r), None)
     if prof:
         print(f"\nThe p = 100 update, split (bench/profile_update.py, {prof['updates']} updates; unwrapped median "

@@ -271,7 +271,8 @@ class KKTSolver:
     def _solve_dense(self, W: np.ndarray, rhs: np.ndarray, *, checked: bool = True) -> np.ndarray | None:
         """Dense LU with partial pivoting (LAPACK getrf/getrs) and one step of iterative refinement.
 
-        The factors of the last nonsingular matrix are kept: the next trial's first KKT system
+        The factors of the last nonsingular matrix are kept (up to ``LAST_SET_MAX_UNKNOWNS``
+        unknowns; larger ones are not held beyond the solve): the next trial's first KKT system
         usually has the same rows W (then it costs two triangular solves and one product).
         ``checked`` False skips the check of the refined residual against the matrix's size
         (for a caller that applies the stricter acceptance rule to the answer itself).
@@ -292,7 +293,7 @@ class KKTSolver:
                 kmax = float(np.abs(K).max())
                 if info != 0 or not np.all(np.abs(np.diag(lu)) > 0):
                     lu = None
-                else:
+                elif n + k <= LAST_SET_MAX_UNKNOWNS:
                     self._dense_last = (key, K, lu, piv, kmax)
             if lu is not None:
                 sol = lapack.dgetrs(lu, piv, rhs)[0]
