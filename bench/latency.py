@@ -3,8 +3,10 @@
 sim_plant_node and ilc_node run as two processes (as ``ros2 run`` starts them), the plant
 as fast as possible (real_time_factor 0). A third node in this process subscribes to the
 plant's per-trial record (/sim_plant/trial: the last sample of trial j, complete) and to
-the ILC's reference (/ilc/reference) and stamps each arrival with time.monotonic(). The
-latency of trial j is t(reference for trial j+1 arrives) - t(record of trial j arrives):
+the ILC's reference (/ilc/reference) and stamps each arrival with the middleware's
+received_timestamp (when the message reached this process, not when its callback ran: on a
+busy machine the probe's executor can take a record and the next reference together, and a
+callback-time stamp then reads a latency near zero). The latency of trial j is t(reference for trial j+1 arrives) - t(record of trial j arrives):
 what the plant waits between two trials -- DDS delivery, decoding, the ILC's update (the
 QP), encoding and delivery back. The observer sits on the same host as both nodes, so it
 sees each message when they do, to within DDS fan-out (tens of microseconds).
@@ -42,6 +44,14 @@ def _env(domain: int) -> dict[str, str]:
 #: Trials the ILC runs beyond the measured ones (the first ones may pass before the probe is
 #: matched with the ILC's reference publisher: those trials are not counted).
 WARMUP_TRIALS = 3
+
+
+def _arrival(info: dict) -> float:
+    """When the middleware received the message (its received_timestamp, system clock, s): not when
+    the probe's executor got round to the callback, which on a busy machine can be after both the
+    record and the next reference had arrived (then the pair's latency would read near 0)."""
+    ns = int(info.get("received_timestamp") or 0)
+    return ns * 1e-9 if ns else time.time()
 
 
 def _pairs(t_rec: dict[int, float], t_ref: dict[int, float]) -> list[int]:
@@ -120,16 +130,16 @@ def measure(p: int = 100, trials: int = 20, solver: str = "auto", timeout_s: flo
     with rclpy.Context() as ctx:
         node = rclpy.create_node("latency_probe", context=ctx)
 
-        def on_record(msg: Float64MultiArray) -> None:
-            t = time.monotonic()
+        def on_record(msg: Float64MultiArray, info: dict) -> None:
+            t = _arrival(info)
             try:
                 r = decode_trial_record(msg)
             except ContractError:
                 return
             t_rec.setdefault(r.reference_index, t)
 
-        def on_reference(msg: Float64MultiArray) -> None:
-            t = time.monotonic()
+        def on_reference(msg: Float64MultiArray, info: dict) -> None:
+            t = _arrival(info)
             try:
                 r = decode_reference(msg)
             except ContractError:
