@@ -6,9 +6,10 @@ plant's per-trial record (/sim_plant/trial: the last sample of trial j, complete
 the ILC's reference (/ilc/reference) and stamps each arrival with the middleware's
 received_timestamp (when the message reached this process, not when its callback ran: on a
 busy machine the probe's executor can take a record and the next reference together, and a
-callback-time stamp then reads a latency near zero). The latency of trial j is t(reference for trial j+1 arrives) - t(record of trial j arrives):
-what the plant waits between two trials -- DDS delivery, decoding, the ILC's update (the
-QP), encoding and delivery back. The observer sits on the same host as both nodes, so it
+callback-time stamp then reads a latency near zero). The latency of trial j is
+t(reference for trial j+1 arrives) - t(record of trial j arrives): what the plant waits
+between two trials -- DDS delivery, decoding, the ILC's update (the QP), encoding and
+delivery back. The observer sits on the same host as both nodes, so it
 sees each message when they do, to within DDS fan-out (tens of microseconds).
 
 Every process runs with ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST and its own ROS_DOMAIN_ID
