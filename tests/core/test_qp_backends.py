@@ -249,3 +249,29 @@ def test_make_solver_knows_every_backend():
     for name, cls in kinds.items():
         assert isinstance(make_solver(name), cls)
     assert isinstance(make_solver("daqp", iter_limit=5), DAQPSolver)
+
+
+def test_daqp_answers_from_the_last_active_set_only_when_it_is_the_optimum():
+    """The last trial's active rows (``active_set.LastActiveSet``) answer a trial whose optimum
+    has the same active set, exactly (an independent exact solve and the KKT conditions), and
+    leave a trial whose active set moved to DAQP, whose answer is exact too."""
+    from oracle_qp import exact_qp, kkt_holds
+
+    rng = np.random.default_rng(11)
+    n, m = 12, 24
+    M = rng.normal(size=(n, n))
+    H = M @ M.T + 0.1 * np.eye(n)
+    A = rng.normal(size=(m, n))
+    l, u = -0.5 * np.ones(m), 0.5 * np.ones(m)
+    g = 20.0 * rng.normal(size=n)
+    solver = DAQPSolver()
+    solver.setup(H, A, l, u)
+    first = solver.solve(g, l, u)
+    assert first.ok and not first.info["last_active_set"]
+    assert np.count_nonzero(first.y) >= 3                    # a QP with several active rows
+    for g_next, from_last in ((g + 1e-6 * rng.normal(size=n), True), (-g, False)):
+        res = solver.solve(g_next, l, u)
+        x_ref, _ = exact_qp(H, g_next, A, l, u)
+        assert res.ok and res.info["last_active_set"] is from_last, res.message
+        assert kkt_holds(H, g_next, A, l, u, res.x, res.y, limit=0.5) == ""
+        assert np.max(np.abs(res.x - x_ref)) <= 1e-9 * max(1.0, float(np.max(np.abs(x_ref))))
