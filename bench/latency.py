@@ -92,15 +92,18 @@ def measure(p: int = 100, trials: int = 20, solver: str = "auto", timeout_s: flo
     os.environ.update({k: env[k] for k in ("ROS_AUTOMATIC_DISCOVERY_RANGE", "ROS_DOMAIN_ID")})
     os.environ.pop("ROS_LOCALHOST_ONLY", None)
     import rclpy
+    from diagnostic_msgs.msg import DiagnosticArray
     from rclpy.executors import SingleThreadedExecutor
     from std_msgs.msg import Float64MultiArray
 
     from ilc_qp_ros_msgs_py import (
+        DIAGNOSTICS_TOPIC,
         REFERENCE_TOPIC,
         TRIAL_RECORD_TOPIC,
         ContractError,
         decode_reference,
         decode_trial_record,
+        diagnostics_qos,
         reference_qos,
         trial_record_qos,
     )
@@ -149,13 +152,18 @@ def measure(p: int = 100, trials: int = 20, solver: str = "auto", timeout_s: flo
 
         sub_rec = node.create_subscription(Float64MultiArray, TRIAL_RECORD_TOPIC, on_record, trial_record_qos())
         sub_ref = node.create_subscription(Float64MultiArray, REFERENCE_TOPIC, on_reference, reference_qos())
+        # the ILC starts its first trial only once this subscription is matched (wait_for_observers
+        # below): at full speed its trials can otherwise all pass before the probe has matched the
+        # reference publisher, and the run has no pair to measure
+        sub_diag = node.create_subscription(DiagnosticArray, DIAGNOSTICS_TOPIC, lambda _m: None, diagnostics_qos())
         ex = SingleThreadedExecutor(context=ctx)
         ex.add_node(node)
         cmds = {
             "sim_plant_node": [sys.executable, str(ROOT / "sim_plant" / "scripts" / "sim_plant_node"),
                                "--ros-args", *plant_args, "-p", "real_time_factor:=0.0", "-p", f"p:={p}"],
             "ilc_node": [sys.executable, str(ROOT / "ilc_qp_ros" / "scripts" / "ilc_node"), "--ros-args", *ilc_file,
-                         "-p", f"max_trials:={trials + 1 + WARMUP_TRIALS}", "-p", f"solver:={solver}", *ilc_args],
+                         "-p", f"max_trials:={trials + 1 + WARMUP_TRIALS}", "-p", f"solver:={solver}",
+                         "-p", "wait_for_observers:=1", *ilc_args],
         }
         try:
             # the plant first, and the ILC (whose first reference starts the trials) only once the
@@ -180,6 +188,7 @@ def measure(p: int = 100, trials: int = 20, solver: str = "auto", timeout_s: flo
                 kids.stop(pr)
             kids.items = [(n, pr) for n, pr in kids.items if pr not in procs]
             ex.shutdown()
+            node.destroy_subscription(sub_diag)
             node.destroy_node()
     lat = np.array([t_ref[j + 1] - t_rec[j] for j in _pairs(t_rec, t_ref)]) * 1e3
     lat = lat[lat > 0]  # a reference published before its record arrived is not a loop latency

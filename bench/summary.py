@@ -112,7 +112,7 @@ def trials_table(rows: list[dict]) -> str:
     the p90 come from -- the slowest trials with their iterations and how they were answered,
     how many trials the last trial's active set answered, garbage collections inside updates."""
     out = ["| p | formulation | backend | answered from the last active set | slowest trials: trial (ms, "
-           "iterations, answer) | GC collections in updates |", "|---:|---|---|---:|---|---:|"]
+           "iterations, answer) | garbage collections inside updates |", "|---:|---|---|---:|---|---:|"]
     for backend, form, ps in (("auto", "condensed", (100, 1000)), ("pdas", "sparse", (10_000, 100_000))):
         for p in ps:
             r = find(rows, backend, form, p)
@@ -125,8 +125,10 @@ def trials_table(rows: list[dict]) -> str:
             slow = sorted(range(len(t)), key=lambda j: -t[j])[:3]
             cells = "; ".join(f"{j} ({ms(t[j])}, {it[j] if it[j] is not None else '-'}, {how[j] or '-'})"
                               for j in slow)
-            gcs = (r.get("gc_in_updates") or {}).get("collections")
-            out.append(f"| {p:,} | {form} | {name(r)} | {last} of {len(t)} | {cells} | {fmt(gcs, 'd')} |")
+            gc_rec = r.get("gc_in_updates") or {}
+            gcs = gc_rec.get("collections")
+            gc_cell = "-" if gcs is None else f"{gcs} ({1e3 * float(gc_rec.get('seconds') or 0.0):.2g} ms in all)"
+            out.append(f"| {p:,} | {form} | {name(r)} | {last} of {len(t)} | {cells} | {gc_cell} |")
     return "\n".join(out)
 
 
