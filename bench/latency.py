@@ -3,10 +3,13 @@
 sim_plant_node and ilc_node run as two processes (as ``ros2 run`` starts them), the plant
 as fast as possible (real_time_factor 0). A third node in this process subscribes to the
 plant's per-trial record (/sim_plant/trial: the last sample of trial j, complete) and to
-the ILC's reference (/ilc/reference) and stamps each arrival with time.monotonic(). The
-latency of trial j is t(reference for trial j+1 arrives) - t(record of trial j arrives):
-what the plant waits between two trials -- DDS delivery, decoding, the ILC's update (the
-QP), encoding and delivery back. The observer sits on the same host as both nodes, so it
+the ILC's reference (/ilc/reference) and stamps each arrival with the middleware's
+received_timestamp (when the message reached this process, not when its callback ran: on a
+busy machine the probe's executor can take a record and the next reference together, and a
+callback-time stamp then reads a latency near zero). The latency of trial j is
+t(reference for trial j+1 arrives) - t(record of trial j arrives): what the plant waits
+between two trials -- DDS delivery, decoding, the ILC's update (the QP), encoding and
+delivery back. The observer sits on the same host as both nodes, so it
 sees each message when they do, to within DDS fan-out (tens of microseconds).
 
 Every process runs with ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST and its own ROS_DOMAIN_ID
@@ -42,6 +45,14 @@ def _env(domain: int) -> dict[str, str]:
 #: Trials the ILC runs beyond the measured ones (the first ones may pass before the probe is
 #: matched with the ILC's reference publisher: those trials are not counted).
 WARMUP_TRIALS = 3
+
+
+def _arrival(info: dict) -> float:
+    """When the middleware received the message (its received_timestamp, system clock, s): not when
+    the probe's executor got round to the callback, which on a busy machine can be after both the
+    record and the next reference had arrived (then the pair's latency would read near 0)."""
+    ns = int(info.get("received_timestamp") or 0)
+    return ns * 1e-9 if ns else time.time()
 
 
 def _pairs(t_rec: dict[int, float], t_ref: dict[int, float]) -> list[int]:
@@ -81,15 +92,18 @@ def measure(p: int = 100, trials: int = 20, solver: str = "auto", timeout_s: flo
     os.environ.update({k: env[k] for k in ("ROS_AUTOMATIC_DISCOVERY_RANGE", "ROS_DOMAIN_ID")})
     os.environ.pop("ROS_LOCALHOST_ONLY", None)
     import rclpy
+    from diagnostic_msgs.msg import DiagnosticArray
     from rclpy.executors import SingleThreadedExecutor
     from std_msgs.msg import Float64MultiArray
 
     from ilc_qp_ros_msgs_py import (
+        DIAGNOSTICS_TOPIC,
         REFERENCE_TOPIC,
         TRIAL_RECORD_TOPIC,
         ContractError,
         decode_reference,
         decode_trial_record,
+        diagnostics_qos,
         reference_qos,
         trial_record_qos,
     )
@@ -120,16 +134,16 @@ def measure(p: int = 100, trials: int = 20, solver: str = "auto", timeout_s: flo
     with rclpy.Context() as ctx:
         node = rclpy.create_node("latency_probe", context=ctx)
 
-        def on_record(msg: Float64MultiArray) -> None:
-            t = time.monotonic()
+        def on_record(msg: Float64MultiArray, info: dict) -> None:
+            t = _arrival(info)
             try:
                 r = decode_trial_record(msg)
             except ContractError:
                 return
             t_rec.setdefault(r.reference_index, t)
 
-        def on_reference(msg: Float64MultiArray) -> None:
-            t = time.monotonic()
+        def on_reference(msg: Float64MultiArray, info: dict) -> None:
+            t = _arrival(info)
             try:
                 r = decode_reference(msg)
             except ContractError:
@@ -138,13 +152,18 @@ def measure(p: int = 100, trials: int = 20, solver: str = "auto", timeout_s: flo
 
         sub_rec = node.create_subscription(Float64MultiArray, TRIAL_RECORD_TOPIC, on_record, trial_record_qos())
         sub_ref = node.create_subscription(Float64MultiArray, REFERENCE_TOPIC, on_reference, reference_qos())
+        # the ILC starts its first trial only once this subscription is matched (wait_for_observers
+        # below): at full speed its trials can otherwise all pass before the probe has matched the
+        # reference publisher, and the run has no pair to measure
+        sub_diag = node.create_subscription(DiagnosticArray, DIAGNOSTICS_TOPIC, lambda _m: None, diagnostics_qos())
         ex = SingleThreadedExecutor(context=ctx)
         ex.add_node(node)
         cmds = {
             "sim_plant_node": [sys.executable, str(ROOT / "sim_plant" / "scripts" / "sim_plant_node"),
                                "--ros-args", *plant_args, "-p", "real_time_factor:=0.0", "-p", f"p:={p}"],
             "ilc_node": [sys.executable, str(ROOT / "ilc_qp_ros" / "scripts" / "ilc_node"), "--ros-args", *ilc_file,
-                         "-p", f"max_trials:={trials + 1 + WARMUP_TRIALS}", "-p", f"solver:={solver}", *ilc_args],
+                         "-p", f"max_trials:={trials + 1 + WARMUP_TRIALS}", "-p", f"solver:={solver}",
+                         "-p", "wait_for_observers:=1", *ilc_args],
         }
         try:
             # the plant first, and the ILC (whose first reference starts the trials) only once the
@@ -169,6 +188,7 @@ def measure(p: int = 100, trials: int = 20, solver: str = "auto", timeout_s: flo
                 kids.stop(pr)
             kids.items = [(n, pr) for n, pr in kids.items if pr not in procs]
             ex.shutdown()
+            node.destroy_subscription(sub_diag)
             node.destroy_node()
     lat = np.array([t_ref[j + 1] - t_rec[j] for j in _pairs(t_rec, t_ref)]) * 1e3
     lat = lat[lat > 0]  # a reference published before its record arrived is not a loop latency

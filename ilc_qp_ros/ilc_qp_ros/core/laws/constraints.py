@@ -23,6 +23,8 @@ from .interface import LawInputError, check_vector
 
 __all__ = ["ConstraintSet", "Limits"]
 
+_minr = np.minimum.reduce
+
 
 def _frozen(a: np.ndarray) -> np.ndarray:
     a = np.array(a, dtype=float)
@@ -230,8 +232,19 @@ class ConstraintSet:
 
     def bounds(self, z_base: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(l, u) with l <= A v <= u  <=>  every limit holds for z_base + dz (Eq. 29)."""
-        off = self.offsets(z_base)
-        return self._lo_abs - off, self._up_abs - off
+        # (lower - offsets, upper - offsets, with the step rows' zero offsets not subtracted)
+        l, u = self._lo_abs.copy(), self._up_abs.copy()
+        if "limit" in self.blocks:
+            lim = self.blocks["limit"]
+            l[lim] -= z_base
+            u[lim] -= z_base
+        if self._D is not None:
+            rate0 = self._D @ z_base
+            rate0[: self.nz] -= self.z_initial
+            rate = self.blocks["rate"]
+            l[rate] -= rate0
+            u[rate] -= rate0
+        return l, u
 
     def row_values(self, dz: np.ndarray, step: np.ndarray) -> np.ndarray:
         """The rows (dz; D dz; step) from a change dz of z and a step, e.g. by an independent
@@ -251,10 +264,14 @@ class ConstraintSet:
         ``active`` here marks the rows within ``rtol`` of the limit magnitude of a bound or
         beyond it, which equals :meth:`active` whenever the violation is below ``rtol``.
         """
-        up_gap = (u - Ax) * self._inv_scale
-        lo_gap = (Ax - l) * self._inv_scale
-        worst = -min(float(up_gap.min(initial=np.inf)), float(lo_gap.min(initial=np.inf)))
-        return max(worst, 0.0), (up_gap <= rtol) | (lo_gap <= rtol)
+        up_gap = u - Ax
+        up_gap *= self._inv_scale
+        lo_gap = Ax - l
+        lo_gap *= self._inv_scale
+        worst = -min(float(_minr(up_gap, initial=np.inf)), float(_minr(lo_gap, initial=np.inf)))
+        active = up_gap <= rtol
+        active |= lo_gap <= rtol
+        return max(worst, 0.0), active
 
     def violation(self, Ax: np.ndarray, l: np.ndarray, u: np.ndarray) -> np.ndarray:
         """Per-row violation relative to the limit magnitude (0 where satisfied)."""
