@@ -10,17 +10,23 @@ Kv = 0.14 s, zero-order hold T = 0.01 s, p = 100 samples):
   (rows: output at samples 1..p, time-major), independent of ``core/models`` and
   ``core/lifting``;
 - the *core* build (``core_model``, ``core_loop``) and the Section VII desired trajectory
-  (``desired``), cached, as the tests of other modules use them.
+  (``desired``), cached, as the tests of other modules use them;
+- ``learn_on_the_plant``: the core's whole design learning against the sim_plant physics.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import lru_cache
+from pathlib import Path
+from typing import Any, Iterator
 
 import numpy as np
 from scipy.signal import cont2discrete
 
+#: The repository's root, and the plant's parameter files.
+REPO = Path(__file__).resolve().parents[1]
+PLANT_CONFIG = REPO / "sim_plant" / "config"
 #: Actuator torque limit of the scenario, N m.
 LIMIT = 115.0
 #: Samples per trial.
@@ -109,6 +115,38 @@ def desired(p: int = P, u_max: float = LIMIT):
     from ilc_qp_ros.core.trajectory import optimal_rotation
 
     return optimal_rotation(10.0, 1.0, 0.02, 0.01, p, u_max)
+
+
+@dataclass(frozen=True)
+class PlantTrial:
+    """One trial of :func:`learn_on_the_plant`: the reference run, the plant's result, the error,
+    and the learner's update after it (the next reference, None where the update refused)."""
+
+    reference: np.ndarray
+    result: Any
+    error: np.ndarray
+    next_reference: np.ndarray | None
+    update: Any
+
+
+def learn_on_the_plant(design, trials: int) -> Iterator[PlantTrial]:
+    """``design`` (``ilc_qp_ros.design.build_design``) learning against the sim_plant physics
+    (default parameters), in-process: the next trial runs the updated reference, or the same one
+    where the update refused."""
+    from sim_plant.params import PlantParams
+    from sim_plant.physics import Plant
+
+    learner = design.learner
+    plant = Plant(PlantParams())
+    r = learner.initial_reference()
+    for _ in range(trials):
+        res = plant.run_trial(r)
+        y, z = res.measured[1:], res.demanded_torque[1:]
+        e = learner.error(y)
+        r_next, result = learner.update(y, z)
+        yield PlantTrial(r, res, e, r_next, result)
+        if r_next is not None:
+            r = r_next
 
 
 def small_model(p: int = 16, seed: int = 0, m: int = 1, x0_scale: float = 0.0) -> Lifted:

@@ -24,7 +24,7 @@ import time
 from pathlib import Path
 from types import FrameType
 
-__all__ = ["Children", "Stopped", "stop_on_signals", "ros_defaults", "guarded"]
+__all__ = ["Children", "Stopped", "stop_on_signals", "ros_defaults", "guarded", "stop_group"]
 
 _PR_SET_PDEATHSIG = 1
 
@@ -64,6 +64,23 @@ def ros_defaults() -> None:
     paths = [p for p in os.environ.get("AMENT_PREFIX_PATH", "").split(os.pathsep) if p]
     if sys.prefix not in paths:
         os.environ["AMENT_PREFIX_PATH"] = os.pathsep.join([sys.prefix] + paths)
+
+
+def stop_group(proc: subprocess.Popen, steps: tuple[tuple[int, float], ...]) -> int:
+    """Signal the process group that ``proc`` leads with each (signal, seconds to wait) of ``steps``
+    in turn until it has exited; its exit status (waited for)."""
+    for sig, wait in steps:
+        if proc.poll() is not None:
+            break
+        try:
+            os.killpg(proc.pid, sig)
+        except ProcessLookupError:
+            break
+        try:
+            proc.wait(timeout=wait)
+        except subprocess.TimeoutExpired:
+            continue
+    return proc.wait()
 
 
 def _die_with_parent() -> None:  # runs in the child between fork and exec
@@ -124,18 +141,7 @@ class Children:
 
     def stop(self, proc: subprocess.Popen) -> int:
         """SIGINT, then SIGTERM, then SIGKILL to the child's process group, each after the grace period."""
-        for sig, wait in ((signal.SIGINT, self.grace_s), (signal.SIGTERM, 5.0), (signal.SIGKILL, 5.0)):
-            if proc.poll() is not None:
-                break
-            try:
-                os.killpg(proc.pid, sig)
-            except ProcessLookupError:
-                break
-            try:
-                proc.wait(timeout=wait)
-            except subprocess.TimeoutExpired:
-                continue
-        return proc.wait()
+        return stop_group(proc, ((signal.SIGINT, self.grace_s), (signal.SIGTERM, 5.0), (signal.SIGKILL, 5.0)))
 
     def stop_all(self) -> dict[str, int]:
         """Stop every child (all signalled at once, then waited for); their exit statuses by name."""

@@ -10,7 +10,6 @@ simulation of small reference changes (for the linearisation).
 from __future__ import annotations
 
 import dataclasses
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -32,8 +31,9 @@ from sim_plant.arm import (
 )
 from sim_plant.physics import InvalidReferenceError
 
-REPO = Path(__file__).resolve().parents[2]
-TWO_LINK_YAML = REPO / "sim_plant" / "config" / "two_link.yaml"
+from scenario import PLANT_CONFIG
+
+TWO_LINK_YAML = PLANT_CONFIG / "two_link.yaml"
 
 
 def three_links(**changes) -> ArmParams:
@@ -73,7 +73,7 @@ def test_two_link_yaml_is_the_scenario_and_sets_every_parameter():
 def test_a_plant_file_without_links_is_the_one_link_plant():
     assert params_from_dict({"I": 5.0}) == PlantParams(I=5.0)
     assert params_from_dict({"links": 0, "I": 5.0}) == PlantParams(I=5.0)
-    assert isinstance(load_params(REPO / "sim_plant" / "config" / "default.yaml"), PlantParams)
+    assert isinstance(load_params(PLANT_CONFIG / "default.yaml"), PlantParams)
     assert params_from_dict({"links": 2}) == ArmParams()
     with pytest.raises(ParameterError, match="'links'"):
         params_from_dict({"links": "two"})

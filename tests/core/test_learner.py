@@ -10,19 +10,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from ilc_qp_ros.core.laws import (
-    ContractionMappingILC,
-    LawInputError,
-    Limits,
-    PartialIsometryILC,
-    QuadraticCostILC,
-    UpdateStatus,
-)
+from ilc_qp_ros.core import laws
 from ilc_qp_ros.core.learner import IterativeLearner
 from ilc_qp_ros.core.qp import QPResult
 from ilc_qp_ros.core.trajectory import scaled
 
 U_MAX = 115.0
+#: |u| <= U_MAX and the paper's step bound |delta r| <= 1 rad
+STEP_BOUNDED = laws.Limits.symmetric(U_MAX, step_bound=1.0)
 
 
 @pytest.fixture(scope="module")
@@ -62,7 +57,7 @@ def test_independent_lifting_agrees_with_core_lifting(model):
 
 
 def test_constrained_quadratic_cost_cuts_error_1000_fold_within_limits(model, feasible):
-    law = QuadraticCostILC(model, s=1e-4, deletion="every_other", limits=Limits.symmetric(U_MAX, step_bound=1.0))
+    law = laws.QuadraticCostILC(model, s=1e-4, deletion="every_other", limits=STEP_BOUNDED)
     learner = IterativeLearner(law, feasible.y_desired())
     # r0 = y* would demand ~118.6 N m: it is projected onto the limits first (Fig. 3)
     assert learner.projection is not None and learner.projection.adjusted
@@ -73,7 +68,7 @@ def test_constrained_quadratic_cost_cuts_error_1000_fold_within_limits(model, fe
 
 
 def test_unconstrained_law_drives_the_torque_past_the_limit(model, feasible):
-    law = QuadraticCostILC(model, s=1e-4, deletion="every_other")
+    law = laws.QuadraticCostILC(model, s=1e-4, deletion="every_other")
     learner = IterativeLearner(law, feasible.y_desired())
     rms, zmax = run(learner, 6)
     assert rms[6] <= 1e-3 * rms[0]
@@ -82,7 +77,7 @@ def test_unconstrained_law_drives_the_torque_past_the_limit(model, feasible):
 
 def test_infeasible_desired_converges_to_a_feasible_floor(model, feasible):
     too_much = scaled(feasible, 140.0 / U_MAX)
-    law = QuadraticCostILC(model, s=1e-4, deletion="every_other", limits=Limits.symmetric(U_MAX, step_bound=1.0))
+    law = laws.QuadraticCostILC(model, s=1e-4, deletion="every_other", limits=STEP_BOUNDED)
     learner = IterativeLearner(law, too_much.y_desired())
     pf = learner.projection
     assert pf.adjusted and pf.desired_violation > 0.15          # ~140 N m demanded
@@ -97,9 +92,9 @@ def test_infeasible_desired_converges_to_a_feasible_floor(model, feasible):
     assert abs(rms[-1] - rms[-2]) <= 1e-3 * rms[-1]              # settled
 
 
-@pytest.mark.parametrize("cls,phi", [(ContractionMappingILC, 2.0), (PartialIsometryILC, 1.0)])
+@pytest.mark.parametrize("cls,phi", [(laws.ContractionMappingILC, 2.0), (laws.PartialIsometryILC, 1.0)])
 def test_section_vi_laws_in_the_learner(model, feasible, cls, phi):
-    law = cls(model, phi=phi, deletion="every_other", limits=Limits.symmetric(U_MAX), form="one_qp")
+    law = cls(model, phi=phi, deletion="every_other", limits=laws.Limits.symmetric(U_MAX), form="one_qp")
     learner = IterativeLearner(law, feasible.y_desired())
     rms, zmax = run(learner, 10)
     assert np.all(np.diff(rms) < 0) and np.all(zmax <= U_MAX * (1 + 1e-9))
@@ -116,30 +111,30 @@ class _FailingSolver:
 
 
 def test_failed_update_keeps_the_last_good_reference(model, feasible):
-    law = QuadraticCostILC(model, s=1e-4, deletion="every_other", limits=Limits.symmetric(U_MAX),
+    law = laws.QuadraticCostILC(model, s=1e-4, deletion="every_other", limits=laws.Limits.symmetric(U_MAX),
                            solver=_FailingSolver())
     learner = IterativeLearner(law, feasible.y_desired())
     r0 = learner.reference
     y, z = learner.predict()
     r_next, res = learner.update(y, z)
-    assert r_next is None and not res.ok and res.status == UpdateStatus.SOLVER_FAILED
+    assert r_next is None and not res.ok and res.status == laws.UpdateStatus.SOLVER_FAILED
     np.testing.assert_array_equal(learner.reference, r0)
     assert learner.j == 0 and learner.trials_seen == 1 and learner.failures == 1
 
 
 def test_z_defaults_to_the_model_prediction_and_inputs_are_checked(model, feasible):
-    lim = Limits.symmetric(U_MAX)
-    a = IterativeLearner(QuadraticCostILC(model, s=1e-4, deletion="every_other", limits=lim), feasible.y_desired())
-    b = IterativeLearner(QuadraticCostILC(model, s=1e-4, deletion="every_other", limits=lim), feasible.y_desired())
+    lim = laws.Limits.symmetric(U_MAX)
+    a = IterativeLearner(laws.QuadraticCostILC(model, s=1e-4, deletion="every_other", limits=lim), feasible.y_desired())
+    b = IterativeLearner(laws.QuadraticCostILC(model, s=1e-4, deletion="every_other", limits=lim), feasible.y_desired())
     y, z = a.predict()
     ra, _ = a.update(y, z)
     rb, _ = b.update(y)
     np.testing.assert_allclose(ra, rb, rtol=1e-9, atol=1e-12)
-    with pytest.raises(LawInputError, match="y_measured has shape"):
+    with pytest.raises(laws.LawInputError, match="y_measured has shape"):
         a.update(np.zeros(99))
-    with pytest.raises(LawInputError, match="y_desired"):
+    with pytest.raises(laws.LawInputError, match="y_desired"):
         IterativeLearner(a.law, np.zeros(3))
-    free = IterativeLearner(QuadraticCostILC(model, s=1e-4, deletion="every_other"), feasible.y_desired(),
+    free = IterativeLearner(laws.QuadraticCostILC(model, s=1e-4, deletion="every_other"), feasible.y_desired(),
                             r_initial=np.zeros(100))
     assert free.projection is None
     np.testing.assert_array_equal(free.initial_reference(), np.zeros(100))

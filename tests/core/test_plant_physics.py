@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -30,8 +29,9 @@ from sim_plant import (
     simulate_trial,
 )
 
-REPO = Path(__file__).resolve().parents[2]
-DEFAULT_YAML = REPO / "sim_plant" / "config" / "default.yaml"
+from scenario import PLANT_CONFIG
+
+DEFAULT_YAML = PLANT_CONFIG / "default.yaml"
 METHODS = ("exact", "rk4")
 #: relative tolerance against closed forms: rounding for exact, O(h^4) for rk4 (h = T/10)
 RTOL = {"exact": 1e-9, "rk4": 1e-6}

@@ -17,8 +17,8 @@ import pytest
 
 from ilc_qp_ros.design import build_design
 from ilc_qp_ros.settings import IlcSettings
-from sim_plant.params import PlantParams
-from sim_plant.physics import Plant
+
+from scenario import learn_on_the_plant
 
 LIMIT = 115.0
 #: The plant integrates the continuous lag; the QP rides the limit exactly, so a sample may
@@ -29,21 +29,15 @@ TOL = LIMIT * 1e-9
 def learn(trials: int, **settings):
     design = build_design(IlcSettings.from_mapping(settings))
     learner = design.learner
-    plant = Plant(PlantParams())
-    r = learner.initial_reference()
     log = []
-    for _ in range(trials):
-        res = plant.run_trial(r)
-        y, z = res.measured[1:], res.demanded_torque[1:]
-        e = learner.error(y)
+    for trial in learn_on_the_plant(design, trials):
+        res, e = trial.result, trial.error
         log.append(dict(rms=learner.rms_kept(e), rms_all=float(np.sqrt(np.mean(e**2))),
-                        applied=res.peak_applied, demanded=res.peak_demanded, r=r.copy(),
+                        applied=res.peak_applied, demanded=res.peak_demanded, r=trial.reference.copy(),
                         saturated=res.saturated_samples))
-        r_next, result = learner.update(y, z)
-        if r_next is not None:
-            _, z_pred = learner.predict(r_next)
+        if trial.next_reference is not None:
+            _, z_pred = learner.predict(trial.next_reference)
             log[-1]["predicted_next"] = float(np.max(np.abs(z_pred)))
-            r = r_next
     return design, log
 
 

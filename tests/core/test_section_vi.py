@@ -29,10 +29,8 @@ import pytest
 from ilc_qp_ros.core.laws import FORMS, ContractionMappingILC, Limits, PartialIsometryILC
 from ilc_qp_ros.design import build_design
 from ilc_qp_ros.settings import IlcSettings
-from sim_plant.params import PlantParams
-from sim_plant.physics import Plant
 
-from scenario import safe_phi, small_model
+from scenario import learn_on_the_plant, safe_phi, small_model
 
 LAWS = (ContractionMappingILC, PartialIsometryILC)
 SYSTEMS = 100
@@ -213,19 +211,13 @@ def test_checking_each_fast_one_variable_step_against_the_later_limits_gives_the
 def learn_scenario(trials: int, **settings) -> list[float]:
     """Kept-sample RMS per trial, the core design against the sim_plant physics (in-process)."""
     design = build_design(IlcSettings.from_mapping(settings))
-    learner = design.learner
-    plant = Plant(PlantParams())
-    r = learner.initial_reference()
     rms = []
-    for j in range(trials):
-        res = plant.run_trial(r)
-        y, z = res.measured[1:], res.demanded_torque[1:]
-        rms.append(learner.rms_kept(learner.error(y)))
+    for j, trial in enumerate(learn_on_the_plant(design, trials)):
+        res = trial.result
+        rms.append(design.learner.rms_kept(trial.error))
         assert res.peak_applied <= LIMIT * (1 + 1e-9), (j, res.peak_applied)
         assert res.peak_demanded <= LIMIT * (1 + 1e-9), (j, res.peak_demanded)
-        r_next, result = learner.update(y, z)
-        assert result.ok, (j, result.message)
-        r = r_next
+        assert trial.update.ok, (j, trial.update.message)
     return rms
 
 

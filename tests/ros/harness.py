@@ -1,22 +1,27 @@
 """The in-process loop the robustness tests share: an outside observer of the wire, a
 plant-like fake whose records the test controls, the ILC and plant nodes in one executor,
 and the common outcome check (``assert_healthy``). The ``loop_factory`` fixture (conftest)
-makes a :class:`Loop` and closes it after the test.
+makes a :class:`Loop` and closes it after the test. :class:`PlantPeer` is the ILC side of
+the contract for the tests of the plant node alone.
 """
 
 from __future__ import annotations
 
+import sys
 import time
+from pathlib import Path
 from typing import Callable, Iterable
 
 import numpy as np
 import rclpy
+import yaml
 from diagnostic_msgs.msg import DiagnosticArray
 from rcl_interfaces.msg import Log
 from rclpy.executors import MultiThreadedExecutor
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
-from std_msgs.msg import Float64MultiArray
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 
 from ilc_qp_ros.core.lifting import lift
 from ilc_qp_ros.core.models import reference_loop
@@ -25,6 +30,7 @@ from ilc_qp_ros_msgs_py import (
     DESIRED_TOPIC,
     DIAGNOSTIC_NAME,
     DIAGNOSTICS_TOPIC,
+    JOINT_STATES_TOPIC,
     REFERENCE_TOPIC,
     TRIAL_RECORD_TOPIC,
     ContractError,
@@ -35,9 +41,11 @@ from ilc_qp_ros_msgs_py import (
     decode_trial_record,
     desired_qos,
     encode_trial_record,
+    joint_states_qos,
     reference_qos,
     trial_record_qos,
 )
+from ilc_qp_ros_msgs_py.codecs import decode_joint_state, encode_reference
 from sim_plant import Plant, PlantParams
 from sim_plant.node import SimPlantNode
 
@@ -225,6 +233,81 @@ class FakePlant:
         held, self.held = self.held, []
         for rec in held:
             self.send(rec)
+
+
+class PlantPeer:
+    """The ILC side of the contract, for a plant under test: publishes references of one or more
+    channels, collects the decoded joint states and records (with the wall time of each record)."""
+
+    def __init__(self, context, p: int, name: str = "test_peer") -> None:
+        self.node = rclpy.create_node(name, context=context)
+        self.pub = self.node.create_publisher(Float64MultiArray, REFERENCE_TOPIC, reference_qos())
+        self.joints: list = []
+        self.records: list = []
+        self.record_wall: list[float] = []
+        self.node.create_subscription(JointState, JOINT_STATES_TOPIC,
+                                      lambda m: self.joints.append(decode_joint_state(m)), joint_states_qos(p + 1))
+        self.node.create_subscription(Float64MultiArray, TRIAL_RECORD_TOPIC, self._on_record, trial_record_qos())
+
+    def _on_record(self, msg) -> None:
+        self.records.append(decode_trial_record(msg))
+        self.record_wall.append(time.monotonic())
+
+    def send(self, index: int, r: np.ndarray) -> None:
+        """Reference ``r`` for trial ``index``: shape (p,) or, one column a joint, (p, joints)."""
+        self.pub.publish(encode_reference(index, r.reshape(-1), channels=r.shape[1] if r.ndim == 2 else 1))
+
+    def wait_matched(self, executor, what: str = "plant and peer matched", timeout_s: float = 15.0) -> None:
+        """Spin until the plant subscribes to the references and publishes records to this peer."""
+        ros_helpers.spin_asserting(executor, lambda: self.pub.get_subscription_count() >= 1 and
+                                   self.node.count_publishers(TRIAL_RECORD_TOPIC) >= 1, what, timeout_s)
+
+
+def as_float64_multiarray(decoded) -> Float64MultiArray:
+    """A Float64MultiArray decoded by another reader (mcap_ros2, rosbags) as the rclpy message,
+    for the contract's decoders."""
+    msg = Float64MultiArray()
+    msg.layout.dim = [MultiArrayDimension(label=d.label, size=d.size, stride=d.stride) for d in decoded.layout.dim]
+    msg.layout.data_offset = decoded.layout.data_offset
+    msg.data = [float(x) for x in decoded.data]
+    return msg
+
+
+def file_values(path: Path) -> dict:
+    """A node's parameters in a ROS params file, flattened to ``{dotted name: value}``."""
+    from ilc_qp_ros_msgs_py.fields import flatten, unwrap_params_file
+
+    return flatten(unwrap_params_file(yaml.safe_load(path.read_text()), ValueError))
+
+
+def learned_alone(ilc_values: dict, plant_values: dict, done: Callable[[IlcNode], bool], what: str,
+                  timeout_s: float = 60.0) -> list[float]:
+    """An ILC node and a plant node (``{parameter: value}`` overrides each) in a context of their own,
+    in-process, spun until ``done(ilc)``: the error sequence the ILC's supervisor saw."""
+    with rclpy.Context() as ctx:
+        ilc = IlcNode(context=ctx, parameter_overrides=[Parameter(k, value=v) for k, v in ilc_values.items()])
+        plant = SimPlantNode(context=ctx, parameter_overrides=[Parameter(k, value=v) for k, v in plant_values.items()])
+        ex = ros_helpers.make_executor(ctx, [ilc, plant])
+        try:
+            ros_helpers.spin_asserting(ex, lambda: done(ilc), what, timeout_s)
+        finally:
+            ex.shutdown()
+            history = list(ilc.supervisor.history)
+            ilc.destroy_node()
+            plant.destroy_node()
+    return history
+
+
+def start_plant_process(processes, params_file: Path, folder: Path, **changes):
+    """sim_plant_node as a process (the ``processes`` fixture's "plant") from ``params_file`` with
+    ``changes`` to its ``ros__parameters``, written to a copy in ``folder``."""
+    body = yaml.safe_load(params_file.read_text())
+    (wrapper,) = body.values()
+    wrapper["ros__parameters"].update(changes)
+    edited = folder / params_file.name
+    edited.write_text(yaml.safe_dump(body))
+    return processes.start("plant", [sys.executable, "-m", "sim_plant.node", "--ros-args",
+                                     "--params-file", str(edited)])
 
 
 class Loop:

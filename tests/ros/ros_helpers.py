@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import os
 import random
+import signal
 import subprocess
 import sys
 import time
@@ -18,6 +19,9 @@ from pathlib import Path
 from typing import Callable, Iterable
 
 REPO = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(REPO / "tools"))
+
+from procs import stop_group  # noqa: E402  (tools/procs.py: one way to stop a process group)
 
 
 def _set_ros_env() -> int:
@@ -83,6 +87,12 @@ def spin_until(
         executor.spin_once(timeout_sec=step_s)
 
 
+def spin_asserting(executor, condition: Callable[[], bool], what: str, timeout_s: float = 15.0) -> None:
+    """:func:`spin_until`, failing the test with its message when ``condition`` does not hold in time."""
+    result = spin_until(executor, condition, timeout_s, what)
+    assert result, str(result)
+
+
 def wait_for(condition: Callable[[], bool], timeout_s: float, step_s: float = 0.05) -> bool:
     """Poll ``condition`` (no spinning) until it holds or ``timeout_s`` passes; return which."""
     deadline = time.monotonic() + timeout_s
@@ -120,17 +130,4 @@ def start_process(args: list[str], log_path: Path, **env: str) -> subprocess.Pop
 
 def stop_process(proc: subprocess.Popen, sig: int | None = None, timeout_s: float = 10.0) -> int:
     """Signal a child's process group (SIGINT by default), wait, kill if it hangs."""
-    import signal
-
-    sig = signal.SIGINT if sig is None else sig
-    if proc.poll() is None:
-        try:
-            os.killpg(proc.pid, sig)
-        except ProcessLookupError:
-            pass
-        try:
-            proc.wait(timeout=timeout_s)
-        except subprocess.TimeoutExpired:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait(timeout=5)
-    return proc.returncode
+    return stop_group(proc, ((signal.SIGINT if sig is None else sig, timeout_s), (signal.SIGKILL, 5.0)))

@@ -4,43 +4,25 @@ and a real process from two_link.yaml."""
 
 from __future__ import annotations
 
-import sys
 import time
 
 import numpy as np
 import pytest
-import rclpy
-import yaml
 from rclpy.parameter import Parameter
-from sensor_msgs.msg import JointState
-from std_msgs.msg import Float64MultiArray
 
-from ilc_qp_ros_msgs_py import (
-    JOINT_STATES_TOPIC,
-    REFERENCE_TOPIC,
-    TRIAL_RECORD_TOPIC,
-    decode_joint_state,
-    decode_trial_record,
-    encode_reference,
-    joint_states_qos,
-    reference_qos,
-    trial_record_qos,
-)
-from ilc_qp_ros_msgs_py.fields import flatten, unwrap_params_file
 from sim_plant import ParameterError
 from sim_plant.arm import ArmParams, simulate_arm
 from sim_plant.node import SimPlantNode
 
 import ros_helpers
+from harness import PlantPeer, file_values, start_plant_process
 
 P_TEST = 30
 TWO_LINK_YAML = ros_helpers.REPO / "sim_plant" / "config" / "two_link.yaml"
 
 
 def two_link_overrides(**changes) -> list[Parameter]:
-    values = flatten(unwrap_params_file(yaml.safe_load(TWO_LINK_YAML.read_text()), ValueError))
-    values.update(changes)
-    return [Parameter(k, value=v) for k, v in values.items()]
+    return [Parameter(k, value=v) for k, v in {**file_values(TWO_LINK_YAML), **changes}.items()]
 
 
 def move(p: int, amplitudes=(0.0, 0.8)) -> np.ndarray:
@@ -49,39 +31,15 @@ def move(p: int, amplitudes=(0.0, 0.8)) -> np.ndarray:
     return np.outer(10 * s**3 - 15 * s**4 + 6 * s**5, amplitudes)
 
 
-class Peer:
-    """The ILC side: publishes n-channel references, collects joint states and records."""
-
-    def __init__(self, context, p: int) -> None:
-        self.node = rclpy.create_node("arm_peer", context=context)
-        self.pub = self.node.create_publisher(Float64MultiArray, REFERENCE_TOPIC, reference_qos())
-        self.joints: list = []
-        self.records: list = []
-        self.node.create_subscription(JointState, JOINT_STATES_TOPIC,
-                                      lambda m: self.joints.append(decode_joint_state(m)), joint_states_qos(p + 1))
-        self.node.create_subscription(Float64MultiArray, TRIAL_RECORD_TOPIC,
-                                      lambda m: self.records.append(decode_trial_record(m)), trial_record_qos())
-
-    def send(self, index: int, r: np.ndarray) -> None:
-        self.pub.publish(encode_reference(index, r.reshape(-1), channels=r.shape[1] if r.ndim == 2 else 1))
-
-
-def spin(executor, cond, what, timeout=15.0):
-    result = ros_helpers.spin_until(executor, cond, timeout, what)
-    assert result, str(result)
-
-
-def connected(peer: Peer, executor) -> None:
-    spin(executor, lambda: peer.pub.get_subscription_count() >= 1 and
-         peer.node.count_publishers(TRIAL_RECORD_TOPIC) >= 1, "plant and peer matched")
+spin = ros_helpers.spin_asserting
 
 
 def test_two_joint_trial_carries_every_joint_and_matches_offline_simulation(ros_context, executor):
     plant = SimPlantNode(context=ros_context, parameter_overrides=two_link_overrides(p=P_TEST))
-    peer = Peer(ros_context, P_TEST)
+    peer = PlantPeer(ros_context, P_TEST, name="arm_peer")
     executor.add_node(plant)
     executor.add_node(peer.node)
-    connected(peer, executor)
+    peer.wait_matched(executor)
     assert plant.params == ArmParams(p=P_TEST)
     r = move(P_TEST)
     peer.send(3, r)
@@ -131,9 +89,9 @@ def test_list_parameters_are_validated_at_start_and_at_run_time(ros_context, exe
     assert all(res.successful for res in ok)
     assert plant.params.u_max == (140.0, 30.0) and plant.params.u_min == (-140.0, -30.0)
 
-    peer = Peer(ros_context, P_TEST)
+    peer = PlantPeer(ros_context, P_TEST, name="arm_peer")
     executor.add_node(peer.node)
-    connected(peer, executor)
+    peer.wait_matched(executor)
     r = move(P_TEST)
     peer.send(0, r)
     spin(executor, lambda: bool(peer.records), "trial with the new limits")
@@ -143,17 +101,10 @@ def test_list_parameters_are_validated_at_start_and_at_run_time(ros_context, exe
 
 
 def test_arm_process_from_the_params_file(ros_context, executor, processes, tmp_path):
-    body = yaml.safe_load(TWO_LINK_YAML.read_text())
-    (wrapper,) = body.values()
-    wrapper["ros__parameters"].update(p=P_TEST)
-    params_file = tmp_path / "arm.yaml"
-    params_file.write_text(yaml.safe_dump(body))
-    proc = processes.start("plant", [sys.executable, "-m", "sim_plant.node", "--ros-args",
-                                     "--params-file", str(params_file)])
-    peer = Peer(ros_context, P_TEST)
+    proc = start_plant_process(processes, TWO_LINK_YAML, tmp_path, p=P_TEST)
+    peer = PlantPeer(ros_context, P_TEST, name="arm_peer")
     executor.add_node(peer.node)
-    spin(executor, lambda: peer.pub.get_subscription_count() >= 1
-         and peer.node.count_publishers(TRIAL_RECORD_TOPIC) >= 1, "plant process up", timeout=30.0)
+    peer.wait_matched(executor, "plant process up", timeout_s=30.0)
     r = move(P_TEST)
     peer.send(1, r)
     spin(executor, lambda: bool(peer.records), "trial from the process")

@@ -17,12 +17,11 @@ from pathlib import Path
 
 import numpy as np
 from rclpy.parameter import Parameter
-from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 
 from ilc_qp_ros_msgs_py import TRIAL_RECORD_TOPIC, decode_trial_record, qualified
 
 import ros_helpers
-from harness import CONVERGED, LIMIT, assert_healthy, predicted_peak
+from harness import CONVERGED, LIMIT, as_float64_multiarray, assert_healthy, predicted_peak
 
 
 def _slow_trial(loop, rtf: float = 1.0) -> None:
@@ -212,16 +211,7 @@ def _read_bag(path: Path, complete: bool, tmp: Path) -> tuple[list, int]:
     assert len(ours) == len(theirs)
     for (_, a), b in zip(ours, theirs, strict=True):
         assert list(a.data) == list(b.data)
-    return [decode_trial_record(_as_message(d)) for _, d in ours], raw
-
-
-def _as_message(decoded) -> Float64MultiArray:
-    """An mcap_ros2-decoded Float64MultiArray as the rclpy message (for the contract's decoder)."""
-    msg = Float64MultiArray()
-    msg.layout.dim = [MultiArrayDimension(label=d.label, size=d.size, stride=d.stride) for d in decoded.layout.dim]
-    msg.layout.data_offset = decoded.layout.data_offset
-    msg.data = [float(x) for x in decoded.data]
-    return msg
+    return [decode_trial_record(as_float64_multiarray(d)) for _, d in ours], raw
 
 
 def test_the_recorder_killed_at_random_moments_leaves_readable_bags(loop_factory, processes, tmp_path):

@@ -155,16 +155,10 @@ def _bag_trials(bag) -> dict[int, dict[str, np.ndarray]]:
     """Per reference index, the reference and the first record of it: the bag read with rosbags, the
     messages decoded by the topic contract."""
     from rosbags.highlevel import AnyReader
-    from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 
     from ilc_qp_ros_msgs_py import REFERENCE_TOPIC, TRIAL_RECORD_TOPIC, decode_reference, decode_trial_record, qualified
 
-    def message(m) -> Float64MultiArray:
-        msg = Float64MultiArray()
-        msg.layout.dim = [MultiArrayDimension(label=d.label, size=d.size, stride=d.stride) for d in m.layout.dim]
-        msg.layout.data_offset = m.layout.data_offset
-        msg.data = [float(x) for x in m.data]
-        return msg
+    from harness import as_float64_multiarray as message
 
     refs: dict[int, np.ndarray] = {}
     out: dict[int, dict[str, np.ndarray]] = {}

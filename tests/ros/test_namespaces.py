@@ -23,16 +23,13 @@ import pytest
 import yaml
 from ament_index_python.packages import get_package_prefix
 from diagnostic_msgs.msg import DiagnosticArray
-from rclpy.parameter import Parameter
 
 from ilc_qp_ros.bag import BagError
-from ilc_qp_ros.node import IlcNode
 from ilc_qp_ros.report import read_bag
 from ilc_qp_ros_msgs_py import DIAGNOSTIC_NAME, DIAGNOSTICS_TOPIC, decode_diagnostics, diagnostics_qos, qualified
-from ilc_qp_ros_msgs_py.fields import flatten, unwrap_params_file
-from sim_plant.node import SimPlantNode
 
 import ros_helpers
+from harness import file_values, learned_alone
 
 REPO = ros_helpers.REPO
 TRIALS = 12
@@ -44,7 +41,7 @@ def _exe(pkg: str, exe: str) -> list[str]:
 
 
 def _yaml(path: str) -> dict:
-    return flatten(unwrap_params_file(yaml.safe_load((REPO / path).read_text()), ValueError))
+    return file_values(REPO / path)
 
 
 def _robots(tmp_path: Path) -> dict[str, dict]:
@@ -61,24 +58,9 @@ def _robots(tmp_path: Path) -> dict[str, dict]:
 
 def _solo(robot: dict) -> list[float]:
     """The pair alone, in-process, in the root namespace: the error sequence it learns."""
-    import rclpy
-
-    ilc_values = {**_yaml(robot["ilc_file"]), **robot["ilc"]}
-    with rclpy.Context() as ctx:
-        ilc = IlcNode(context=ctx, parameter_overrides=[Parameter(k, value=v) for k, v in ilc_values.items()])
-        plant = SimPlantNode(context=ctx, parameter_overrides=[Parameter(k, value=v) for k, v in
-                                                               {**_yaml("sim_plant/config/default.yaml"),
-                                                                **robot["plant"]}.items()])
-        ex = ros_helpers.make_executor(ctx, [ilc, plant])
-        try:
-            res = ros_helpers.spin_until(ex, lambda: len(ilc.supervisor.history) >= TRIALS, 60.0, "solo run")
-            assert res, str(res)
-        finally:
-            ex.shutdown()
-            history = list(ilc.supervisor.history)
-            ilc.destroy_node()
-            plant.destroy_node()
-    return history
+    return learned_alone({**_yaml(robot["ilc_file"]), **robot["ilc"]},
+                         {**_yaml("sim_plant/config/default.yaml"), **robot["plant"]},
+                         lambda ilc: len(ilc.supervisor.history) >= TRIALS, "solo run")
 
 
 def _p(values: dict) -> list[str]:

@@ -3,32 +3,18 @@ parameters (descriptors, runtime changes, params file) and a clean Ctrl-C in a r
 
 from __future__ import annotations
 
-import sys
 import time
 
 import numpy as np
 import pytest
-import rclpy
-import yaml
 from rclpy.parameter import Parameter
-from sensor_msgs.msg import JointState
-from std_msgs.msg import Float64MultiArray
 
-from ilc_qp_ros_msgs_py import (
-    JOINT_STATES_TOPIC,
-    REFERENCE_TOPIC,
-    TRIAL_RECORD_TOPIC,
-    decode_joint_state,
-    decode_trial_record,
-    encode_reference,
-    joint_states_qos,
-    reference_qos,
-    trial_record_qos,
-)
+from ilc_qp_ros_msgs_py import encode_reference
 from sim_plant import PlantParams, simulate_trial
 from sim_plant.node import SimPlantNode
 
 import ros_helpers
+from harness import PlantPeer, start_plant_process
 
 P_TEST = 30
 DEFAULT_YAML = ros_helpers.REPO / "sim_plant" / "config" / "default.yaml"
@@ -39,53 +25,29 @@ def rise(p: int, amplitude: float = 2.35) -> np.ndarray:
     return amplitude * (10 * s**3 - 15 * s**4 + 6 * s**5)
 
 
-class Peer:
-    """The ILC side of the contract: publishes references, collects joint states and records."""
-
-    def __init__(self, context, p: int) -> None:
-        self.node = rclpy.create_node("test_peer", context=context)
-        self.pub = self.node.create_publisher(Float64MultiArray, REFERENCE_TOPIC, reference_qos())
-        self.joints: list = []
-        self.records: list = []
-        self.record_wall: list[float] = []
-        self.node.create_subscription(JointState, JOINT_STATES_TOPIC,
-                                      lambda m: self.joints.append(decode_joint_state(m)),
-                                      joint_states_qos(p + 1))
-        self.node.create_subscription(Float64MultiArray, TRIAL_RECORD_TOPIC, self._on_record,
-                                      trial_record_qos())
-
-    def _on_record(self, msg) -> None:
-        self.records.append(decode_trial_record(msg))
-        self.record_wall.append(time.monotonic())
-
-    def send(self, index: int, r: np.ndarray) -> None:
-        self.pub.publish(encode_reference(index, r))
-
-
 def plant_node(context, **overrides) -> SimPlantNode:
     return SimPlantNode(context=context,
                         parameter_overrides=[Parameter(k, value=v) for k, v in overrides.items()])
 
 
-def spin(executor, cond, what, timeout=10.0):
-    result = ros_helpers.spin_until(executor, cond, timeout, what)
-    assert result, str(result)
+spin = ros_helpers.spin_asserting
 
 
-def connected(peer: Peer, executor) -> None:
-    spin(executor, lambda: peer.pub.get_subscription_count() >= 1 and
-         peer.node.count_publishers(TRIAL_RECORD_TOPIC) >= 1, "plant and peer matched")
+def matched(ros_context, executor, p: int = P_TEST, **overrides) -> tuple[SimPlantNode, PlantPeer]:
+    """A plant node (``overrides`` its parameters) and a peer in ``executor``, matched."""
+    plant = plant_node(ros_context, p=p, **overrides)
+    peer = PlantPeer(ros_context, p)
+    executor.add_node(plant)
+    executor.add_node(peer.node)
+    peer.wait_matched(executor)
+    return plant, peer
 
 
 # ------------------------------------------------------------------ round trip
 
 
 def test_round_trip_matches_offline_simulation(ros_context, executor):
-    plant = plant_node(ros_context, p=P_TEST)
-    peer = Peer(ros_context, P_TEST)
-    executor.add_node(plant)
-    executor.add_node(peer.node)
-    connected(peer, executor)
+    plant, peer = matched(ros_context, executor)
     r = rise(P_TEST)
     peer.send(4, r)
     spin(executor, lambda: peer.records and len(peer.joints) >= P_TEST + 1, "trial published")
@@ -116,7 +78,7 @@ def test_round_trip_matches_offline_simulation(ros_context, executor):
 
 
 def test_late_plant_gets_the_latched_reference(ros_context, executor):
-    peer = Peer(ros_context, P_TEST)
+    peer = PlantPeer(ros_context, P_TEST)
     executor.add_node(peer.node)
     peer.send(9, rise(P_TEST))  # published before the plant exists
     plant = plant_node(ros_context, p=P_TEST)
@@ -129,11 +91,7 @@ def test_late_plant_gets_the_latched_reference(ros_context, executor):
 
 
 def test_bad_references_are_rejected_and_the_last_valid_one_kept(ros_context, executor):
-    plant = plant_node(ros_context, p=P_TEST)
-    peer = Peer(ros_context, P_TEST)
-    executor.add_node(plant)
-    executor.add_node(peer.node)
-    connected(peer, executor)
+    plant, peer = matched(ros_context, executor)
     r = rise(P_TEST)
     peer.send(5, r)
     spin(executor, lambda: len(peer.records) == 1, "first trial")
@@ -168,11 +126,7 @@ def test_bad_references_are_rejected_and_the_last_valid_one_kept(ros_context, ex
 
 
 def test_repeat_period_reruns_the_last_valid_reference(ros_context, executor):
-    plant = plant_node(ros_context, p=P_TEST, repeat_period=0.05)
-    peer = Peer(ros_context, P_TEST)
-    executor.add_node(plant)
-    executor.add_node(peer.node)
-    connected(peer, executor)
+    plant, peer = matched(ros_context, executor, repeat_period=0.05)
     peer.send(2, rise(P_TEST))
     spin(executor, lambda: len(peer.records) >= 3, "three trials of one reference")
     assert [rec.reference_index for rec in peer.records[:3]] == [2, 2, 2]
@@ -187,11 +141,7 @@ def test_repeat_period_reruns_the_last_valid_reference(ros_context, executor):
 
 def test_real_time_factor_paces_the_samples(ros_context, executor):
     rtf = 2.0
-    plant = plant_node(ros_context, p=P_TEST, real_time_factor=rtf)
-    peer = Peer(ros_context, P_TEST)
-    executor.add_node(plant)
-    executor.add_node(peer.node)
-    connected(peer, executor)
+    plant, peer = matched(ros_context, executor, real_time_factor=rtf)
     sent = time.monotonic()
     peer.send(0, rise(P_TEST))
     # the record follows the trial's last joint state, but on another topic: the executor may take
@@ -230,9 +180,9 @@ def test_parameters_have_descriptors_and_are_validated(ros_context, executor):
     assert all(res.successful for res in ok)
     assert plant.params.b == 3.0 and plant.params.u_max == 90.0
 
-    peer = Peer(ros_context, P_TEST)
+    peer = PlantPeer(ros_context, P_TEST)
     executor.add_node(peer.node)
-    connected(peer, executor)
+    peer.wait_matched(executor)
     r = rise(P_TEST)
     peer.send(0, r)
     spin(executor, lambda: bool(peer.records), "trial with changed parameters")
@@ -255,17 +205,10 @@ def test_invalid_overrides_raise_naming_the_parameter(ros_context):
 
 def test_process_loads_params_file_logs_rejections_and_stops_cleanly(ros_context, executor,
                                                                       processes, tmp_path):
-    body = yaml.safe_load(DEFAULT_YAML.read_text())
-    (node_key, wrapper), = body.items()
-    wrapper["ros__parameters"].update(p=P_TEST, u_max=100.0)
-    params_file = tmp_path / "plant.yaml"
-    params_file.write_text(yaml.safe_dump(body))
-    proc = processes.start("plant", [sys.executable, "-m", "sim_plant.node", "--ros-args",
-                                     "--params-file", str(params_file)])
-    peer = Peer(ros_context, P_TEST)
+    proc = start_plant_process(processes, DEFAULT_YAML, tmp_path, p=P_TEST, u_max=100.0)
+    peer = PlantPeer(ros_context, P_TEST)
     executor.add_node(peer.node)
-    spin(executor, lambda: peer.pub.get_subscription_count() >= 1
-         and peer.node.count_publishers(TRIAL_RECORD_TOPIC) >= 1, "plant process up", timeout=30.0)
+    peer.wait_matched(executor, "plant process up", timeout_s=30.0)
 
     r = rise(P_TEST)
     peer.send(1, r[:-2])
@@ -289,13 +232,9 @@ def test_long_trial_is_published_in_order_in_chunks(ros_context, executor):
     to a subscriber in the same executor (topics are not ordered among themselves, so
     the record may be taken before the last joint states)."""
     p = 3000
-    plant = plant_node(ros_context, p=p)
-    peer = Peer(ros_context, p)
-    executor.add_node(plant)
-    executor.add_node(peer.node)
-    connected(peer, executor)
+    plant, peer = matched(ros_context, executor, p=p)
     peer.send(1, rise(p))
-    spin(executor, lambda: peer.records and len(peer.joints) >= p + 1, "long trial", timeout=30.0)
+    spin(executor, lambda: peer.records and len(peer.joints) >= p + 1, "long trial", 30.0)
     assert len(peer.joints) == p + 1
     assert np.all(np.diff([j.stamp_ns for j in peer.joints]) > 0)
     np.testing.assert_array_equal([j.position[0] for j in peer.joints], peer.records[0].position[:, 0])

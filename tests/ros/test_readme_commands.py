@@ -24,7 +24,6 @@ describe`` shows); no file of the repository refers to a file outside it.
 
 from __future__ import annotations
 
-import os
 import re
 import signal
 import subprocess
@@ -39,6 +38,7 @@ from rclpy.parameter import Parameter
 from ilc_qp_ros.report import read_bag
 
 import ros_helpers
+from readme import make_workspace, readme_blocks, readme_lines
 
 REPO = ros_helpers.REPO
 README_SECTIONS = ("Networking", "Many robots in one graph", "On a robot: trial_runner", "In a ROS 2 workspace")
@@ -46,46 +46,11 @@ NODES = ("sim_plant_node", "ilc_node", "trial_recorder", "trial_runner")  # run 
 LEARNED = "learning stopped: trial limit reached (15 trials)"
 T_TRIAL = 1.0 / 8.0  # s: one trial of the reference scenario (1 s) at real_time_factor 8
 
-ROS2 = """#!/bin/sh
-# ros2 run PKG EXE [ARGS]: what ros2cli's `ros2 run` does (the executable <prefix>/lib/PKG/EXE of the
-# first AMENT_PREFIX_PATH prefix whose ament index has PKG); nothing else of ros2cli.
-if [ "$1" != run ]; then echo "ros2 $1: only 'ros2 run' here" >&2; exit 2; fi
-pkg=$2; exe=$3; shift 3
-IFS=:
-for prefix in $AMENT_PREFIX_PATH; do
-  if [ -e "$prefix/share/ament_index/resource_index/packages/$pkg" ]; then exec "$prefix/lib/$pkg/$exe" "$@"; fi
-done
-echo "Package '$pkg' not found" >&2; exit 1
-"""
-
-
-def readme_blocks(sections=README_SECTIONS) -> list[tuple[str, list[str]]]:
-    """(section, command lines) of every ``sh`` block in those README sections, in order."""
-    text = (REPO / "README.md").read_text()
-    out = []
-    for part in re.split(r"^## ", text, flags=re.M)[1:]:
-        title = part.splitlines()[0].strip()
-        if title not in sections:
-            continue
-        for block in re.findall(r"```sh\n(.*?)```", part, flags=re.S):
-            lines = [ln.strip() for ln in block.splitlines() if ln.strip() and not ln.strip().startswith("#")]
-            out.append((title, lines))
-    return out
-
 
 @pytest.fixture
 def workspace(tmp_path):
-    """A workspace root: src/ilc_qp_ros is this repository; `ros2` on PATH is the stand-in above."""
-    ws = tmp_path / "ws"
-    (ws / "src").mkdir(parents=True)
-    (ws / "src" / "ilc_qp_ros").symlink_to(REPO)
-    bin_dir = tmp_path / "bin"
-    bin_dir.mkdir()
-    (bin_dir / "ros2").write_text(ROS2)
-    (bin_dir / "ros2").chmod(0o755)
-    env = ros_helpers.ros_env(PATH=os.pathsep.join([str(bin_dir), str(Path(sys.executable).parent),
-                                                    os.environ.get("PATH", "")]))
-    return ws, env
+    """A workspace root: src/ilc_qp_ros is this repository; `ros2` on PATH is the stand-in."""
+    return make_workspace(tmp_path)
 
 
 class Terminals:
@@ -179,10 +144,8 @@ def _check_setup_block(lines: list[str]) -> None:
 def test_every_command_block_of_the_ros_sections_works_as_written(workspace, tmp_path):
     """The blocks that start nodes run at once, each in a ROS domain of its own (as on separate
     machines), to save time; the others after them, in the README's order."""
-    import test_two_hosts
-
     ws, env = workspace
-    blocks = readme_blocks()
+    blocks = readme_blocks(README_SECTIONS)
     checked, loops = [], []
     for title, lines in blocks:
         if _runs_here(lines):
@@ -216,7 +179,7 @@ def test_every_command_block_of_the_ros_sections_works_as_written(workspace, tmp
         if _runs_here(lines):
             continue
         if "ROS_AUTOMATIC_DISCOVERY_RANGE=SUBNET" in first:
-            assert test_two_hosts.readme_lines() == lines  # run there, on two hosts
+            assert readme_lines() == lines  # run there, on two hosts
         elif "git clone" in first:
             _check_setup_block(lines)
         elif first.startswith("ros2 run ilc_qp_ros ilc_report"):

@@ -611,21 +611,32 @@ def _start_recorder(processes, out: Path):
                                         "-p", f"output:={out}"])
 
 
-def test_recorder_process_stopped_by_sigterm_mid_trial_keeps_every_trial(ros_context, executor, processes, tmp_path):
-    import ilc_qp_ros_msgs_py as c
-
-    out = tmp_path / "term"
+def _recording_process(ros_context, executor, processes, out: Path, c):
+    """A recorder process writing to ``out``, and a :class:`TrialSource` it has subscribed to."""
     proc = _start_recorder(processes, out)
-    talker = __import__("rclpy").create_node("test_talker_term", context=ros_context)
+    talker = __import__("rclpy").create_node(f"test_talker_{out.name}", context=ros_context)
     executor.add_node(talker)
     pub, matched = ros_source(talker, c)
     assert _wait_for_log(processes, "recorder", "recording /ilc/reference", executor), processes.log("recorder")
     assert ros_helpers.spin_until(executor, matched, 20.0, "recorder process subscribed")
-    pub.desired()
-    for j in range(3):  # paced as the plant is: one trial after the other
+    return proc, pub
+
+
+def _trials_written(pub: TrialSource, processes, executor, trials: int) -> None:
+    """Publish whole trials paced as the plant is, each after the recorder wrote the one before."""
+    for j in range(trials):
         pub.trial(j)
         assert _wait_for_log(processes, "recorder", f"trial record {j + 1} written", executor), \
             processes.log("recorder")
+
+
+def test_recorder_process_stopped_by_sigterm_mid_trial_keeps_every_trial(ros_context, executor, processes, tmp_path):
+    import ilc_qp_ros_msgs_py as c
+
+    out = tmp_path / "term"
+    proc, pub = _recording_process(ros_context, executor, processes, out, c)
+    pub.desired()
+    _trials_written(pub, processes, executor, 3)
     pub.reference(3)
     pub.joint_states(3, range(P // 2))  # trial 3 is half done when the signal comes
     ros_helpers.spin_until(executor, lambda: False, 0.3, "let the half trial arrive")
@@ -657,16 +668,8 @@ def test_recorder_process_killed_leaves_every_trial_for_a_tolerant_reader(ros_co
     import ilc_qp_ros_msgs_py as c
 
     out = tmp_path / "kill"
-    proc = _start_recorder(processes, out)
-    talker = __import__("rclpy").create_node("test_talker_kill", context=ros_context)
-    executor.add_node(talker)
-    pub, matched = ros_source(talker, c)
-    assert _wait_for_log(processes, "recorder", "recording /ilc/reference", executor), processes.log("recorder")
-    assert ros_helpers.spin_until(executor, matched, 20.0, "recorder process subscribed")
-    for j in range(2):
-        pub.trial(j)
-        assert _wait_for_log(processes, "recorder", f"trial record {j + 1} written", executor), \
-            processes.log("recorder")
+    proc, pub = _recording_process(ros_context, executor, processes, out, c)
+    _trials_written(pub, processes, executor, 2)
     os.killpg(proc.pid, signal.SIGKILL)
     assert proc.wait(timeout=10) == -signal.SIGKILL
     path = out / "kill.mcap"

@@ -322,24 +322,36 @@ def test_a_reference_past_the_joint_limits_is_refused_and_nothing_of_it_is_strea
     assert [r.reference_index for r in spy.records] == [1] and runner.refusals == {"limits": 1}
 
 
-def test_a_lost_joint_state_withholds_the_record(ros_context):
-    """A relay between the robot and the runner drops the joint state of sample 40 of the trial."""
-    spy = Spy(ros_context)
-    ros_helpers.track(ros_context, spy.node)
-    plant, runner = _loop(ros_context, plant=_over(PLANT, lockstep_timeout=0.05),
-                          runner_args=["--ros-args", "-r", "joint_states:=relay/joint_states"])
+def _stamp_ns(msg: JointState) -> int:
+    return msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec
+
+
+def _relayed_loop(ctx, plant, runner, k: int, divert):
+    """A plant and a runner whose joint states pass through a relay on the spy's node: every one is
+    passed on except that of sample ``k`` of the runner's trial, which goes to ``divert(msg)``.
+    Returns the spy, the plant and runner nodes, and the relay's publisher."""
+    spy = Spy(ctx)
+    ros_helpers.track(ctx, spy.node)
+    plant_node, runner_node = _loop(ctx, plant=plant, runner=runner,
+                                    runner_args=["--ros-args", "-r", "joint_states:=relay/joint_states"])
     relay_pub = spy.node.create_publisher(JointState, "relay/joint_states", 1000)
-    dropped = []
 
     def relay(msg):
-        trial = runner._trial
-        stamp = msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec
-        if trial is not None and stamp == trial.t0 + 40 * runner.T_ns:
-            dropped.append(stamp)
+        trial = runner_node._trial
+        if trial is not None and _stamp_ns(msg) == trial.t0 + k * runner_node.T_ns:
+            divert(msg)
             return
         relay_pub.publish(msg)
 
     spy.node.create_subscription(JointState, JOINT_STATES_TOPIC, relay, 1000)
+    return spy, plant_node, runner_node, relay_pub
+
+
+def test_a_lost_joint_state_withholds_the_record(ros_context):
+    """A relay between the robot and the runner drops the joint state of sample 40 of the trial."""
+    dropped = []
+    spy, plant, runner, _ = _relayed_loop(ros_context, _over(PLANT, lockstep_timeout=0.05), RUNNER, 40,
+                                          lambda msg: dropped.append(_stamp_ns(msg)))
     ex = ros_helpers.make_executor(ros_context, [plant, runner, spy.node])
     try:
         assert ros_helpers.spin_until(ex, lambda: spy.pub.get_subscription_count() > 0, 20.0, "runner matched")
@@ -362,26 +374,14 @@ def test_a_command_sent_past_its_deadline_withholds_the_record_in_real_time(ros_
     Tl = 0.05
     plant_rt = _over(PLANT, publish_clock=False, lockstep=False, T=Tl)
     runner_rt = _over(RUNNER, use_sim_time=False, sample_time=Tl)
-    spy = Spy(ros_context)
-    ros_helpers.track(ros_context, spy.node)
-    plant, runner = _loop(ros_context, plant=plant_rt, runner=runner_rt,
-                          runner_args=["--ros-args", "-r", "joint_states:=relay/joint_states"])
-    relay_pub = spy.node.create_publisher(JointState, "relay/joint_states", 1000)
     held = []
-
-    def relay(msg):
-        trial = runner._trial
-        stamp = msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec
-        if trial is not None and stamp == trial.t0 + 10 * runner.T_ns:
-            held.append((time.monotonic() + 0.8 * Tl, msg))
-            return
-        relay_pub.publish(msg)
+    spy, plant, runner, relay_pub = _relayed_loop(ros_context, plant_rt, runner_rt, 10,
+                                                  lambda msg: held.append((time.monotonic() + 0.8 * Tl, msg)))
 
     def release():
         while held and time.monotonic() >= held[0][0]:
             relay_pub.publish(held.pop(0)[1])
 
-    spy.node.create_subscription(JointState, JOINT_STATES_TOPIC, relay, 1000)
     spy.node.create_timer(0.001, release)
     ex = ros_helpers.make_executor(ros_context, [plant, runner, spy.node])
     try:

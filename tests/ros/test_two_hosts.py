@@ -26,43 +26,21 @@ import signal
 import socket
 import struct
 import subprocess
-import sys
 import threading
 import time
 from pathlib import Path
 
 import pytest
-from rclpy.parameter import Parameter
 
 from ilc_qp_ros.report import read_bag
 
 import ros_helpers
+from harness import file_values, learned_alone
+from readme import make_workspace, readme_hosts
 
 REPO = ros_helpers.REPO
 LEARNED = "learning stopped: trial limit reached (15 trials)"
 LINK = ("10.231.7.1/24", "10.231.7.2/24")
-
-
-def readme_hosts() -> dict[str, list[str]]:
-    """The command lines of the README's two-machine block, by machine ("A", "B"), from its comments."""
-    text = (REPO / "README.md").read_text()
-    section = re.split(r"^## ", text, flags=re.M)
-    body = next(part for part in section if part.startswith("Networking"))
-    block = re.search(r"```sh\n(.*?)```", body, flags=re.S).group(1)
-    hosts: dict[str, list[str]] = {}
-    current = None
-    for line in block.splitlines():
-        m = re.match(r"#\s*machine\s+([AB])\b", line.strip())
-        if m:
-            current = m.group(1)
-        elif line.strip() and not line.strip().startswith("#"):
-            hosts.setdefault(current, []).append(line.strip())
-    return hosts
-
-
-def readme_lines() -> list[str]:
-    hosts = readme_hosts()
-    return hosts["A"] + hosts["B"]
 
 
 def _ip(*args: str) -> subprocess.CompletedProcess:
@@ -166,34 +144,12 @@ def _veth_bytes(ns: str, dev: str) -> tuple[int, int]:
 
 def _one_host_run() -> list[float]:
     """The same plant and ILC, in-process on one host: the error sequence to compare with."""
-    import rclpy
-    import yaml
-
-    from ilc_qp_ros.node import IlcNode
-    from ilc_qp_ros_msgs_py.fields import flatten, unwrap_params_file
-    from sim_plant.node import SimPlantNode
-
-    def params(path):
-        return [Parameter(k, value=v) for k, v in
-                flatten(unwrap_params_file(yaml.safe_load((REPO / path).read_text()), ValueError)).items()]
-
-    with rclpy.Context() as ctx:
-        ilc = IlcNode(context=ctx, parameter_overrides=params("ilc_qp_ros/config/feasible.yaml"))
-        plant = SimPlantNode(context=ctx, parameter_overrides=params("sim_plant/config/default.yaml"))
-        ex = ros_helpers.make_executor(ctx, [ilc, plant])
-        try:
-            assert ros_helpers.spin_until(ex, lambda: bool(ilc.supervisor.stopped), 60.0, "one-host run")
-        finally:
-            ex.shutdown()
-            history = list(ilc.supervisor.history)
-            ilc.destroy_node()
-            plant.destroy_node()
-    return history
+    return learned_alone(file_values(REPO / "ilc_qp_ros/config/feasible.yaml"),
+                         file_values(REPO / "sim_plant/config/default.yaml"),
+                         lambda ilc: bool(ilc.supervisor.stopped), "one-host run")
 
 
 def test_the_two_machine_recipe_learns_across_two_hosts_and_nothing_leaves_them(two_hosts, tmp_path):
-    from test_readme_commands import ROS2  # the same stand-in for `ros2 run`
-
     hosts, veth = two_hosts
     lines = readme_hosts()
     assert set(lines) == {"A", "B"} and len(lines["A"]) == 1 and len(lines["B"]) == 2, lines
@@ -202,15 +158,7 @@ def test_the_two_machine_recipe_learns_across_two_hosts_and_nothing_leaves_them(
                for x in lines["A"] + lines["B"])
     alone = _one_host_run()
 
-    ws = tmp_path / "ws"
-    (ws / "src").mkdir(parents=True)
-    (ws / "src" / "ilc_qp_ros").symlink_to(REPO)
-    (tmp_path / "bin").mkdir()
-    (tmp_path / "bin" / "ros2").write_text(ROS2)
-    (tmp_path / "bin" / "ros2").chmod(0o755)
-    env = ros_helpers.ros_env(PATH=os.pathsep.join([str(tmp_path / "bin"), str(Path(sys.executable).parent),
-                                                    os.environ.get("PATH", "")]),
-                              FASTDDS_BUILTIN_TRANSPORTS="UDPv4")
+    ws, env = make_workspace(tmp_path, FASTDDS_BUILTIN_TRANSPORTS="UDPv4")
     assert env["ROS_AUTOMATIC_DISCOVERY_RANGE"] == "LOCALHOST"  # SUBNET only where the README's lines set it
 
     capture = Capture(domain)
