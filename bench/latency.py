@@ -120,24 +120,20 @@ def measure(p: int = 100, trials: int = 20, solver: str = "auto", timeout_s: flo
     with rclpy.Context() as ctx:
         node = rclpy.create_node("latency_probe", context=ctx)
 
-        def on_record(msg: Float64MultiArray) -> None:
-            t = time.monotonic()
-            try:
-                r = decode_trial_record(msg)
-            except ContractError:
-                return
-            t_rec.setdefault(r.reference_index, t)
+        def first_seen(index_of, seen: dict[int, float]):
+            """A callback noting when a message of each index (``index_of(msg)``) first came."""
+            def on_message(msg: Float64MultiArray) -> None:
+                t = time.monotonic()
+                try:
+                    seen.setdefault(index_of(msg), t)
+                except ContractError:
+                    pass
+            return on_message
 
-        def on_reference(msg: Float64MultiArray) -> None:
-            t = time.monotonic()
-            try:
-                r = decode_reference(msg)
-            except ContractError:
-                return
-            t_ref.setdefault(r.trial_index, t)
-
-        sub_rec = node.create_subscription(Float64MultiArray, TRIAL_RECORD_TOPIC, on_record, trial_record_qos())
-        sub_ref = node.create_subscription(Float64MultiArray, REFERENCE_TOPIC, on_reference, reference_qos())
+        sub_rec = node.create_subscription(Float64MultiArray, TRIAL_RECORD_TOPIC, first_seen(
+            lambda m: decode_trial_record(m).reference_index, t_rec), trial_record_qos())
+        sub_ref = node.create_subscription(Float64MultiArray, REFERENCE_TOPIC, first_seen(
+            lambda m: decode_reference(m).trial_index, t_ref), reference_qos())
         ex = SingleThreadedExecutor(context=ctx)
         ex.add_node(node)
         cmds = {

@@ -46,6 +46,8 @@ from pathlib import Path
 
 import numpy as np
 
+from machine import cpu_model
+
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
 for pkg in ("ilc_qp_ros", "sim_plant", "ilc_qp_ros_msgs_py"):
@@ -200,14 +202,7 @@ def run_row(joints: int, p: int, dt: float) -> dict:
 
 # --------------------------------------------------------------------------- driver
 def machine() -> dict:
-    cpu = "unknown"
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
+    cpu = cpu_model()
     load = os.getloadavg() if hasattr(os, "getloadavg") else None
     return {"cpu": cpu, "cores": os.cpu_count(), "python": platform.python_version(), "numpy": np.__version__,
             "blas_threads": 1, "load_average": load}

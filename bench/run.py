@@ -55,6 +55,7 @@ sys.path.insert(0, str(ROOT / "tools"))
 for pkg in ("ilc_qp_ros", "sim_plant", "ilc_qp_ros_msgs_py"):
     sys.path.insert(0, str(ROOT / pkg))
 
+from machine import cpu_model  # noqa: E402
 from procs import Children, guarded  # noqa: E402  (tools/procs.py: no child outlives the benchmark)
 
 S_GAIN = 1e-6
@@ -85,14 +86,7 @@ CASES = [
 
 # --------------------------------------------------------------------------- machine
 def machine() -> dict:
-    cpu = "unknown"
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
+    cpu = cpu_model()
     blas = "unknown"
     try:
         cfg = np.show_config(mode="dicts")
@@ -135,6 +129,13 @@ def rss_mb() -> float:
 
 
 # --------------------------------------------------------------------------- cases
+def _outcome(res):
+    """A law's UpdateResult as a case's update returns it: ok, status, step, the QP's x and y."""
+    x = res.qp.x if res.qp is not None else None
+    y = res.qp.y if res.qp is not None else None
+    return res.ok, res.status if res.ok else f"{res.status}: {res.message}", res.step, x, y
+
+
 class Condensed:
     """QuadraticCostILC (core/laws) with a QP backend from the registry (core/qp)."""
 
@@ -151,10 +152,7 @@ class Condensed:
         self.chosen = getattr(solver, "chosen", "")
 
     def update(self, e, z):
-        res = self.law.update(e, z)
-        x = res.qp.x if res.qp is not None else None
-        y = res.qp.y if res.qp is not None else None
-        return res.ok, res.status if res.ok else f"{res.status}: {res.message}", res.step, x, y
+        return _outcome(self.law.update(e, z))
 
     def kkt(self, e, z, x, y):
         from ilc_qp_ros.core.qp import kkt_residual
@@ -274,10 +272,7 @@ class Sparse:
         self.chosen = ""
 
     def update(self, e, z):
-        res = self.q.update(e, z)
-        x = res.qp.x if res.qp is not None else None
-        y = res.qp.y if res.qp is not None else None
-        return res.ok, res.status if res.ok else f"{res.status}: {res.message}", res.step, x, y
+        return _outcome(self.q.update(e, z))
 
     def kkt(self, e, z, x, y):
         return self.q.kkt(e, z, x, y)

@@ -540,6 +540,17 @@ def _legend_below(ax, handles) -> None:
               frameon=False)
 
 
+def _label_trial_axes(ax, contents: BagContents, joint: int, shown: Sequence[Trial], handles: list, ylabel: str,
+                      title: str, cmap_name: str, bar_label: str) -> None:
+    """The labels, grid, legend (below) and trial colour bar of a per-trial plot against time."""
+    ax.set_xlabel(_time_label(contents))
+    ax.set_ylabel(ylabel)
+    ax.set_title(f"{_joint_label(contents, joint)}{title} ({_shown_note(contents, shown)})")
+    ax.grid(True, alpha=0.3)
+    _legend_below(ax, handles)
+    _trial_colorbar(ax, cmap_name, shown, bar_label)
+
+
 def draw_trajectories(ax, contents: BagContents, joint: int = 0) -> None:
     """Desired y* (blue), commands r_j (greens) and outputs y_j (reds) against time."""
     from matplotlib.lines import Line2D
@@ -564,12 +575,8 @@ def draw_trajectories(ax, contents: BagContents, joint: int = 0) -> None:
                     Line2D([], [], color=greens[-1], label=f"command r, trial {last}")]
     handles += [Line2D([], [], color=reds[0], label=f"output y, trial {first}"),
                 Line2D([], [], color=reds[-1], label=f"output y, trial {last}")]
-    ax.set_xlabel(_time_label(contents))
-    ax.set_ylabel("joint angle (rad)")
-    ax.set_title(f"{_joint_label(contents, joint)}Desired, commands and outputs ({_shown_note(contents, shown)})")
-    ax.grid(True, alpha=0.3)
-    _legend_below(ax, handles)
-    _trial_colorbar(ax, "Reds", shown, "trial j (outputs red, commands green)")
+    _label_trial_axes(ax, contents, joint, shown, handles, "joint angle (rad)", "Desired, commands and outputs",
+                      "Reds", "trial j (outputs red, commands green)")
 
 
 def _identification_handle(shown: Sequence[Trial]) -> list:
@@ -610,12 +617,8 @@ def draw_torque(ax, contents: BagContents, joint: int = 0) -> None:
     else:
         ax.text(0.99, 0.01, "torque limits not in the bag (ilc_report --torque-limits LO HI)",
                 transform=ax.transAxes, ha="right", va="bottom", fontsize=7, color="0.35")
-    ax.set_xlabel(_time_label(contents))
-    ax.set_ylabel("actuator torque (N m)")
-    ax.set_title(f"{_joint_label(contents, joint)}Torque per trial ({_shown_note(contents, shown)})")
-    ax.grid(True, alpha=0.3)
-    _legend_below(ax, handles)
-    _trial_colorbar(ax, "viridis_r", shown, "trial j")
+    _label_trial_axes(ax, contents, joint, shown, handles, "actuator torque (N m)", "Torque per trial",
+                      "viridis_r", "trial j")
 
 
 def draw_error(ax, contents: BagContents, summary: Sequence[dict[str, Any]] | None = None) -> None:
