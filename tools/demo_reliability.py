@@ -53,7 +53,7 @@ def main(argv: list[str] | None = None) -> int:
         for i in range(a.runs):
             if a.busy == "suite" and not any(n == "suite" for n, p in children.items if p.poll() is None):
                 # the test suite beside the runs, in its own domain, restarted whenever it ends
-                env = dict(os.environ, ILC_TEST_DOMAIN_ID="100")
+                env = dict(os.environ, ILC_TEST_DOMAIN_ID="97")  # domains 97-100
                 children.start("suite", [sys.executable, "-m", "pytest", "-q", "-x", str(REPO / "tests"),
                                          "-k", "not demo and not soak"], work / f"suite{i}.log", env=env, cwd=REPO)
             scenario = SCENARIOS[i % len(SCENARIOS)]

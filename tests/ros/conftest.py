@@ -1,7 +1,8 @@
 """Fixtures of the ROS tests: an isolated rclpy.Context per test, executors, child processes, the loop.
 
 Importing ``ros_helpers`` first sets the project's networking environment (discovery on
-localhost, a ROS_DOMAIN_ID per test run) before rclpy reads it.
+localhost, the ROS domains of the test run) before rclpy reads it; each module runs in its own
+domain of the run (``ros_helpers.DOMAIN_OFFSETS``: ILC_TEST_DOMAIN_ID + 0 .. 3).
 """
 
 from __future__ import annotations
@@ -9,6 +10,12 @@ from __future__ import annotations
 import pytest
 
 import ros_helpers  # noqa: F401  (sets the ROS networking environment first)
+
+
+@pytest.fixture(scope="module", autouse=True)
+def module_domain(request):
+    """Every ROS context and child process of the module in the module's domain (ros_helpers.DOMAIN_OFFSETS)."""
+    return ros_helpers.use_module_domain(request.module.__name__)
 
 
 @pytest.fixture

@@ -2,8 +2,9 @@
 
 Importing this module sets the networking defaults of the project for the whole
 test run before rclpy reads them: discovery on localhost only (unless the user
-chose a range), ROS_LOCALHOST_ONLY unset, and one ROS_DOMAIN_ID per test run,
-so parallel runs on one machine do not see each other.
+chose a range), ROS_LOCALHOST_ONLY unset, and the ROS domains of the run
+(``DOMAIN_SPAN`` from ILC_TEST_DOMAIN_ID on, one per module: ``DOMAIN_OFFSETS``,
+applied by tests/ros/conftest.py), so parallel runs on one machine do not see each other.
 """
 
 from __future__ import annotations
@@ -23,21 +24,66 @@ sys.path.insert(0, str(REPO / "tools"))
 
 from procs import stop_group  # noqa: E402  (tools/procs.py: one way to stop a process group)
 
+#: The ROS domains of one test run: BASE_DOMAIN_ID + 0 .. DOMAIN_SPAN - 1, BASE_DOMAIN_ID being
+#: ILC_TEST_DOMAIN_ID (one drawn from the process id when it is unset). Two runs whose bases are
+#: DOMAIN_SPAN or more apart never share a domain. Domains up to MAX_DOMAIN_ID map to UDP ports
+#: below Linux's ephemeral range.
+DOMAIN_SPAN = 4
+MAX_DOMAIN_ID = 101
+
+#: The offset of each test module's domain from the base (modules not listed: 0), so that two runs
+#: with one base running different modules at once, and a module and the left-overs of the module
+#: before it, do not see each other's messages. test_readme_commands runs its three loops at once
+#: in offsets 1, 2 and 3.
+DOMAIN_OFFSETS = {
+    "test_bad_input": 1, "test_demo": 2, "test_demo_overrides": 3, "test_faults": 1, "test_identified_node": 2,
+    "test_ilc_loop": 3, "test_liveness": 2, "test_long_trials": 3, "test_namespaces": 1, "test_plant_node": 2,
+    "test_readme_commands": 1, "test_report": 2, "test_signals": 3, "test_soak_short": 1,
+    "test_supervisor_node": 2, "test_trial_runner": 3, "test_two_link": 1,
+}
+
+
+def _base_domain() -> int:
+    raw = os.environ.get("ILC_TEST_DOMAIN_ID", "")
+    base = int(raw) if raw else random.Random(os.getpid()).randint(1, MAX_DOMAIN_ID - DOMAIN_SPAN + 1)
+    if not 0 <= base <= MAX_DOMAIN_ID - DOMAIN_SPAN + 1:
+        raise ValueError(f"ILC_TEST_DOMAIN_ID={raw}: a test run uses it and the {DOMAIN_SPAN - 1} domains "
+                         f"after it, so it must be 0 .. {MAX_DOMAIN_ID - DOMAIN_SPAN + 1}")
+    return base
+
+
+def run_domain(offset: int) -> int:
+    """The domain ``offset`` of this test run (0 .. DOMAIN_SPAN - 1)."""
+    if not 0 <= offset < DOMAIN_SPAN:
+        raise ValueError(f"domain offset {offset}: a test run has {DOMAIN_SPAN} domains")
+    return BASE_DOMAIN_ID + offset
+
+
+def use_module_domain(module: str) -> int:
+    """Set ROS_DOMAIN_ID (this process, the contexts and children made after) to ``module``'s domain."""
+    domain = run_domain(DOMAIN_OFFSETS.get(module.rpartition(".")[2], 0))
+    os.environ["ROS_DOMAIN_ID"] = str(domain)
+    return domain
+
+
+def domain_id() -> int:
+    """The ROS domain in use now (the current module's)."""
+    return int(os.environ["ROS_DOMAIN_ID"])
+
 
 def _set_ros_env() -> int:
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     os.environ.pop("ROS_LOCALHOST_ONLY", None)
-    # One domain per test run: pid-seeded, in the range Fast DDS maps to free ports.
-    domain = int(os.environ.get("ILC_TEST_DOMAIN_ID", random.Random(os.getpid()).randint(1, 100)))
-    os.environ["ROS_DOMAIN_ID"] = str(domain)
+    os.environ["ROS_DOMAIN_ID"] = str(BASE_DOMAIN_ID)
     prefix = sys.prefix
     paths = os.environ.get("AMENT_PREFIX_PATH", "").split(os.pathsep)
     if prefix not in paths:
         os.environ["AMENT_PREFIX_PATH"] = os.pathsep.join([prefix] + [p for p in paths if p])
-    return domain
+    return BASE_DOMAIN_ID
 
 
-DOMAIN_ID = _set_ros_env()
+BASE_DOMAIN_ID = _base_domain()
+_set_ros_env()
 
 
 def ros_env(**extra: str) -> dict[str, str]:

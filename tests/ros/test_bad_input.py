@@ -179,7 +179,7 @@ def test_a_flood_of_bad_records_from_another_process_floods_neither_logs_nor_dia
     loop.learn(2)
     script = ros_helpers.REPO / "tests" / "ros" / "test_bad_input.py"
     proc = processes.start("flood", [sys.executable, str(script), "flood-records", "2000"],
-                           ILC_TEST_DOMAIN_ID=str(ros_helpers.DOMAIN_ID))
+                           ILC_TEST_DOMAIN_ID=str(ros_helpers.BASE_DOMAIN_ID))
     loop.spin(lambda: "flooding" in processes.log("flood"), "flood started", timeout=30.0)
     t0 = time.monotonic()
     learned0 = loop.learned()
@@ -502,5 +502,6 @@ def test_run_time_changes_are_refused_with_the_reason(loop_factory):
 
 if __name__ == "__main__":  # the flood process of test_a_flood_of_bad_records_from_another_process...
     if sys.argv[1] == "flood-records":
+        ros_helpers.use_module_domain("test_bad_input")
         sys.exit(_flood_records(int(sys.argv[2])))
     sys.exit(f"unknown role {sys.argv[1]}")

@@ -48,7 +48,7 @@ def _start(cmd: list[str], marker: str, log: Path) -> subprocess.Popen:
                             env=env, start_new_session=True)
 
 
-def _wait_for_learning(logs: Path, what: str, timeout: float = 120.0) -> None:
+def _wait_for_learning(logs: Path, what: str, timeout: float = 240.0) -> None:
     log = logs / "ilc_node.log"
     ok = ros_helpers.wait_for(lambda: log.is_file() and "trial 2:" in log.read_text(errors="replace"), timeout)
     assert ok, f"{what}: the ILC never learned 3 trials"
@@ -98,7 +98,7 @@ def test_the_paper_driver_stopped_by_sigint_leaves_nothing_running(tmp_path):
 
 def _stop_bench(proc, sig: int, marker: str, log) -> None:
     os.kill(proc.pid, sig)
-    code = proc.wait(timeout=90)
+    code = proc.wait(timeout=240)  # a wall-clock budget: its children get 15 s each to stop, on a loaded machine
     text = log.read_text(errors="replace")
     assert code == 128 + sig, f"exit {code}:\n{text[-3000:]}"
     assert f"stopped by {signal.Signals(sig).name}" in text, text[-3000:]
@@ -113,7 +113,7 @@ def test_the_benchmark_stopped_during_a_case_leaves_nothing_running(tmp_path, si
     proc = _start([sys.executable, str(REPO / "bench" / "run.py"), "--p", "1000", "--no-latency", "--no-stress",
                    "--out", str(tmp_path / "results.json")], marker, log)
     # a case runs in a child process of its own
-    assert ros_helpers.wait_for(lambda: len([p for p in _marked(marker) if p != proc.pid]) >= 1, 60.0), \
+    assert ros_helpers.wait_for(lambda: len([p for p in _marked(marker) if p != proc.pid]) >= 1, 180.0), \
         log.read_text(errors="replace")
     _stop_bench(proc, sig, marker, log)
     assert not (tmp_path / "results.json").exists()
@@ -124,6 +124,6 @@ def test_the_latency_benchmark_stopped_mid_run_leaves_nothing_running(tmp_path):
     log = tmp_path / "latency.log"
     proc = _start([sys.executable, str(REPO / "bench" / "latency.py"), "100", "100000"], marker, log)
     # both nodes up (the plant and the ILC), the loop running
-    assert ros_helpers.wait_for(lambda: len([p for p in _marked(marker) if p != proc.pid]) >= 2, 60.0), \
+    assert ros_helpers.wait_for(lambda: len([p for p in _marked(marker) if p != proc.pid]) >= 2, 180.0), \
         log.read_text(errors="replace")
     _stop_bench(proc, signal.SIGINT, marker, log)

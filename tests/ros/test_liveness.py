@@ -7,8 +7,9 @@
 - A record that never comes (the plant runs the trial, the record is lost) is recovered by
   the automatic record timeout (3 p T + 2 s), which republishes the reference under the
   next index; the plant runs it and learning continues.
-- At full speed with a subscriber using the contract's joint-state QoS, every sample of
-  every trial arrives (the plant paces the stream and waits for acknowledgements).
+- At full speed with a subscriber using the contract's joint-state QoS that takes the
+  messages as fast as the plant paces them, every sample of every trial arrives (the plant
+  paces the stream and waits for acknowledgements).
 """
 
 from __future__ import annotations
@@ -123,6 +124,16 @@ def test_a_lost_record_is_recovered_by_the_automatic_record_timeout(ros_context)
     assert len(h) == 5 and h[-1] < h[2] < h[0], h
 
 
+#: Joint states per second the plant paces the stream to in the test below. The plant's promise
+#: (``joint_states_rate``) is to a subscriber that takes that many per second: the acknowledgements
+#: it waits for say a sample is in the subscriber's history, not that the subscriber took it. This
+#: test's subscriber (rclpy, one callback a message) takes the default 2,000/s alone, but at load
+#: 8 on 2 cores it lost 11-64 % of the samples in each of 8 runs, its history overflowing (with one
+#: trial of history or two; the plant missed at most one acknowledgement a run, and never stopped
+#: waiting). At 500/s with two trials of history it lost none in 4 runs (one trial: 1 run of 3 lost 30).
+JS_RATE = 500.0
+
+
 def test_every_joint_state_reaches_a_subscriber_with_the_contract_qos_at_full_speed(ros_context, processes, tmp_path):
     import rclpy
     from ament_index_python.packages import get_package_prefix
@@ -131,12 +142,13 @@ def test_every_joint_state_reaches_a_subscriber_with_the_contract_qos_at_full_sp
     node = ros_helpers.track(ros_context, rclpy.create_node("js_counter", context=ros_context))
     got: list[int] = []
     node.create_subscription(JointState, JOINT_STATES_TOPIC, lambda m: got.append(
-        m.header.stamp.sec * 10**9 + m.header.stamp.nanosec), joint_states_qos(samples))
+        m.header.stamp.sec * 10**9 + m.header.stamp.nanosec), joint_states_qos(2 * samples))
     records: list[int] = []
     node.create_subscription(Float64MultiArray, TRIAL_RECORD_TOPIC, lambda m: records.append(1), trial_record_qos(100))
     ex = ros_helpers.make_executor(ros_context, [node])
     exe = lambda pkg, name: [sys.executable, str(Path(get_package_prefix(pkg)) / "lib" / pkg / name)]  # noqa: E731
-    processes.start("plant", exe("sim_plant", "sim_plant_node") + ["--ros-args", "-p", "wait_for_observers:=1"])
+    processes.start("plant", exe("sim_plant", "sim_plant_node") + ["--ros-args", "-p", "wait_for_observers:=1",
+                                                                  "-p", f"joint_states_rate:={JS_RATE}"])
     processes.start("ilc", exe("ilc_qp_ros", "ilc_node") + ["--ros-args", "-p", f"max_trials:={trials + 1}",
                                                            "-p", "start_delay:=0.0"])
     try:

@@ -149,7 +149,7 @@ def test_every_command_block_of_the_ros_sections_works_as_written(workspace, tmp
     checked, loops = [], []
     for title, lines in blocks:
         if _runs_here(lines):
-            domain = 1 + (ros_helpers.DOMAIN_ID + len(loops)) % 100
+            domain = ros_helpers.run_domain(ros_helpers.DOMAIN_OFFSETS["test_readme_commands"] + len(loops))
             terms = Terminals(ws, {**env, "ROS_DOMAIN_ID": str(domain)}, tmp_path / f"block{len(loops)}")
             terms.logs.mkdir()
             loops.append((title, lines, terms, time.monotonic()))

@@ -17,7 +17,7 @@ def test_two_processes_exchange_a_reference(processes):
     )
     assert listener.returncode == 0, listener.stderr[-2000:]
     assert "received reference" in listener.stdout
-    assert os.environ["ROS_DOMAIN_ID"] == str(ros_helpers.DOMAIN_ID)
+    assert os.environ["ROS_DOMAIN_ID"] == str(ros_helpers.run_domain(0))  # this module's (ros_helpers.DOMAIN_OFFSETS)
 
 
 def test_in_process_nodes_exchange_under_one_executor(ros_context, executor):

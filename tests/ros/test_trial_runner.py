@@ -205,7 +205,8 @@ def _loop(ctx, plant=PLANT, runner=RUNNER, runner_args=None, ilc=None):
 def _rms_sequence(ctx, nodes, ilc, trials):
     ex = ros_helpers.make_executor(ctx, nodes)
     try:
-        res = ros_helpers.spin_until(ex, lambda: len(ilc.supervisor.history) >= trials, 120.0, f"{trials} trials")
+        # a wall-clock budget (120 s were too short for the streamed run at load 8 on 2 cores)
+        res = ros_helpers.spin_until(ex, lambda: len(ilc.supervisor.history) >= trials, 400.0, f"{trials} trials")
         assert res, str(res)
     finally:
         ex.shutdown()
@@ -228,7 +229,11 @@ def test_the_streaming_robot_learns_as_the_per_trial_plant(ros_context):
                 n.destroy_node()
     spy = Spy(ros_context)
     ros_helpers.track(ros_context, spy.node)
-    plant, runner, ilc = _loop(ros_context, ilc=ilc_params + SIM)
+    # A streamed trial is the runner's homing and settling (3.7 s simulated) and the trial (1 s): more
+    # than the automatic record timeout (3 p T + 2 s = 5 s of wall-clock time) allows where simulated
+    # time runs slower than real time (a loaded machine), and a timed-out trial is not learned from, so
+    # the sequences would differ. The timeout is a wall-clock budget here: 60 s.
+    plant, runner, ilc = _loop(ros_context, ilc=ilc_params + SIM + [Parameter("record_timeout", value=60.0)])
     t0 = time.monotonic()
     streamed = _rms_sequence(ros_context, [plant, runner, ilc, spy.node], ilc, trials)
     wall = time.monotonic() - t0
