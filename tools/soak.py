@@ -85,7 +85,7 @@ def _exe(pkg: str, exe: str) -> list[str]:
 
 
 def run_soak(trials: int = 10_000, every: int = 500, noise_std: float = 1e-5, stall_s: float = 30.0,
-             work: Path | None = None, print_rows: bool = True) -> SoakResult:
+             work: Path | None = None, print_rows: bool = True, joint_states_rate: float | None = None) -> SoakResult:
     """Run the loop for ``trials`` learned trials; see the module docstring."""
     import numpy as np
     import rclpy
@@ -114,6 +114,8 @@ def run_soak(trials: int = 10_000, every: int = 500, noise_std: float = 1e-5, st
     ilc_params = {"max_trials": trials, "error_tolerance": 0.0, "divergence_trials": 0, "wait_for_observers": 2,
                   "start_delay": 0.0}
     plant_params = {"noise_std": noise_std, "noise_seed": 1, "wait_for_observers": 1}
+    if joint_states_rate is not None:
+        plant_params["joint_states_rate"] = joint_states_rate
     result = SoakResult(trials, settings={"ilc": ilc_params, "plant": plant_params, "every": every,
                                           "work": str(work)})
     counts = result.counts = {"references": 0, "records": 0, "diagnostics": 0, "input_statuses": 0,
@@ -274,8 +276,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--rss-growth-mb", type=float, default=20.0)
     ap.add_argument("--time-factor", type=float, default=2.0)
     ap.add_argument("--stall-s", type=float, default=30.0)
+    ap.add_argument("--joint-states-rate", type=float, default=None,
+                    help="the plant's joint_states_rate, 1/s (default: the plant's): the pace the recorder must keep")
     a = ap.parse_args(argv)
-    res = run_soak(a.trials, a.every, a.noise_std, a.stall_s, Path(a.work) if a.work else None)
+    res = run_soak(a.trials, a.every, a.noise_std, a.stall_s, Path(a.work) if a.work else None,
+                   joint_states_rate=a.joint_states_rate)
     found = findings(res, a.rss_growth_mb, a.time_factor)
     learned = len(res.rms)
     summary = {

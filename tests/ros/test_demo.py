@@ -25,11 +25,12 @@ LIMIT = 115.0
 _RUNS: dict[str, dict] = {}
 
 
-def _demo(scenario: str, out, *extra: str, timeout: float = 240.0) -> dict:
+def _demo(scenario: str, out, *extra: str, timeout: float = 300.0, make: bool = False) -> dict:
+    """One run of tools/demo.py, or of ``make demo`` as the README gives it (``make``)."""
     t0 = time.monotonic()
-    proc = subprocess.run([sys.executable, str(REPO / "tools" / "demo.py"), "--scenario", scenario, "--out", str(out),
-                           *extra], capture_output=True, text=True, timeout=timeout, env=ros_helpers.ros_env(),
-                          cwd=REPO)
+    cmd = (["make", "demo", f"SCENARIO={scenario}", f"DEMO_OUT={out}"] if make else
+           [sys.executable, str(REPO / "tools" / "demo.py"), "--scenario", scenario, "--out", str(out), *extra])
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env=ros_helpers.ros_env(), cwd=REPO)
     elapsed = time.monotonic() - t0
     if proc.returncode != 0:
         errors = [line for line in proc.stdout.splitlines() if line.startswith(("error", "bag:"))]
@@ -50,7 +51,12 @@ def _rows(run: dict) -> list[dict]:
 
 @pytest.mark.parametrize("scenario", ["feasible", "feasible-unconstrained", "infeasible", "contraction", "isometry"])
 def test_every_scenario_completes_with_a_complete_bag(scenario, tmp_path):
-    run = _RUNS[scenario] = _demo(scenario, tmp_path)
+    """The feasible scenario is ``make demo`` as the README gives it (the Makefile's default)."""
+    run = _RUNS[scenario] = _demo(scenario, tmp_path, make=scenario == "feasible")
+    if scenario == "feasible":
+        assert (tmp_path / "feasible" / "feasible.mcap").is_file()
+        assert (tmp_path / "feasible" / "report" / "overview.png").is_file()
+        assert "ILC: learning stopped: trial limit reached (15 trials)" in run["stdout"]
     rows = _rows(run)
     assert f"bag: {TRIALS * 101} joint states" in run["stdout"], run["stdout"][-2000:]
     rms = [r["rms_error"] for r in rows]
@@ -66,15 +72,6 @@ def test_every_scenario_completes_with_a_complete_bag(scenario, tmp_path):
         assert 0.01 < rms[-1] < 0.1 * rms[0], rms  # the floor of the closest feasible trajectory
     else:
         assert rms[-1] <= 1e-2 * rms[0], rms
-
-
-def test_make_demo_as_the_readme_gives_it(tmp_path):
-    out = tmp_path / "bags"
-    proc = subprocess.run(["make", "demo", "SCENARIO=feasible", f"DEMO_OUT={out}"], capture_output=True, text=True,
-                          timeout=300, env=ros_helpers.ros_env(), cwd=REPO)
-    assert proc.returncode == 0, proc.stdout[-4000:] + proc.stderr[-2000:]
-    assert (out / "feasible" / "feasible.mcap").is_file() and (out / "feasible" / "report" / "overview.png").is_file()
-    assert "ILC: learning stopped: trial limit reached (15 trials)" in proc.stdout
 
 
 def test_the_demo_learns_alike_under_a_flood_of_malformed_messages(tmp_path):

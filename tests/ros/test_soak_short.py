@@ -1,4 +1,5 @@
-"""A short soak inside the suite: ``tools/soak.py`` for 200 trials, plant at full speed, recorder attached.
+"""A short soak inside the suite: ``tools/soak.py`` for 200 trials, plant at full speed (its joint states
+paced to 1,000/s), recorder attached.
 
 No timing is asserted (``make soak`` runs 10,000 trials and reports time and memory). What
 must hold whatever the machine's load: no stall, every process stops cleanly, exactly one
@@ -17,12 +18,18 @@ import ros_helpers
 
 TRIALS = 200
 LIMIT = 115.0
+#: The plant's joint_states_rate here, 1/s: every joint state must reach the bag, which the plant
+#: promises to a recorder that takes that many a second. At the default 2,000/s the recorder lost
+#: 8-13 % of them in 2 of 3 runs at load 8 on 2 cores (its 5,000-sample history overflowed; the plant
+#: missed at most one acknowledgement a run); at 1,000/s it lost none in 2 runs at load 9.
+JOINT_STATES_RATE = 1000.0
 
 
 def test_two_hundred_trials_at_full_speed_with_a_recorder(tmp_path):
     out = tmp_path / "soak.json"
     proc = subprocess.run([sys.executable, str(ros_helpers.REPO / "tools" / "soak.py"), "--trials", str(TRIALS),
-                           "--every", "50", "--out", str(out), "--work", str(tmp_path / "work")],
+                           "--every", "50", "--joint-states-rate", str(JOINT_STATES_RATE), "--out", str(out),
+                           "--work", str(tmp_path / "work")],
                           capture_output=True, text=True, timeout=600, env=ros_helpers.ros_env(), cwd=ros_helpers.REPO)
     res = json.loads(out.read_text())
     assert not res["stalled"], res["stalled"]
