@@ -184,14 +184,15 @@ def test_a_flood_of_bad_records_from_another_process_floods_neither_logs_nor_dia
     t0 = time.monotonic()
     learned0 = loop.learned()
     loop.spin(lambda: proc.poll() is not None, "flood finished", timeout=30.0)
-    window = time.monotonic() - t0
     assert proc.returncode == 0, processes.log("flood")
     assert "sent 2000" in processes.log("flood")
     loop.learn(4, "learning goes on after the flood")
     refused = {k: v for k, v in loop.ilc.refused.items() if k not in ("timeout",)}
     kinds = {"layout", "non-finite", "implausible", "future", "stale", "duplicate", "empty", "length", "header"}
     assert sum(refused.get(k, 0) for k in kinds) >= 20, refused  # the flood did arrive (the rest: QoS depth)
-    # rate limits: one log line and one status per kind per LOG_PERIOD_S
+    # rate limits: one log line and one status per kind per LOG_PERIOD_S, from the flood's start to now
+    # (on a loaded machine the ILC is still taking the flood's records after the flood process ended)
+    window = time.monotonic() - t0
     bound = len(kinds) * (window / LOG_PERIOD_S + 2)
     statuses = loop.obs.statuses(ILC_INPUT)
     lines = loop.obs.log_lines("ilc", "refused trial record")
