@@ -38,7 +38,7 @@ MAX_DOMAIN_ID = 101
 DOMAIN_OFFSETS = {
     "test_bad_input": 1, "test_demo": 2, "test_demo_overrides": 3, "test_faults": 1, "test_identified_node": 2,
     "test_ilc_loop": 3, "test_liveness": 2, "test_long_trials": 3, "test_namespaces": 1, "test_plant_node": 2,
-    "test_readme_commands": 1, "test_report": 2, "test_signals": 3, "test_soak_short": 1,
+    "test_readme_commands": 1, "test_report": 2, "test_signals": 3, "test_smoke_dds": 3, "test_soak_short": 1,
     "test_supervisor_node": 2, "test_trial_runner": 3, "test_two_link": 1,
 }
 

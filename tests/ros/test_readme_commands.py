@@ -30,6 +30,7 @@ import subprocess
 import sys
 import time
 import xml.etree.ElementTree as ET
+from itertools import pairwise
 from pathlib import Path
 
 import pytest
@@ -221,10 +222,36 @@ def test_a_recorder_started_during_a_run_records_from_the_next_trial_on(processe
     first = whole[0]
     assert whole == list(range(first, trials)), whole
     assert (first - indices[0]) * T_TRIAL <= 3.0, (indices[0], first)  # discovery: within 3 s of trials
-    # (every joint state of every trial is tests/ros/test_liveness.py's subject; a loaded machine loses a few here)
-    assert contents.message_counts["/joint_states"] >= 0.98 * (trials - first) * 101
+    # Every joint state from the trial in which the recorder's joint-state subscription matched on: the
+    # plant stamps trial j's samples stamp0_j + k T / 8, so a run of stamps 1.25 ms apart is one trial's
+    # stream, and every run but the first (the trial it joined during) has all 101 samples. That
+    # subscription matches on its own, so it may join during trial ``first`` (seen: 22 of its 101
+    # samples) or the one after, not later.
+    runs = _stamp_runs(_joint_state_stamps(tmp_path / "late"), round(0.01 / 8 * 1e9))
+    assert all(n == 101 for n in runs[1:]) and len(runs) - 1 >= trials - first - 1, (first, runs)
     assert "every recorded topic has a publisher matched" in processes.log("recorder")
     print(f"\nrecorder joined at trial {indices[0]} of {trials}; whole trials from {first} on")
+
+
+def _joint_state_stamps(bag: Path) -> list[int]:
+    """The header stamps of a bag's /joint_states, in the bag's order (read with rosbags)."""
+    from rosbags.highlevel import AnyReader
+
+    with AnyReader([bag]) as reader:
+        conns = [c for c in reader.connections if c.topic == "/joint_states"]
+        return [(m := reader.deserialize(raw, c.msgtype)).header.stamp.sec * 10**9 + m.header.stamp.nanosec
+                for c, _, raw in reader.messages(connections=conns)]
+
+
+def _stamp_runs(stamps: list[int], step_ns: int) -> list[int]:
+    """Lengths of the runs of consecutive stamps exactly ``step_ns`` apart."""
+    runs = [1] if stamps else []
+    for a, b in pairwise(stamps):
+        if b - a == step_ns:
+            runs[-1] += 1
+        else:
+            runs.append(1)
+    return runs
 
 
 def test_parameters_fixed_at_start_up_are_read_only_over_ros(ros_context, tmp_path):

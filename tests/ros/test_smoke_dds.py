@@ -17,7 +17,8 @@ def test_two_processes_exchange_a_reference(processes):
     )
     assert listener.returncode == 0, listener.stderr[-2000:]
     assert "received reference" in listener.stdout
-    assert os.environ["ROS_DOMAIN_ID"] == str(ros_helpers.run_domain(0))  # this module's (ros_helpers.DOMAIN_OFFSETS)
+    # this module's domain (ros_helpers.DOMAIN_OFFSETS), not the run's base: the children talked in it
+    assert os.environ["ROS_DOMAIN_ID"] == str(ros_helpers.run_domain(3)) == str(ros_helpers.BASE_DOMAIN_ID + 3)
 
 
 def test_in_process_nodes_exchange_under_one_executor(ros_context, executor):
