@@ -130,8 +130,11 @@ def test_a_lost_record_is_recovered_by_the_automatic_record_timeout(ros_context)
 #: test's subscriber (rclpy, one callback a message) takes the default 2,000/s alone, but at load
 #: 8 on 2 cores it lost 11-64 % of the samples in each of 8 runs, its history overflowing (with one
 #: trial of history or two; the plant missed at most one acknowledgement a run, and never stopped
-#: waiting). At 500/s with two trials of history it lost none in 4 runs (one trial: 1 run of 3 lost 30).
+#: waiting). At 500/s it lost 30 in 1 run of 3 with one trial of history, none in 4 with two, and
+#: 183 in 1 run of 3 with two at load 6.5: so 500/s and five trials of history. What the test still
+#: catches: a lost, repeated or reordered sample anywhere in the plant's stream of 40 trials.
 JS_RATE = 500.0
+JS_HISTORY_TRIALS = 5
 
 
 def test_every_joint_state_reaches_a_subscriber_with_the_contract_qos_at_full_speed(ros_context, processes, tmp_path):
@@ -142,7 +145,7 @@ def test_every_joint_state_reaches_a_subscriber_with_the_contract_qos_at_full_sp
     node = ros_helpers.track(ros_context, rclpy.create_node("js_counter", context=ros_context))
     got: list[int] = []
     node.create_subscription(JointState, JOINT_STATES_TOPIC, lambda m: got.append(
-        m.header.stamp.sec * 10**9 + m.header.stamp.nanosec), joint_states_qos(2 * samples))
+        m.header.stamp.sec * 10**9 + m.header.stamp.nanosec), joint_states_qos(JS_HISTORY_TRIALS * samples))
     records: list[int] = []
     node.create_subscription(Float64MultiArray, TRIAL_RECORD_TOPIC, lambda m: records.append(1), trial_record_qos(100))
     ex = ros_helpers.make_executor(ros_context, [node])
