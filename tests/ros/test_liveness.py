@@ -131,7 +131,10 @@ def test_a_lost_record_is_recovered_by_the_automatic_record_timeout(ros_context)
 #: 8 on 2 cores it lost 11-64 % of the samples in each of 8 runs, its history overflowing (with one
 #: trial of history or two; the plant missed at most one acknowledgement a run, and never stopped
 #: waiting). At 500/s it lost 30 in 1 run of 3 with one trial of history, none in 4 with two, and
-#: 183 in 1 run of 3 with two at load 6.5: so 500/s and five trials of history. What the test still
+#: 183 in 1 run of 3 with two at load 6.5: so 500/s and five trials of history (none lost in 4 runs at
+#: load 4.5-4.7). At load 8-10 it still lost 6-28 % in 2 runs of 2, and the plant logged a 1 s wait for
+#: acknowledgements that ran out: a subscriber process starved that long is not waited for, and the
+#: next trial overwrites what it has not received (sim_plant.node ACK_TIMEOUT_S). What the test still
 #: catches: a lost, repeated or reordered sample anywhere in the plant's stream of 40 trials.
 JS_RATE = 500.0
 JS_HISTORY_TRIALS = 5
