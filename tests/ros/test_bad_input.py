@@ -179,19 +179,20 @@ def test_a_flood_of_bad_records_from_another_process_floods_neither_logs_nor_dia
     loop.learn(2)
     script = ros_helpers.REPO / "tests" / "ros" / "test_bad_input.py"
     proc = processes.start("flood", [sys.executable, str(script), "flood-records", "2000"],
-                           ILC_TEST_DOMAIN_ID=str(ros_helpers.DOMAIN_ID))
+                           ILC_TEST_DOMAIN_ID=str(ros_helpers.BASE_DOMAIN_ID))
     loop.spin(lambda: "flooding" in processes.log("flood"), "flood started", timeout=30.0)
     t0 = time.monotonic()
     learned0 = loop.learned()
     loop.spin(lambda: proc.poll() is not None, "flood finished", timeout=30.0)
-    window = time.monotonic() - t0
     assert proc.returncode == 0, processes.log("flood")
     assert "sent 2000" in processes.log("flood")
     loop.learn(4, "learning goes on after the flood")
     refused = {k: v for k, v in loop.ilc.refused.items() if k not in ("timeout",)}
     kinds = {"layout", "non-finite", "implausible", "future", "stale", "duplicate", "empty", "length", "header"}
     assert sum(refused.get(k, 0) for k in kinds) >= 20, refused  # the flood did arrive (the rest: QoS depth)
-    # rate limits: one log line and one status per kind per LOG_PERIOD_S
+    # rate limits: one log line and one status per kind per LOG_PERIOD_S, from the flood's start to now
+    # (on a loaded machine the ILC is still taking the flood's records after the flood process ended)
+    window = time.monotonic() - t0
     bound = len(kinds) * (window / LOG_PERIOD_S + 2)
     statuses = loop.obs.statuses(ILC_INPUT)
     lines = loop.obs.log_lines("ilc", "refused trial record")
@@ -502,5 +503,6 @@ def test_run_time_changes_are_refused_with_the_reason(loop_factory):
 
 if __name__ == "__main__":  # the flood process of test_a_flood_of_bad_records_from_another_process...
     if sys.argv[1] == "flood-records":
+        ros_helpers.use_module_domain("test_bad_input")
         sys.exit(_flood_records(int(sys.argv[2])))
     sys.exit(f"unknown role {sys.argv[1]}")
