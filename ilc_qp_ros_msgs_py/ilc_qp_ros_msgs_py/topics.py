@@ -120,18 +120,26 @@ def desired_qos(depth: int = 1) -> QoSProfile:
     return _reliable(depth, DurabilityPolicy.TRANSIENT_LOCAL)
 
 
-def joint_states_qos(samples_per_trial: int) -> QoSProfile:
+def joint_states_qos(samples_per_trial: int, *, keep_all: bool = False) -> QoSProfile:
     """QoS of ``/joint_states``: reliable, volatile, depth >= one trial's samples.
 
     The plant's writer keeps one trial (p + 1 samples) and, when anyone subscribes, paces
     the stream (``joint_states_rate``) and waits after each trial until every subscriber
-    has acknowledged it, so a reader that takes that many messages per second loses none.
-    Fast DDS keeps at most 5000 unread samples per reader whatever the depth.
+    has acknowledged it. A reliable reader acknowledges a sample once it is in its history,
+    not once it is taken: a KEEP_LAST reader that falls ``depth`` samples behind drops the
+    oldest unread ones and still acknowledges. A KEEP_ALL reader (``keep_all=True``, the
+    recorder's) drops nothing: with its history full (Fast DDS keeps at most 5000 unread
+    samples per reader) it withholds acknowledgement, and the plant's wait turns into
+    back-pressure instead of loss.
 
     Args:
         samples_per_trial: messages published per trial (p + 1 with the initial sample).
+        keep_all: KEEP_ALL history (a reader that must not lose a sample).
     """
-    return _reliable(max(int(samples_per_trial), 10), DurabilityPolicy.VOLATILE)
+    qos = _reliable(max(int(samples_per_trial), 10), DurabilityPolicy.VOLATILE)
+    if keep_all:
+        qos.history = HistoryPolicy.KEEP_ALL
+    return qos
 
 
 #: History kept by the writers of the per-trial record and the diagnostics (module docstring).
