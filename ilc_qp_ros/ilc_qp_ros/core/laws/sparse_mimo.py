@@ -22,7 +22,8 @@ from typing import Any
 
 import numpy as np
 
-from ..qp import PDASSolver, QPSolver
+from ..qp import QPSolver
+from ..qp.stage_ipm import StagedQPSolver
 from ..qp.stage_kkt import StageKKT
 from ..sparse_ltv import SparseLTVModel
 from .interface import LawInputError
@@ -31,10 +32,9 @@ from .sparse_quadratic import SparseQuadraticCostILC
 __all__ = ["SparseMIMOQuadraticILC", "stage_solver"]
 
 
-def stage_solver(model: SparseLTVModel, **options: Any) -> PDASSolver:
-    """The PDAS backend with the Riccati KKT solver of ``model``'s stages (options: PDASSolver's)."""
-    A, B = model.system.A[: model.K], model.system.B[: model.K]
-    return PDASSolver(kkt_factory=lambda data: StageKKT(data, A, B, model.p), **options)
+def stage_solver(model: SparseLTVModel, **options: Any) -> StagedQPSolver:
+    """The staged backend of ``model``'s stages (``qp.stage_ipm``; options: StagedQPSolver's)."""
+    return StagedQPSolver(model.system.A[: model.K], model.system.B[: model.K], model.p, **options)
 
 
 class SparseMIMOQuadraticILC(SparseQuadraticCostILC):

@@ -88,6 +88,32 @@ class StageKKT:
             self._band = np.zeros((2 * n, self.n_x), order="F")
             self._band[coo.row - coo.col, coo.col] = coo.data
 
+    # ---- the staged structure (valid when ``usable``) ----------------------------------
+    @property
+    def dynamics(self) -> tuple[np.ndarray, np.ndarray]:
+        """(A (K, n, n), B (K, n, m)), B zero from stage p on."""
+        return self._A, self._B
+
+    @property
+    def stage_blocks(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """H's stage blocks (Q (K+1, n, n) on x_t, R (K, m, m) on r_t, S (K, m, n) on r_t x x_t)."""
+        return self._Q, self._R, self._S
+
+    @property
+    def row_stage(self) -> np.ndarray:
+        """Stage of each inequality row (-1: not on one stage)."""
+        return self._row_stage
+
+    @property
+    def row_terms(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Each inequality row's coefficients on x_{t+1} (rows, n), x_t (rows, n) and r_t (rows, m)."""
+        return self._a_next, self._a_cur, self._a_r
+
+    @property
+    def band(self) -> np.ndarray:
+        """The dynamics' state block Ex (unit lower triangular) in LAPACK band storage."""
+        return self._band
+
     # ---- set-up -------------------------------------------------------------------
     def _dynamics_ok(self, Ad: sp.csr_matrix) -> bool:
         """The first K*n rows are x_{t+1} - A_t x_t - B_t r_t: same pattern width and the same values on

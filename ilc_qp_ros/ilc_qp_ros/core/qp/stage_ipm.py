@@ -1,0 +1,375 @@
+"""The time-staged QP's backend: warm active set, else an interior point by Riccati recursion, then exact.
+
+The multi-joint sparse QP (``core.sparse_ltv``; variables v = [r; x_1..x_K], the dynamics
+x_{t+1} = A_t x_t + B_t r_t as equality rows, every inequality row on one stage) is solved
+exactly by the primal-dual active-set iteration (``active_set``) with the Riccati KKT solves
+of ``stage_kkt.StageKKT``. Warm-started from the previous trial's active set that takes one
+or two KKT solves. A cold start on a trial whose torques ride their limits does not: the
+block iteration oscillates among hundreds of rows with multipliers near zero (s = 1e-6),
+and the general globalisation (``proximal``) factorises banded matrices of all 150,000
+variables, or reduces degenerate sets by a dense NNLS (measured on 2 joints x p = 100 at
+limits 0.9 of the first command's peak: 45 s, 43 s of it in NNLS; 6 x 5,000 did not finish).
+
+So a cold start (no previous active set, or a warm start that does not converge within
+``WARM_MAX_ITER`` KKT solves) runs a primal-dual interior-point method first: Mehrotra's
+predictor-corrector on
+
+    min 1/2 v'Hv + g'v   s.t.   E v = b (dynamics),   sigma_j a_i(j) v + s_j = beta_j,  s, lambda >= 0
+
+(one side j per finite bound: sigma = +1, beta = u_i for an upper bound, sigma = -1,
+beta = -l_i for a lower one). The dynamics hold at every iterate (the start solves them and
+every direction keeps E dv = 0), so the dynamics multipliers never enter a direction: each
+Newton system is the equality-constrained QP
+
+    min 1/2 dv'(H + A_I' D A_I) dv + f'dv   s.t.  E dv = 0,   D = diag(sum_j lambda_j / s_j),
+
+a linear-quadratic control problem once every row is written on its stage's (x_t, r_t)
+through the dynamics (a_n x_{t+1} + a_c x_t + a_r r_t = (a_n A_t + a_c) x_t + (a_n B_t + a_r) r_t
+on the feasible set): the row terms add G'DG, F'DG, F'DF to the stage costs, and one
+backward Riccati recursion (O(K (n^3 + n^2 m)), the gains kept) and one forward sweep give
+dv; the corrector reuses the gains. About 15-25 iterations from any start, whatever the
+active set. Its answer, with the dynamics multipliers from the state stationarity rows (one
+banded triangular solve), is then made exact by ``active_set.verify`` on the StageKKT: the
+block iteration from the active set the interior point identified (one or two KKT solves),
+and the accepted answer solves the QP to rounding (the interior point's tolerance does not
+enter it). Only an answer that passes the acceptance rule is returned; if none does, the
+general PDAS backend (globalised, Clarabel as its seed) is asked.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import numpy as np
+from scipy.linalg import lapack
+
+from .active_set import PDAS_RTOL, _pdas, guess_active, verify
+from .interface import ACCEPT_RTOL, QPData, QPProblem, QPResult, QPSetupError
+from .pdas import PDASSolver
+from .stage_kkt import StageKKT
+
+__all__ = ["IPM_MAX_ITER", "IPM_RTOL", "WARM_MAX_ITER", "StageIPM", "StagedQPSolver"]
+
+#: Interior-point iterations before the cold start is given up (then the general PDAS backend).
+IPM_MAX_ITER = 80
+
+#: The interior point hands over to the exact active-set step once its complementarity (mean
+#: s_j lambda_j), primal and reduced dual residuals are below this fraction of their scales.
+IPM_RTOL = 1e-10
+
+#: KKT solves of the warm-started active-set iteration before the interior point takes over.
+WARM_MAX_ITER = 6
+
+#: Fraction of the way to the boundary of s, lambda >= 0 an interior-point step goes.
+_STEP_TO_BOUNDARY = 0.995
+DEBUG = False
+
+
+class StageIPM:
+    """The interior-point method of the module docstring on the QP of one ``StageKKT``.
+
+    Args:
+        kkt: a usable StageKKT (``kkt.usable``) whose inequality rows all lie on one stage.
+
+    ``iterate(problem)`` returns (x, y, iterations, converged); y holds the dynamics rows'
+    multipliers and each inequality row's (OSQP's sign convention, ``interface``).
+    """
+
+    def __init__(self, kkt: StageKKT) -> None:
+        if not kkt.usable or np.any(kkt.row_stage < 0):
+            raise QPSetupError("StageIPM: the QP is not time-staged (StageKKT.usable, every row on one stage)")
+        self.kkt = kkt
+        K, n, m, p = kkt.K, kkt.n, kkt.m, kkt.p
+        A, B = kkt.dynamics
+        self._A, self._B = A, B
+        Ai = kkt.data.A[kkt.n_dyn:]
+        self._Ai = Ai.tocsr()
+        self._AiT = self._Ai.T.tocsr()
+        self._Ed = kkt.data.A[: kkt.n_dyn].tocsr()
+        self.n_ineq = Ai.shape[0]
+        stage = kkt.row_stage
+        # rows padded per stage: idx (K, rmax), -1 = none
+        order = np.argsort(stage, kind="stable")
+        counts = np.bincount(stage, minlength=K)
+        rmax = int(counts.max(initial=0))
+        start = np.concatenate([[0], np.cumsum(counts)[:-1]])
+        slot = np.arange(self.n_ineq) - np.repeat(start, counts)
+        self._idx = np.full((K, max(rmax, 1)), -1, dtype=np.int64)
+        self._idx[stage[order], slot] = order
+        valid = self._idx >= 0
+        safe = np.where(valid, self._idx, 0)
+        an, ac, ar = kkt.row_terms
+        an_p = np.where(valid[:, :, None], an[safe], 0.0)
+        self._G = an_p @ A + np.where(valid[:, :, None], ac[safe], 0.0)          # (K, rmax, n)
+        self._F = an_p @ B + np.where(valid[:, :, None], ar[safe], 0.0)          # (K, rmax, m)
+        self._valid = valid
+        self._safe = safe
+        self._GT = np.ascontiguousarray(self._G.transpose(0, 2, 1))
+        self._FT = np.ascontiguousarray(self._F.transpose(0, 2, 1))
+        self._Q, self._R, self._S = kkt.stage_blocks
+        self.K, self.n, self.m, self.p = K, n, m, p
+
+    # ---- the Newton systems: a Riccati recursion ----------------------------------------
+    def _factor(self, d: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Gains of the LQ problem with the row weights d (n_ineq,): (Ku (p, m, n), Huu^-1 (p, m, m),
+        Acl (K, n, n), Hux (p, m, n))."""
+        K, n, m, p = self.K, self.n, self.m, self.p
+        dp = np.where(self._valid, d[self._safe], 0.0)                          # (K, rmax)
+        GTd = self._GT * dp[:, None, :]
+        FTd = self._FT * dp[:, None, :]
+        Qt = self._Q[:K] + GTd @ self._G
+        St = self._S + FTd @ self._G
+        Rt = self._R + FTd @ self._F
+        A, B = self._A, self._B
+        Ku = np.zeros((K, m, n))
+        Hinv = np.zeros((p, m, m))
+        Hux = np.zeros((p, m, n))
+        V = self._Q[K].copy()
+        eye = np.eye(m)
+        for t in range(K - 1, -1, -1):
+            At = A[t]
+            VA = V @ At
+            if t >= p:
+                V = Qt[t] + At.T @ VA
+                continue
+            Bt = B[t]
+            BV = Bt.T @ V
+            huu = Rt[t] + BV @ Bt
+            hux = St[t] + BV @ At
+            c, info = lapack.dpotrf(huu, lower=1)
+            if info != 0:
+                raise np.linalg.LinAlgError("StageIPM: a stage's input Hessian is not positive definite")
+            hi, _ = lapack.dpotrs(c, eye, lower=1)
+            k = -(hi @ hux)
+            Ku[t], Hinv[t], Hux[t] = k, hi, hux
+            V = Qt[t] + At.T @ VA + hux.T @ k
+            V = 0.5 * (V + V.T)
+        Acl = A + B @ Ku
+        return Ku[:p], Hinv, Acl, Hux
+
+    def _solve(self, fac: tuple[np.ndarray, ...], f: np.ndarray) -> np.ndarray:
+        """dv minimising 1/2 dv'(H + A_I'DA_I)dv + f'dv with E dv = 0, for the factor ``fac``."""
+        Ku, Hinv, Acl, _ = fac
+        K, n, m, p, n_r = self.K, self.n, self.m, self.p, self.kkt.n_r
+        fr = f[:n_r].reshape(p, m)
+        fx = np.zeros((K + 1, n))
+        fx[1:] = f[n_r:].reshape(K, n)
+        A, B = self._A, self._B
+        # v_t = f_x,t + A_t' v_{t+1} + Ku_t' h_u,t,  h_u,t = f_r,t + B_t' v_{t+1},  k_t = -Huu^-1 h_u,t
+        v = fx[K].copy()
+        kk = np.zeros((p, m))
+        for t in range(K - 1, 0, -1):
+            if t >= p:
+                v = fx[t] + v @ A[t]
+                continue
+            hu = fr[t] + v @ B[t]
+            kk[t] = -(Hinv[t] @ hu)
+            v = fx[t] + v @ A[t] + hu @ Ku[t]
+        kk[0] = -(Hinv[0] @ (fr[0] + v @ B[0]))
+        x = np.zeros((K + 1, n))
+        r = np.zeros((p, m))
+        for t in range(K):
+            if t < p:
+                r[t] = Ku[t] @ x[t] + kk[t]
+                x[t + 1] = Acl[t] @ x[t] + B[t] @ kk[t]
+            else:
+                x[t + 1] = A[t] @ x[t]
+        return np.concatenate([r.reshape(-1), x[1:].reshape(-1)])
+
+    def _states_of(self, b: np.ndarray) -> np.ndarray:
+        """v with r = 0 and E v = b (the dynamics' right-hand side b, (K*n,)): one triangular solve."""
+        x, info = lapack.dtbtrs(self.kkt.band, b.reshape(-1, 1), uplo="L", trans="N", diag="U")
+        if info != 0:
+            raise np.linalg.LinAlgError(f"StageIPM: dynamics solve failed (dtbtrs info {info})")
+        return np.concatenate([np.zeros(self.kkt.n_r), x.reshape(-1)])
+
+    def dynamics_multipliers(self, grad: np.ndarray) -> np.ndarray:
+        """nu with (E' nu)_x = -grad_x (the state stationarity rows): one banded triangular solve."""
+        nu, info = lapack.dtbtrs(self.kkt.band, -grad[self.kkt.n_r:].reshape(-1, 1), uplo="L", trans="T",
+                                 diag="U")
+        if info != 0:
+            raise np.linalg.LinAlgError(f"StageIPM: adjoint solve failed (dtbtrs info {info})")
+        return nu.reshape(-1)
+
+    # ---- the iteration ---------------------------------------------------------------
+    def iterate(self, problem: QPProblem, *, max_iter: int = IPM_MAX_ITER, rtol: float = IPM_RTOL
+                ) -> tuple[np.ndarray, np.ndarray, int, bool]:
+        """Mehrotra's predictor-corrector from v solving the dynamics, slacks and multipliers of one scale."""
+        d: QPData = problem.data
+        nd = self.kkt.n_dyn
+        g, l, u = problem.g, problem.l[nd:], problem.u[nd:]
+        b = problem.u[:nd]
+        if np.any(problem.l[:nd] != b) or np.any(l == u):
+            raise QPSetupError("StageIPM: the dynamics rows must be equalities and the other rows inequalities")
+        H, Ai, AiT = d.H, self._Ai, self._AiT
+        fin_u, fin_l = np.isfinite(u), np.isfinite(l)
+        row = np.concatenate([np.flatnonzero(fin_u), np.flatnonzero(fin_l)])       # the side's row
+        sig = np.concatenate([np.ones(int(fin_u.sum())), -np.ones(int(fin_l.sum()))])
+        beta = np.concatenate([u[fin_u], -l[fin_l]])
+        ni = self.n_ineq
+        v = self._states_of(b)
+        av = Ai @ v
+        # scales: rows by their size, the objective by its gradient at the start
+        rsize = np.asarray(d.a_row[nd:])[row] + np.abs(beta) + 1e-300
+        grad0 = np.asarray(H @ v).reshape(-1) + g
+        gscale = max(float(np.max(np.abs(grad0), initial=0.0)), 1e-300)
+        s = np.maximum(beta - sig * av[row], 0.1 * rsize)
+        lam = np.full(row.size, gscale) / np.maximum(np.asarray(d.a_row[nd:])[row], 1e-300)
+        nsides = max(row.size, 1)
+        mu0 = float(s @ lam) / nsides
+        converged = False
+        it = 0
+        for it in range(1, max_iter + 1):
+            y_rows = np.bincount(row, weights=sig * lam, minlength=ni)
+            grad = np.asarray(H @ v).reshape(-1) + g + AiT @ y_rows
+            nu = self.dynamics_multipliers(grad)
+            rd = grad + self._Ed.T @ nu                                           # reduced dual residual
+            rp = sig * av[row] + s - beta
+            mu = float(s @ lam) / nsides
+            ymax = max(float(np.max(np.abs(lam), initial=0.0)), 1e-300)
+            dscale = float(np.max(np.abs(grad0), initial=0.0)) + float(np.max(d.a_col * ymax, initial=0.0)) + 1e-300
+            p_ok = float(np.max(np.abs(rp) / rsize, initial=0.0)) <= rtol
+            d_ok = float(np.max(np.abs(rd), initial=0.0)) <= rtol * dscale
+            c_ok = float(np.max(s * lam / (rsize * ymax), initial=0.0)) <= rtol
+            if DEBUG:
+                print(it, mu, float(np.max(np.abs(rp) / rsize, initial=0.0)), float(np.max(np.abs(rd), initial=0.0)) / dscale, float(np.max(s * lam / (rsize * ymax), initial=0.0)))
+            if p_ok and d_ok and c_ok:
+                converged = True
+                break
+            dv_w = np.bincount(row, weights=lam / s, minlength=ni)
+            fac = self._factor(dv_w)
+
+            def direction(rc: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+                w = np.bincount(row, weights=sig * (rc + lam * rp) / s, minlength=ni)
+                dvv = self._solve(fac, grad + AiT @ w)
+                adv = Ai @ dvv
+                ds = -rp - sig * adv[row]
+                dl = (rc - lam * ds) / s
+                return dvv, adv, ds, dl
+
+            def step(ds: np.ndarray, dl: np.ndarray) -> float:
+                a = 1.0
+                neg = ds < 0
+                if neg.any():
+                    a = min(a, float(np.min(-s[neg] / ds[neg])))
+                neg = dl < 0
+                if neg.any():
+                    a = min(a, float(np.min(-lam[neg] / dl[neg])))
+                return a
+
+            _, _, ds_a, dl_a = direction(-s * lam)
+            a_aff = step(ds_a, dl_a)
+            mu_aff = float((s + a_aff * ds_a) @ (lam + a_aff * dl_a)) / nsides
+            centre = (mu_aff / mu) ** 3 if mu > 0 else 0.0
+            dvv, adv, ds, dl = direction(centre * mu - s * lam - ds_a * dl_a)
+            a = min(1.0, _STEP_TO_BOUNDARY * step(ds, dl))
+            if DEBUG:
+                print('   a_aff', a_aff, 'a', a, 'min s', s.min(), 'min lam', lam.min(), 'ds<0', int(np.argmin(np.where(ds < 0, -s / np.where(ds < 0, ds, -1), np.inf))), 'dl', int(np.argmin(np.where(dl < 0, -lam / np.where(dl < 0, dl, -1), np.inf))), row.size)
+            v = v + a * dvv
+            av = av + a * adv
+            s = s + a * ds
+            lam = lam + a * dl
+        del mu0
+        y = np.concatenate([nu, np.bincount(row, weights=sig * lam, minlength=ni)])
+        return v, y, it, converged
+
+
+class StagedQPSolver:
+    """QPSolver of a time-staged QP (module docstring): warm active set, else interior point, then exact.
+
+    Args:
+        A, B: (K, n, n), (K, n, m) the dynamics; p: stages with an input (``StageKKT``).
+        warm_max_iter: KKT solves of the warm-started iteration before the interior point.
+
+    ``ipm_uses``, ``fallback_uses`` count the cold starts and the general backend's solves.
+    """
+
+    name = "pdas"
+
+    def __init__(self, A: np.ndarray, B: np.ndarray, p: int, *, warm_max_iter: int = WARM_MAX_ITER,
+                 residual_tol: float = ACCEPT_RTOL) -> None:
+        self._dyn = (np.asarray(A, dtype=float), np.asarray(B, dtype=float), int(p))
+        self.warm_max_iter = int(warm_max_iter)
+        self.residual_tol = float(residual_tol)
+        self._data: QPData | None = None
+        self._kkt: StageKKT | None = None
+        self._ipm: StageIPM | None = None
+        self._fallback: PDASSolver | None = None
+        self._up: np.ndarray | None = None
+        self._lo: np.ndarray | None = None
+        self.ipm_uses = 0
+        self.fallback_uses = 0
+        self.setup_time_s = 0.0
+
+    def setup(self, H: Any, A: Any, l: np.ndarray, u: np.ndarray) -> None:
+        t0 = time.perf_counter()
+        data, lv, uv = QPData.checked(H, A, l, u)
+        self._data, self._l, self._u = data, lv, uv
+        Ad, Bd, p = self._dyn
+        self._kkt = StageKKT(data, Ad, Bd, p)
+        self._ipm = None
+        if self._kkt.usable and not np.any(self._kkt.row_stage < 0):
+            self._ipm = StageIPM(self._kkt)
+        self._fallback = None
+        self._up = self._lo = None
+        self.setup_time_s = time.perf_counter() - t0
+
+    def solve(self, g: np.ndarray, l: np.ndarray | None = None, u: np.ndarray | None = None) -> QPResult:
+        if self._data is None or self._kkt is None:
+            raise QPSetupError("StagedQPSolver.solve called before setup")
+        problem = self._data.trial(g, l, u, self._l, self._u)
+        if isinstance(problem, QPResult):
+            return problem
+        self._l, self._u = problem.l, problem.u
+        t0 = time.perf_counter()
+        kkt = self._kkt
+        iters = 0
+        how = ""
+        if self._up is not None and self._lo is not None:
+            out = _pdas(kkt, problem, self._up, self._lo, max_iter=self.warm_max_iter, rtol=PDAS_RTOL,
+                        accept_rtol=self.residual_tol, globalise=False)
+            iters += out.iterations
+            if out.converged:
+                return self._result(problem, out.x, out.y, iters, t0, f"{out.iterations} active-set iterations (warm)",
+                                    (out.up, out.lo))
+            how = f"warm start: {out.reason}; "
+        nd = kkt.n_dyn
+        if self._ipm is not None and not np.any(problem.l[nd:] == problem.u[nd:]) \
+                and np.array_equal(problem.l[:nd], problem.u[:nd]):
+            self.ipm_uses += 1
+            try:
+                x, y, k, conv = self._ipm.iterate(problem)
+            except np.linalg.LinAlgError as exc:
+                x, y, k, conv = None, None, 0, False
+                how += f"interior point: {exc}; "
+            iters += k
+            if x is not None and y is not None:
+                ver = verify(problem, x, y, kkt=kkt, rtol=self.residual_tol, primal=False)
+                iters += ver.iterations
+                if ver.ok:
+                    return self._result(problem, ver.x, ver.y, iters, t0,
+                                        f"{how}interior point ({k} iterations{'' if conv else ', unconverged'}), "
+                                        f"exact active set ({ver.iterations} KKT solves)")
+                how += f"interior point ({k} iterations): {ver.reason}; "
+        self.fallback_uses += 1
+        if self._fallback is None:
+            self._fallback = PDASSolver(kkt_factory=lambda data: StageKKT(data, *self._dyn))
+            self._fallback.setup(self._data.H, self._data.A, self._l, self._u)
+        res = self._fallback.solve(problem.g, problem.l, problem.u)
+        res.message = f"{how}general PDAS: {res.message}"
+        res.iterations += iters
+        res.solve_time_s = time.perf_counter() - t0
+        if res.ok and res.x is not None and res.y is not None:
+            self._up, self._lo = guess_active(problem, res.x, res.y)
+        return res
+
+    def _result(self, problem: QPProblem, x: Any, y: Any, iters: int, t0: float, message: str,
+                active: tuple[np.ndarray, np.ndarray] | None = None) -> QPResult:
+        up, lo = guess_active(problem, x, y) if active is None else active
+        self._up, self._lo = up, lo
+        n_active = int(np.count_nonzero((up | lo) & ~(problem.l == problem.u)))
+        return QPResult(x, y, "solved", True, iterations=iters, solve_time_s=time.perf_counter() - t0,
+                        message=message, info={"active": n_active, "refined": True, "ipm_uses": self.ipm_uses},
+                        problem=problem)
+
