@@ -49,21 +49,26 @@ from .interface import ACCEPT_RTOL, QPData, QPProblem, QPResult, QPSetupError
 from .pdas import PDASSolver
 from .stage_kkt import StageKKT
 
-__all__ = ["IPM_MAX_ITER", "IPM_RTOL", "WARM_MAX_ITER", "StageIPM", "StagedQPSolver"]
+__all__ = ["IPM_MAX_ITER", "IPM_STALL", "WARM_MAX_ITER", "StageIPM", "StagedQPSolver"]
 
 #: Interior-point iterations before the cold start is given up (then the general PDAS backend).
 IPM_MAX_ITER = 80
 
-#: The interior point hands over to the exact active-set step once its complementarity (mean
-#: s_j lambda_j), primal and reduced dual residuals are below this fraction of their scales.
-IPM_RTOL = 1e-10
+#: The interior point stops when its largest relative KKT residual (the acceptance rule's) has
+#: not halved in this many iterations; then the exact active-set step takes its answer.
+IPM_STALL = 4
+
+#: ... counted once the residual is below this (far from the optimum it need not fall monotonically).
+IPM_NEAR = 1e-8
 
 #: KKT solves of the warm-started active-set iteration before the interior point takes over.
 WARM_MAX_ITER = 6
 
+#: Iterative-refinement steps of each interior-point direction against the exact Newton matrix.
+REFINE_STEPS = 1
+
 #: Fraction of the way to the boundary of s, lambda >= 0 an interior-point step goes.
 _STEP_TO_BOUNDARY = 0.995
-DEBUG = False
 
 
 class StageIPM:
@@ -138,9 +143,10 @@ class StageIPM:
             huu = Rt[t] + BV @ Bt
             hux = St[t] + BV @ At
             c, info = lapack.dpotrf(huu, lower=1)
-            if info != 0:
-                raise np.linalg.LinAlgError("StageIPM: a stage's input Hessian is not positive definite")
-            hi, _ = lapack.dpotrs(c, eye, lower=1)
+            if info == 0:
+                hi, _ = lapack.dpotrs(c, eye, lower=1)
+            else:   # positive definite in exact arithmetic; rounding (huge barrier weights) can spoil it
+                hi = np.linalg.inv(0.5 * (huu + huu.T))
             k = -(hi @ hux)
             Ku[t], Hinv[t], Hux[t] = k, hi, hux
             V = Qt[t] + At.T @ VA + hux.T @ k
@@ -193,9 +199,11 @@ class StageIPM:
         return nu.reshape(-1)
 
     # ---- the iteration ---------------------------------------------------------------
-    def iterate(self, problem: QPProblem, *, max_iter: int = IPM_MAX_ITER, rtol: float = IPM_RTOL
+    def iterate(self, problem: QPProblem, *, max_iter: int = IPM_MAX_ITER, rtol: float = ACCEPT_RTOL
                 ) -> tuple[np.ndarray, np.ndarray, int, bool]:
-        """Mehrotra's predictor-corrector from v solving the dynamics, slacks and multipliers of one scale."""
+        """Mehrotra's predictor-corrector from v solving the dynamics, slacks and multipliers of one scale,
+        until (x, y) passes the acceptance rule at ``rtol`` (converged) or its largest relative KKT residual
+        has not halved in ``IPM_STALL`` iterations (the rounding floor of the barrier's systems)."""
         d: QPData = problem.data
         nd = self.kkt.n_dyn
         g, l, u = problem.g, problem.l[nd:], problem.u[nd:]
@@ -210,39 +218,52 @@ class StageIPM:
         ni = self.n_ineq
         v = self._states_of(b)
         av = Ai @ v
-        # scales: rows by their size, the objective by its gradient at the start
-        rsize = np.asarray(d.a_row[nd:])[row] + np.abs(beta) + 1e-300
+        # the start: slacks of at least a tenth of each row's size; multipliers of the size of the
+        # gradient at the start or of the curvature times the start's largest violation (a projection
+        # has g = 0), per unit of the row's norm
+        a_row = np.maximum(np.asarray(d.a_row[nd:])[row], 1e-300)
+        rsize = a_row + np.abs(beta)
         grad0 = np.asarray(H @ v).reshape(-1) + g
-        gscale = max(float(np.max(np.abs(grad0), initial=0.0)), 1e-300)
-        s = np.maximum(beta - sig * av[row], 0.1 * rsize)
-        lam = np.full(row.size, gscale) / np.maximum(np.asarray(d.a_row[nd:])[row], 1e-300)
+        slack0 = beta - sig * av[row]
+        viol0 = float(np.max(-slack0 / a_row, initial=0.0))
+        lscale = max(float(np.max(np.abs(grad0), initial=0.0)), float(np.max(d.h_row, initial=0.0)) * viol0, 1e-300)
+        s = np.maximum(slack0, 0.1 * rsize)
+        lam = lscale / a_row
         nsides = max(row.size, 1)
-        mu0 = float(s @ lam) / nsides
         converged = False
-        it = 0
+        it, best, since = 0, np.inf, 0
+        y = np.zeros(d.m)
+        best_xy: tuple[np.ndarray, np.ndarray] | None = None
         for it in range(1, max_iter + 1):
             y_rows = np.bincount(row, weights=sig * lam, minlength=ni)
             grad = np.asarray(H @ v).reshape(-1) + g + AiT @ y_rows
             nu = self.dynamics_multipliers(grad)
-            rd = grad + self._Ed.T @ nu                                           # reduced dual residual
             rp = sig * av[row] + s - beta
             mu = float(s @ lam) / nsides
-            ymax = max(float(np.max(np.abs(lam), initial=0.0)), 1e-300)
-            dscale = float(np.max(np.abs(grad0), initial=0.0)) + float(np.max(d.a_col * ymax, initial=0.0)) + 1e-300
-            p_ok = float(np.max(np.abs(rp) / rsize, initial=0.0)) <= rtol
-            d_ok = float(np.max(np.abs(rd), initial=0.0)) <= rtol * dscale
-            c_ok = float(np.max(s * lam / (rsize * ymax), initial=0.0)) <= rtol
-            if DEBUG:
-                print(it, mu, float(np.max(np.abs(rp) / rsize, initial=0.0)), float(np.max(np.abs(rd), initial=0.0)) / dscale, float(np.max(s * lam / (rsize * ymax), initial=0.0)))
-            if p_ok and d_ok and c_ok:
+            y = np.concatenate([nu, y_rows])
+            rel = problem.residuals(v, y).relative
+            if rel < best:
+                best_xy = (v.copy(), y)
+            if rel <= rtol:
                 converged = True
                 break
+            if rel < 0.5 * best or best > IPM_NEAR:
+                since = 0
+            else:
+                since += 1
+                if since >= IPM_STALL:
+                    break
+            best = min(best, rel)
             dv_w = np.bincount(row, weights=lam / s, minlength=ni)
             fac = self._factor(dv_w)
 
             def direction(rc: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
                 w = np.bincount(row, weights=sig * (rc + lam * rp) / s, minlength=ni)
-                dvv = self._solve(fac, grad + AiT @ w)
+                f = grad + AiT @ w
+                dvv = self._solve(fac, f)
+                for _ in range(REFINE_STEPS):   # against the exact (H + A_I' D A_I): accurate when D is huge
+                    res = np.asarray(H @ dvv).reshape(-1) + AiT @ (dv_w * (Ai @ dvv)) + f
+                    dvv = dvv + self._solve(fac, res)
                 adv = Ai @ dvv
                 ds = -rp - sig * adv[row]
                 dl = (rc - lam * ds) / s
@@ -259,19 +280,21 @@ class StageIPM:
                 return a
 
             _, _, ds_a, dl_a = direction(-s * lam)
+            if not (np.all(np.isfinite(ds_a)) and np.all(np.isfinite(dl_a))):
+                break
             a_aff = step(ds_a, dl_a)
             mu_aff = float((s + a_aff * ds_a) @ (lam + a_aff * dl_a)) / nsides
             centre = (mu_aff / mu) ** 3 if mu > 0 else 0.0
             dvv, adv, ds, dl = direction(centre * mu - s * lam - ds_a * dl_a)
+            if not (np.all(np.isfinite(dvv)) and np.all(np.isfinite(ds)) and np.all(np.isfinite(dl))):
+                break
             a = min(1.0, _STEP_TO_BOUNDARY * step(ds, dl))
-            if DEBUG:
-                print('   a_aff', a_aff, 'a', a, 'min s', s.min(), 'min lam', lam.min(), 'ds<0', int(np.argmin(np.where(ds < 0, -s / np.where(ds < 0, ds, -1), np.inf))), 'dl', int(np.argmin(np.where(dl < 0, -lam / np.where(dl < 0, dl, -1), np.inf))), row.size)
             v = v + a * dvv
             av = av + a * adv
             s = s + a * ds
             lam = lam + a * dl
-        del mu0
-        y = np.concatenate([nu, np.bincount(row, weights=sig * lam, minlength=ni)])
+        if best_xy is not None and not converged:
+            v, y = best_xy
         return v, y, it, converged
 
 
