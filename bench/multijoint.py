@@ -10,13 +10,14 @@ per joint: angle, rate, torque, last angle (n = 4 J); y = angles, z = applied to
 states, offset 1). Every joint's loop has a sampled zero near -3.4 (pole excess 3): per-joint
 deletion of every other sample (lifting.unstable_zero_channels).
 
-Law: quadratic cost, s = 1e-6 per joint, |torque_i| <= its own limit (LIMIT_SHARE = 1: the
-largest torque the first command asks of that joint, so the first command is feasible and
-touches every limit; the learning's corrections then push some torques onto their limits) and
-|delta r| <= 1 rad (Sec. VII's step bound); learning on the model itself from the closest
-feasible first command (project_feasible), TRIALS trials. Sparse: SparseMIMOQuadraticILC
-(PDAS with the staged Riccati KKT solver); condensed reference (QuadraticCostILC on lift_ltv,
-DAQP) where the dense p*J x p*J matrices fit (2 joints).
+Law: quadratic cost, s = 1e-6 per joint, |torque_i| <= its own limit (LIMIT_SHARE = 0.9 of the
+largest torque that joint needs for the desired output used as the reference, so that the first
+command is projected onto the limits and rides them for much of the trial, and the learning's
+corrections keep hundreds of rows active) and |delta r| <= 1 rad (Sec. VII's step bound);
+learning on the model itself from the closest feasible first command (project_feasible),
+TRIALS trials. Sparse: SparseMIMOQuadraticILC (its staged backend, core/qp/stage_ipm.py: a warm
+active set, else the interior point by Riccati recursion); condensed reference (QuadraticCostILC
+on lift_ltv, DAQP: an independent solver) where the dense p*J x p*J matrices fit (2 joints).
 
 Each row runs in its own process (clean peak memory). Measured per trial: the update (g, l,
 u, the QP, the safety check); memory: tracemalloc peak over set-up and trials (Python and
@@ -28,7 +29,8 @@ over the first condensed step's max |step|: the steps shrink as learning converg
 (OPENBLAS_NUM_THREADS=1): the products are of n x n blocks, where threads only contend on
 this 2-core machine.
 
-Writes bench/multijoint.json (rows with a ``joints`` field) and prints a table.
+Run by ``make bench`` (bench/run.py calls :func:`rows`); alone, ``.venv/bin/python bench/multijoint.py``
+replaces the multi-joint rows (``joints`` field, backend pdas+stage) of bench/results.json.
 """
 
 from __future__ import annotations
@@ -36,7 +38,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import resource
 import subprocess
 import sys
@@ -55,7 +56,7 @@ ROWS = [(2, 100, 0.01), (2, 1000, 0.002), (6, 5000, 0.001)]      # joints, p, sa
 TRIALS = 12
 S_GAIN = 1e-6
 STEP_BOUND = 1.0
-LIMIT_SHARE = 1.0    # each joint's torque limit: the largest torque its first command asks for
+LIMIT_SHARE = 0.9    # each joint's torque limit: this share of the largest torque the desired output asks for
 CONDENSED_MAX_VARS = 2000
 
 
@@ -182,7 +183,7 @@ def run_row(joints: int, p: int, dt: float) -> dict:
     return {
         "joints": joints, "p": p, "dt": dt, "n_var": p * joints, "n_states": system.n_states,
         "qp_variables": int(law.H.shape[0]), "qp_rows": int(law.A.shape[0]),
-        "formulation": "sparse LTV", "backend": "pdas + StageKKT (Riccati)", "trials": TRIALS,
+        "formulation": "sparse LTV", "backend": "pdas+stage", "trials": TRIALS,
         "deleted_joints": [i for i, f in enumerate(flags) if f],
         "update_median_s": float(np.median(times)), "update_p90_s": float(np.percentile(times, 90)),
         "update_first_s": times[0], "update_times_s": times, "setup_s": setup_s, "model_build_s": t_model,
@@ -192,6 +193,8 @@ def run_row(joints: int, p: int, dt: float) -> dict:
         "step_err_vs_condensed": max(step_err) if step_err else None,
         "active_rows_median": float(np.median(active)), "iterations": iters,
         "kkt_fast_solves": kk.fast_solves if kk else None, "kkt_general_solves": kk.general_solves if kk else None,
+        "ipm_uses": getattr(law.solver, "ipm_uses", None), "fallback_uses": getattr(law.solver, "fallback_uses", None),
+        "active_rows_max": max(active),
         "rms_kept_error_first": float(np.sqrt(np.mean(e0_kept ** 2))),
         "rms_kept_error_last": float(np.sqrt(np.mean(e_kept ** 2))),
         "torque_limits": u_max.tolist(),
@@ -199,56 +202,82 @@ def run_row(joints: int, p: int, dt: float) -> dict:
 
 
 # --------------------------------------------------------------------------- driver
-def machine() -> dict:
-    cpu = "unknown"
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    load = os.getloadavg() if hasattr(os, "getloadavg") else None
-    return {"cpu": cpu, "cores": os.cpu_count(), "python": platform.python_version(), "numpy": np.__version__,
-            "blas_threads": 1, "load_average": load}
+def results_row(row: dict) -> dict:
+    """A row of bench/results.json (bench/run.py's schema, with the ``joints`` field) from run_row's."""
+    return {
+        "backend": "pdas+stage", "formulation": "sparse LTV", "p": row["p"], "joints": row["joints"],
+        "median_ms": 1e3 * row["update_median_s"], "p90_ms": 1e3 * row["update_p90_s"],
+        "setup_ms": 1e3 * row["setup_s"], "peak_mb": row["peak_rss_mb"], "kkt_residual": row["kkt_residual"],
+        "max_violation": row["max_violation"], "step_err": row["step_err_vs_condensed"], "status": "ok",
+        "what": f"{row['joints']} joints x p = {row['p']}: update median over {row['trials']} trials, limits at "
+                f"{LIMIT_SHARE:g} of the first command's peak torques (bench/multijoint.py)",
+        **{k: v for k, v in row.items() if k not in ("p", "joints")},
+    }
+
+
+def rows(timeout_s: float = 3600.0) -> list[dict]:
+    """Every row of ROWS, each in its own process (clean peak memory), as results.json rows."""
+    env = dict(os.environ, OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1")
+    out = []
+    for j, p, dt in ROWS:
+        load0 = [round(v, 2) for v in os.getloadavg()]
+        try:
+            got = subprocess.run([sys.executable, __file__, "--row", f"{j},{p},{dt}"], env=env, capture_output=True,
+                                 text=True, timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            got = None
+        load = {"before": load0, "after": [round(v, 2) for v in os.getloadavg()]}
+        if got is None or got.returncode != 0:
+            why = "timeout" if got is None else " | ".join(got.stderr.strip().splitlines()[-3:])[:300]
+            rec = {"backend": "pdas+stage", "formulation": "sparse LTV", "p": p, "joints": j, "status": "crashed",
+                   "skipped_reason": why, "median_ms": None, "p90_ms": None, "peak_mb": None, "kkt_residual": None,
+                   "max_violation": None}
+        else:
+            rec = results_row(json.loads(got.stdout.strip().splitlines()[-1]))
+        rec["load_average"] = load
+        out.append(rec)
+        print(table(out[-1:]).splitlines()[-1], flush=True)
+    return out
 
 
 def table(rows: list[dict]) -> str:
-    head = (f"{'joints':>6} {'p':>6} {'vars':>6} {'median s':>9} {'p90 s':>7} {'first s':>8} {'peak MB':>8} "
-            f"{'RSS MB':>7} {'violation':>9} {'KKT rel':>8} {'step err':>8} {'fast/gen':>9}")
+    head = (f"{'joints':>6} {'p':>6} {'vars':>6} {'median s':>9} {'p90 s':>7} {'first s':>8} {'RSS MB':>7} "
+            f"{'active':>6} {'violation':>9} {'KKT rel':>8} {'step err':>8} {'ipm':>4}  load")
     lines = [head, "-" * len(head)]
     for r in rows:
-        se = "-" if r["step_err_vs_condensed"] is None else f"{r['step_err_vs_condensed']:.1e}"
-        lines.append(f"{r['joints']:>6} {r['p']:>6} {r['n_var']:>6} {r['update_median_s']:>9.3f} "
-                     f"{r['update_p90_s']:>7.3f} {r['update_first_s']:>8.2f} {r['peak_tracemalloc_mb']:>8.0f} "
-                     f"{r['peak_rss_mb']:>7.0f} {r['max_violation']:>9.1e} {r['kkt_residual']:>8.1e} {se:>8} "
-                     f"{r['kkt_fast_solves']:>4}/{r['kkt_general_solves']:<4}")
+        if r.get("median_ms") is None:
+            lines.append(f"{r['joints']:>6} {r['p']:>6} {r.get('status')}: {r.get('skipped_reason', '')[:80]}")
+            continue
+        se = "-" if r["step_err"] is None else f"{r['step_err']:.1e}"
+        lines.append(f"{r['joints']:>6} {r['p']:>6} {r['n_var']:>6} {r['median_ms'] / 1e3:>9.3f} "
+                     f"{r['p90_ms'] / 1e3:>7.3f} {r['update_first_s']:>8.2f} {r['peak_mb']:>7.0f} "
+                     f"{r['active_rows_median']:>6.0f} {r['max_violation']:>9.1e} {r['kkt_residual']:>8.1e} {se:>8} "
+                     f"{r['ipm_uses']:>4}  {r['load_average']['before']}")
     return "\n".join(lines)
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--row", help="joints,p,dt: run one row in this process and print its JSON")
-    ap.add_argument("--out", default=str(HERE / "multijoint.json"))
+    ap.add_argument("--out", default=str(HERE / "results.json"),
+                    help="results file whose multi-joint rows (joints > 1, backend pdas+stage) are replaced")
     args = ap.parse_args()
     if args.row:
         j, p, dt = args.row.split(",")
         print(json.dumps(run_row(int(j), int(p), float(dt))))
         return 0
-    env = dict(os.environ, OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1")
-    rows = []
-    for j, p, dt in ROWS:
-        out = subprocess.run([sys.executable, __file__, "--row", f"{j},{p},{dt}"], env=env, capture_output=True,
-                             text=True, timeout=3600)
-        if out.returncode != 0:
-            print(out.stderr, file=sys.stderr)
-            return 1
-        rows.append(json.loads(out.stdout.strip().splitlines()[-1]))
-        print(table(rows[-1:]).splitlines()[-1], flush=True)
-    Path(args.out).write_text(json.dumps({"machine": machine(), "rows": rows}, indent=1) + "\n")
-    print(table(rows))
-    print(f"wrote {args.out}")
-    return 0
+    new = rows()
+    path = Path(args.out)
+    old = json.loads(path.read_text()) if path.is_file() else []
+    kept = [r for r in old if not (r.get("joints", 1) > 1 and r.get("backend") == "pdas+stage")]
+    mach = next((r["machine"] for r in kept if "machine" in r), None)
+    for r in new:
+        if mach is not None:
+            r["machine"] = mach
+    path.write_text(json.dumps(kept + new, indent=1) + "\n")
+    print(table(new))
+    print(f"wrote {len(new)} rows into {args.out}")
+    return 0 if all(r.get("median_ms") is not None for r in new) else 1
 
 
 if __name__ == "__main__":

@@ -14,15 +14,21 @@ time-invariant lifting (Eqs. 5, 24 with time-varying Markov parameters).
 
 :class:`ArmLearner` is the :class:`~ilc_qp_ros.core.learner.IterativeLearner` of the arm. Its
 law's model is linearised along the current reference every trial (``model_update``
-every_trial) or once along the desired trajectory (once). The limits are imposed on the
-model's *nonlinear* prediction of the torque: the update's QP bounds the torque of the next
-trial as z_model(r_j) + Pz delta (the base is the nonlinear model's torque for the reference
-in force, not the linear model's), and before a reference is published its torque is
-predicted by the nonlinear model again (a simulation of the loop without its clamps, or the
-nominal run of the next linearisation); where that breaks a limit (the linear step
-overshoots on the curved dynamics) the reference is moved to the nearest one that the
-model, linearised there, keeps within the limits (the Fig. 3 projection of
-``core.laws.feasibility``), and again, until the nonlinear prediction holds every limit. The
+every_trial) or once along the desired trajectory (once). With every_trial the
+limits are imposed on the model's *nonlinear* prediction of the torque: the update's QP bounds
+the torque of the next trial as z_model(r_j) + Pz delta (the base is the nonlinear model's
+torque for the reference in force, not the linear model's), and before a reference is
+published its torque is predicted by the nonlinear model again (the nominal run of the next
+linearisation); where that breaks a limit (the linear step overshoots on the curved
+dynamics) the reference is moved to the nearest one that the model, linearised there, keeps
+within the limits (the Fig. 3 projection of ``core.laws.feasibility``), and again, until the
+nonlinear prediction holds every limit. Each update then costs a linearisation (a
+sequential RK4 run of the loop in Python, about 0.5 s at 2 joints x p = 100). With once the
+model and the law are fixed and the update is the QP alone (a few ms): the next reference's
+torque is this trial's torque -- measured (``torque_base`` measured) or predicted -- plus the
+model's increment Pz delta, which the QP keeps within the limits; that holds to first order
+in the step (the plant's torque differs by the curvature of the dynamics over the step,
+which shrinks as learning converges), not for the nonlinear model as a whole. The
 projections aim at limits drawn in by :data:`LIMIT_MARGIN` of their magnitude, so that the
 iteration, which converges linearly, ends after a few steps. The first reference is the
 desired trajectory made feasible the same way.
@@ -40,6 +46,7 @@ from .core.laws import FeasibleReference, LawInputError, LearningLaw, Limits, Up
 from .core.learner import IterativeLearner
 from .core.lifting import LiftedModel
 from .core.models.ltv import LTVSystem, lift_ltv
+from .core.sparse_ltv import SparseLTVModel
 from .core.trajectory import DEFAULT_SMOOTHING, DesiredTrajectory, optimal_move
 
 __all__ = ["ArmLearner", "ArmModel", "LIMIT_MARGIN", "MAX_CORRECTIONS", "desired_move", "working_limits"]
@@ -59,8 +66,11 @@ class ArmModel:
         system: the LTV system of the last linearisation (``core.models.ltv.LTVSystem``), or None.
     """
 
-    def __init__(self, params: ArmParams) -> None:
+    def __init__(self, params: ArmParams, formulation: str = "condensed") -> None:
+        if formulation not in ("condensed", "sparse"):
+            raise ValueError(f"formulation must be condensed or sparse, got {formulation!r}")
         self.params = params
+        self.formulation = formulation
         self.n, self.p, self.T = params.links, params.p, params.T
         big = (1e12,) * params.links  # the loop without its clamps: what the linear model describes
         self._free = params.replace(u_max=big, u_min=tuple(-b for b in big), noise_std=0.0)
@@ -72,14 +82,18 @@ class ArmModel:
     def joint_names(self) -> tuple[str, ...]:
         return self.params.joint_names
 
-    def lifted(self, r: np.ndarray) -> tuple[LiftedModel, np.ndarray]:
-        """(the lifted model linearised along r (p*n,), the nonlinear model's torque z(1..p) (p*n,))."""
+    def lifted(self, r: np.ndarray) -> tuple[LiftedModel | SparseLTVModel, np.ndarray]:
+        """(the lifted model linearised along r (p*n,), the nonlinear model's torque z(1..p) (p*n,)).
+
+        The model is ``lift_ltv``'s dense LiftedModel (formulation condensed) or the banded
+        ``SparseLTVModel`` of the same linearisation (sparse: the n*p stage-KKT law)."""
         r2 = np.asarray(r, dtype=float).reshape(self.p, self.n)
         lin = linearise(self.params, r2)
         self.linearisations += 1
         system = self.system = LTVSystem.from_arrays(lin.A, lin.B, lin.Cy, lin.Cz, lin.Dz, lin.dt,
                                                      z_names=tuple(f"u[{j}]" for j in self.joint_names))
-        model = lift_ltv(system, self.p, r_nominal=r2, y_nominal=lin.y_nom, z_nominal=lin.z_nom)
+        build = SparseLTVModel if self.formulation == "sparse" else lift_ltv
+        model = build(system, self.p, r_nominal=r2, y_nominal=lin.y_nom, z_nominal=lin.z_nom)
         return model, lin.z_nom[1:].reshape(-1)
 
     def torque(self, r: np.ndarray) -> np.ndarray:
@@ -130,7 +144,8 @@ class ArmLearner(IterativeLearner):
     reference), the model (the current lifted model).
     """
 
-    def __init__(self, model: ArmModel, make_law: Callable[[LiftedModel], LearningLaw], y_desired: np.ndarray, *,
+    def __init__(self, model: ArmModel, make_law: Callable[[LiftedModel | SparseLTVModel], LearningLaw],
+                 y_desired: np.ndarray, *,
                  limits: Limits | None, linearise_at: np.ndarray | None = None, every_trial: bool = True,
                  dt: float | None = None, z_initial: np.ndarray | None = None) -> None:
         self.arm = model
@@ -157,7 +172,7 @@ class ArmLearner(IterativeLearner):
                                             message=f"{k} projection(s) onto the limits of the nonlinear model")
 
     # ---- helpers ---------------------------------------------------------------------
-    def _use(self, lifted: LiftedModel) -> None:
+    def _use(self, lifted: LiftedModel | SparseLTVModel) -> None:
         self.law = self.make_law(lifted)
         self.model = self.law.model  # the lifted model, as the law holds it
 
@@ -170,8 +185,8 @@ class ArmLearner(IterativeLearner):
         scale = np.maximum(np.maximum(np.abs(lo), np.abs(hi)), 1e-300)
         return float(np.max(np.maximum(z - hi, lo - z) / scale))
 
-    def _feasible(self, r: np.ndarray, target: np.ndarray, *, lifted: LiftedModel | None
-                  ) -> tuple[np.ndarray | None, LiftedModel | None, np.ndarray, int, float]:
+    def _feasible(self, r: np.ndarray, target: np.ndarray, *, lifted: LiftedModel | SparseLTVModel | None
+                  ) -> tuple[np.ndarray | None, LiftedModel | SparseLTVModel | None, np.ndarray, int, float]:
         """(reference, its lifted model or None, its nonlinear torque, projections made, first violation).
 
         ``r`` is kept when the nonlinear model's torque holds every limit; else it is replaced by
@@ -226,6 +241,15 @@ class ArmLearner(IterativeLearner):
             self.failures += 1
             return None, result
         candidate = self._r + result.step
+        if not self.every_trial:
+            # once: the model stays the one linearised along the desired trajectory; the next torque is
+            # this trial's plus the model's increment (what the QP bounded), no nonlinear simulation
+            self.corrections = 0
+            z_next = z + (self.model.predict(candidate)[1] - self.model.predict(self._r)[1])
+            result.z_predicted = z_next
+            self._r, self._z = candidate, z_next
+            self.j += 1
+            return self._r.copy(), result
         r_next, lifted, z_next, k, _ = self._feasible(candidate, candidate, lifted=None)
         self.corrections = k
         if r_next is None:

@@ -38,6 +38,7 @@ from .core.laws import (
     Limits,
     PartialIsometryILC,
     QuadraticCostILC,
+    SparseMIMOQuadraticILC,
     SparseQuadraticCostILC,
     project_feasible,
 )
@@ -45,6 +46,7 @@ from .core.learner import IterativeLearner
 from .core.lifting import LiftedModel, has_unstable_sampled_zero, lift, unstable_zero_channels
 from .core.models import REFERENCE_PARAMS, ClosedLoop, ModelError, reference_loop
 from .core.sparse import SparseLiftedModel
+from .core.sparse_ltv import SparseLTVModel
 from .core.trajectory import (
     DesiredTrajectory,
     TrajectoryConfigError,
@@ -288,9 +290,9 @@ def build_arm_design(settings: IlcSettings, doc: dict[str, Any], where: Path | N
     if settings.law != "quadratic_cost":
         raise SettingsError("law", f"an arm's model (links = {n}) learns with quadratic_cost only, "
                                    f"got {settings.law!r}")
-    if settings.formulation == "sparse" or (settings.formulation == "auto" and p > CONDENSED_MAX_P):
-        raise SettingsError("formulation", f"an arm's model uses the condensed formulation (p = {p}, "
-                                           f"at most {CONDENSED_MAX_P})")
+    formulation = settings.formulation
+    if formulation == "auto":
+        formulation = "condensed" if p <= CONDENSED_MAX_P else "sparse"
     if settings.initial_command != "closest":
         raise SettingsError("initial_command", "an arm's first command is the closest feasible one (closest); "
                                                "paper solves Eq. (31) for the one-link model")
@@ -317,7 +319,7 @@ def build_arm_design(settings: IlcSettings, doc: dict[str, Any], where: Path | N
     s_j = np.array(per_joint(settings.s, n, "s"), dtype=float)
     q_j = np.array(per_joint(settings.q_weight, n, "q_weight"), dtype=float)
     dels = per_joint(settings.deletion, n, "deletion")
-    model = ArmModel(arm)
+    model = ArmModel(arm, formulation=formulation)
     notes: list[str] = []
 
     kind = settings.trajectory__kind
@@ -370,8 +372,11 @@ def build_arm_design(settings: IlcSettings, doc: dict[str, Any], where: Path | N
     work = working_limits(limits) if limits is not None else None
     built = [0]
 
-    def make_law(lifted: LiftedModel) -> QuadraticCostILC:
+    def make_law(lifted: LiftedModel | SparseLTVModel) -> QuadraticCostILC | SparseMIMOQuadraticILC:
         built[0] += 1
+        if isinstance(lifted, SparseLTVModel):  # the n*p stage-KKT law (its own backend unless one is named)
+            return SparseMIMOQuadraticILC(lifted, s=s_j, q=q_j, deletion=deletion, limits=work, dt=T, z_initial=u0,
+                                          solver=None if settings.solver == "auto" else settings.solver)
         return QuadraticCostILC(lifted, s=s_j, q=q_j, deletion=deletion, limits=work, dt=T, z_initial=u0,
                                 solver=settings.solver, warn_sampled_zero=built[0] == 1)
 
@@ -384,7 +389,7 @@ def build_arm_design(settings: IlcSettings, doc: dict[str, Any], where: Path | N
             raise SettingsError("trajectory.kind", f"the arm's first command: {exc}") from None
     notes += [str(w.message) for w in caught]
     lifted = learner.model
-    assert isinstance(lifted, LiftedModel)  # the arm's model is condensed
+    assert isinstance(lifted, (LiftedModel, SparseLTVModel))
     if model.system is not None:  # Sec. II.D per joint: a joint whose own loop has a zero outside the unit circle
         unstable = unstable_zero_channels(model.system)
         bare = [arm.joint_names[j] for j in range(n) if unstable[j] and dels[j] == "none"]
@@ -401,7 +406,7 @@ def build_arm_design(settings: IlcSettings, doc: dict[str, Any], where: Path | N
     h.update(json.dumps([arm.to_dict(), settings.law, settings.constrained, settings.model_update,
                          settings.step_bound, list(rate)]).encode())
     params = {"T": T, "p": p, "q0": float(np.max(np.abs(arm.q0))), "u_min": float(lo.min()), "u_max": float(hi.max())}
-    return Design(settings, params, None, lifted, traj, limits, learner, h.hexdigest()[:16], notes, "condensed",
+    return Design(settings, params, None, lifted, traj, limits, learner, h.hexdigest()[:16], notes, formulation,
                   joints=n, joint_names=tuple(arm.joint_names), u_lower=lo, u_upper=hi, arm=model)
 
 

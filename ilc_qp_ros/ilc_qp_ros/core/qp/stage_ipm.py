@@ -67,6 +67,14 @@ WARM_MAX_ITER = 6
 #: Iterative-refinement steps of each interior-point direction against the exact Newton matrix.
 REFINE_STEPS = 1
 
+#: Up to this many variables a working set that the Riccati recursion does not solve accurately
+#: (torques riding their limits over many samples at s = 1e-6: ill-conditioned) goes to a sparse LU.
+GENERAL_MAX_VARS = 20_000
+
+#: After an interior-point solve the next trial starts from the active rows whose multiplier is
+#: at least this fraction of the largest.
+WARM_Y_RTOL = 1e-6
+
 #: Fraction of the way to the boundary of s, lambda >= 0 an interior-point step goes.
 _STEP_TO_BOUNDARY = 0.995
 
@@ -234,7 +242,8 @@ class StageIPM:
         it, best, since = 0, np.inf, 0
         y = np.zeros(d.m)
         best_xy: tuple[np.ndarray, np.ndarray] | None = None
-        for it in range(1, max_iter + 1):
+        while it < max_iter:
+            it += 1
             y_rows = np.bincount(row, weights=sig * lam, minlength=ni)
             grad = np.asarray(H @ v).reshape(-1) + g + AiT @ y_rows
             nu = self.dynamics_multipliers(grad)
@@ -257,38 +266,22 @@ class StageIPM:
             dv_w = np.bincount(row, weights=lam / s, minlength=ni)
             fac = self._factor(dv_w)
 
-            def direction(rc: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-                w = np.bincount(row, weights=sig * (rc + lam * rp) / s, minlength=ni)
-                f = grad + AiT @ w
-                dvv = self._solve(fac, f)
-                for _ in range(REFINE_STEPS):   # against the exact (H + A_I' D A_I): accurate when D is huge
-                    res = np.asarray(H @ dvv).reshape(-1) + AiT @ (dv_w * (Ai @ dvv)) + f
-                    dvv = dvv + self._solve(fac, res)
-                adv = Ai @ dvv
-                ds = -rp - sig * adv[row]
-                dl = (rc - lam * ds) / s
-                return dvv, adv, ds, dl
+            sides = (row, sig, s, lam, rp, grad, dv_w)
 
-            def step(ds: np.ndarray, dl: np.ndarray) -> float:
-                a = 1.0
-                neg = ds < 0
-                if neg.any():
-                    a = min(a, float(np.min(-s[neg] / ds[neg])))
-                neg = dl < 0
-                if neg.any():
-                    a = min(a, float(np.min(-lam[neg] / dl[neg])))
-                return a
+            def direction(rc: np.ndarray, sides: tuple[np.ndarray, ...] = sides, fac: Any = fac
+                          ) -> tuple[np.ndarray, ...]:
+                return self._direction(fac, sides, rc)
 
             _, _, ds_a, dl_a = direction(-s * lam)
             if not (np.all(np.isfinite(ds_a)) and np.all(np.isfinite(dl_a))):
                 break
-            a_aff = step(ds_a, dl_a)
+            a_aff = _max_step(s, ds_a, lam, dl_a)
             mu_aff = float((s + a_aff * ds_a) @ (lam + a_aff * dl_a)) / nsides
             centre = (mu_aff / mu) ** 3 if mu > 0 else 0.0
             dvv, adv, ds, dl = direction(centre * mu - s * lam - ds_a * dl_a)
             if not (np.all(np.isfinite(dvv)) and np.all(np.isfinite(ds)) and np.all(np.isfinite(dl))):
                 break
-            a = min(1.0, _STEP_TO_BOUNDARY * step(ds, dl))
+            a = min(1.0, _STEP_TO_BOUNDARY * _max_step(s, ds, lam, dl))
             v = v + a * dvv
             av = av + a * adv
             s = s + a * ds
@@ -296,6 +289,31 @@ class StageIPM:
         if best_xy is not None and not converged:
             v, y = best_xy
         return v, y, it, converged
+
+    def _direction(self, fac: Any, sides: tuple[np.ndarray, ...], rc: np.ndarray) -> tuple[np.ndarray, ...]:
+        """(dv, A_I dv, ds, dlambda) of the Newton system with complementarity right-hand side rc."""
+        row, sig, s, lam, rp, grad, dv_w = sides
+        H, Ai, AiT = self.kkt.data.H, self._Ai, self._AiT
+        w = np.bincount(row, weights=sig * (rc + lam * rp) / s, minlength=self.n_ineq)
+        f = grad + AiT @ w
+        dv = self._solve(fac, f)
+        for _ in range(REFINE_STEPS):   # against the exact (H + A_I' D A_I): accurate when D is huge
+            res = np.asarray(H @ dv).reshape(-1) + AiT @ (dv_w * (Ai @ dv)) + f
+            dv = dv + self._solve(fac, res)
+        adv = Ai @ dv
+        ds = -rp - sig * adv[row]
+        dl = (rc - lam * ds) / s
+        return dv, adv, ds, dl
+
+
+def _max_step(s: np.ndarray, ds: np.ndarray, lam: np.ndarray, dl: np.ndarray) -> float:
+    """The largest a <= 1 with s + a ds >= 0 and lam + a dl >= 0."""
+    a = 1.0
+    for x, dx in ((s, ds), (lam, dl)):
+        neg = dx < 0
+        if neg.any():
+            a = min(a, float(np.min(-x[neg] / dx[neg])))
+    return a
 
 
 class StagedQPSolver:
@@ -330,7 +348,10 @@ class StagedQPSolver:
         data, lv, uv = QPData.checked(H, A, l, u)
         self._data, self._l, self._u = data, lv, uv
         Ad, Bd, p = self._dyn
-        self._kkt = StageKKT(data, Ad, Bd, p)
+        # above GENERAL_MAX_VARS variables the warm start's KKT solves stay on the Riccati path: a
+        # working set it does not solve accurately ends the warm start (then the interior point), not
+        # a sparse LU of every variable (6 joints x 5,000 samples: 2.4 GB and minutes per solve)
+        self._kkt = StageKKT(data, Ad, Bd, p, general=data.n <= GENERAL_MAX_VARS)
         self._ipm = None
         if self._kkt.usable and not np.any(self._kkt.row_stage < 0):
             self._ipm = StageIPM(self._kkt)
@@ -371,9 +392,14 @@ class StagedQPSolver:
                 ver = verify(problem, x, y, kkt=kkt, rtol=self.residual_tol, primal=False)
                 iters += ver.iterations
                 if ver.ok:
+                    # the next trial's warm start: the rows the multipliers clearly hold (weakly active rows,
+                    # y ~ 0 at their bound, make dependent working sets: a limit and a step bound at one sample)
+                    up, lo = guess_active(problem, ver.x, ver.y)
+                    strong = np.abs(ver.y) >= WARM_Y_RTOL * float(np.max(np.abs(ver.y[nd:]), initial=0.0))
+                    strong[:nd] = True
                     return self._result(problem, ver.x, ver.y, iters, t0,
                                         f"{how}interior point ({k} iterations{'' if conv else ', unconverged'}), "
-                                        f"exact active set ({ver.iterations} KKT solves)")
+                                        f"exact active set ({ver.iterations} KKT solves)", (up & strong, lo & strong))
                 how += f"interior point ({k} iterations): {ver.reason}; "
         self.fallback_uses += 1
         if self._fallback is None:

@@ -54,14 +54,17 @@ class StageKKT:
         data: the QP's fixed data (H (n_var, n_var), A (rows, n_var), sparse).
         A: (K, n, n), B: (K, n, m): the dynamics x_{t+1} = A[t] x_t + B[t] r_t (B[t] unused for t >= p).
         p: stages with an input (r_0 .. r_{p-1}).
+        general: solve the systems outside the structure (or that the recursion solves inaccurately)
+            by the general solvers; else ``solve`` returns None for them.
 
     ``usable`` is False when H or the first K*n rows of A do not have the staged structure
     (then every solve goes to the general solvers). ``fast_solves`` / ``general_solves``
     count which path answered.
     """
 
-    def __init__(self, data: QPData, A: np.ndarray, B: np.ndarray, p: int) -> None:
+    def __init__(self, data: QPData, A: np.ndarray, B: np.ndarray, p: int, *, general: bool = True) -> None:
         self.data = data
+        self.use_general = bool(general)
         A = np.asarray(A, dtype=float)
         B = np.asarray(B, dtype=float)
         K, n, m = A.shape[0], A.shape[1], B.shape[2]
@@ -197,6 +200,8 @@ class StageKKT:
                 if sol is not None:
                     self.fast_solves += 1
                     return sol
+        if not self.use_general:
+            return None
         self.general_solves += 1
         return self._general_solve(W, rhs)
 
