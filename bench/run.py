@@ -597,6 +597,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", default=str(HERE / "results.json"))
     ap.add_argument("--no-latency", action="store_true", help="skip the ROS loop latency (point 4)")
     ap.add_argument("--no-stress", action="store_true", help="skip the pdas stress (bench/stress.py)")
+    ap.add_argument("--no-multijoint", action="store_true", help="skip the several-joint rows (bench/multijoint.py)")
     ap.add_argument("--stress-trials", type=int, default=STRESS_TRIALS)
     args = ap.parse_args(argv)
     if args.case:
@@ -660,6 +661,9 @@ def _drive(args: argparse.Namespace, children: Children) -> int:
     if not args.no_latency:
         rows.extend(loop_latency(children))
     add_ratios(rows)
+    if not args.no_multijoint:  # issue 16: the rows with a joints field (bench/multijoint.py, a process per row)
+        import multijoint
+        rows.extend(multijoint.rows())
     print(f"\nall cases in {time.perf_counter() - t_all:.0f} s\n")
     print(table([r for r in rows if r.get("backend") not in ("pdas-stress",) and "split_us" not in r]))
     print("\nspeed-up over the baselines measured in this run (baseline median / median):")

@@ -268,3 +268,68 @@ def test_stage_kkt_refuses_a_qp_without_the_staged_structure():
     K = sp.bmat([[H, AW.T], [AW, None]], format="csc")
     assert np.max(np.abs(K @ sol - rhs)) <= 1e-9 * (1 + abs(K).max())
     assert kkt.general_solves == 1 and kkt.fast_solves == 0
+
+
+# ----------------------------------------------------------------------------- the staged backend's cold start
+
+
+def test_interior_point_newton_direction_equals_a_general_sparse_solve():
+    """The Riccati solve of the barrier's Newton system (rows written on their stage through the
+    dynamics, rate rows included) against a sparse LU of [H + A_I' D A_I, E'; E, 0]."""
+    from ilc_qp_ros.core.qp.stage_ipm import StageIPM
+
+    S, law = _staged_qp()
+    kkt = law.solver._kkt
+    ipm = StageIPM(kkt)
+    rng = np.random.default_rng(4)
+    d = 10.0 ** rng.uniform(-3, 6, ipm.n_ineq)
+    f = rng.standard_normal(kkt.n_var)
+    dv = ipm._solve(ipm._factor(d), f)
+    H, A, nd = sp.csc_matrix(law.H), sp.csr_matrix(law.A), kkt.n_dyn
+    Ai = A[nd:]
+    M = sp.bmat([[H + Ai.T @ sp.diags(d) @ Ai, A[:nd].T], [A[:nd], None]], format="csc")
+    want = sp.linalg.spsolve(M, np.concatenate([-f, np.zeros(nd)]))[:kkt.n_var]
+    assert rel_err(dv, want) < 1e-9
+
+
+def test_cold_start_on_limits_it_rides_matches_independent_solvers():
+    """3 joints x p = 300, limits at 80 % of the torques the desired output needs, a step bound:
+    the first command rides the limits, the first update starts cold (the interior point, then
+    exact). Its step equals the condensed QP's by DAQP (dense active set) and Clarabel's on the
+    sparse QP at tight tolerance; the answer passes the acceptance rule; no torque past its limit
+    by an independent forward solve."""
+    from ilc_qp_ros.core.qp import make_solver
+
+    joints, p = 3, 300
+    sys = arm_like(joints, p, dt=0.005, seed=7)
+    S = SparseLTVModel(sys, p)
+    L = lift_ltv(sys, p)
+    t = np.arange(1, p + 1) * sys.dt
+    ystar = (np.sin(np.pi * t / t[-1])[:, None] ** 2 * np.array([1.0, -0.7, 0.5])).reshape(-1)
+    _, z0 = S.predict(ystar)
+    u_max = 0.8 * np.max(np.abs(z0.reshape(p, joints)), axis=0)
+    lim = Limits.symmetric(u_max, step_bound=0.5)
+    kw = dict(s=1e-4, deletion=Deletion.per_channel(unstable_zero_channels(sys), p), limits=lim)
+    law = SparseMIMOQuadraticILC(S, **kw)
+    r = law.project_feasible(lim, ystar).r
+    y, z = S.predict(r)
+    e = ystar - y
+    res = law.update(e, z)
+    assert res.ok, res.message
+    assert law.solver.ipm_uses >= 1 and law.solver.fallback_uses == 0
+    assert law.kkt(e, z, res.qp.x, res.qp.y).relative <= 1e-14
+    assert int(np.count_nonzero(res.active)) > 50                          # the rows mean something
+    _, zn = S.predict(r + res.step)
+    assert np.all(np.abs(zn.reshape(p, joints)) <= u_max * (1 + 1e-9))
+    dense = QuadraticCostILC(L, solver="daqp", warn_sampled_zero=False, **kw)
+    ref = dense.update(e, z)
+    assert ref.ok, ref.message
+    assert rel_err(res.step, ref.step) < 1e-7
+    # Clarabel on the same sparse QP, tight tolerances (its own answer, not refined: its stationarity
+    # error, ~1e-11, times the QP's conditioning at s = 1e-4 leaves ~2e-5 of the step)
+    cl = make_solver("clarabel", refine=False, residual_tol=1e-9, tol_gap_abs=1e-12, tol_gap_rel=1e-12, tol_feas=1e-12, max_iter=400)
+    l, u = law.bounds(z)
+    cl.setup(law.H, law.A, l, u)
+    out = cl.solve(law.linear_term(e), l, u)
+    assert out.x is not None
+    assert rel_err(law.S_r @ out.x, res.step) < 1e-4

@@ -75,6 +75,9 @@ GENERAL_MAX_VARS = 20_000
 #: at least this fraction of the largest.
 WARM_Y_RTOL = 1e-6
 
+#: KKT solves of the active-set step from the interior point's answer (else that answer is kept).
+POLISH_MAX_ITER = 3
+
 #: Fraction of the way to the boundary of s, lambda >= 0 an interior-point step goes.
 _STEP_TO_BOUNDARY = 0.995
 
@@ -397,9 +400,18 @@ class StagedQPSolver:
                     up, lo = guess_active(problem, ver.x, ver.y)
                     strong = np.abs(ver.y) >= WARM_Y_RTOL * float(np.max(np.abs(ver.y[nd:]), initial=0.0))
                     strong[:nd] = True
+                    up, lo = up & strong, lo & strong
+                    # the exact answer of that active set when a few KKT solves find it (a direct solve:
+                    # its residuals are at rounding level, the interior point's at the acceptance rule's)
+                    out = _pdas(kkt, problem, up, lo, max_iter=POLISH_MAX_ITER, rtol=PDAS_RTOL,
+                                accept_rtol=self.residual_tol, globalise=False)
+                    iters += out.iterations
+                    how += f"interior point ({k} iterations{'' if conv else ', unconverged'}), "
+                    if out.converged:
+                        return self._result(problem, out.x, out.y, iters, t0,
+                                            f"{how}exact active set ({out.iterations} KKT solves)", (out.up, out.lo))
                     return self._result(problem, ver.x, ver.y, iters, t0,
-                                        f"{how}interior point ({k} iterations{'' if conv else ', unconverged'}), "
-                                        f"exact active set ({ver.iterations} KKT solves)", (up & strong, lo & strong))
+                                        f"{how}accepted (its active set: {out.reason})", (up, lo))
                 how += f"interior point ({k} iterations): {ver.reason}; "
         self.fallback_uses += 1
         if self._fallback is None:
