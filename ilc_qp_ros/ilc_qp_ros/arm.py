@@ -14,21 +14,19 @@ time-invariant lifting (Eqs. 5, 24 with time-varying Markov parameters).
 
 :class:`ArmLearner` is the :class:`~ilc_qp_ros.core.learner.IterativeLearner` of the arm. Its
 law's model is linearised along the current reference every trial (``model_update``
-every_trial) or once along the desired trajectory (once). With every_trial the
-limits are imposed on the model's *nonlinear* prediction of the torque: the update's QP bounds
-the torque of the next trial as z_model(r_j) + Pz delta (the base is the nonlinear model's
-torque for the reference in force, not the linear model's), and before a reference is
-published its torque is predicted by the nonlinear model again (the nominal run of the next
-linearisation); where that breaks a limit (the linear step overshoots on the curved
-dynamics) the reference is moved to the nearest one that the model, linearised there, keeps
-within the limits (the Fig. 3 projection of ``core.laws.feasibility``), and again, until the
-nonlinear prediction holds every limit. Each update then costs a linearisation (a
-sequential RK4 run of the loop in Python, about 0.5 s at 2 joints x p = 100). With once the
-model and the law are fixed and the update is the QP alone (a few ms): the next reference's
-torque is this trial's torque -- measured (``torque_base`` measured) or predicted -- plus the
-model's increment Pz delta, which the QP keeps within the limits; that holds to first order
-in the step (the plant's torque differs by the curvature of the dynamics over the step,
-which shrinks as learning converges), not for the nonlinear model as a whole. The
+every_trial) or once along the desired trajectory (once). The limits are imposed on the
+model's *nonlinear* prediction of the torque: the update's QP bounds the torque of the next
+trial as z_model(r_j) + Pz delta (the base is the nonlinear model's torque for the reference
+in force, not the linear model's), and before a reference is published its torque is
+predicted by the nonlinear model again (a simulation of the loop without its clamps, or the
+nominal run of the next linearisation); where that breaks a limit (the linear step
+overshoots on the curved dynamics) the reference is moved to the nearest one that the
+model, linearised there, keeps within the limits (the Fig. 3 projection of
+``core.laws.feasibility``), and again, until the nonlinear prediction holds every limit.
+That nonlinear run (a sequential RK4 run of the loop in Python, 0.3-0.6 s at 2 joints x
+p = 100) is in every update, with model_update once too: the linear prediction alone is not
+safe for this arm (measured on the two-link scenario: from the model's accumulated linear
+increments the second reference's nonlinear torque was 2.3 times the shoulder's limit). The
 projections aim at limits drawn in by :data:`LIMIT_MARGIN` of their magnitude, so that the
 iteration, which converges linearly, ends after a few steps. The first reference is the
 desired trajectory made feasible the same way.
@@ -241,15 +239,6 @@ class ArmLearner(IterativeLearner):
             self.failures += 1
             return None, result
         candidate = self._r + result.step
-        if not self.every_trial:
-            # once: the model stays the one linearised along the desired trajectory; the next torque is
-            # this trial's plus the model's increment (what the QP bounded), no nonlinear simulation
-            self.corrections = 0
-            z_next = z + (self.model.predict(candidate)[1] - self.model.predict(self._r)[1])
-            result.z_predicted = z_next
-            self._r, self._z = candidate, z_next
-            self.j += 1
-            return self._r.copy(), result
         r_next, lifted, z_next, k, _ = self._feasible(candidate, candidate, lifted=None)
         self.corrections = k
         if r_next is None:

@@ -101,10 +101,8 @@ class IlcSettings:
                                                      "0 = none; a list: one per joint", 0.0, 1e9)
     model_update: str = _s(MODEL_UPDATES[0], "an arm's model (model_file with links >= 1; ilc_qp_ros.arm): "
                            "every_trial = linearised along each trial's reference (the coupled dynamics are "
-                           "nonlinear; every published reference has the model's nonlinear torque prediction within the "
-                           "limits), once = along the desired trajectory only (the update is the QP alone; the next "
-                           "torque is this trial's plus the model's increment, within the limits to first order)",
-                           MODEL_UPDATES)
+                           "nonlinear), once = along the desired trajectory only; either way every published "
+                           "reference has the model's nonlinear torque prediction within the limits", MODEL_UPDATES)
     max_trials: int = _i(0, "stop learning after this many trials; 0 = never", 0, runtime=True)
     error_tolerance: float = _f(0.0, "stop learning when the RMS error at the kept samples falls below this, rad; 0 = never", 0.0, 1e3, runtime=True)
     solver: str = _s(DEFAULT_SOLVER, f"QP solver backend, one of {', '.join(SOLVERS)}; auto chooses by problem (condensed: daqp, sparse: pdas, each with a fallback); daqp is condensed-only", SOLVERS)
