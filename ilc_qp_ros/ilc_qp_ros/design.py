@@ -85,7 +85,7 @@ class Design:
     settings: IlcSettings
     model_params: dict[str, Any]
     loop: ClosedLoop | None
-    model: LiftedModel | SparseLiftedModel
+    model: LiftedModel | SparseLiftedModel | SparseLTVModel
     trajectory: DesiredTrajectory
     limits: Limits | None
     learner: IterativeLearner | IdentifiedLearner
@@ -185,7 +185,7 @@ def build_design(settings: IlcSettings, search: tuple[Path, ...] = ()) -> Design
     if settings.trajectory__kind == "optimal_rotation" and p > OPTIMAL_ROTATION_MAX_P:
         raise SettingsError("trajectory.kind", f"optimal_rotation builds dense (p, 3, p) matrices; p = {p} is above "
                                                f"{OPTIMAL_ROTATION_MAX_P}: use min_jerk or file for long trials")
-    model: LiftedModel | SparseLiftedModel
+    model: LiftedModel | SparseLiftedModel | SparseLTVModel
     if file_model is not None:
         model = file_model
     elif formulation == "sparse":

@@ -213,7 +213,8 @@ class IlcNode(Node):
             what = f"deletion {s.deletion}, s = {s.s:g}, limits [{lo:g}, {hi:g}] N m"
         else:
             what = (f"{d.joints} joints ({', '.join(d.joint_names)}), model linearised "
-                    f"{s.model_update.replace('_', ' ')}, deletion {s.deletion}, s = {s.s}, limits "
+                    f"{s.model_update.replace('_', ' ')}, formulation {d.formulation}, deletion {s.deletion}, "
+                    f"s = {s.s}, limits "
                     + ", ".join(f"[{lo:g}, {hi:g}]" for lo, hi in zip(d.u_lower, d.u_upper, strict=True)) + " N m")
         self.get_logger().info(
             f"ILC ready: law {s.law}{'' if s.constrained else ' (UNCONSTRAINED)'}, p = {self.p}, "

@@ -327,7 +327,8 @@ def test_cold_start_on_limits_it_rides_matches_independent_solvers():
     assert rel_err(res.step, ref.step) < 1e-7
     # Clarabel on the same sparse QP, tight tolerances (its own answer, not refined: its stationarity
     # error, ~1e-11, times the QP's conditioning at s = 1e-4 leaves ~2e-5 of the step)
-    cl = make_solver("clarabel", refine=False, residual_tol=1e-9, tol_gap_abs=1e-12, tol_gap_rel=1e-12, tol_feas=1e-12, max_iter=400)
+    cl = make_solver("clarabel", refine=False, residual_tol=1e-9, tol_gap_abs=1e-12, tol_gap_rel=1e-12,
+                     tol_feas=1e-12, max_iter=400)
     l, u = law.bounds(z)
     cl.setup(law.H, law.A, l, u)
     out = cl.solve(law.linear_term(e), l, u)

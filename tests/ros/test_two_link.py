@@ -73,3 +73,22 @@ def test_two_link_report_and_logs(two_link):
     assert "2 joints (shoulder, elbow), model linearised every trial" in ilc
     assert "Traceback" not in ilc and "ERROR" not in ilc
     assert "shoulder: rms kept" in two_link["stdout"] and "elbow: rms kept" in two_link["stdout"]
+
+
+def test_two_link_sparse_formulation_gives_the_condensed_trials(two_link, tmp_path):
+    """formulation sparse over ROS: the banded LTV model with the n*p stage-KKT law (its interior
+    point and exact active set) runs the trials the condensed demo ran, to relative rounding of the
+    badly conditioned QP (s = 1e-6; in-process the references agree to 7e-10)."""
+    n = 4
+    proc = subprocess.run([sys.executable, str(REPO / "tools" / "demo.py"), "--scenario", "two-link", "--trials",
+                           str(n), "--ilc-arg", "formulation:=sparse", "--out", str(tmp_path)], capture_output=True,
+                          text=True, timeout=600, env=ros_helpers.ros_env(), cwd=REPO)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-2000:]
+    rows = json.loads((tmp_path / "two-link" / "report" / "summary.json").read_text())
+    assert len(rows) == n, rows
+    for got, want in zip(rows, two_link["summary"][:n], strict=True):
+        assert got["rms_error"] == pytest.approx(want["rms_error"], rel=1e-6), (got["trial"], got, want)
+        assert got["max_abs_torque_per_joint"] == pytest.approx(want["max_abs_torque_per_joint"], rel=1e-8)
+    assert rows[-1]["rms_error"] <= 1e-4 * rows[0]["rms_error"]
+    ilc = (tmp_path / "two-link" / "logs" / "ilc_node.log").read_text()
+    assert "model linearised every trial, formulation sparse" in ilc and "Traceback" not in ilc and "ERROR" not in ilc

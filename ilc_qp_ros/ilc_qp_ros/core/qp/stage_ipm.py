@@ -42,6 +42,7 @@ import time
 from typing import Any
 
 import numpy as np
+import scipy.sparse as sp
 from scipy.linalg import lapack
 
 from .active_set import PDAS_RTOL, _pdas, guess_active, verify
@@ -99,10 +100,10 @@ class StageIPM:
         K, n, m, p = kkt.K, kkt.n, kkt.m, kkt.p
         A, B = kkt.dynamics
         self._A, self._B = A, B
-        Ai = kkt.data.A[kkt.n_dyn:]
-        self._Ai = Ai.tocsr()
+        Ai = sp.csr_matrix(kkt.data.A)[kkt.n_dyn:]
+        self._Ai = Ai
         self._AiT = self._Ai.T.tocsr()
-        self._Ed = kkt.data.A[: kkt.n_dyn].tocsr()
+        self._Ed = sp.csr_matrix(kkt.data.A)[: kkt.n_dyn]
         self.n_ineq = Ai.shape[0]
         stage = kkt.row_stage
         # rows padded per stage: idx (K, rmax), -1 = none
@@ -370,7 +371,7 @@ class StagedQPSolver:
             return problem
         self._l, self._u = problem.l, problem.u
         t0 = time.perf_counter()
-        kkt = self._kkt
+        kkt: Any = self._kkt        # a KKTSolver-like object (active_set's functions take it as one)
         iters = 0
         how = ""
         if self._up is not None and self._lo is not None:
@@ -394,7 +395,7 @@ class StagedQPSolver:
             if x is not None and y is not None:
                 ver = verify(problem, x, y, kkt=kkt, rtol=self.residual_tol, primal=False)
                 iters += ver.iterations
-                if ver.ok:
+                if ver.ok and ver.x is not None and ver.y is not None:
                     # the next trial's warm start: the rows the multipliers clearly hold (weakly active rows,
                     # y ~ 0 at their bound, make dependent working sets: a limit and a step bound at one sample)
                     up, lo = guess_active(problem, ver.x, ver.y)
