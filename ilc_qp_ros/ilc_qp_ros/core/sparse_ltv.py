@@ -23,15 +23,15 @@ model is ``laws.sparse_mimo.SparseMIMOQuadraticILC``.
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import scipy.sparse as sp
 from scipy.linalg import lapack
 
-from .models import LTVSystem, ModelError
-from .models.ltv import free_and_nominal
-from .sparse import QPRows
+from .models import LTVSystem
+from .models.ltv import free_and_nominal, trial_layout
+from .sparse import QPRows, SparseTrialModel
 
 __all__ = ["SparseLTVFormulationError", "SparseLTVModel"]
 
@@ -73,28 +73,8 @@ class SparseLTVModel:
 
     def __init__(self, system: LTVSystem, p: int, x0: Any = None, *, relative_degree: int | None = None,
                  r_nominal: Any = None, y_nominal: Any = None, z_nominal: Any = None) -> None:
-        if not isinstance(system, LTVSystem):
-            raise SparseLTVFormulationError(f"SparseLTVModel: expected an LTVSystem, got {type(system).__name__}")
-        if isinstance(p, bool) or int(p) != p or p < 1:
-            raise SparseLTVFormulationError(f"SparseLTVModel: p must be a positive integer, got {p!r}")
-        p = int(p)
-        N, n, m, ny, nz = system.N, system.n_states, system.m, system.ny, system.nz
-        if relative_degree is None:
-            try:
-                d = system.relative_degree()
-            except ModelError as exc:
-                raise SparseLTVFormulationError(f"SparseLTVModel: {exc}") from None
-        else:
-            d = int(relative_degree)
-            if d < 0:
-                raise SparseLTVFormulationError(f"relative_degree must be >= 0, got {relative_degree}")
-        offs = tuple(system.z_offsets or ())
-        o_max = max((d,) + offs)
-        if p > N or p > N + 1 - o_max:
-            raise SparseLTVFormulationError(f"SparseLTVModel: p = {p} needs samples up to {p - 1 + o_max}; "
-                                            f"the system has N = {N} steps (p <= {min(N, N + 1 - o_max)})")
-        if d > 0 and np.any(system.D[:p, :ny] != 0.0):
-            raise SparseLTVFormulationError(f"relative_degree={d} but y has feedthrough from r (D != 0)")
+        p, d, offs = trial_layout(system, p, relative_degree, SparseLTVFormulationError, "SparseLTVModel")
+        n, m, ny, nz = system.n_states, system.m, system.ny, system.nz
         self.system = system
         self.p, self.m, self.ny, self.nz, self.n = p, m, ny, nz, n
         self.y_offset, self.z_offsets, self.z_names = d, offs, system.z_names
@@ -167,31 +147,19 @@ class SparseLTVModel:
             raise SparseLTVFormulationError(f"dynamics solve failed (LAPACK dtbtrs info {info})")
         return x.reshape(-1)
 
+    # the banded maps are the time-invariant model's, which read the same attributes (Er, the band of
+    # Ex, the dr and dx parts of the output rows): one home for the dynamics solves
     def states(self, dr: np.ndarray) -> np.ndarray:
         """dx(1..K) stacked (K*n,) for a reference change dr (p*m,): one banded triangular solve."""
-        return self._solve_ex(self.Er @ self._vec(dr, self.n_r, "dr"))
+        return SparseTrialModel.states(cast(SparseTrialModel, self), dr)
 
     def response(self, dr: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(P dr (p*ny,), Pz dr (p*nz,)), the changes of y and z (Eq. 6), O(p n^2)."""
-        dr = self._vec(dr, self.n_r, "dr")
-        X = self.states(dr)
-        return self._Syr @ dr + self._Syx @ X, self._Szr @ dr + self._Szx @ X
+        return SparseTrialModel.response(cast(SparseTrialModel, self), dr)
 
     def adjoint(self, wy: np.ndarray | None = None, wz: np.ndarray | None = None) -> np.ndarray:
         """P' wy + Pz' wz, (p*m,), by the transposed banded solve (the adjoint recursion), O(p n^2)."""
-        out = np.zeros(self.n_r)
-        ux = np.zeros(self.n_x)
-        if wy is not None:
-            wy = self._vec(wy, self.p * self.ny, "wy")
-            out += self._Syr.T @ wy
-            ux += self._Syx.T @ wy
-        if wz is not None:
-            wz = self._vec(wz, self.p * self.nz, "wz")
-            out += self._Szr.T @ wz
-            ux += self._Szx.T @ wz
-        if np.any(ux):
-            out += self.Er.T @ self._solve_ex(ux, transpose=True)
-        return out
+        return SparseTrialModel.adjoint(cast(SparseTrialModel, self), wy, wz)
 
     def predict(self, r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(P r + y_free, Pz r + z_free) for r (p*m,), O(p n^2)."""

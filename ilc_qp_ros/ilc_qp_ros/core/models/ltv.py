@@ -254,31 +254,12 @@ def lift_ltv(system: LTVSystem, p: int, x0: Any = None, *, relative_degree: int 
     """
     from ..lifting import LiftedModel, LiftingError
 
-    if not isinstance(system, LTVSystem):
-        raise LiftingError(f"lift_ltv: expected an LTVSystem, got {type(system).__name__}")
-    if isinstance(p, bool) or int(p) != p or p < 1:
-        raise LiftingError(f"lift_ltv: p must be a positive integer, got {p!r}")
-    p = int(p)
-    N, n, m, ny, nz = system.N, system.n_states, system.m, system.ny, system.nz
-    if relative_degree is None:
-        try:
-            d = system.relative_degree()
-        except ModelError as exc:
-            raise LiftingError(f"lift_ltv: {exc}") from None
-    else:
-        d = int(relative_degree)
-        if d < 0:
-            raise LiftingError(f"lift_ltv: relative_degree must be >= 0, got {relative_degree}")
-    z_offs = tuple(system.z_offsets or ())
+    p, d, z_offs = trial_layout(system, p, relative_degree, LiftingError, "lift_ltv")
+    n, m, ny, nz = system.n_states, system.m, system.ny, system.nz
     o_max = max((d,) + z_offs)
-    if p > N + 1 - o_max or p > N:
-        raise LiftingError(f"lift_ltv: p = {p} needs samples up to {p - 1 + o_max} and steps r(0..{p - 1}); "
-                           f"the system has N = {N} steps (p <= {min(N, N + 1 - o_max)})")
     x0v = initial_state(x0, n, LiftingError)
 
     A, B, C, D = system.A, system.B, system.C, system.D
-    if d > 0 and np.any(D[:p, :ny] != 0.0):
-        raise LiftingError(f"lift_ltv: relative_degree={d} but y has feedthrough from r (D != 0)")
     S = p - 1 + o_max                                  # last output sample needed
     P = np.zeros((p * ny, p * m))
     Pz = np.zeros((p * nz, p * m))
@@ -316,6 +297,39 @@ def lift_ltv(system: LTVSystem, p: int, x0: Any = None, *, relative_degree: int 
     return LiftedModel(p=p, m=m, ny=ny, nz=nz, P=P, Pz=Pz, y_free=y_free, z_free=z_free, z_names=system.z_names,
                        y_offset=d, z_offsets=z_offs, dt=system.dt, x0=x0v)
 
+
+
+def trial_layout(system: Any, p: Any, relative_degree: int | None, error: type[Exception], what: str
+                 ) -> tuple[int, int, tuple[int, ...]]:
+    """(p, the y offset d, the z offsets) of a trial of ``system``, checked (``error`` names ``what``).
+
+    The input checks of every model of a time-varying trial (``lift_ltv``, ``sparse_ltv``): an
+    LTVSystem, p a positive integer with its samples inside the system's steps, d detected
+    (``LTVSystem.relative_degree``) or given (>= 0), no feedthrough to y when d > 0.
+    """
+    if not isinstance(system, LTVSystem):
+        raise error(f"{what}: expected an LTVSystem, got {type(system).__name__}")
+    if isinstance(p, bool) or int(p) != p or p < 1:
+        raise error(f"{what}: p must be a positive integer, got {p!r}")
+    p = int(p)
+    N, ny = system.N, system.ny
+    if relative_degree is None:
+        try:
+            d = system.relative_degree()
+        except ModelError as exc:
+            raise error(f"{what}: {exc}") from None
+    else:
+        d = int(relative_degree)
+        if d < 0:
+            raise error(f"{what}: relative_degree must be >= 0, got {relative_degree}")
+    offs = tuple(system.z_offsets or ())
+    o_max = max((d,) + offs)
+    if p > N + 1 - o_max or p > N:
+        raise error(f"{what}: p = {p} needs samples up to {p - 1 + o_max} and steps r(0..{p - 1}); "
+                    f"the system has N = {N} steps (p <= {min(N, N + 1 - o_max)})")
+    if d > 0 and np.any(system.D[:p, :ny] != 0.0):
+        raise error(f"{what}: relative_degree={d} but y has feedthrough from r (D != 0)")
+    return p, d, offs
 
 def free_and_nominal(system: LTVSystem, p: int, d: int, z_offsets: tuple[int, ...], x0: Any,
                      response: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]], r_nominal: Any, y_nominal: Any,
