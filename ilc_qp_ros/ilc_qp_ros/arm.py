@@ -231,12 +231,8 @@ class ArmLearner(IterativeLearner):
         model keeps it within the limits."""
         e = self.error(y_measured)
         z = self._z if z_measured is None else check_vector(z_measured, self.p * self.nz, "z_measured")
-        self.trials_seen += 1
-        self.last_error = e
-        result = self.law.update(e, z)
-        self.last_result = result
+        result = self._learn(e, z)
         if not result.ok or result.step is None:
-            self.failures += 1
             return None, result
         candidate = self._r + result.step
         r_next, lifted, z_next, k, _ = self._feasible(candidate, candidate, lifted=None)

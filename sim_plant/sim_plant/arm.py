@@ -57,7 +57,7 @@ from numpy.typing import ArrayLike
 from ilc_qp_ros_msgs_py.fields import FieldSpec, check_value, coerce, param, specs_of
 
 from .params import ParameterError, PlantParams, _unwrap, param_specs
-from .physics import SATURATION_RTOL, InvalidReferenceError, Plant, _Controller, _Interval
+from .physics import SATURATION_RTOL, InvalidReferenceError, Plant, TrialResult, _Controller, _Interval
 
 __all__ = [
     "ArmLinearisation",
@@ -357,8 +357,9 @@ def _controllers(params: ArmParams) -> list[_Controller]:
 
 
 @dataclass(frozen=True, eq=False)
-class ArmTrialResult:
-    """One trial of the arm; as :class:`~sim_plant.physics.TrialResult` with a joint axis.
+class ArmTrialResult(TrialResult):
+    """One trial of the arm; a :class:`~sim_plant.physics.TrialResult` with a joint axis
+    (its fields, peaks and clamp count; ``intersample`` is None).
 
     Shapes: S = p + 1 samples k = 0..p, n joints. ``t`` (S,) s; ``reference`` (p, n);
     ``position``, ``measured``, ``velocity``, ``applied_torque``, ``demanded_torque`` (S, n);
@@ -366,37 +367,9 @@ class ArmTrialResult:
     (as the one-link plant's flags).
     """
 
-    t: np.ndarray
-    reference: np.ndarray
-    position: np.ndarray
-    measured: np.ndarray
-    velocity: np.ndarray
-    applied_torque: np.ndarray
-    demanded_torque: np.ndarray
-    command: np.ndarray
-    saturated: np.ndarray
-
-    @property
-    def p(self) -> int:
-        return int(self.reference.shape[0])
-
     @property
     def joints(self) -> int:
         return int(self.reference.shape[1])
-
-    @property
-    def peak_applied(self) -> float:
-        """max |u(kT)| over samples and joints, N m."""
-        return float(np.max(np.abs(self.applied_torque)))
-
-    @property
-    def peak_demanded(self) -> float:
-        return float(np.max(np.abs(self.demanded_torque)))
-
-    @property
-    def saturated_samples(self) -> int:
-        """(sample, joint) pairs in which a clamp engaged."""
-        return int(np.count_nonzero(self.saturated))
 
 
 def check_arm_reference(reference: ArrayLike, p: int, n: int) -> np.ndarray:
@@ -505,7 +478,7 @@ class ArmPlant(Plant):
     def __init__(self, params: ArmParams | None = None) -> None:
         super().__init__(params if params is not None else ArmParams())  # type: ignore[arg-type]
 
-    def run_trial(self, reference: ArrayLike, *,  # type: ignore[override]
+    def run_trial(self, reference: ArrayLike, *,
                   record_intersample: bool = False) -> ArmTrialResult:
         """Reset the state, run r (p, n), return the :class:`ArmTrialResult` (no intersample record)."""
         if record_intersample:

@@ -129,14 +129,20 @@ class IterativeLearner:
             z: np.ndarray | None = self.predict()[1]
         else:
             z = None if z_measured is None else check_vector(z_measured, self.p * self.nz, "z_measured")
+        result = self._learn(e, z)
+        if not result.ok or result.step is None:
+            return None, result
+        self._r = self._r + result.step
+        self.j += 1
+        return self._r.copy(), result
+
+    def _learn(self, e: np.ndarray, z: np.ndarray | None) -> UpdateResult:
+        """The law's step for trial j's error e and torque base z, with the trial's bookkeeping
+        (trials seen, last error and result, failures)."""
         self.trials_seen += 1
         self.last_error = e
         result = self.law.update(e, z)
         self.last_result = result
         if not result.ok or result.step is None:
             self.failures += 1
-            return None, result
-        self._r = self._r + result.step
-        self.j += 1
-        return self._r.copy(), result
-
+        return result
