@@ -20,9 +20,9 @@ active set, else the interior point by Riccati recursion); condensed reference (
 on lift_ltv, DAQP: an independent solver) where the dense p*J x p*J matrices fit (2 joints).
 
 Each row runs in its own process (clean peak memory). Measured per trial: the update (g, l,
-u, the QP, the safety check); memory: tracemalloc peak over set-up and trials (Python and
-NumPy allocations) and the process's peak RSS (ru_maxrss, includes the solvers' C
-allocations and the interpreter); accuracy: largest limit violation of the returned steps
+u, the QP, the safety check); memory: the process's peak RSS (ru_maxrss: the interpreter,
+NumPy and the solvers' C allocations; no tracemalloc, whose tracing of every allocation
+slows the interior point's per-sample loops tenfold); accuracy: largest limit violation of the returned steps
 relative to that joint's limit (independent forward solve), largest relative KKT residual
 (qp.kkt_residual of the sparse QP), step error against the condensed law (max |difference|
 over the first condensed step's max |step|: the steps shrink as learning converges). One BLAS thread
@@ -42,7 +42,6 @@ import resource
 import subprocess
 import sys
 import time
-import tracemalloc
 from pathlib import Path
 
 import numpy as np
@@ -136,7 +135,6 @@ def run_row(joints: int, p: int, dt: float) -> dict:
     t0 = time.perf_counter()
     system = arm_ltv(joints, p, dt)
     t_model = time.perf_counter() - t0
-    tracemalloc.start()
     t0 = time.perf_counter()
     model = SparseLTVModel(system, p)
     ystar = desired(joints, p, dt)
@@ -175,8 +173,6 @@ def run_row(joints: int, p: int, dt: float) -> dict:
             ref_size = ref_size or float(np.max(np.abs(ref.step)))
             step_err.append(float(np.max(np.abs(res.step - ref.step))) / ref_size)
         r = r + res.step
-    _, peak = tracemalloc.get_traced_memory()
-    tracemalloc.stop()
     kk = law.stage_kkt
     e_kept = deletion.apply(ystar - model.predict(r)[0])
     e0_kept = deletion.apply(ystar - model.predict(first.r)[0])
@@ -187,7 +183,6 @@ def run_row(joints: int, p: int, dt: float) -> dict:
         "deleted_joints": [i for i, f in enumerate(flags) if f],
         "update_median_s": float(np.median(times)), "update_p90_s": float(np.percentile(times, 90)),
         "update_first_s": times[0], "update_times_s": times, "setup_s": setup_s, "model_build_s": t_model,
-        "peak_tracemalloc_mb": peak / 2 ** 20,
         "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, "rss_after_imports_mb": rss0,
         "max_violation": max(viol), "kkt_residual": max(kkt),
         "step_err_vs_condensed": max(step_err) if step_err else None,

@@ -27,13 +27,22 @@ a linear-quadratic control problem once every row is written on its stage's (x_t
 through the dynamics (a_n x_{t+1} + a_c x_t + a_r r_t = (a_n A_t + a_c) x_t + (a_n B_t + a_r) r_t
 on the feasible set): the row terms add G'DG, F'DG, F'DF to the stage costs, and one
 backward Riccati recursion (O(K (n^3 + n^2 m)), the gains kept) and one forward sweep give
-dv; the corrector reuses the gains. About 15-25 iterations from any start, whatever the
-active set. Its answer, with the dynamics multipliers from the state stationarity rows (one
-banded triangular solve), is then made exact by ``active_set.verify`` on the StageKKT: the
-block iteration from the active set the interior point identified (one or two KKT solves),
-and the accepted answer solves the QP to rounding (the interior point's tolerance does not
-enter it). Only an answer that passes the acceptance rule is returned; if none does, the
-general PDAS backend (globalised, Clarabel as its seed) is asked.
+dv; the corrector reuses the gains, and each direction gets one step of iterative
+refinement against the exact matrix (the barrier weights reach 1e16 near the end). About
+15-25 iterations from any start, whatever the active set. The iteration runs until its
+answer, with the dynamics multipliers from the state stationarity rows (one banded
+triangular solve), passes the acceptance rule itself (``interface.KKTResidual.inaccuracy``:
+componentwise, 1e-14), or its residual stops falling (then ``active_set.verify`` refines it).
+The exact active-set solve of the rows it identified (the block iteration, at most
+``POLISH_MAX_ITER`` KKT solves) replaces the answer when it converges: its residuals are at
+rounding level. Only an answer that passes the acceptance rule is returned; if none does,
+the general PDAS backend (globalised, Clarabel as its seed) is asked.
+
+Why not the active set alone: on these QPs (s = 1e-6, every other sample deleted, torques
+riding their limits) the working sets are ill-conditioned and nearly degenerate; the
+recursion's solves of them can be inaccurate beyond refinement (then the warm start ends:
+above ``GENERAL_MAX_VARS`` variables no sparse LU of all variables is tried, it costs 2.4 GB
+and minutes at 6 joints x 5,000 samples).
 """
 
 from __future__ import annotations
