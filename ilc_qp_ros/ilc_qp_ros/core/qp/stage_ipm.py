@@ -36,7 +36,9 @@ componentwise, 1e-14), or its residual stops falling (then ``active_set.verify``
 The exact active-set solve of the rows it identified (the block iteration, at most
 ``POLISH_MAX_ITER`` KKT solves) replaces the answer when it converges: its residuals are at
 rounding level. Only an answer that passes the acceptance rule is returned; if none does,
-the general PDAS backend (globalised, Clarabel as its seed) is asked.
+the general PDAS backend (globalised, Clarabel as its seed) is asked up to
+``GENERAL_MAX_VARS`` variables, and above that the QP is refused (the ILC keeps its last
+safe reference).
 
 Why not the active set alone: on these QPs (s = 1e-6, every other sample deleted, torques
 riding their limits) the working sets are ill-conditioned and nearly degenerate; the
@@ -55,7 +57,7 @@ import scipy.sparse as sp
 from scipy.linalg import lapack
 
 from .active_set import PDAS_RTOL, _pdas, guess_active, verify
-from .interface import ACCEPT_RTOL, QPData, QPProblem, QPResult, QPSetupError
+from .interface import ACCEPT_RTOL, REFUSED, QPData, QPProblem, QPResult, QPSetupError
 from .pdas import PDASSolver
 from .stage_kkt import StageKKT
 
@@ -423,6 +425,12 @@ class StagedQPSolver:
                     return self._result(problem, ver.x, ver.y, iters, t0,
                                         f"{how}accepted (its active set: {out.reason})", (up, lo))
                 how += f"interior point ({k} iterations): {ver.reason}; "
+        if self._data.n > GENERAL_MAX_VARS:
+            # no general backend at this size (its banded and sparse LUs of every variable cost gigabytes
+            # and minutes per solve): refused, the ILC keeps its last safe reference
+            return QPResult(None, None, REFUSED, False, iterations=iters, solve_time_s=time.perf_counter() - t0,
+                            message=f"{how}no exact answer (the general PDAS backend is not used above "
+                                    f"{GENERAL_MAX_VARS} variables)", problem=problem)
         self.fallback_uses += 1
         if self._fallback is None:
             self._fallback = PDASSolver(kkt_factory=lambda data: StageKKT(data, *self._dyn))
