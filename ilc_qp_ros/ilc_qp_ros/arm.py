@@ -22,7 +22,11 @@ predicted by the nonlinear model again (a simulation of the loop without its cla
 nominal run of the next linearisation); where that breaks a limit (the linear step
 overshoots on the curved dynamics) the reference is moved to the nearest one that the
 model, linearised there, keeps within the limits (the Fig. 3 projection of
-``core.laws.feasibility``), and again, until the nonlinear prediction holds every limit. The
+``core.laws.feasibility``), and again, until the nonlinear prediction holds every limit.
+That nonlinear run (a sequential RK4 run of the loop in Python, 0.3-0.6 s at 2 joints x
+p = 100) is in every update, with model_update once too: the linear prediction alone is not
+safe for this arm (measured on the two-link scenario: from the model's accumulated linear
+increments the second reference's nonlinear torque was 2.3 times the shoulder's limit). The
 projections aim at limits drawn in by :data:`LIMIT_MARGIN` of their magnitude, so that the
 iteration, which converges linearly, ends after a few steps. The first reference is the
 desired trajectory made feasible the same way.
@@ -40,6 +44,7 @@ from .core.laws import FeasibleReference, LawInputError, LearningLaw, Limits, Up
 from .core.learner import IterativeLearner
 from .core.lifting import LiftedModel
 from .core.models.ltv import LTVSystem, lift_ltv
+from .core.sparse_ltv import SparseLTVModel
 from .core.trajectory import DEFAULT_SMOOTHING, DesiredTrajectory, optimal_move
 
 __all__ = ["ArmLearner", "ArmModel", "LIMIT_MARGIN", "MAX_CORRECTIONS", "desired_move", "working_limits"]
@@ -59,8 +64,11 @@ class ArmModel:
         system: the LTV system of the last linearisation (``core.models.ltv.LTVSystem``), or None.
     """
 
-    def __init__(self, params: ArmParams) -> None:
+    def __init__(self, params: ArmParams, formulation: str = "condensed") -> None:
+        if formulation not in ("condensed", "sparse"):
+            raise ValueError(f"formulation must be condensed or sparse, got {formulation!r}")
         self.params = params
+        self.formulation = formulation
         self.n, self.p, self.T = params.links, params.p, params.T
         big = (1e12,) * params.links  # the loop without its clamps: what the linear model describes
         self._free = params.replace(u_max=big, u_min=tuple(-b for b in big), noise_std=0.0)
@@ -72,14 +80,18 @@ class ArmModel:
     def joint_names(self) -> tuple[str, ...]:
         return self.params.joint_names
 
-    def lifted(self, r: np.ndarray) -> tuple[LiftedModel, np.ndarray]:
-        """(the lifted model linearised along r (p*n,), the nonlinear model's torque z(1..p) (p*n,))."""
+    def lifted(self, r: np.ndarray) -> tuple[LiftedModel | SparseLTVModel, np.ndarray]:
+        """(the lifted model linearised along r (p*n,), the nonlinear model's torque z(1..p) (p*n,)).
+
+        The model is ``lift_ltv``'s dense LiftedModel (formulation condensed) or the banded
+        ``SparseLTVModel`` of the same linearisation (sparse: the n*p stage-KKT law)."""
         r2 = np.asarray(r, dtype=float).reshape(self.p, self.n)
         lin = linearise(self.params, r2)
         self.linearisations += 1
         system = self.system = LTVSystem.from_arrays(lin.A, lin.B, lin.Cy, lin.Cz, lin.Dz, lin.dt,
                                                      z_names=tuple(f"u[{j}]" for j in self.joint_names))
-        model = lift_ltv(system, self.p, r_nominal=r2, y_nominal=lin.y_nom, z_nominal=lin.z_nom)
+        build = SparseLTVModel if self.formulation == "sparse" else lift_ltv
+        model = build(system, self.p, r_nominal=r2, y_nominal=lin.y_nom, z_nominal=lin.z_nom)
         return model, lin.z_nom[1:].reshape(-1)
 
     def torque(self, r: np.ndarray) -> np.ndarray:
@@ -130,7 +142,8 @@ class ArmLearner(IterativeLearner):
     reference), the model (the current lifted model).
     """
 
-    def __init__(self, model: ArmModel, make_law: Callable[[LiftedModel], LearningLaw], y_desired: np.ndarray, *,
+    def __init__(self, model: ArmModel, make_law: Callable[[LiftedModel | SparseLTVModel], LearningLaw],
+                 y_desired: np.ndarray, *,
                  limits: Limits | None, linearise_at: np.ndarray | None = None, every_trial: bool = True,
                  dt: float | None = None, z_initial: np.ndarray | None = None) -> None:
         self.arm = model
@@ -157,7 +170,7 @@ class ArmLearner(IterativeLearner):
                                             message=f"{k} projection(s) onto the limits of the nonlinear model")
 
     # ---- helpers ---------------------------------------------------------------------
-    def _use(self, lifted: LiftedModel) -> None:
+    def _use(self, lifted: LiftedModel | SparseLTVModel) -> None:
         self.law = self.make_law(lifted)
         self.model = self.law.model  # the lifted model, as the law holds it
 
@@ -170,8 +183,8 @@ class ArmLearner(IterativeLearner):
         scale = np.maximum(np.maximum(np.abs(lo), np.abs(hi)), 1e-300)
         return float(np.max(np.maximum(z - hi, lo - z) / scale))
 
-    def _feasible(self, r: np.ndarray, target: np.ndarray, *, lifted: LiftedModel | None
-                  ) -> tuple[np.ndarray | None, LiftedModel | None, np.ndarray, int, float]:
+    def _feasible(self, r: np.ndarray, target: np.ndarray, *, lifted: LiftedModel | SparseLTVModel | None
+                  ) -> tuple[np.ndarray | None, LiftedModel | SparseLTVModel | None, np.ndarray, int, float]:
         """(reference, its lifted model or None, its nonlinear torque, projections made, first violation).
 
         ``r`` is kept when the nonlinear model's torque holds every limit; else it is replaced by
@@ -218,12 +231,8 @@ class ArmLearner(IterativeLearner):
         model keeps it within the limits."""
         e = self.error(y_measured)
         z = self._z if z_measured is None else check_vector(z_measured, self.p * self.nz, "z_measured")
-        self.trials_seen += 1
-        self.last_error = e
-        result = self.law.update(e, z)
-        self.last_result = result
+        result = self._learn(e, z)
         if not result.ok or result.step is None:
-            self.failures += 1
             return None, result
         candidate = self._r + result.step
         r_next, lifted, z_next, k, _ = self._feasible(candidate, candidate, lifted=None)

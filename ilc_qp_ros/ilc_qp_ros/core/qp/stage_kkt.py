@@ -54,14 +54,17 @@ class StageKKT:
         data: the QP's fixed data (H (n_var, n_var), A (rows, n_var), sparse).
         A: (K, n, n), B: (K, n, m): the dynamics x_{t+1} = A[t] x_t + B[t] r_t (B[t] unused for t >= p).
         p: stages with an input (r_0 .. r_{p-1}).
+        general: solve the systems outside the structure (or that the recursion solves inaccurately)
+            by the general solvers; else ``solve`` returns None for them.
 
     ``usable`` is False when H or the first K*n rows of A do not have the staged structure
     (then every solve goes to the general solvers). ``fast_solves`` / ``general_solves``
     count which path answered.
     """
 
-    def __init__(self, data: QPData, A: np.ndarray, B: np.ndarray, p: int) -> None:
+    def __init__(self, data: QPData, A: np.ndarray, B: np.ndarray, p: int, *, general: bool = True) -> None:
         self.data = data
+        self.use_general = bool(general)
         A = np.asarray(A, dtype=float)
         B = np.asarray(B, dtype=float)
         K, n, m = A.shape[0], A.shape[1], B.shape[2]
@@ -87,6 +90,32 @@ class StageKKT:
             coo = sp.csr_matrix(As[: self.n_dyn, self.n_r:]).tocoo()          # Ex, unit lower triangular
             self._band = np.zeros((2 * n, self.n_x), order="F")
             self._band[coo.row - coo.col, coo.col] = coo.data
+
+    # ---- the staged structure (valid when ``usable``) ----------------------------------
+    @property
+    def dynamics(self) -> tuple[np.ndarray, np.ndarray]:
+        """(A (K, n, n), B (K, n, m)), B zero from stage p on."""
+        return self._A, self._B
+
+    @property
+    def stage_blocks(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """H's stage blocks (Q (K+1, n, n) on x_t, R (K, m, m) on r_t, S (K, m, n) on r_t x x_t)."""
+        return self._Q, self._R, self._S
+
+    @property
+    def row_stage(self) -> np.ndarray:
+        """Stage of each inequality row (-1: not on one stage)."""
+        return self._row_stage
+
+    @property
+    def row_terms(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Each inequality row's coefficients on x_{t+1} (rows, n), x_t (rows, n) and r_t (rows, m)."""
+        return self._a_next, self._a_cur, self._a_r
+
+    @property
+    def band(self) -> np.ndarray:
+        """The dynamics' state block Ex (unit lower triangular) in LAPACK band storage."""
+        return self._band
 
     # ---- set-up -------------------------------------------------------------------
     def _dynamics_ok(self, Ad: sp.csr_matrix) -> bool:
@@ -171,6 +200,8 @@ class StageKKT:
                 if sol is not None:
                     self.fast_solves += 1
                     return sol
+        if not self.use_general:
+            return None
         self.general_solves += 1
         return self._general_solve(W, rhs)
 
