@@ -326,7 +326,8 @@ def optimal_rotation(
     QP with a positive-definite Hessian (unique optimum).  It is solved with Clarabel
     (interior point, tolerances 1e-12) in the scaled variable w/(u_max - margin) with a
     normalised cost; a status other than Solved raises :class:`TrajectorySolveError`.
-    Against an exact active-set KKT solve, w agrees to about 1e-9 relative.
+    Against an exact active-set KKT solve, w agrees to about 1e-9 relative (the worst of the
+    randomised test, 1.4e-8).
 
     Between samples the torque also stays within the limit: over [kT, (k+1)T) the lag
     with a held w gives ``u(t) = w(k) + (u(k) - w(k)) exp(-(t - kT)/tau)``, monotone from
