@@ -112,8 +112,6 @@ class RecorderSettings:
                              choices=("zstd", "lz4", "none"))
     chunk_size: int = param(1024 * 1024, "uncompressed bytes after which a chunk is closed (chunks also close "
                                          "at every trial)", "B", 1024, 1 << 30)
-    samples_per_trial: int = param(5000, "joint-state subscription depth: at least the samples of one trial", "",
-                                   1, 1_000_000)
     namespaces: tuple[str, ...] = param((), "record the loops of these namespaces (e.g. [/robot1, /robot2]); "
                                             "empty = the recorder's own namespace")
     reference_topic: str = param(contract.REFERENCE_TOPIC, "reference topic (relative: in each namespace)")
@@ -150,11 +148,10 @@ class TrialRecorder(Node):
         #: messages on the trial-record topic that are not valid trial records (recorded all the same)
         self.malformed_records = 0
         self._malformed_logged = -LOG_PERIOD_S
-        depth = settings.samples_per_trial
         qos_of: dict[str, Callable[[], Any]] = {
             "reference": lambda: contract.reference_qos(_PER_TRIAL_DEPTH),
             "desired": lambda: contract.desired_qos(_PER_TRIAL_DEPTH),
-            "joint_states": lambda: contract.joint_states_qos(depth, keep_all=True),
+            "joint_states": lambda: contract.joint_states_qos(_PER_TRIAL_DEPTH, keep_all=True),  # KEEP_ALL: no depth bound
             "trial_record": lambda: contract.trial_record_qos(_PER_TRIAL_DEPTH),
             "diagnostics": lambda: contract.diagnostics_qos(_PER_TRIAL_DEPTH),
         }

@@ -564,7 +564,7 @@ def test_recorder_in_process_records_every_message_as_published(ros_context, exe
     pub.reference(0)
     out = tmp_path / "run"
     rec = TrialRecorder(context=ros_context, parameter_overrides=[
-        Parameter("output", value=str(out)), Parameter("samples_per_trial", value=P + 1)])
+        Parameter("output", value=str(out))])
     executor.add_node(rec)
     assert ros_helpers.spin_until(executor, matched, 10.0, "recorder subscribed to all topics")
     assert ros_helpers.spin_until(executor, lambda: rec.bag.message_count == 2, 10.0, "latched messages")
