@@ -151,7 +151,7 @@ class TrialRecorder(Node):
         qos_of: dict[str, Callable[[], Any]] = {
             "reference": lambda: contract.reference_qos(_PER_TRIAL_DEPTH),
             "desired": lambda: contract.desired_qos(_PER_TRIAL_DEPTH),
-            "joint_states": lambda: contract.joint_states_qos(_PER_TRIAL_DEPTH, keep_all=True),  # KEEP_ALL: no depth bound
+            "joint_states": lambda: contract.joint_states_qos(_PER_TRIAL_DEPTH, keep_all=True),  # no depth bound
             "trial_record": lambda: contract.trial_record_qos(_PER_TRIAL_DEPTH),
             "diagnostics": lambda: contract.diagnostics_qos(_PER_TRIAL_DEPTH),
         }
