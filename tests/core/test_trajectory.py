@@ -324,15 +324,16 @@ def test_property_constraints_and_kkt(u_max, smoothing_rel, p):
     s = DEFAULT_SMOOTHING * smoothing_rel * 115.0 / u_max  # same shape family as u_max varies
     tr = optimal_rotation(I, B_DAMP, TAU, T, p, u_max, smoothing=s)
     assert tr.info["status"] == "Solved"
+    assert tr.info["polish"] == "exact"
     assert np.max(np.abs(tr.u)) <= u_max * (1 + 1e-9)
     assert abs(tr.u[-1]) <= 1e-9 * u_max
     assert abs(tr.qd[-1]) <= 1e-9 * max(1.0, np.max(np.abs(tr.qd)))
     w_kkt, lam, Gu, _ = kkt_certificate(tr, p, s, u_max)
     assert np.max(np.abs(Gu @ w_kkt)) <= u_max * (1 + 1e-9)
-    # Interior-point accuracy in w (Clarabel at 1e-12): typically 1e-9 relative; hypothesis found
-    # 1.35e-8 (u_max = 20, smoothing_rel = 2.02, p = 96, smallest active multiplier 8e-4 of the
-    # largest: not degenerate, the interior point's own accuracy). The objective below is exact to 1e-9.
-    np.testing.assert_allclose(tr.w, w_kkt, rtol=0, atol=3e-8 * np.max(np.abs(w_kkt)))
+    # Clarabel at 1e-12 alone was 1e-9 relative in w, 1.35e-8 the worst hypothesis found (u_max = 20,
+    # smoothing_rel = 2.02, p = 96); its exact active-set polish agrees with this independent solve to the
+    # conditioning of the two KKT systems (2e-12 the worst hypothesis found: u_max = 20, p = 74).
+    np.testing.assert_allclose(tr.w, w_kkt, rtol=0, atol=1e-10 * np.max(np.abs(w_kkt)))
     Gq = lifted(I, B_DAMP, TAU, T, p)[0]
     j_kkt = objective(w_kkt, Gq, Gu, s)
     assert objective(tr.w, Gq, Gu, s) == pytest.approx(j_kkt, rel=1e-9)

@@ -276,27 +276,45 @@ class DesiredTrajectory:
 # --------------------------------------------------------------------------- optimal rotation
 
 
-def _clarabel_solve(
-    P: np.ndarray, c: np.ndarray, A_eq: np.ndarray, A_in: np.ndarray, b_in: np.ndarray
-) -> tuple[np.ndarray, np.ndarray, Any]:
-    """min 1/2 x'Px + c'x  s.t.  A_eq x = 0, A_in x <= b_in; returns (x, z, solution)."""
+def _solve_qp(P: np.ndarray, c: np.ndarray, A_eq: np.ndarray, b_eq: np.ndarray, A_in: np.ndarray,
+              b_in: np.ndarray) -> tuple[np.ndarray, dict[str, Any]]:
+    """min 1/2 x'Px + c'x  s.t.  A_eq x = b_eq, A_in x <= b_in: Clarabel (interior point,
+    tolerances 1e-12), then the exact active-set solve of the rows its answer points at
+    (:func:`~ilc_qp_ros.core.qp.active_set.refine_active_set`, the primal-dual active-set
+    method: the answer it returns satisfies the KKT conditions to rounding error and the
+    acceptance rule). Returns x and the solve's info: status, iterations, solve_time_s
+    (Clarabel's), polish ("exact" or why the interior point's answer was kept). Raises
+    :class:`TrajectorySolveError` unless Clarabel's status is Solved, or AlmostSolved and the
+    exact solve succeeded."""
     import clarabel
 
-    A = sp.csc_matrix(np.vstack([A_eq, A_in]))
-    rhs = np.concatenate([np.zeros(A_eq.shape[0]), b_in])
+    from .qp.active_set import refine_active_set
+
+    A = np.vstack([A_eq, A_in])
+    rhs = np.concatenate([b_eq, b_in])
     settings = clarabel.DefaultSettings()
     settings.verbose = False
     settings.max_iter = 200
-    settings.tol_gap_abs = 1e-12
-    settings.tol_gap_rel = 1e-12
-    settings.tol_feas = 1e-12
+    settings.tol_gap_abs = settings.tol_gap_rel = settings.tol_feas = 1e-12
     settings.tol_ktratio = 1e-10
     cones = [clarabel.ZeroConeT(A_eq.shape[0]), clarabel.NonnegativeConeT(A_in.shape[0])]
-    solver = clarabel.DefaultSolver(sp.triu(sp.csc_matrix(P)).tocsc(), c, A, rhs, cones, settings)
-    sol = solver.solve()
-    if sol.status != clarabel.SolverStatus.Solved:
+    sol = clarabel.DefaultSolver(sp.triu(sp.csc_matrix(P)).tocsc(), c, sp.csc_matrix(A), rhs, cones,
+                                 settings).solve()
+    if sol.status not in (clarabel.SolverStatus.Solved, clarabel.SolverStatus.AlmostSolved):
         raise TrajectorySolveError(f"clarabel status {sol.status} after {sol.iterations} iterations")
-    return np.array(sol.x), np.array(sol.z), sol
+    x = np.array(sol.x)
+    info: dict[str, Any] = {"status": str(sol.status), "iterations": int(sol.iterations),
+                            "solve_time_s": float(sol.solve_time)}
+    lower = np.concatenate([b_eq, np.full(A_in.shape[0], -np.inf)])
+    exact = refine_active_set(P, c, A, lower, rhs, x, np.array(sol.z))
+    if exact.converged and exact.x is not None:
+        x = exact.x
+        info["polish"] = "exact"
+    elif sol.status == clarabel.SolverStatus.Solved:
+        info["polish"] = f"kept the interior point's answer: {exact.reason}"
+    else:
+        raise TrajectorySolveError(f"clarabel status {sol.status} and no exact active-set solve: {exact.reason}")
+    return x, info
 
 
 def optimal_rotation(
@@ -325,9 +343,11 @@ def optimal_rotation(
     Every sampled quantity is linear in w (the lifted state map, Eq. 5), so this is a convex
     QP with a positive-definite Hessian (unique optimum).  It is solved with Clarabel
     (interior point, tolerances 1e-12) in the scaled variable w/(u_max - margin) with a
-    normalised cost; a status other than Solved raises :class:`TrajectorySolveError`.
-    Against an exact active-set KKT solve, w agrees to about 1e-9 relative (the worst of the
-    randomised test, 1.4e-8).
+    normalised cost, then exactly by the active-set solve of the torque rows Clarabel's
+    answer points at (:func:`_solve_qp`; ``info["polish"]`` says "exact"); a Clarabel status
+    other than Solved raises :class:`TrajectorySolveError`. Clarabel's answer alone agreed
+    with an independent exact KKT solve to about 1e-9 relative in w (1.4e-8 the worst of the
+    randomised test); the polished w agrees to the conditioning of the KKT system (2e-12, test bound 1e-10).
 
     Between samples the torque also stays within the limit: over [kT, (k+1)T) the lag
     with a held w gives ``u(t) = w(k) + (u(k) - w(k)) exp(-(t - kT)/tau)``, monotone from
@@ -368,7 +388,7 @@ def optimal_rotation(
     c = -Gq[-1] / c_scale
     A_eq = np.vstack([Gqd[-1], Gu[-1]])
     A_in = np.vstack([Gu, -Gu])
-    v, _, sol = _clarabel_solve(P, c, A_eq, A_in, np.ones(2 * p))
+    v, solve = _solve_qp(P, c, A_eq, np.zeros(2), A_in, np.ones(2 * p))
     w = bound * v
 
     x = np.zeros((p + 1, model.system.n_states))
@@ -381,9 +401,7 @@ def optimal_rotation(
         "smoothing": smoothing,
         "objective": objective,
         "rotation": float(x[-1, iq]),
-        "status": str(sol.status),
-        "iterations": int(sol.iterations),
-        "solve_time_s": float(sol.solve_time),
+        **solve,
         "wall_time_s": time.perf_counter() - t0,
         "scale": 1.0,
     }
@@ -455,18 +473,19 @@ def optimal_move(
         subject to q(p) = q(0) + alpha d,  qd(p) = 0,  u(p) = 0,
                    u_min_j + margin <= u_j(k) <= u_max_j - margin,  k = 1..p,
 
-    from the arm's rest state (d = ``direction`` scaled to max |d_j| = 1; alpha in rad). With
-    one joint and d = 1 this is the one-link problem of :func:`optimal_rotation`. The arm's
-    mechanics are nonlinear, so the problem is solved by sequential QPs: each linearises
-    the arm along the current w (``linearise``, which differentiates the arm's own sampled
-    map), solves the QP above for the change of w on that linear model with Clarabel
-    (tolerances 1e-12; the torque rows are exact, the lag being linear; the end conditions
-    are linearised), and the iterates are mixed by Anderson acceleration (depth
-    :data:`ANDERSON_DEPTH`; the plain iteration converges only linearly, at about 0.6 per step
-    on the two-link scenario). It stops when the largest change of w is below ``tol`` times
-    the largest limit; the result is the run of the last QP's w (not a mixed one), so every
-    sample torque meets the limits to the QP's tolerance and the end conditions hold to the
-    linearisation's accuracy at that step.
+    from the arm's rest state (d = ``direction`` scaled to max |d_j| = 1; alpha in rad).
+    With one joint and d = 1 this is the one-link problem of :func:`optimal_rotation`. The
+    arm's mechanics are nonlinear, so the problem is solved by sequential QPs: each
+    linearises the arm along the current w (``linearise``, which differentiates the arm's
+    own sampled map), solves the QP above for the change of w on that linear model with
+    Clarabel (tolerances 1e-12, then exactly by the active-set solve of its active rows; the
+    torque rows are exact, the lag being linear; the end conditions are linearised), and the
+    iterates are mixed by Anderson acceleration (depth :data:`ANDERSON_DEPTH`; the plain
+    iteration converges only linearly, at about 0.6 per step on the two-link scenario). It
+    stops when the largest change of w is below ``tol`` times the largest limit; the result
+    is the run of the last QP's w (not a mixed one), so every sample torque meets the limits
+    to the QP's tolerance and the end conditions hold to the linearisation's accuracy at
+    that step.
 
     Args:
         linearise: w (p, n) -> an object with ``A`` (p, nx, nx), ``B`` (p, nx, n) and
@@ -530,7 +549,7 @@ def optimal_move(
         A_in = np.hstack([np.vstack([Gu, -Gu]), np.zeros((2 * N, 1))])
         b_in = np.concatenate([np.tile(hi_b, p) - un, un - np.tile(lo_b, p)])
         try:
-            v, _, sol = _clarabel_solve_eq(H, c, A_eq, b_eq, A_in, b_in)
+            v, _ = _solve_qp(H, c, A_eq, b_eq, A_in, b_in)
         except TrajectorySolveError as exc:
             raise TrajectorySolveError(f"optimal_move, iteration {it}: {exc}") from None
         dw = (scale * v[:N]).reshape(p, n)
@@ -558,25 +577,6 @@ def optimal_move(
             "end_velocity": float(np.max(np.abs(x[p, iqd]))), "status": status,
             "wall_time_s": time.perf_counter() - t0, "scale": 1.0}
     return DesiredTrajectory(T=T, q=x[:, iq], qd=x[:, iqd], u=x[:, iu], w=w, kind="optimal_move", info=info)
-
-
-def _clarabel_solve_eq(P: np.ndarray, c: np.ndarray, A_eq: np.ndarray, b_eq: np.ndarray, A_in: np.ndarray,
-                       b_in: np.ndarray) -> tuple[np.ndarray, np.ndarray, Any]:
-    """min 1/2 x'Px + c'x  s.t.  A_eq x = b_eq, A_in x <= b_in (Clarabel, tolerances 1e-12)."""
-    import clarabel
-
-    A = sp.csc_matrix(np.vstack([A_eq, A_in]))
-    rhs = np.concatenate([b_eq, b_in])
-    settings = clarabel.DefaultSettings()
-    settings.verbose = False
-    settings.max_iter = 200
-    settings.tol_gap_abs = settings.tol_gap_rel = settings.tol_feas = 1e-12
-    settings.tol_ktratio = 1e-10
-    cones = [clarabel.ZeroConeT(A_eq.shape[0]), clarabel.NonnegativeConeT(A_in.shape[0])]
-    sol = clarabel.DefaultSolver(sp.triu(sp.csc_matrix(P)).tocsc(), c, A, rhs, cones, settings).solve()
-    if sol.status not in (clarabel.SolverStatus.Solved, clarabel.SolverStatus.AlmostSolved):
-        raise TrajectorySolveError(f"clarabel status {sol.status} after {sol.iterations} iterations")
-    return np.array(sol.x), np.array(sol.z), sol
 
 
 #: Column names of an arm trajectory file (:func:`write_arm_file`): q, qd, u per joint.
