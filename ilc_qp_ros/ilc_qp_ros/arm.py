@@ -23,8 +23,8 @@ nominal run of the next linearisation); where that breaks a limit (the linear st
 overshoots on the curved dynamics) the reference is moved to the nearest one that the
 model, linearised there, keeps within the limits (the Fig. 3 projection of
 ``core.laws.feasibility``), and again, until the nonlinear prediction holds every limit.
-That nonlinear run (a sequential RK4 run of the loop in Python, 0.3-0.6 s at 2 joints x
-p = 100) is in every update, with model_update once too: the linear prediction alone is not
+That nonlinear run (``sim_plant.arm``'s compiled trial, a few ms at 2 joints x p = 100) is
+in every update, with model_update once too: the linear prediction alone is not
 safe for this arm (measured on the two-link scenario: from the model's accumulated linear
 increments the second reference's nonlinear torque was 2.3 times the shoulder's limit). The
 projections aim at limits drawn in by :data:`LIMIT_MARGIN` of their magnitude, so that the

@@ -226,8 +226,8 @@ def check_reference(reference: ArrayLike, p: int) -> np.ndarray:
 class _Controller:
     """The digital controller of one joint; call :meth:`output` once per sample k = 0, 1, ...
 
-    Pure arithmetic on r and y, so it also runs on numpy arrays (a batch of perturbed
-    samples, complex ones included: ``sim_plant.arm`` linearises the loop through it)."""
+    Pure arithmetic on r and y. (The arm's compiled loop holds the same law per joint,
+    ``sim_plant.arm._control``; the one-link arm is checked against this plant to rounding.)"""
 
     def __init__(self, kind: str, Kp: float, Kv: float, Kd: float, Ki: float, T: float) -> None:
         self.kind = kind

@@ -10,6 +10,8 @@ simulation of small reference changes (for the linearisation).
 from __future__ import annotations
 
 import dataclasses
+import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -341,3 +343,76 @@ def test_linearisation_has_the_contracts_shapes():
     assert dataclasses.is_dataclass(lin)
     with pytest.raises(dataclasses.FrozenInstanceError):
         lin.dt = 1.0  # type: ignore[misc]
+
+
+# ------------------------------------------------------------------ the compiled loop against the per-sample loop
+
+#: Outputs of the arm's former pure-Python per-sample loop (commit 4ae7dbc: per-joint actuator
+#: and controller objects, numpy RK4), recorded before the compiled kernels replaced it: 16 trials
+#: (the two-link scenario under its desired move and two saturating moves; every controller kind,
+#: p_rate, pd, pid, open_loop, alone and mixed, with and without gravity, half of them with
+#: measurement noise, on random references; a three-link arm with uneven actuators, a nonzero
+#: initial state, 7 substeps and p = 150), each with the clamp instant of every interval, and four
+#: linearisations (A, B, the nominal states).
+PER_SAMPLE_LOOP = Path(__file__).parent / "data" / "arm_per_sample_loop.npz"
+
+
+def _recorded():
+    data = np.load(PER_SAMPLE_LOOP)
+    return data, json.loads(str(data["trial/cases"]))
+
+
+def _case_params(changes: dict) -> ArmParams:
+    return ArmParams().replace(**changes) if changes else ArmParams()
+
+
+def test_trials_are_the_per_sample_loops_to_rounding_clamp_instants_included():
+    data, cases = _recorded()
+    assert len(cases) == 16
+    kinds = set()
+    for case in cases:
+        name, P = case["name"], _case_params(case["changes"])
+        kinds |= set(P.controller)
+        noise = data[f"trial/{name}/noise"] if case["noise"] else None
+        res = simulate_arm(P, data[f"trial/{name}/reference"], noise=noise)
+        for field in ("position", "velocity", "applied_torque", "demanded_torque", "command"):
+            ref = data[f"trial/{name}/{field}"]
+            assert np.max(np.abs(getattr(res, field) - ref)) <= 1e-12 * np.max(np.abs(ref)), (name, field)
+        np.testing.assert_array_equal(res.saturated, data[f"trial/{name}/saturated"], err_msg=name)
+        ref_tc = data[f"trial/{name}/clamp_time"]
+        assert res.clamp_time is not None
+        np.testing.assert_array_equal(np.isfinite(res.clamp_time), np.isfinite(ref_tc), err_msg=name)
+        inside = np.isfinite(ref_tc)
+        assert inside.sum() >= 7, name  # every case exercises the clamp
+        assert np.max(np.abs(res.clamp_time[inside] - ref_tc[inside])) <= 1e-12 * P.T, name
+        interior = inside & (ref_tc > 0.0) & (ref_tc < P.T)
+        assert np.all(res.clamp_time[interior] > 0.0)
+    assert kinds == {"p_rate", "pd", "pid", "open_loop"}
+
+
+def test_linearisations_are_the_per_sample_loops_to_rounding():
+    data, _ = _recorded()
+    names = sorted({k.split("/")[1] for k in data.files if k.startswith("linearise/")})
+    assert len(names) == 4
+    for name in names:
+        P = _case_params(json.loads(str(data[f"linearise/{name}/changes"])))
+        lin = linearise(P, data[f"linearise/{name}/reference"])
+        for field in ("A", "B", "x_nom"):
+            ref = data[f"linearise/{name}/{field}"]
+            assert np.max(np.abs(getattr(lin, field) - ref)) <= 1e-12 * np.max(np.abs(ref)), (name, field)
+
+
+def test_clamp_instants_are_where_the_lag_meets_its_limit():
+    """The interval's closed form u(s) = w + (u(k) - w) exp(-s / tau) equals the limit at the
+    reported instant (a check independent of the recorded loop)."""
+    P = ArmParams()
+    res = simulate_arm(P, smooth_reference(P.p, P.T, [2.0, -2.0], 0.4))
+    tc = res.clamp_time
+    k, j = np.nonzero((tc > 0.0) & (tc < P.T))
+    assert k.size >= 3  # (most clamped intervals start at the limit: instant 0)
+    tau = np.asarray(P.tau)[j]
+    w, u0 = res.command[k, j], res.applied_torque[k, j]
+    at = w + (u0 - w) * np.exp(-tc[k, j] / tau)
+    limit = np.where(w > 0.0, np.asarray(P.u_max)[j], np.asarray(P.u_min)[j])
+    assert np.max(np.abs(at - limit) / np.abs(limit)) <= 1e-12
+    np.testing.assert_array_equal(res.applied_torque[k + 1, j], limit)
