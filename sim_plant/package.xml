@@ -17,7 +17,6 @@
   <exec_depend>ilc_qp_ros_msgs_py</exec_depend>
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-scipy</exec_depend>
-  <exec_depend>python3-numba</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
   <!-- No rosdep key: threadpoolctl (pip: requirements-workspace.txt, pinned by requirements-lock.txt) -->
 
