@@ -38,16 +38,18 @@ u = 0 the energy drifts by 5e-11 of itself over 1 s.
 Linearisation (:func:`linearise`): the sampled closed loop x(k+1) = F_k(x(k), r(k)) of every
 joint's controller, lag (without its clamp: the model the ILC uses, whose torques stay
 inside the limits, where the clamp does nothing) and the mechanics, differentiated along
-a nominal run by the complex step: F_k is evaluated once per sample on complex
-perturbations of every state and reference component, so A[k] and B[k] are the exact
-Jacobians of the RK4 map to rounding (no differencing error).
+a nominal run in forward mode: each period's RK4 run carries the derivatives of its state
+along every state and reference component with it, so A[k] and B[k] are the exact Jacobians
+of the RK4 map to rounding (no differencing error; they agree to 1e-16 with a complex-step
+differentiation of the same map).
 
 Speed: the loop is compiled (numba, the kernels below; one implementation for the trials, the
-linearisation and :class:`Dynamics`). At 2 joints x p = 100 x 10 substeps a trial takes 2-4 ms
-and a linearisation 30-60 ms on this project's 2-core machine under load (the former per-sample
-Python loop: 0.3-0.9 s and 0.5-0.9 s; ``tests/core/test_arm.py`` checks that the two agree to
-rounding). The first use after an installation compiles the kernels (about 10 s on a loaded
-machine, 3 s of it for the trial) into numba's cache; later processes load them in milliseconds.
+linearisation and :class:`Dynamics`). At 2 joints x p = 100 x 10 substeps a trial takes 3-8 ms
+and a linearisation 4-5 ms on this project's 2-core machine with a load of 3-4 (the former
+per-sample Python loop: 0.3-0.9 s and 0.5-0.9 s; ``tests/core/test_arm.py`` checks that the two
+agree to rounding). The first use after an installation compiles the kernels into numba's
+cache: 6-13 s for the trial's, 5-9 s for the linearisation's at that load; later processes load
+them in about 20 ms.
 """
 
 from __future__ import annotations
@@ -356,12 +358,10 @@ def _loop_arrays(params: ArmParams) -> dict[str, Any]:
 # ---------------------------------------------------------------------- compiled kernels
 #
 # The one implementation of the arm's sampled loop: the rigid-body dynamics, the controllers,
-# the actuators' closed form with the clamp, RK4 (every trial, the streaming robot and the
-# linearisation run these). Compiled by numba with ``cache=True``: once per installation (a
-# few seconds, see the README), then loaded from the cache. Scalar loops over preallocated
-# buffers, no array expressions: they compile fastest. The dynamics, the controllers and RK4
-# take float64 arrays and complex128 ones (the complex-step linearisation runs them on
-# perturbed states).
+# the actuators' closed form with the clamp, RK4 (the trials and, differentiated, the
+# linearisation run these). Compiled by numba with ``cache=True``: once per installation
+# (module docstring), then loaded from the cache. Scalar loops over preallocated buffers and
+# elementwise stores: slice and tuple stores into arrays compiled several times slower.
 
 #: Controller kinds, as the kernels number them.
 _KINDS = ("open_loop", "p_rate", "pd", "pid")
@@ -399,8 +399,7 @@ def _terms_into(W, Id, G, q, v, M, h):
 @numba.njit(cache=True)
 def _accel_into(W, Id, G, b, q, v, u, M, x):
     """q'' = M(q)^-1 (u - c - g - B q') into x, by Gaussian elimination in M (work, (n + 2, n)): M is
-    symmetric positive definite, so no pivoting is needed, and none is taken, so that complex-step
-    perturbations pass through analytically."""
+    symmetric positive definite, so no pivoting is needed."""
     n = q.size
     _terms_into(W, Id, G, q, v, M, x)
     for a in range(n):
@@ -550,69 +549,196 @@ def _trial(W, Id, G, b, tau, a_T, lo, hi, sat_tol, T, substeps, kind, Kp, Kv, Kd
 
 
 @numba.njit(cache=True)
-def _linearise(W, Id, G, b, tau, a_T, T, substeps, kind, Kp, Kv, Kd, Ki,
-               prev_at, total_at, x0, r, hc):
-    """Jacobians A (p, nx, nx), B (p, nx, n) of the unclamped sampled loop along r by the complex
-    step hc, and the nominal states (p+1, nx): one perturbed copy of the period per state and
-    reference component (linearise)."""
+def _accel_tangent(W, Id, G, b, q, v, u, dq, dv, du, M, x, tw, dx):
+    """q'' (into x, as :func:`_accel_into`) and its derivatives along N directions (into dx (N, n)),
+    given those of q, v, u (dq, dv, du (N, n)): forward-mode differentiation of the same arithmetic,
+    so x is the trial's value and dx exact to rounding. M (n + 2, n), tw (N, n + 2, n): work."""
+    n, N = q.size, dq.shape[0]
+    th, om = M[n], M[n + 1]
+    th[0] = q[0]
+    om[0] = v[0]
+    for a in range(1, n):
+        th[a] = th[a - 1] + q[a]
+        om[a] = om[a - 1] + v[a]
+    for i in range(N):
+        dth, dom = tw[i, n], tw[i, n + 1]
+        dth[0] = dq[i, 0]
+        dom[0] = dv[i, 0]
+        for a in range(1, n):
+            dth[a] = dth[a - 1] + dq[i, a]
+            dom[a] = dom[a - 1] + dv[i, a]
+    for a in range(n):
+        acc = G[a] * np.sin(th[a])
+        ga = G[a] * np.cos(th[a])
+        for i in range(N):
+            dx[i, a] = ga * tw[i, n, a]
+        for c in range(n):
+            d = th[a] - th[c]
+            cs, sn = np.cos(d), np.sin(d)
+            o2 = om[c] * om[c]
+            M[a, c] = W[a, c] * cs
+            acc += W[a, c] * sn * o2
+            for i in range(N):
+                dd = tw[i, n, a] - tw[i, n, c]
+                tw[i, a, c] = -W[a, c] * sn * dd
+                dx[i, a] += W[a, c] * (cs * dd * o2 + sn * (2.0 * om[c] * tw[i, n + 1, c]))
+        M[a, a] += Id[a]
+        x[a] = acc
+    # M = S' Mt S, h = S' ht (suffix sums, as _terms_into), and their derivatives
+    for a in range(n):
+        for c in range(n - 2, -1, -1):
+            M[a, c] += M[a, c + 1]
+            for i in range(N):
+                tw[i, a, c] += tw[i, a, c + 1]
+    for a in range(n - 2, -1, -1):
+        x[a] += x[a + 1]
+        for i in range(N):
+            dx[i, a] += dx[i, a + 1]
+        for c in range(n):
+            M[a, c] += M[a + 1, c]
+            for i in range(N):
+                tw[i, a, c] += tw[i, a + 1, c]
+    for a in range(n):
+        x[a] = u[a] - x[a] - b[a] * v[a]
+        for i in range(N):
+            dx[i, a] = du[i, a] - dx[i, a] - b[a] * dv[i, a]
+    # x = M^-1 rhs (elimination without pivoting, the multipliers kept below the diagonal), then
+    # dx = M^-1 (drhs - dM x)
+    for c in range(n):
+        for a in range(c + 1, n):
+            f = M[a, c] / M[c, c]
+            M[a, c] = f
+            for e in range(c + 1, n):
+                M[a, e] -= f * M[c, e]
+            x[a] -= f * x[c]
+    for a in range(n - 1, -1, -1):
+        s = x[a]
+        for e in range(a + 1, n):
+            s -= M[a, e] * x[e]
+        x[a] = s / M[a, a]
+    for i in range(N):
+        for a in range(n):
+            s = dx[i, a]
+            for e in range(n):
+                s -= tw[i, a, e] * x[e]
+            dx[i, a] = s
+        for c in range(n):
+            for a in range(c + 1, n):
+                dx[i, a] -= M[a, c] * dx[i, c]
+        for a in range(n - 1, -1, -1):
+            s = dx[i, a]
+            for e in range(a + 1, n):
+                s -= M[a, e] * dx[i, e]
+            dx[i, a] = s / M[a, a]
+
+
+@numba.njit(cache=True)
+def _linearise(W, Id, G, b, tau, a_T, T, substeps, kind, Kp, Kv, Kd, Ki, prev_at, total_at, x0, r):
+    """Jacobians A (p, nx, nx), B (p, nx, n) of the unclamped sampled loop along r and the nominal
+    states (p+1, nx) (linearise): each period's RK4 run carries, with the nominal state, its
+    derivatives along every state and reference component (N = nx + n directions; forward mode:
+    the controllers, the lags and RK4's combinations are linear, so their derivatives are the same
+    arithmetic on the tangents; the dynamics' by :func:`_accel_tangent`)."""
     p, n = r.shape
     nx = x0.size
+    N = nx + n
     A = np.empty((p, nx, nx))
     B = np.empty((p, nx, n))
     X = np.empty((p + 1, nx))
     for c in range(nx):
         X[0, c] = x0[c]
     hstep = T / substeps
-    z = np.empty(nx + n, dtype=np.complex128)
-    xn = np.empty(nx, dtype=np.complex128)
-    q = np.empty(n, dtype=np.complex128)
-    v = np.empty(n, dtype=np.complex128)
-    w = np.empty(n, dtype=np.complex128)
-    wk = np.empty((11, n), dtype=np.complex128)
-    M = np.empty((n + 2, n), dtype=np.complex128)
+    q, v, w, u0 = np.empty(n), np.empty(n), np.empty(n), np.empty(n)
+    dq, dv, dw, du0 = np.empty((N, n)), np.empty((N, n)), np.empty((N, n)), np.empty((N, n))
+    dx = np.empty((N, nx))  # the period's end state's derivatives, per direction
+    wk = np.empty((8, n))  # the nominal stages (as _rk4_step) and
+    dwk = np.empty((8, N, n))  # their derivatives
+    ut = np.empty((3, n))  # the torques at a step's start, middle and end, and
+    dut = np.empty((3, N, n))  # their derivatives
+    M = np.empty((n + 2, n))
+    tw = np.empty((N, n + 2, n))
     for k in range(p):
-        for i in range(nx + n):
+        first = k == 0
+        for i in range(N):  # the seeds: direction i is state (i < nx) or reference (i >= nx) component i
             for c in range(nx):
-                z[c] = X[k, c]
-            for j in range(n):
-                z[nx + j] = r[k, j]
-            z[i] += 1j * hc
-            for c in range(nx):
-                xn[c] = z[c]
-            for j in range(n):
-                pj, tj = prev_at[j], total_at[j]
-                pv = z[pj] if pj >= 0 else 0.0j
-                tv = z[tj] if tj >= 0 else 0.0j
-                wj, pv, tv = _control(kind[j], Kp[j], Kv[j], Kd[j], Ki[j], T, z[nx + j], z[j], pv, tv, k == 0)
-                w[j] = wj
+                dx[i, c] = 1.0 if c == i else 0.0
+        for j in range(n):
+            q[j] = X[k, j]
+            v[j] = X[k, n + j]
+            u0[j] = X[k, 2 * n + j]
+            pj, tj = prev_at[j], total_at[j]
+            wj, pv, tv = _control(kind[j], Kp[j], Kv[j], Kd[j], Ki[j], T, r[k, j], q[j],
+                                  X[k, pj] if pj >= 0 else 0.0, X[k, tj] if tj >= 0 else 0.0, first)
+            w[j] = wj
+            if pj >= 0:
+                X[k + 1, pj] = pv
+            if tj >= 0:
+                X[k + 1, tj] = tv
+            for i in range(N):
+                dwj, dpv, dtv = _control(kind[j], Kp[j], Kv[j], Kd[j], Ki[j], T, 1.0 if i == nx + j else 0.0,
+                                         dx[i, j], dx[i, pj] if pj >= 0 else 0.0, dx[i, tj] if tj >= 0 else 0.0,
+                                         first)
+                dw[i, j] = dwj
                 if pj >= 0:
-                    xn[pj] = pv
+                    dx[i, pj] = dpv
                 if tj >= 0:
-                    xn[tj] = tv
-                q[j] = z[j]
-                v[j] = z[n + j]
-            for s in range(substeps):  # the lag without its clamp
-                s0 = s * hstep
-                s1 = T if s == substeps - 1 else (s + 1) * hstep
-                hs = s1 - s0
+                    dx[i, tj] = dtv
+                dq[i, j] = dx[i, j]
+                dv[i, j] = dx[i, n + j]
+                du0[i, j] = dx[i, 2 * n + j]
+        for s in range(substeps):  # RK4 under the lag without its clamp
+            s0 = s * hstep
+            s1 = T if s == substeps - 1 else (s + 1) * hstep
+            hs = s1 - s0
+            for part in range(3):
+                t = s0 if part == 0 else (s0 + 0.5 * hs if part == 1 else s1)
                 for j in range(n):
-                    du = z[2 * n + j] - w[j]
-                    wk[8, j] = w[j] + du * np.exp(-s0 / tau[j])
-                    wk[9, j] = w[j] + du * np.exp(-(s0 + 0.5 * hs) / tau[j])
-                    wk[10, j] = w[j] + du * np.exp(-s1 / tau[j])
-                _rk4_step(W, Id, G, b, q, v, hs, wk[8], wk[9], wk[10], wk, M)
-            for j in range(n):
-                xn[j] = q[j]
-                xn[n + j] = v[j]
-                xn[2 * n + j] = w[j] + (z[2 * n + j] - w[j]) * a_T[j]
+                    e = np.exp(-t / tau[j])
+                    ut[part, j] = w[j] + (u0[j] - w[j]) * e
+                    for i in range(N):
+                        dut[part, i, j] = dw[i, j] + (du0[i, j] - dw[i, j]) * e
+            qs, dqs = wk[7], dwk[7]
+            for st in range(4):  # (stage 0's q' is v, copied to row 3, which stage 3's slope overwrites later)
+                c = 0.5 * hs if st < 3 else hs
+                kq, dkq = wk[3 + st], dwk[3 + st]
+                for a in range(n):
+                    if st > 0:
+                        kq[a] = v[a] + c * wk[st - 1, a]
+                        qs[a] = q[a] + c * wk[2 + st, a]
+                    else:
+                        kq[a] = v[a]
+                        qs[a] = q[a]
+                    for i in range(N):
+                        if st > 0:
+                            dkq[i, a] = dv[i, a] + c * dwk[st - 1, i, a]
+                            dqs[i, a] = dq[i, a] + c * dwk[2 + st, i, a]
+                        else:
+                            dkq[i, a] = dv[i, a]
+                            dqs[i, a] = dq[i, a]
+                part = 0 if st == 0 else (1 if st < 3 else 2)
+                _accel_tangent(W, Id, G, b, qs, kq, ut[part], dqs, dkq, dut[part], M, wk[st], tw, dwk[st])
+            for a in range(n):
+                q[a] = q[a] + hs / 6.0 * (v[a] + 2.0 * wk[4, a] + 2.0 * wk[5, a] + wk[6, a])
+                v[a] = v[a] + hs / 6.0 * (wk[0, a] + 2.0 * wk[1, a] + 2.0 * wk[2, a] + wk[3, a])
+                for i in range(N):
+                    dq[i, a] = dq[i, a] + hs / 6.0 * (dv[i, a] + 2.0 * dwk[4, i, a] + 2.0 * dwk[5, i, a]
+                                                      + dwk[6, i, a])
+                    dv[i, a] = dv[i, a] + hs / 6.0 * (dwk[0, i, a] + 2.0 * dwk[1, i, a] + 2.0 * dwk[2, i, a]
+                                                      + dwk[3, i, a])
+        for j in range(n):
+            X[k + 1, j] = q[j]
+            X[k + 1, n + j] = v[j]
+            X[k + 1, 2 * n + j] = w[j] + (u0[j] - w[j]) * a_T[j]
+            for i in range(N):
+                dx[i, j] = dq[i, j]
+                dx[i, n + j] = dv[i, j]
+                dx[i, 2 * n + j] = dw[i, j] + (du0[i, j] - dw[i, j]) * a_T[j]
+        for i in range(N):
             for c in range(nx):
                 if i < nx:
-                    A[k, c, i] = xn[c].imag / hc
+                    A[k, c, i] = dx[i, c]
                 else:
-                    B[k, c, i - nx] = xn[c].imag / hc
-            if i == 0:
-                for c in range(nx):
-                    X[k + 1, c] = xn[c].real
+                    B[k, c, i - nx] = dx[i, c]
     return A, B, X
 
 
@@ -794,10 +920,6 @@ class ArmLinearisation:
         return dy, dz
 
 
-#: Size of the imaginary step of the complex-step derivative (any tiny value gives the same digits).
-_COMPLEX_STEP = 1e-30
-
-
 def _state_layout(params: ArmParams) -> tuple[tuple[str, ...], list[int | None], list[int | None]]:
     """State names and, per joint, the index of its controller's memory and error sum (None: none)."""
     n, names = params.links, params.joint_names
@@ -825,7 +947,7 @@ def linearise(params: ArmParams, r: np.ndarray) -> "ArmLinearisation":
 
     The nominal run is the loop without the actuators' clamps (module docstring); A[k], B[k]
     are the Jacobians of one sample period of it (controllers, lags, RK4 mechanics) at the
-    nominal x(k), r(k), by the complex step (exact to rounding). Noise is not modelled.
+    nominal x(k), r(k), in forward mode (exact to rounding). Noise is not modelled.
     """
     P = params
     p, n, T = P.p, P.links, P.T
@@ -841,7 +963,7 @@ def linearise(params: ArmParams, r: np.ndarray) -> "ArmLinearisation":
     index = {name: np.array([-1 if i is None else i for i in at], dtype=np.int64)
              for name, at in (("prev", prev), ("total", total))}
     A, B, x_nom = _linearise(a["W"], a["Id"], a["G"], a["b"], a["tau"], a["a_T"], T, a["substeps"], a["kind"],
-                             a["Kp"], a["Kv"], a["Kd"], a["Ki"], index["prev"], index["total"], x0, r, _COMPLEX_STEP)
+                             a["Kp"], a["Kv"], a["Kd"], a["Ki"], index["prev"], index["total"], x0, r)
     Cy = np.zeros((p + 1, n, nx))
     Cz = np.zeros((p + 1, n, nx))
     Cy[:, np.arange(n), np.arange(n)] = 1.0
