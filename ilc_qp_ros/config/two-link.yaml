@@ -15,7 +15,7 @@
     # u_max, u_min: not set = the model file's limits (shoulder +/-140 N m, elbow +/-40 N m)
     solver: auto
     max_trials: 12            # then learning stops (the plant keeps the last reference)
-    record_timeout: 30.0      # s: an update re-linearises the arm (about a second a linearisation)
+    record_timeout: 30.0      # s: the first trial after an installation compiles the arm's kernels (numba, ~10 s)
     trajectory:
       kind: file              # the optimal move of tools/arm_move.py (core.trajectory.optimal_move):
       file: two_link_move.csv # shoulder +2.58 rad, elbow -2.58 rad in 1 s from rest to rest, torques riding
