@@ -40,4 +40,11 @@
     repeat_period: 0.0             # s; 0 = run only on a new reference
     joint_states_rate: 2000.0      # samples/s at most while /joint_states has subscribers; 0 = no limit
     wait_for_observers: 0          # hold the first trial until this many /joint_states subscribers are matched
-    mode: trial                    # the arm runs in trial mode only
+    mode: trial                    # trial | streaming (a robot under ros2_control conventions, for trial_runner)
+    # streaming mode (as streaming.yaml): commands of one position per joint, in joint_names order
+    command_controller: forward_position_controller
+    trajectory_controller: ""      # also follow <name>/joint_trajectory; "" = off
+    publish_clock: false           # true: simulated time on /clock (every node with use_sim_time:=true)
+    lockstep: false                # with publish_clock: wait for each period's command
+    lockstep_timeout: 0.5          # s of wall-clock time
+    command_latency: 0.0           # s

@@ -73,6 +73,7 @@ __all__ = [
     "ArmLinearisation",
     "ArmParams",
     "ArmPlant",
+    "ArmStreamingPlant",
     "ArmTrialResult",
     "Dynamics",
     "LINKS_SPEC",
@@ -161,8 +162,13 @@ class ArmParams:
     repeat_period: float = _shared("repeat_period")
     joint_states_rate: float = _shared("joint_states_rate")
     wait_for_observers: int = _shared("wait_for_observers")
-    mode: str = param("trial", "trial: one whole trial per reference on ilc/reference, from the reset state, "
-                               "and a trial record (the arm runs in trial mode only)", "", choices=("trial",))
+    mode: str = _shared("mode")
+    command_controller: str = _shared("command_controller")
+    trajectory_controller: str = _shared("trajectory_controller")
+    publish_clock: bool = _shared("publish_clock")
+    lockstep: bool = _shared("lockstep")
+    lockstep_timeout: float = _shared("lockstep_timeout")
+    command_latency: float = _shared("command_latency")
 
     def __post_init__(self) -> None:
         self.validate()
@@ -840,6 +846,82 @@ def ideal_reference(params: ArmParams, position: ArrayLike, command: ArrayLike) 
             r[k, j] = (w[k, j] - w0) / gain
             _, prev, total = _control(*gains, r[k, j], q[k, j], prev, total, k == 0)
     return r
+
+
+class ArmStreamingPlant:
+    """The arm as a robot that takes one position command per joint and sample period, its state
+    carried on (the arm's :class:`~sim_plant.physics.StreamingPlant`, same interface, with a joint axis).
+
+    At every instant t_k each joint measures y_j(k) = q_j(t_k) + noise, its controller turns the
+    command in force and y_j(k) into w_j(k), and the arm moves over [t_k, t_{k+1}) under the held
+    w(k): the period of :func:`simulate_arm` (the same kernels), nothing reset between trials.
+    Started from (q0, qd0, u0) at rest with each controller's memory empty, as a trial starts, so
+    a trial run from that state gives simulate_arm's samples.
+
+    Attributes:
+        cycles, saturated_cycles (periods in which any joint's clamp took off more than roundoff),
+        max_excess (the most any joint's clamp took off, N m), as StreamingPlant's.
+    """
+
+    def __init__(self, params: ArmParams | None = None) -> None:
+        P = self._params = params if params is not None else ArmParams()
+        self._a = _loop_arrays(P)
+        self._rng = np.random.default_rng(P.noise_seed)
+        n = P.links
+        self._x = np.stack([P.joint("q0"), P.joint("qd0"), P.joint("u0"), P.joint("u0")])
+        self._mem = np.zeros((2, n))
+        self._first = np.ones(n, dtype=bool)  # per joint: the controller's memory is empty
+        self._w, self._sat, self._tc, self._excess = np.empty(n), np.zeros(n, dtype=bool), np.empty(n), np.empty(n)
+        self._wk, self._M = np.empty((13, n)), np.empty((n + 2, n))
+        self.cycles = 0
+        self.saturated_cycles = 0
+        self.max_excess = 0.0
+
+    @property
+    def params(self) -> ArmParams:
+        return self._params
+
+    @params.setter
+    def params(self, params: ArmParams) -> None:
+        """New parameters from the next sample period on; the state stays, and each controller's
+        memory while its kind does."""
+        for j, (old, new) in enumerate(zip(self._params.controller, params.controller, strict=True)):
+            if old != new:
+                self._mem[:, j] = 0.0
+                self._first[j] = True
+        if params.noise_seed != self._params.noise_seed:
+            self._rng = np.random.default_rng(params.noise_seed)
+        self._params = params
+        self._a = _loop_arrays(params)
+
+    @property
+    def state(self) -> np.ndarray:
+        """(q, q', u, u_d) per joint, (4, n): the state at the next instant (a copy)."""
+        return self._x.copy()
+
+    def advance(self, command: ArrayLike) -> tuple[np.ndarray, np.ndarray, np.ndarray, bool]:
+        """One sample period: measure at t_k, hold ``command`` (n,) (rad; N m under open_loop) over
+        [t_k, t_{k+1}). Returns (y(k), q'(t_k), u(t_k), saturated): the sample of t_k and whether
+        any joint's clamp acted in the period that follows."""
+        P, a, x = self._params, self._a, self._x
+        n = P.links
+        c = np.asarray(command, dtype=np.float64).reshape(n)
+        y = x[0] + (self._rng.normal(0.0, P.noise_std, size=n) if P.noise_std > 0.0 else 0.0)
+        sample = (y.copy(), x[1].copy(), x[2].copy())
+        for j in range(n):
+            self._w[j], self._mem[0, j], self._mem[1, j] = _control(
+                int(a["kind"][j]), float(a["Kp"][j]), float(a["Kv"][j]), float(a["Kd"][j]), float(a["Ki"][j]),
+                a["T"], float(c[j]), float(y[j]), float(self._mem[0, j]), float(self._mem[1, j]), bool(self._first[j]))
+        self._first[:] = False
+        _interval(a["W"], a["Id"], a["G"], a["b"], a["tau"], a["a_T"], a["lo"], a["hi"], a["sat_tol"], a["T"],
+                  a["substeps"], x, self._w, self._sat, self._tc, self._excess, self._wk, self._M)
+        sat = bool(self._sat.any())
+        self.cycles += 1
+        self.saturated_cycles += sat
+        clamped = np.isfinite(self._tc) & (self._tc < a["T"])
+        if clamped.any():
+            self.max_excess = max(self.max_excess, float(np.max(self._excess[clamped])))
+        return (*sample, sat)
 
 
 class ArmPlant(Plant):

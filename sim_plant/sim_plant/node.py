@@ -445,7 +445,7 @@ def main(args: list[str] | None = None) -> int:
     return run_node(lambda context: SimPlantNode(context=context), prog="sim_plant_node",
                     summary="The simulated robot under feedback control, the one-link plant (links 0) or an "
                             "n-link arm (links n, per-joint lists): one trial per reference (mode trial), or the "
-                            "one-link plant streamed sample by sample (mode streaming).",
+                            "plant streamed sample by sample (mode streaming).",
                     options=((s.name, s.default, s.text) for s in
                              [LINKS_SPEC, *param_specs().values(),
                               *(a for k, a in arm_param_specs().items() if k not in param_specs() and k != "links")]),

@@ -13,11 +13,12 @@ teleport back to its start. In this mode the plant behaves like such a robot, so
   joint trajectory controller interpolates between points);
 - every sample period T it runs one controller cycle at the instant t_k: the command in
   force is the last one that arrived (plus ``command_latency``) by t_k, the sample of t_k
-  goes out on ``joint_states`` (position, velocity, effort = applied torque), stamped t_k,
-  and the link moves under that command over [t_k, t_{k+1}); a command that arrives after
-  t_k takes effect at t_{k+1};
+  goes out on ``joint_states`` (position, velocity, effort = applied torque, of every joint),
+  stamped t_k, and the links move under that command over [t_k, t_{k+1}); a command that
+  arrives after t_k takes effect at t_{k+1};
 - its state carries over from sample to sample and trial to trial
-  (:class:`sim_plant.physics.StreamingPlant`): only a motion brings it back;
+  (:class:`sim_plant.physics.StreamingPlant`, the n-link arm's
+  :class:`sim_plant.arm.ArmStreamingPlant`): only a motion brings it back;
 - time: with ``publish_clock`` the plant is the clock, as Gazebo is: simulated time
   advances T per sample period and is published on ``/clock`` (every node then runs with
   ``use_sim_time:=true``); ``real_time_factor`` paces it against the wall clock (0: as fast
@@ -48,6 +49,7 @@ from trajectory_msgs.msg import JointTrajectory
 from ilc_qp_ros_msgs_py import SUBSCRIBER_DEPTH, encode_joint_state, ns_to_stamp, stamp_to_ns
 from ilc_qp_ros_msgs_py.scaffold import Level, publish_status
 
+from .arm import ArmParams, ArmStreamingPlant
 from .params import PlantParams
 from .physics import StreamingPlant
 
@@ -80,12 +82,15 @@ class StreamingLoop:
         lockstep periods that went on without a command.
     """
 
-    def __init__(self, node: Any, params: PlantParams, pub_js: Any, pub_diag: Any, refuse: Any) -> None:
+    def __init__(self, node: Any, params: PlantParams | ArmParams, pub_js: Any, pub_diag: Any, refuse: Any) -> None:
         self.node, self.pub_js, self.pub_diag, self._refuse = node, pub_js, pub_diag, refuse
-        self.plant = StreamingPlant(params)
-        self.command = params.q0
-        self._pending: list[tuple[int, float]] = []     # (effective instant, value), not yet in force
-        self._trajectory: tuple[list[int], list[float]] | None = None  # point instants, positions
+        self.plant: StreamingPlant | ArmStreamingPlant = (
+            ArmStreamingPlant(params) if isinstance(params, ArmParams) else StreamingPlant(params))
+        #: the joints, in the order of commands and joint_states
+        self.joints = list(params.joint_names) if isinstance(params, ArmParams) else [params.joint_name]
+        self.command = np.array(params.q0, dtype=float).reshape(len(self.joints))
+        self._pending: list[tuple[int, np.ndarray]] = []     # (effective instant, values), not yet in force
+        self._trajectory: tuple[list[int], list[np.ndarray]] | None = None  # point instants, positions
         self.commands = 0
         self.lockstep_timeouts = 0
         self._since_cycle = 0
@@ -112,12 +117,12 @@ class StreamingLoop:
         self._timer = node.create_timer(max(tick, 1e-4), self._tick, clock=_steady_clock())
 
     @property
-    def params(self) -> PlantParams:
+    def params(self) -> PlantParams | ArmParams:
         return self.plant.params
 
     @params.setter
-    def params(self, params: PlantParams) -> None:
-        self.plant.params = params
+    def params(self, params: PlantParams | ArmParams) -> None:
+        self.plant.params = params  # the same kind of plant as at start
 
     @property
     def T_ns(self) -> int:
@@ -130,36 +135,40 @@ class StreamingLoop:
 
     def _on_command(self, msg: Float64MultiArray) -> None:
         values = np.asarray(msg.data, dtype=np.float64)
-        if values.size != 1:
-            self._refuse("length", f"command with {values.size} value(s) for 1 joint ({self.params.joint_name})")
+        n = len(self.joints)
+        if values.size != n:
+            self._refuse("length", f"command with {values.size} value(s) for {n} joint{'s' if n > 1 else ''} "
+                                   f"({', '.join(self.joints)})")
             return
-        if not np.isfinite(values).all() or abs(values[0]) > MAX_ABS_COMMAND:
-            self._refuse("implausible", f"command {values[0]!r} (finite, |value| <= {MAX_ABS_COMMAND:g} rad)")
+        if not np.isfinite(values).all() or np.max(np.abs(values)) > MAX_ABS_COMMAND:
+            self._refuse("implausible", f"command {values.tolist()!r} (finite, |value| <= {MAX_ABS_COMMAND:g} rad)")
             return
-        self._take(self._now_ns() + round(self.params.command_latency * 1e9), float(values[0]))
+        self._take(self._now_ns() + round(self.params.command_latency * 1e9), values)
 
     def _on_trajectory(self, msg: JointTrajectory) -> None:
-        name = self.params.joint_name
-        if name not in msg.joint_names:
-            self._refuse("joints", f"joint trajectory for {list(msg.joint_names)}, not {name}")
+        missing = [name for name in self.joints if name not in msg.joint_names]
+        if missing:
+            self._refuse("joints", f"joint trajectory for {list(msg.joint_names)}, not {', '.join(missing)}")
             return
-        j = list(msg.joint_names).index(name)
+        cols = [list(msg.joint_names).index(name) for name in self.joints]
         start = stamp_to_ns(msg.header.stamp) or self._now_ns()
         times: list[int] = []
-        positions: list[float] = []
+        positions: list[np.ndarray] = []
         for point in msg.points:
             t = start + stamp_to_ns(point.time_from_start)
-            if len(point.positions) != len(msg.joint_names) or not np.isfinite(point.positions[j]) \
-                    or abs(point.positions[j]) > MAX_ABS_COMMAND or (times and t <= times[-1]):
+            ok = len(point.positions) == len(msg.joint_names)
+            values = np.asarray([point.positions[c] for c in cols], dtype=np.float64) if ok else np.zeros(0)
+            if not ok or not np.isfinite(values).all() or np.max(np.abs(values)) > MAX_ABS_COMMAND \
+                    or (times and t <= times[-1]):
                 self._refuse("trajectory", "joint trajectory with a bad point (positions per joint, finite, "
                                            "times increasing)")
                 return
             times.append(t)
-            positions.append(float(point.positions[j]))
+            positions.append(values)
         self._trajectory = (times, positions) if times else None
         self._count_command()
 
-    def _take(self, effective_ns: int, value: float) -> None:
+    def _take(self, effective_ns: int, value: np.ndarray) -> None:
         self._pending.append((effective_ns, value))
         self._count_command()
 
@@ -202,11 +211,13 @@ class StreamingLoop:
             i = bisect.bisect_right(times, t) - 1
             if i >= 0:
                 self.command = positions[i]
-        y, v, u, _ = self.plant.advance(self.command)
+        if isinstance(self.plant, ArmStreamingPlant):
+            y, v, u, _ = self.plant.advance(self.command)
+        else:
+            y, v, u, _ = (np.atleast_1d(a) for a in self.plant.advance(float(self.command[0])))
         if self.clock is not None:
             self.clock.publish(Clock(clock=ns_to_stamp(t)))
-        P = self.params
-        self.pub_js.publish(encode_joint_state(t, [P.joint_name], [y], [v], [u]))
+        self.pub_js.publish(encode_joint_state(t, self.joints, y, v, u))
         self.t_ns = t + self.T_ns
         self._since_cycle = 0
         self._wall_last = time.monotonic()
@@ -222,7 +233,7 @@ class StreamingLoop:
                        {"cycles": p.cycles, "commands": self.commands, "saturated_cycles": p.saturated_cycles,
                         "max_excess": repr(p.max_excess),
                         "lockstep_timeouts": self.lockstep_timeouts, "time_ns": self.t_ns - self.T_ns,
-                        "command": repr(self.command)})
+                        "command": repr(self.command[0] if self.command.size == 1 else self.command.tolist())})
 
     def summary(self) -> str:
         p = self.plant

@@ -22,6 +22,7 @@ from sim_plant import ParameterError, PlantParams, simulate_trial
 from sim_plant.arm import (
     ArmParams,
     ArmPlant,
+    ArmStreamingPlant,
     Dynamics,
     arm_param_specs,
     check_arm_reference,
@@ -416,3 +417,23 @@ def test_clamp_instants_are_where_the_lag_meets_its_limit():
     limit = np.where(w > 0.0, np.asarray(P.u_max)[j], np.asarray(P.u_min)[j])
     assert np.max(np.abs(at - limit) / np.abs(limit)) <= 1e-12
     np.testing.assert_array_equal(res.applied_torque[k + 1, j], limit)
+
+
+def test_the_streaming_arm_gives_a_trials_samples_and_carries_its_state_on():
+    """ArmStreamingPlant from the reset state under r(k) one sample at a time is simulate_arm (the same
+    kernels; saturation included), and a second pass goes on from where the first ended."""
+    P = ArmParams(controller=("pd", "pid"), Kd=(50.0, 5.0), Ki=(100.0, 10.0))
+    r = smooth_reference(P.p, P.T, [1.5, -1.5], 0.4)
+    trial = simulate_arm(P, r)
+    assert trial.saturated_samples > 5
+    robot = ArmStreamingPlant(P)
+    y, v, u, sat = (np.array(a) for a in zip(*[robot.advance(r[k]) for k in range(P.p)], strict=True))
+    np.testing.assert_array_equal(y, trial.measured[:-1])
+    np.testing.assert_array_equal(v, trial.velocity[:-1])
+    np.testing.assert_array_equal(u, trial.applied_torque[:-1])
+    np.testing.assert_array_equal(sat, trial.saturated[1:].any(axis=1))
+    assert robot.cycles == P.p and robot.saturated_cycles == int(trial.saturated[1:].any(axis=1).sum())
+    assert robot.max_excess > 0.0
+    np.testing.assert_array_equal(robot.state[0], trial.position[-1])
+    y_next = robot.advance(r[-1])[0]
+    np.testing.assert_array_equal(y_next, trial.position[-1])  # the state carried on, not reset
