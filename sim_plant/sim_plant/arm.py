@@ -403,24 +403,42 @@ def _terms_into(W, Id, G, q, v, M, h):
 
 
 @numba.njit(cache=True)
-def _accel_into(W, Id, G, b, q, v, u, M, x):
-    """q'' = M(q)^-1 (u - c - g - B q') into x, by Gaussian elimination in M (work, (n + 2, n)): M is
-    symmetric positive definite, so no pivoting is needed."""
-    n = q.size
-    _terms_into(W, Id, G, q, v, M, x)
-    for a in range(n):
-        x[a] = u[a] - x[a] - b[a] * v[a]
+def _factor(M):
+    """LU factors of M[:n] in place, without pivoting (M is symmetric positive definite): U on and
+    above the diagonal, the multipliers below it."""
+    n = M.shape[1]
     for c in range(n):
         for a in range(c + 1, n):
             f = M[a, c] / M[c, c]
+            M[a, c] = f
             for e in range(c + 1, n):
                 M[a, e] -= f * M[c, e]
-            x[a] -= f * x[c]
+
+
+@numba.njit(cache=True)
+def _solve_factored(M, x):
+    """x = M^-1 x in place, M[:n] as :func:`_factor` left it."""
+    n = M.shape[1]
+    for c in range(n):
+        for a in range(c + 1, n):
+            x[a] -= M[a, c] * x[c]
     for a in range(n - 1, -1, -1):
         s = x[a]
         for e in range(a + 1, n):
             s -= M[a, e] * x[e]
         x[a] = s / M[a, a]
+
+
+@numba.njit(cache=True)
+def _accel_into(W, Id, G, b, q, v, u, M, x):
+    """q'' = M(q)^-1 (u - c - g - B q') into x; M (n + 2, n): work, left holding the LU factors of
+    M(q) (:func:`_factor`) and the absolute angles and rates (rows n, n + 1)."""
+    n = q.size
+    _terms_into(W, Id, G, q, v, M, x)
+    for a in range(n):
+        x[a] = u[a] - x[a] - b[a] * v[a]
+    _factor(M)
+    _solve_factored(M, x)
 
 
 @numba.njit(cache=True)
@@ -556,16 +574,14 @@ def _trial(W, Id, G, b, tau, a_T, lo, hi, sat_tol, T, substeps, kind, Kp, Kv, Kd
 
 @numba.njit(cache=True)
 def _accel_tangent(W, Id, G, b, q, v, u, dq, dv, du, M, x, tw, dx):
-    """q'' (into x, as :func:`_accel_into`) and its derivatives along N directions (into dx (N, n)),
+    """q'' (into x, by :func:`_accel_into`) and its derivatives along N directions (into dx (N, n)),
     given those of q, v, u (dq, dv, du (N, n)): forward-mode differentiation of the same arithmetic,
     so x is the trial's value and dx exact to rounding. M (n + 2, n), tw (N, n + 2, n): work."""
     n, N = q.size, dq.shape[0]
+    _accel_into(W, Id, G, b, q, v, u, M, x)
     th, om = M[n], M[n + 1]
-    th[0] = q[0]
-    om[0] = v[0]
-    for a in range(1, n):
-        th[a] = th[a - 1] + q[a]
-        om[a] = om[a - 1] + v[a]
+    # the derivatives of Mt and ht (module docstring), in absolute angles, then of M = S' Mt S
+    # and h = S' ht (suffix sums, as _terms_into)
     for i in range(N):
         dth, dom = tw[i, n], tw[i, n + 1]
         dth[0] = dq[i, 0]
@@ -574,68 +590,31 @@ def _accel_tangent(W, Id, G, b, q, v, u, dq, dv, du, M, x, tw, dx):
             dth[a] = dth[a - 1] + dq[i, a]
             dom[a] = dom[a - 1] + dv[i, a]
     for a in range(n):
-        acc = G[a] * np.sin(th[a])
         ga = G[a] * np.cos(th[a])
         for i in range(N):
             dx[i, a] = ga * tw[i, n, a]
         for c in range(n):
             d = th[a] - th[c]
             cs, sn = np.cos(d), np.sin(d)
-            o2 = om[c] * om[c]
-            M[a, c] = W[a, c] * cs
-            acc += W[a, c] * sn * o2
             for i in range(N):
                 dd = tw[i, n, a] - tw[i, n, c]
                 tw[i, a, c] = -W[a, c] * sn * dd
-                dx[i, a] += W[a, c] * (cs * dd * o2 + sn * (2.0 * om[c] * tw[i, n + 1, c]))
-        M[a, a] += Id[a]
-        x[a] = acc
-    # M = S' Mt S, h = S' ht (suffix sums, as _terms_into), and their derivatives
-    for a in range(n):
-        for c in range(n - 2, -1, -1):
-            M[a, c] += M[a, c + 1]
-            for i in range(N):
-                tw[i, a, c] += tw[i, a, c + 1]
-    for a in range(n - 2, -1, -1):
-        x[a] += x[a + 1]
-        for i in range(N):
-            dx[i, a] += dx[i, a + 1]
-        for c in range(n):
-            M[a, c] += M[a + 1, c]
-            for i in range(N):
-                tw[i, a, c] += tw[i, a + 1, c]
-    for a in range(n):
-        x[a] = u[a] - x[a] - b[a] * v[a]
-        for i in range(N):
-            dx[i, a] = du[i, a] - dx[i, a] - b[a] * dv[i, a]
-    # x = M^-1 rhs (elimination without pivoting, the multipliers kept below the diagonal), then
-    # dx = M^-1 (drhs - dM x)
-    for c in range(n):
-        for a in range(c + 1, n):
-            f = M[a, c] / M[c, c]
-            M[a, c] = f
-            for e in range(c + 1, n):
-                M[a, e] -= f * M[c, e]
-            x[a] -= f * x[c]
-    for a in range(n - 1, -1, -1):
-        s = x[a]
-        for e in range(a + 1, n):
-            s -= M[a, e] * x[e]
-        x[a] = s / M[a, a]
+                dx[i, a] += W[a, c] * (cs * dd * (om[c] * om[c]) + sn * (2.0 * om[c] * tw[i, n + 1, c]))
     for i in range(N):
         for a in range(n):
-            s = dx[i, a]
+            for c in range(n - 2, -1, -1):
+                tw[i, a, c] += tw[i, a, c + 1]
+        for a in range(n - 2, -1, -1):
+            dx[i, a] += dx[i, a + 1]
+            for c in range(n):
+                tw[i, a, c] += tw[i, a + 1, c]
+        # d(q'') = M^-1 (du - dh - B dv - dM q'')
+        for a in range(n):
+            s = du[i, a] - dx[i, a] - b[a] * dv[i, a]
             for e in range(n):
                 s -= tw[i, a, e] * x[e]
             dx[i, a] = s
-        for c in range(n):
-            for a in range(c + 1, n):
-                dx[i, a] -= M[a, c] * dx[i, c]
-        for a in range(n - 1, -1, -1):
-            s = dx[i, a]
-            for e in range(a + 1, n):
-                s -= M[a, e] * dx[i, e]
-            dx[i, a] = s / M[a, a]
+        _solve_factored(M, dx[i])
 
 
 @numba.njit(cache=True)

@@ -139,6 +139,18 @@ def spin_asserting(executor, condition: Callable[[], bool], what: str, timeout_s
     assert result, str(result)
 
 
+def learned_errors(context, nodes: Iterable, ilc, trials: int, timeout_s: float = 400.0) -> list[float]:
+    """Spin ``nodes`` until the ILC node ``ilc`` has learned from ``trials`` trials; its supervisor's
+    kept-sample RMS errors, one per trial. (A wall-clock budget: 120 s were too short for a streamed
+    run at load 8 on 2 cores.)"""
+    ex = make_executor(context, nodes)
+    try:
+        spin_asserting(ex, lambda: len(ilc.supervisor.history) >= trials, f"{trials} trials", timeout_s)
+    finally:
+        ex.shutdown()
+    return list(ilc.supervisor.history)
+
+
 def wait_for(condition: Callable[[], bool], timeout_s: float, step_s: float = 0.05) -> bool:
     """Poll ``condition`` (no spinning) until it holds or ``timeout_s`` passes; return which."""
     deadline = time.monotonic() + timeout_s

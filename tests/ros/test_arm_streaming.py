@@ -43,16 +43,6 @@ def _ilc(**changes) -> list[Parameter]:
                         trajectory__file=str(REPO / "ilc_qp_ros" / "config" / "two_link_move.csv"), **changes)
 
 
-def _learn(ctx, nodes, ilc) -> list[float]:
-    ex = ros_helpers.make_executor(ctx, nodes)
-    try:
-        res = ros_helpers.spin_until(ex, lambda: len(ilc.supervisor.history) >= TRIALS, 400.0, f"{TRIALS} trials")
-        assert res, str(res)
-    finally:
-        ex.shutdown()
-    return list(ilc.supervisor.history)
-
-
 def test_the_streaming_arm_streams_every_joint_and_learns_as_the_per_trial_arm(ros_context):
     import rclpy
 
@@ -62,7 +52,7 @@ def test_the_streaming_arm_streams_every_joint_and_learns_as_the_per_trial_arm(r
             ilc = ros_helpers.track(solo, IlcNode(context=solo, parameter_overrides=_ilc()))
             plant = ros_helpers.track(solo, SimPlantNode(context=solo, parameter_overrides=_file_params(
                 "sim_plant/config/two_link.yaml")))
-            per_trial = _learn(solo, [ilc, plant], ilc)
+            per_trial = ros_helpers.learned_errors(solo, [ilc, plant], ilc, TRIALS)
         finally:
             for n in solo.test_nodes:
                 n.destroy_node()
@@ -85,7 +75,7 @@ def test_the_streaming_arm_streams_every_joint_and_learns_as_the_per_trial_arm(r
     ilc = ros_helpers.track(ros_context, IlcNode(context=ros_context,
                                                  parameter_overrides=_ilc(record_timeout=60.0) + sim))
     t0 = time.monotonic()
-    streamed = _learn(ros_context, [plant, runner, ilc, spy], ilc)
+    streamed = ros_helpers.learned_errors(ros_context, [plant, runner, ilc, spy], ilc, TRIALS)
     print(f"\nper-trial arm: {['%.4g' % e for e in per_trial]}\nstreaming arm: {['%.4g' % e for e in streamed]}"
           f"\n{TRIALS} trials in {time.monotonic() - t0:.1f} s wall; {plant.streaming.summary()}")
     # every joint on joint_states each period, in the plant's order, with position, velocity and effort

@@ -204,17 +204,6 @@ def _loop(ctx, plant=PLANT, runner=RUNNER, runner_args=None, ilc=None):
     return nodes
 
 
-def _rms_sequence(ctx, nodes, ilc, trials):
-    ex = ros_helpers.make_executor(ctx, nodes)
-    try:
-        # a wall-clock budget (120 s were too short for the streamed run at load 8 on 2 cores)
-        res = ros_helpers.spin_until(ex, lambda: len(ilc.supervisor.history) >= trials, 400.0, f"{trials} trials")
-        assert res, str(res)
-    finally:
-        ex.shutdown()
-    return list(ilc.supervisor.history)
-
-
 def test_the_streaming_robot_learns_as_the_per_trial_plant(ros_context):
     import rclpy
 
@@ -225,7 +214,7 @@ def test_the_streaming_robot_learns_as_the_per_trial_plant(ros_context):
         try:
             ilc = ros_helpers.track(solo, IlcNode(context=solo, parameter_overrides=ilc_params))
             plant = ros_helpers.track(solo, SimPlantNode(context=solo))
-            per_trial = _rms_sequence(solo, [ilc, plant], ilc, trials)
+            per_trial = ros_helpers.learned_errors(solo, [ilc, plant], ilc, trials)
         finally:
             for n in solo.test_nodes:
                 n.destroy_node()
@@ -237,7 +226,7 @@ def test_the_streaming_robot_learns_as_the_per_trial_plant(ros_context):
     # the sequences would differ. The timeout is a wall-clock budget here: 60 s.
     plant, runner, ilc = _loop(ros_context, ilc=ilc_params + SIM + [Parameter("record_timeout", value=60.0)])
     t0 = time.monotonic()
-    streamed = _rms_sequence(ros_context, [plant, runner, ilc, spy.node], ilc, trials)
+    streamed = ros_helpers.learned_errors(ros_context, [plant, runner, ilc, spy.node], ilc, trials)
     wall = time.monotonic() - t0
     print(f"\nper-trial plant: {['%.4g' % e for e in per_trial]}\nstreaming robot: {['%.4g' % e for e in streamed]}"
           f"\n{trials} trials in {wall:.1f} s wall, {plant.streaming.t_ns * 1e-9:.1f} s simulated; "
