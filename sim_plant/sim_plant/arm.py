@@ -45,7 +45,7 @@ differentiation of the same map).
 
 Speed: the loop is compiled (numba, the kernels below; one implementation for the trials, the
 linearisation and :class:`Dynamics`). At 2 joints x p = 100 x 10 substeps a trial takes 3-8 ms
-and a linearisation 4-5 ms on this project's 2-core machine with a load of 3-4 (the former
+and a linearisation 4-15 ms on this project's 2-core machine with a load of 3-4 (the former
 per-sample Python loop: 0.3-0.9 s and 0.5-0.9 s; ``tests/core/test_arm.py`` checks that the two
 agree to rounding). The first use after an installation compiles the kernels into numba's
 cache: 6-13 s for the trial's, 5-9 s for the linearisation's at that load; later processes load
