@@ -296,9 +296,9 @@ def build_arm_design(settings: IlcSettings, doc: dict[str, Any], where: Path | N
     if settings.initial_command != "closest":
         raise SettingsError("initial_command", "an arm's first command is the closest feasible one (closest); "
                                                "paper solves Eq. (31) for the one-link model")
-    if settings.model_source != "nominal":
-        raise SettingsError("model_source", "an arm's model is its model file's physics linearised along the "
-                                            "trajectory (nominal); the identified model is the one-link loop's")
+    if settings.model_source == "identified" and settings.identification__prior != "nominal":
+        raise SettingsError("identification.prior", "an arm is identified around its model file's structure "
+                                                    "(controllers, lags, limits): prior nominal only")
     if settings.trajectory__peak_torque > 0:
         raise SettingsError("trajectory.peak_torque", "scales a one-link trajectory; an arm's torque is not linear "
                                                       "in its motion (set the limits instead)")
@@ -383,8 +383,15 @@ def build_arm_design(settings: IlcSettings, doc: dict[str, Any], where: Path | N
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         try:
-            learner = ArmLearner(model, make_law, y_desired, limits=limits, linearise_at=r_lin,
-                                 every_trial=settings.model_update == "every_trial", dt=T, z_initial=u0)
+            if settings.model_source == "identified":  # a probe, then the grey-box identified arm
+                from .arm_identification import IdentifiedArmLearner
+
+                learner = IdentifiedArmLearner(model, make_law, y_desired, limits=limits, linearise_at=r_lin,
+                                               every_trial=settings.model_update == "every_trial", dt=T,
+                                               z_initial=u0, probe_scale=settings.identification__probe_torque)
+            else:
+                learner = ArmLearner(model, make_law, y_desired, limits=limits, linearise_at=r_lin,
+                                     every_trial=settings.model_update == "every_trial", dt=T, z_initial=u0)
         except LawInputError as exc:
             raise SettingsError("trajectory.kind", f"the arm's first command: {exc}") from None
     notes += [str(w.message) for w in caught]
