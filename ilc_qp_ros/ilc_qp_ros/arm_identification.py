@@ -142,9 +142,6 @@ def regressor(params: ArmParams, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray)
 
 # ---------------------------------------------------------------------- realisation
 
-_PHYSICAL = ("mass", "length", "com", "inertia")
-
-
 def realize(beta: np.ndarray, nominal: ArmParams, *, rtol: float = 1e-10) -> ArmParams:
     """Physical parameters (masses, lengths, centres of mass, inertias, gravity as the model file's)
     whose base parameters are ``beta``, nearest to the model file's in log scale; friction b from beta.
@@ -162,18 +159,19 @@ def realize(beta: np.ndarray, nominal: ArmParams, *, rtol: float = 1e-10) -> Arm
     if np.any(b < 0):
         raise ArmIdentificationError(f"identified friction b = {b.tolist()} is negative")
     mech = beta[:-n]
-    x0 = np.log(np.concatenate([nominal.joint(k) for k in _PHYSICAL]))
+    # x = (log m, log length, logit(com / length), log inertia): every such x is a valid arm
+    ratio = np.clip(nominal.joint("com") / nominal.joint("length"), 1e-6, 1.0 - 1e-6)
+    x0 = np.concatenate([np.log(nominal.joint("mass")), np.log(nominal.joint("length")), np.log(ratio / (1 - ratio)),
+                         np.log(nominal.joint("inertia"))])
     scale = np.maximum(np.abs(mech), 1e-12)
 
-    def physical(x: np.ndarray) -> dict[str, tuple[float, ...]]:
-        v = np.exp(x).reshape(4, n)
-        out = {k: tuple(float(a) for a in v[i]) for i, k in enumerate(_PHYSICAL)}
-        out["com"] = tuple(min(c, ln) for c, ln in zip(out["com"], out["length"], strict=True))
-        return out
+    def unpack(x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        v = x.reshape(4, n)
+        length = np.exp(v[1])
+        return np.exp(v[0]), length, length / (1.0 + np.exp(-v[2])), np.exp(v[3])
 
     def parts(x: np.ndarray) -> np.ndarray:
-        v = np.exp(x).reshape(4, n)
-        m, length, lc, inertia = v[0], v[1], np.minimum(v[2], v[1]), v[3]
+        m, length, lc, inertia = unpack(x)
         L = np.tril(np.broadcast_to(length, (n, n)), -1) + np.diag(lc)
         W = L.T @ (m[:, None] * L)
         out = [np.diag(W) + inertia, W[np.triu_indices(n, 1)]]
@@ -181,16 +179,28 @@ def realize(beta: np.ndarray, nominal: ArmParams, *, rtol: float = 1e-10) -> Arm
             out.append(nominal.gravity * (m @ L))
         return np.concatenate(out)
 
-    def residual(x: np.ndarray) -> np.ndarray:
-        return np.concatenate([(parts(x) - mech) / scale, 1e-7 * (x - x0)])
+    reg = 1e-9  # a weak pull to the file's parameters: it only picks among the arms that fit exactly
 
-    sol = scipy.optimize.least_squares(residual, x0, xtol=1e-15, ftol=1e-15, gtol=1e-15, max_nfev=2000)
+    def residual(x: np.ndarray) -> np.ndarray:
+        return np.concatenate([(parts(x) - mech) / scale, reg * (x - x0)])
+
+    def jacobian(x: np.ndarray) -> np.ndarray:  # complex step: exact to rounding
+        J = np.empty((len(mech), len(x)))
+        for i in range(len(x)):
+            xi = x.astype(complex)
+            xi[i] += 1e-30j
+            J[:, i] = parts(xi).imag / 1e-30 / scale
+        return np.vstack([J, reg * np.eye(len(x))])
+
+    sol = scipy.optimize.least_squares(residual, x0, jac=jacobian, method="lm", xtol=1e-15, ftol=1e-15,
+                                       gtol=1e-15, max_nfev=200)
     miss = float(np.max(np.abs(parts(sol.x) - mech) / scale))
     if miss > rtol:
         raise ArmIdentificationError(f"no physical arm has the identified base parameters (closest misses by "
                                      f"{miss:.3g} relative): {dict(zip(base_names(nominal), beta.tolist()))}")
+    m, length, lc, inertia = (tuple(float(a) for a in v) for v in unpack(sol.x))
     try:
-        return nominal.replace(**physical(sol.x), b=tuple(float(v) for v in b))
+        return nominal.replace(mass=m, length=length, com=lc, inertia=inertia, b=tuple(float(v) for v in b))
     except ParameterError as exc:
         raise ArmIdentificationError(f"the identified arm is not a valid arm: {exc}") from None
 
