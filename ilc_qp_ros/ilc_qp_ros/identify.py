@@ -16,6 +16,12 @@ reference in the bag, is skipped and said so. The hyperparameters are fitted on 
 ``--ml-trials`` usable trials (the marginal likelihood's cost grows with the cube of the
 rows), and every usable trial then enters the posterior.
 
+An arm's bag (``--prior`` an arm's model file, ``links`` >= 1, e.g. ``two_link.yaml``): the
+FIR maps do not describe its loop; its rigid-body base parameters are fitted instead
+(``arm_identification.identify_arm``: the controllers and lags are the prior's), from the first
+``ARM_TRIALS`` usable trials, and the output is the prior's parameter file with the identified
+physical parameters, a ``model_file`` for the arm's ILC.
+
 Exit status: 0 written, 1 the bag is unusable or the fit fails, 2 bad arguments.
 """
 
@@ -34,7 +40,11 @@ from .core.lifting import LiftedModel
 from .identified import save_model
 from .report import parse_bag_arguments, read_bag_arguments
 
-__all__ = ["identify_bag", "main"]
+__all__ = ["ARM_TRIALS", "identify_arm_bag", "identify_bag", "main"]
+
+#: An arm's bag: the base parameters are fitted on its first this many usable trials (each one
+#: simulated again per output-error evaluation).
+ARM_TRIALS = 2
 
 
 def identify_bag(bag: str | Path, output: str | Path, *, torque_limits: tuple[float, float] | None = None,
@@ -59,6 +69,9 @@ def identify_bag(bag: str | Path, output: str | Path, *, torque_limits: tuple[fl
     m = first_reference.shape[1]
     nz = usable[0].applied.shape[1]
     prior = None
+    arm = _arm_prior(prior_file) if prior_file else None
+    if arm is not None:
+        return identify_arm_bag(contents, arm, output, limits=limits, trials=trials, log=log)
     if prior_file:
         from .design import build_design
         from .settings import IlcSettings
@@ -118,6 +131,62 @@ def identify_bag(bag: str | Path, output: str | Path, *, torque_limits: tuple[fl
     return doc
 
 
+def _arm_prior(prior_file: str):
+    """The ``ArmParams`` of a prior model file that describes an arm (``links`` >= 1), else None."""
+    from sim_plant.arm import ArmParams
+
+    from .settings import read_model_file
+
+    doc, _ = read_model_file(str(prior_file), ())
+    links = doc.get("links", 0)
+    if isinstance(links, bool) or not isinstance(links, int) or links < 1:
+        return None
+    return ArmParams.from_dict(doc, ignore_unknown=True)
+
+
+def identify_arm_bag(contents, arm, output: str | Path, *, limits: tuple[float, float],
+                     trials: list[int] | None = None, log=print) -> dict:
+    """An arm's bag (the prior is an arm's model file): the grey-box base parameters
+    (``arm_identification.identify_arm``) from the trials' references, positions and applied torques,
+    written as the prior's parameter file with the identified physical parameters (a ``model_file``
+    for the arm's ILC: nominal trusts it, identified starts from it)."""
+    import yaml
+
+    from .arm_identification import ArmIdentificationError, ArmRecord, identify_arm
+
+    records, used = [], []
+    for t in contents.trials:
+        if t.reference is None or (trials is not None and t.index not in trials):
+            continue
+        try:
+            records.append(ArmRecord.checked(arm, t.reference, t.position, t.applied))
+            used.append(t.index)
+        except ArmIdentificationError as exc:
+            log(f"ilc_identify: trial {t.index}: {exc}; skipped")
+    if not records:
+        raise IdentificationError("no trial of the bag fits the arm's model file (references, joints, samples)")
+    try:
+        ident = identify_arm(arm, records[:ARM_TRIALS])
+    except ArmIdentificationError as exc:
+        raise IdentificationError(str(exc)) from None
+    fields = ("mass", "length", "com", "inertia", "b")
+    values = {k: [float(v) for v in getattr(ident.params, k)] for k in fields}
+    doc = {"/**/sim_plant": {"ros__parameters": {**{k: v for k, v in arm.to_dict().items()
+                                                      if not isinstance(v, tuple)},
+                                                   **{k: list(v) for k, v in arm.to_dict().items()
+                                                      if isinstance(v, tuple)}, **values}}}
+    base = ", ".join(f"{n} {v:.10g}" for n, v in zip(ident.names, ident.beta, strict=True))
+    Path(output).write_text(f"# arm identified by ilc_identify from {contents.path}, trials {used[:ARM_TRIALS]}:\n"
+                            f"# base parameters {base}\n# (only these combinations of the physical parameters "
+                            f"below are identifiable; the rest is the prior's)\n"
+                            + yaml.safe_dump(doc, sort_keys=False, width=120))
+    log(f"ilc_identify: arm of {arm.links} links from {min(len(records), ARM_TRIALS)} trial(s) "
+        f"({', '.join(map(str, used[:ARM_TRIALS]))}) of {contents.path}; limits [{limits[0]:g}, {limits[1]:g}]")
+    log(f"ilc_identify: base parameters {base}; torque misfit {float(np.max(ident.torque_rms)):.3g} N m rms")
+    log(f"ilc_identify: wrote {output}")
+    return doc
+
+
 def _sample_time(contents) -> float | None:
     if contents.sample_time_s:
         return float(contents.sample_time_s)
@@ -143,7 +212,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--sample-time", type=float, metavar="T", help="sample time, s (default: from the bag)")
     parser.add_argument("--markov-length", type=int, default=0, help="Markov parameters per channel pair (0 = p)")
     parser.add_argument("--ml-trials", type=int, default=4, help="trials the hyperparameters are fitted on (>= 2)")
-    parser.add_argument("--prior", metavar="MODEL_FILE", help="a model file whose loop is the prior mean")
+    parser.add_argument("--prior", metavar="MODEL_FILE", help="a model file whose loop is the prior mean; an arm's "
+                                                              "model file (links >= 1): identify that arm")
     parser.add_argument("--trials", type=int, nargs="*", help="trial indices to use (default: every trial)")
     args = parse_bag_arguments(parser, argv)
     if args.ml_trials < 2 or args.markov_length < 0:

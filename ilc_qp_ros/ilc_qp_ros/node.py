@@ -71,6 +71,7 @@ from ilc_qp_ros_msgs_py import (
 )
 from ilc_qp_ros_msgs_py.scaffold import LOG_PERIOD_S, Level, RefusalReporter, declare_all, publish_status, run_node
 
+from .arm_identification import IdentifiedArmLearner
 from .core.identified_learner import IdentifiedLearner
 from .core.learner import IterativeLearner
 from .design import Design, build_design, build_supervisor, load_state, plausibility, save_state
@@ -215,7 +216,9 @@ class IlcNode(Node):
             what = (f"{d.joints} joints ({', '.join(d.joint_names)}), model linearised "
                     f"{s.model_update.replace('_', ' ')}, formulation {d.formulation}, deletion {s.deletion}, "
                     f"s = {s.s}, limits "
-                    + ", ".join(f"[{lo:g}, {hi:g}]" for lo, hi in zip(d.u_lower, d.u_upper, strict=True)) + " N m")
+                    + ", ".join(f"[{lo:g}, {hi:g}]" for lo, hi in zip(d.u_lower, d.u_upper, strict=True)) + " N m"
+                    + (", model identified from a probing trial" if isinstance(self.learner, IdentifiedArmLearner)
+                       else ""))
         self.get_logger().info(
             f"ILC ready: law {s.law}{'' if s.constrained else ' (UNCONSTRAINED)'}, p = {self.p}, "
             f"T = {d.model_params['T']} s, {what}, solver {s.solver}, trajectory {s.trajectory__kind} "
@@ -364,7 +367,12 @@ class IlcNode(Node):
                 level = Level.ERROR
             message = f"learning stopped: {stop}"
         else:
-            r_next, res = learner.update(y, z)
+            if isinstance(learner, IdentifiedArmLearner):  # identifies from the record's applied torque
+                r_next, res = learner.update(y, z, applied=np.asarray(rec.applied_torque, dtype=float))
+                if r_next is not None and learner.j == 1:
+                    self.get_logger().info(f"trial {self.index} (probe): {res.message}")
+            else:
+                r_next, res = learner.update(y, z)
             status, iters, ms = str(res.status), int(res.iterations), 1e3 * res.solve_time_s
             if r_next is None:
                 level = Level.WARN
@@ -414,8 +422,14 @@ class IlcNode(Node):
                "torque_lower_per_joint": json.dumps([float(v) for v in d.u_lower]),
                "torque_upper_per_joint": json.dumps([float(v) for v in d.u_upper])}
         if d.arm is not None:
-            out.update(linearisations=str(d.arm.linearisations), simulations=str(d.arm.simulations),
+            arm = getattr(self.learner, "arm", d.arm)  # an identified arm's model is replaced after its probe
+            out.update(linearisations=str(arm.linearisations), simulations=str(arm.simulations),
                        corrections=str(getattr(self.learner, "corrections", 0)))
+        if isinstance(self.learner, IdentifiedArmLearner):
+            out.update(identification_phase=self.learner.phase,
+                       torque_prediction_error_per_joint=json.dumps(
+                           [None if math.isnan(v) else v for v in self.learner.prediction_error.tolist()]),
+                       identification_refits=str(self.learner.refits))
         return out
 
     def _learn_identified(self, rec) -> None:

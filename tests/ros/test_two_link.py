@@ -92,3 +92,49 @@ def test_two_link_sparse_formulation_gives_the_condensed_trials(two_link, tmp_pa
     assert rows[-1]["rms_error"] <= 1e-4 * rows[0]["rms_error"]
     ilc = (tmp_path / "two-link" / "logs" / "ilc_node.log").read_text()
     assert "model linearised every trial, formulation sparse" in ilc and "Traceback" not in ilc and "ERROR" not in ilc
+
+
+def test_two_link_identified_on_an_off_nominal_arm_and_ilc_identify_on_its_bag(tmp_path):
+    """model_source identified on a plant off the model file by tens of percent (masses -20 %, upper arm
+    -10 %, centres of mass -15 %, inertias, friction +30 %): one probe, then learning on the identified arm
+    meets the demo's targets; ``ilc_identify --prior two_link.yaml`` on the bag writes the arm's parameter
+    file, whose base parameters are the plant's (only they are identifiable from joint data)."""
+    import numpy as np
+    import yaml
+
+    from ilc_qp_ros.arm_identification import base_parameters
+    from sim_plant.arm import load_params
+
+    nominal = REPO / "sim_plant" / "config" / "two_link.yaml"
+    doc = yaml.safe_load(nominal.read_text())
+    values = doc["/**/sim_plant"]["ros__parameters"]
+    values.update(mass=[16.0, 8.0], length=[0.9, 0.8], com=[0.42, 0.34], inertia=[1.296, 0.34133333333333335],
+                  b=[1.3, 0.65])
+    plant_file = tmp_path / "off_nominal.yaml"
+    plant_file.write_text(yaml.safe_dump(doc))
+    env = ros_helpers.ros_env()
+    proc = subprocess.run([sys.executable, str(REPO / "tools" / "demo.py"), "--scenario", "two-link",
+                           "--plant-params", str(plant_file), "--ilc-arg", "model_source:=identified",
+                           "--out", str(tmp_path)], capture_output=True, text=True, timeout=600, env=env, cwd=REPO)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-2000:]
+    rows = json.loads((tmp_path / "two-link" / "report" / "summary.json").read_text())
+    assert len(rows) == TRIALS, rows
+    rms = [r["rms_error"] for r in rows]
+    assert rms[-1] <= 1e-3 * rms[0] and rms[-1] <= 1e-3 * rms[1], rms
+    for r in rows:
+        for name, peak in zip(r["joints"], r["max_abs_torque_per_joint"], strict=True):
+            assert peak <= LIMITS[name], (r["trial"], name, peak)
+        if r["trial"] > 2:
+            assert r["saturated_samples_per_joint"] == [0, 0], r
+    ilc = (tmp_path / "two-link" / "logs" / "ilc_node.log").read_text()
+    assert "model identified from a probing trial" in ilc and "(probe): identified from the probe" in ilc, ilc[-3000:]
+    assert "Traceback" not in ilc and "ERROR" not in ilc
+
+    out = tmp_path / "identified_arm.yaml"
+    cli = subprocess.run([sys.executable, "-m", "ilc_qp_ros.identify", str(tmp_path / "two-link" / "two-link.mcap"),
+                          "--output", str(out), "--prior", str(nominal)], capture_output=True, text=True, timeout=300,
+                         env=env, cwd=REPO)
+    assert cli.returncode == 0, cli.stdout + cli.stderr
+    assert "arm of 2 links from 2 trial(s)" in cli.stdout, cli.stdout
+    truth, got = base_parameters(load_params(plant_file)), base_parameters(load_params(out))
+    assert np.max(np.abs(got - truth) / np.abs(truth)) <= 1e-8, (got, truth)
