@@ -9,7 +9,8 @@ inertias -22 % / -36 %, friction +30 %), 12 trials each:
   the fit's simulations and wall time, each learning trial's torque prediction error;
 - nominal: the file's model trusted as it is.
 
-Per trial: kept-sample RMS error, clamped samples, peak applied torque per joint.
+Per trial: kept-sample RMS error, clamped samples, peak applied torque per joint. Also the fit
+from the probe's record alone with position-measurement noise (1e-5 and 1e-4 rad, seeded).
 
 Run: ``.venv/bin/python bench/arm_identification.py`` (about a minute on a quiet machine);
 writes ``bench/arm_identification.json`` and prints the table.
@@ -27,15 +28,22 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from ilc_qp_ros.arm_identification import IdentifiedArmLearner, base_parameters, relative_error
+from ilc_qp_ros.arm_identification import (
+    ArmRecord,
+    IdentifiedArmLearner,
+    base_parameters,
+    identify_arm,
+    relative_error,
+)
 from ilc_qp_ros.design import build_design
 from ilc_qp_ros.settings import IlcSettings
 from ilc_qp_ros_msgs_py.fields import unwrap_params_file
-from sim_plant.arm import ArmPlant, load_params
+from sim_plant.arm import ArmPlant, load_params, simulate_arm
 
 REPO = Path(__file__).resolve().parents[1]
 SEARCH = (REPO / "ilc_qp_ros" / "config", REPO / "sim_plant" / "config")
 TRIALS = 12
+NOISE = (1e-5, 1e-4)
 
 
 def off_nominal():
@@ -74,6 +82,7 @@ def run(model_source: str) -> dict:
         r = r_next
     out = {"model_source": model_source, "trials": rows}
     if isinstance(learner, IdentifiedArmLearner):
+        out["probe"] = learner.probe.tolist()
         ident = learner.identification
         assert ident is not None
         beta = base_parameters(truth)
@@ -85,11 +94,27 @@ def run(model_source: str) -> dict:
     return out
 
 
+def noisy(probe: np.ndarray) -> list[dict]:
+    """The fit from the probe's record alone under position noise."""
+    nominal, truth = off_nominal()
+    rng = np.random.default_rng(0)
+    out = []
+    for sd in NOISE:
+        r = probe.reshape(nominal.p, nominal.links)
+        trial = simulate_arm(truth, r, noise=rng.normal(0.0, sd, (nominal.p + 1, nominal.links)))
+        ident = identify_arm(nominal, [ArmRecord.checked(nominal, r, trial.measured, trial.applied_torque)])
+        out.append({"noise_std": sd, "base_error": relative_error(ident.beta, base_parameters(truth)).tolist(),
+                    "base_equation_error": relative_error(ident.beta_equation, base_parameters(truth)).tolist(),
+                    "notes": ident.notes})
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--out", default=str(Path(__file__).with_name("arm_identification.json")))
     args = ap.parse_args(argv)
     results = [run("identified"), run("nominal")]
+    noise = noisy(np.asarray(results[0]["probe"]))
     load = os.getloadavg()
     for res in results:
         print(f"model_source {res['model_source']}:")
@@ -99,14 +124,18 @@ def main(argv: list[str] | None = None) -> int:
             print(f"| {row['trial']} | {row['rms_kept']:.3e} | {row['clamped']} | "
                   + " / ".join(f"{v:.4f}" for v in row["peak_torque"]) + " |")
     ident = results[0]
-    print("base parameters:", ", ".join(f"{n} {t:.6g} (file {f:.0%} off; start {e:.1e}, fit {g:.1e})" for n, t, f, e, g in
-                                        zip(ident["base_names"], ident["base_true"], ident["base_file_error"],
-                                            ident["base_equation_error"], ident["base_error"], strict=True)))
+    columns = zip(ident["base_names"], ident["base_true"], ident["base_file_error"], ident["base_equation_error"],
+                  ident["base_error"], strict=True)
+    print("base parameters:", ", ".join(f"{n} {t:.6g} (file {f:.0%} off; start {e:.1e}, fit {g:.1e})"
+                                        for n, t, f, e, g in columns))
     errs = [max(r["torque_prediction_error"]) for r in ident["trials"][1:]]
     print(f"identification: {ident['simulations']} simulations, {ident['identification_s']:.1f} s; refits "
           f"{ident['refits']}; learning trials' torque prediction error at most {max(errs):.2e} N m; "
           f"load average {load[0]:.2f}")
-    Path(args.out).write_text(json.dumps({"load_average": load, "runs": results}, indent=1) + "\n")
+    for row in noise:
+        print(f"probe alone, position noise {row['noise_std']:g} rad: base parameters off by "
+              f"{min(row['base_error']):.2g}-{max(row['base_error']):.2g} (start {row['notes'][0]})")
+    Path(args.out).write_text(json.dumps({"load_average": load, "runs": results, "noise": noise}, indent=1) + "\n")
     return 0
 
 

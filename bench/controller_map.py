@@ -87,7 +87,8 @@ def main(argv: list[str] | None = None) -> int:
           "with FIR y [N m] |")
     print("|---|---|---|---|")
     for r in rows:
-        cm = "; ".join(f"{c['taps']}: {c['z_error_true_y']:.2e} / {c['z_error_fir_y']:.3g}" for c in r["controller_map"])
+        cm = "; ".join(f"{c['taps']}: {c['z_error_true_y']:.2e} / {c['z_error_fir_y']:.3g}"
+                       for c in r["controller_map"])
         print(f"| {r['case']} | {r['fir_z_error']:.3g} / {r['fir_z_sd']:.3g} | {r['fir_y_error']:.2e} | {cm} |")
     Path(args.out).write_text(json.dumps(rows, indent=1) + "\n")
     return 0

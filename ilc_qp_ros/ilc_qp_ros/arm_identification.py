@@ -23,15 +23,23 @@ Estimator, in two stages:
    through the sampled positions, the regressor against the measured (applied) torque. Only
    samples are recorded (a robot's record: position, effort), so the derivatives carry the
    spline's error where the torque has kinks (every sample: the actuator's lag of a held
-   command): measured on the two-link scenario 0.1 % on the inertia parameters, 2 % on the
-   friction. This is the starting point.
-2. Output error (Gauss-Newton, ``scipy.optimize.least_squares``): the trials are simulated
+   command): measured on the two-link scenario's probe 0.2-0.9 % on the inertia parameters, up
+   to 10 % on the friction; with position noise the second derivatives can make it unphysical.
+   It is a starting point only.
+2. Output error (Gauss-Newton, ``scipy.optimize.least_squares``), from the equation error's
+   estimate, the file's base parameters and the equation error's on a smoothing spline, in the
+   order the records fit them, keeping the best fit (a fit to rounding ends the search): the trials are simulated
    again as they ran -- the recorded references through the model file's controllers and
    actuator lags (known structure, not fitted) into the arm of the candidate base parameters,
    clamps included -- and the residual is the measured torque and the position (times each
    joint's proportional gain, in N m) minus the simulated. The simulation is the plant's own
    sampled map, so on noise-free data the fit converges to the true base parameters to the
-   integration's accuracy (tests/core/test_arm_identification.py).
+   integration's accuracy (1e-13 on the two-link scenario, tests/core/test_arm_identification.py).
+   Position noise is not simulated (the controllers fed it back in the trial): 1e-5 rad of it
+   leaves the base parameters 0.02-0.5 % off, 1e-4 rad 0.4-15 % (``bench/arm_identification.py``).
+
+The learner (:class:`IdentifiedArmLearner`) runs one probing trial, identifies, and learns as
+``arm.ArmLearner`` on the identified arm, refitting when a trial's torque is mispredicted.
 
 Nothing here imports ROS.
 """
@@ -62,6 +70,9 @@ __all__ = ["REFIT_RTOL", "ArmIdentification", "ArmIdentificationError", "ArmReco
 REFIT_RTOL = 1e-6
 #: The output-error stage moves each base parameter within this factor of its starting value.
 OUTPUT_ERROR_RANGE = 10.0
+#: An output-error fit whose RMS misfit is below this fraction of the smallest limit fits the records to
+#: their rounding (noise-free): the other starts are not tried.
+FIT_RTOL = 1e-9
 
 
 class ArmIdentificationError(ValueError):
@@ -196,8 +207,9 @@ def realize(beta: np.ndarray, nominal: ArmParams, *, rtol: float = 1e-10) -> Arm
                                        gtol=1e-15, max_nfev=200)
     miss = float(np.max(np.abs(parts(sol.x) - mech) / scale))
     if miss > rtol:
+        values = dict(zip(base_names(nominal), beta.tolist(), strict=True))
         raise ArmIdentificationError(f"no physical arm has the identified base parameters (closest misses by "
-                                     f"{miss:.3g} relative): {dict(zip(base_names(nominal), beta.tolist()))}")
+                                     f"{miss:.3g} relative): {values}")
     m, length, lc, inertia = (tuple(float(a) for a in v) for v in unpack(sol.x))
     try:
         return nominal.replace(mass=m, length=length, com=lc, inertia=inertia, b=tuple(float(v) for v in b))
@@ -216,7 +228,8 @@ class ArmIdentification:
         params: the identified arm (``realize`` of beta; controllers, lags, limits as the model file's).
         beta: the base parameters; beta_equation: those of the equation-error stage.
         names: their names. torque_rms, position_rms: per joint, the output-error fit's residual
-            RMS (N m, rad) over the records. simulations: arm simulations the fit ran.
+            RMS (N m, rad) over the records; torque_max: its largest torque residual per joint, N m.
+            simulations: arm simulations the fit ran.
     """
 
     params: ArmParams
@@ -225,23 +238,33 @@ class ArmIdentification:
     names: tuple[str, ...]
     torque_rms: np.ndarray
     position_rms: np.ndarray
+    torque_max: np.ndarray
     simulations: int = 0
     records: int = 0
     notes: list[str] = field(default_factory=list)
 
 
-def _equation_error(nominal: ArmParams, records: Sequence[ArmRecord]) -> np.ndarray:
+def _equation_error(nominal: ArmParams, records: Sequence[ArmRecord], *, smoothing: bool = False) -> np.ndarray:
+    """Least squares of the regressor on the applied torque, q' and q'' from a quintic spline through the
+    positions (``smoothing``: a cubic smoothing spline per joint, its penalty by generalised cross-validation)."""
     rows, rhs = [], []
     t = np.arange(nominal.p + 1) * nominal.T
     for rec in records:
-        spline = scipy.interpolate.make_interp_spline(t, rec.position, k=5)
-        Y = regressor(nominal, rec.position, spline(t, 1), spline(t, 2))
+        if smoothing:
+            splines = [scipy.interpolate.make_smoothing_spline(t, rec.position[:, j]) for j in range(nominal.links)]
+            qd = np.column_stack([sp(t, 1) for sp in splines])
+            qdd = np.column_stack([sp(t, 2) for sp in splines])
+        else:
+            spline = scipy.interpolate.make_interp_spline(t, rec.position, k=5)
+            qd, qdd = spline(t, 1), spline(t, 2)
+        Y = regressor(nominal, rec.position, qd, qdd)
         rows.append(Y.reshape(-1, Y.shape[2]))
         rhs.append(rec.applied.reshape(-1))
     A, y = np.vstack(rows), np.concatenate(rhs)
     col = np.linalg.norm(A, axis=0)
     if np.any(col == 0.0):
-        raise ArmIdentificationError(f"the records do not excite {[base_names(nominal)[i] for i in np.flatnonzero(col == 0)]}")
+        idle = [base_names(nominal)[i] for i in np.flatnonzero(col == 0)]
+        raise ArmIdentificationError(f"the records do not excite {idle}")
     sol, _, rank, sv = np.linalg.lstsq(A / col, y, rcond=None)
     if rank < A.shape[1] or sv[-1] < 1e-8 * sv[0]:
         raise ArmIdentificationError(f"the records excite too few directions of the base parameters "
@@ -270,7 +293,6 @@ def identify_arm(nominal: ArmParams, records: Sequence[ArmRecord], *, start: np.
     n = nominal.links
     names = base_names(nominal)
     beta_eq = _equation_error(nominal, records)
-    beta0 = beta_eq if start is None else np.asarray(start, dtype=float)
     plant0 = nominal.replace(noise_std=0.0)
     gain = np.maximum(np.abs(nominal.joint("Kp")), 1.0)  # position residual in N m, as the controller sees it
     sims = [0]
@@ -280,25 +302,51 @@ def identify_arm(nominal: ArmParams, records: Sequence[ArmRecord], *, start: np.
         sims[0] += len(records)
         return [simulate_arm(arm, rec.reference) for rec in records]
 
-    def residual(x: np.ndarray) -> np.ndarray:
+    def misfit(beta: np.ndarray) -> np.ndarray:
         try:
-            runs = simulate(beta0 * np.exp(x))
+            runs = simulate(beta)
         except ArmIdentificationError:
             return np.full(2 * len(records) * (nominal.p + 1) * n, 1e6)
         return np.concatenate([np.concatenate([(run.applied_torque - rec.applied).ravel(),
                                                ((run.position - rec.position) * gain).ravel()])
                                for run, rec in zip(runs, records, strict=True)])
 
-    beta = beta0
+    # the starts, in order of their misfit: the one given, else the equation error's, the file's and the
+    # equation error's on a smoothing spline (with noisy positions the interpolating spline's second
+    # derivatives make the first a poor start, from which the fit can stop in a local minimum)
+    starts = [np.asarray(start, dtype=float)] if start is not None else \
+        [beta_eq, base_parameters(nominal), _equation_error(nominal, records, smoothing=True)]
+    labels = ["given"] if start is not None else ["equation error", "file", "equation error, smoothed"]
+    costs = [float(np.sum(misfit(b) ** 2)) for b in starts]
+    order = np.argsort(costs)
     notes: list[str] = []
-    if refine:
+    scale = np.maximum(np.abs(nominal.joint("u_max")), np.abs(nominal.joint("u_min")))
+    best: tuple[float, np.ndarray] | None = None
+    for i in order:
+        beta0 = starts[i]
+        if not refine:
+            best = (costs[i], beta0)
+            break
+
+        def residual(x: np.ndarray, beta0: np.ndarray = beta0) -> np.ndarray:
+            return misfit(beta0 * np.exp(x))
+
         bound = math.log(OUTPUT_ERROR_RANGE)
         sol = scipy.optimize.least_squares(residual, np.zeros(len(beta0)), method="trf", bounds=(-bound, bound),
                                            diff_step=1e-7, xtol=1e-12, ftol=1e-14, max_nfev=max_nfev)
         if not np.all(np.isfinite(sol.x)):
-            raise ArmIdentificationError("the output-error fit diverged")
-        beta = beta0 * np.exp(sol.x)
-        notes.append(f"output error: {sol.nfev} evaluations, {sol.message}")
+            continue
+        cost = 2.0 * float(sol.cost)
+        notes.append(f"output error from the {labels[i]}'s start: {sol.nfev} evaluations, misfit {cost:.3g} "
+                     f"(start {costs[i]:.3g}), {sol.message}")
+        if best is None or cost < best[0]:
+            best = (cost, beta0 * np.exp(sol.x))
+        # a fit to the records' rounding (noise-free records) needs no other start
+        if math.sqrt(cost / sol.fun.size) <= FIT_RTOL * float(np.min(scale)):
+            break
+    if best is None:
+        raise ArmIdentificationError("the output-error fit diverged from every start")
+    beta = best[1]
     params = realize(beta, plant0)
     runs = [simulate_arm(params, rec.reference) for rec in records]
     sims[0] += len(records)
@@ -306,6 +354,7 @@ def identify_arm(nominal: ArmParams, records: Sequence[ArmRecord], *, start: np.
     dq = np.concatenate([run.position - rec.position for run, rec in zip(runs, records, strict=True)])
     return ArmIdentification(params=params.replace(noise_std=nominal.noise_std), beta=beta, beta_equation=beta_eq,
                              names=names, torque_rms=np.sqrt(np.mean(du**2, axis=0)),
+                             torque_max=np.max(np.abs(du), axis=0),
                              position_rms=np.sqrt(np.mean(dq**2, axis=0)), simulations=sims[0],
                              records=len(records), notes=notes)
 
@@ -332,7 +381,8 @@ class IdentifiedArmLearner(ArmLearner):
 
     Refinement: after every learning trial the identified model's torque for the reference that
     ran is compared with the applied torque; where it missed by more than :data:`REFIT_RTOL` of a
-    joint's limit the base parameters are fitted again, from the last ``window`` records, starting
+    joint's limit and twice the largest torque misfit of the last fit (what noise leaves in the
+    records' fit) the base parameters are fitted again, from the last ``window`` records, starting
     at the current estimate (a sliding window: older records are forgotten). The record of a
     trial that the fit cannot use (NaN, wrong shape) is refused and the last model kept.
 
@@ -341,7 +391,8 @@ class IdentifiedArmLearner(ArmLearner):
 
     Attributes: phase ("probing" or "learning"), identification (the last :class:`ArmIdentification`),
         prediction_error (per joint, the last learning trial's max |applied - predicted| torque, N m),
-        refits (output-error fits run after the probe's).
+        refits (output-error fits run after the probe's), refit_failure (why the last refit failed, if one did:
+        the model is then kept).
     """
 
     def __init__(self, model: ArmModel, make_law: Callable[[LiftedModel | SparseLTVModel], LearningLaw],
@@ -362,6 +413,7 @@ class IdentifiedArmLearner(ArmLearner):
         self.records: list[ArmRecord] = []
         self.prediction_error = np.full(model.n, np.nan)
         self.refits = 0
+        self.refit_failure = ""
 
     def initial_reference(self) -> np.ndarray:
         """The probe (the first trial's reference)."""
@@ -428,14 +480,14 @@ class IdentifiedArmLearner(ArmLearner):
         miss = np.max(np.abs(rec.applied[1:] - self._z.reshape(p, n)), axis=0)
         self.prediction_error = miss
         self.records = (self.records + [rec])[-self.window:]
+        assert self.identification is not None
         scale = np.maximum(np.abs(self.nominal.joint("u_max")), np.abs(self.nominal.joint("u_min")))
-        if np.any(miss > REFIT_RTOL * scale):
-            assert self.identification is not None
+        if np.any(miss > np.maximum(REFIT_RTOL * scale, 2.0 * self.identification.torque_max)):
             try:
                 ident = identify_arm(self.nominal, self.records, start=self.identification.beta)
-            except ArmIdentificationError:
-                ident = None
-            if ident is not None:
+            except ArmIdentificationError as exc:  # the last model is kept
+                self.refit_failure = str(exc)
+            else:
                 self.refits += 1
                 self._adopt(ident)
         return super().update(y_measured, z_measured)

@@ -382,6 +382,7 @@ def build_arm_design(settings: IlcSettings, doc: dict[str, Any], where: Path | N
 
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
+        learner: ArmLearner
         try:
             if settings.model_source == "identified":  # a probe, then the grey-box identified arm
                 from .arm_identification import IdentifiedArmLearner

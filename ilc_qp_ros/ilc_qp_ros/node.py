@@ -360,6 +360,8 @@ class IlcNode(Node):
         if verdict.new_stall or verdict.stall_over:
             self._report_stall(verdict)
         status, iters, ms, level, message = "not_solved", 0, 0.0, Level.OK, ""
+        # an identified arm's probe is an identification trial (the report marks it as the one-link mode's)
+        probing = isinstance(learner, IdentifiedArmLearner) and learner.phase == "probing"
         if stop:
             if self.supervisor.diverged and self.supervisor.best_reference is not None:
                 reference = self.supervisor.best_reference
@@ -396,6 +398,8 @@ class IlcNode(Node):
                  "update_ms": f"{update_ms:.4f}"}
         if d.joints > 1:
             extra.update(self._joint_values(e, rec))
+        if isinstance(learner, IdentifiedArmLearner):
+            extra["phase"] = "identification" if probing else "learning"
         self._publish_diag(TrialDiagnostics(trial, rms_kept, rms_all, applied, demanded, saturated, status, iters,
                                             ms, int(level), message, extra))
         self.trials_learned += 1
@@ -426,10 +430,11 @@ class IlcNode(Node):
             out.update(linearisations=str(arm.linearisations), simulations=str(arm.simulations),
                        corrections=str(getattr(self.learner, "corrections", 0)))
         if isinstance(self.learner, IdentifiedArmLearner):
-            out.update(identification_phase=self.learner.phase,
-                       torque_prediction_error_per_joint=json.dumps(
+            out.update(torque_prediction_error_per_joint=json.dumps(
                            [None if math.isnan(v) else v for v in self.learner.prediction_error.tolist()]),
                        identification_refits=str(self.learner.refits))
+            if self.learner.refit_failure:
+                out["identification_refit_failure"] = self.learner.refit_failure
         return out
 
     def _learn_identified(self, rec) -> None:

@@ -53,7 +53,8 @@ def random_arm(rng: np.random.Generator, n: int, gravity: float) -> ArmParams:
     length = rng.uniform(0.5, 1.2, n)
     m = rng.uniform(2.0, 20.0, n)
     return ArmParams(links=n, joint_names=tuple(f"j{i}" for i in range(n)), mass=tuple(m), length=tuple(length),
-                     com=tuple(length * rng.uniform(0.2, 0.8, n)), inertia=tuple(m * length**2 * rng.uniform(0.03, 0.2, n)),
+                     com=tuple(length * rng.uniform(0.2, 0.8, n)),
+                     inertia=tuple(m * length**2 * rng.uniform(0.03, 0.2, n)),
                      gravity=gravity, b=tuple(rng.uniform(0.1, 2.0, n)), tau=(0.02,) * n, u_max=(500.0,) * n,
                      u_min=(-500.0,) * n, controller=("p_rate",) * n, Kp=(2000.0,) * n, Kv=(0.14,) * n,
                      Kd=(0.0,) * n, Ki=(0.0,) * n, q0=(0.0,) * n, qd0=(0.0,) * n, u0=(0.0,) * n, p=60, substeps=20)
@@ -97,7 +98,7 @@ def test_identify_recovers_the_base_parameters_of_an_off_nominal_arm():
     beta = base_parameters(truth)
     assert np.min(relative_error(base_parameters(NOMINAL), beta)) >= 0.2
     assert np.max(relative_error(ident.beta_equation, beta)) <= 0.2
-    assert np.max(relative_error(ident.beta, beta)) <= 1e-9, dict(zip(ident.names, ident.beta))
+    assert np.max(relative_error(ident.beta, beta)) <= 1e-9, dict(zip(ident.names, ident.beta, strict=True))
     assert np.max(relative_error(base_parameters(ident.params), beta)) <= 1e-9
     # the identified arm reproduces the trial (an independent simulation of the realised parameters)
     again = simulate_arm(ident.params, r)
@@ -115,7 +116,8 @@ def test_identify_with_gravity_and_a_clamped_trial():
     assert run.saturated_samples > 0
     ident = identify_arm(nominal.replace(u_max=truth.u_max, u_min=truth.u_min),
                          [ArmRecord.checked(nominal, r, run.measured, run.applied_torque)])
-    assert np.max(relative_error(ident.beta, base_parameters(truth))) <= 1e-8, dict(zip(ident.names, ident.beta))
+    assert np.max(relative_error(ident.beta, base_parameters(truth))) <= 1e-8, \
+        dict(zip(ident.names, ident.beta, strict=True))
 
 
 def test_records_that_cannot_identify_are_refused():

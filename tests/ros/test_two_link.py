@@ -119,6 +119,7 @@ def test_two_link_identified_on_an_off_nominal_arm_and_ilc_identify_on_its_bag(t
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-2000:]
     rows = json.loads((tmp_path / "two-link" / "report" / "summary.json").read_text())
     assert len(rows) == TRIALS, rows
+    assert [r["phase"] for r in rows] == ["identification"] + ["learning"] * (TRIALS - 1), rows
     rms = [r["rms_error"] for r in rows]
     assert rms[-1] <= 1e-3 * rms[0] and rms[-1] <= 1e-3 * rms[1], rms
     for r in rows:
