@@ -36,7 +36,7 @@ Estimator, in two stages:
    sampled map, so on noise-free data the fit converges to the true base parameters to the
    integration's accuracy (1e-13 on the two-link scenario, tests/core/test_arm_identification.py).
    Position noise is not simulated (the controllers fed it back in the trial): 1e-5 rad of it
-   leaves the base parameters 0.02-0.5 % off, 1e-4 rad 0.4-15 % (``bench/arm_identification.py``).
+   leaves the base parameters 0.02-2.3 % off, 1e-4 rad up to 120 % (``bench/arm_identification.py``).
 
 The learner (:class:`IdentifiedArmLearner`) runs one probing trial, identifies, and learns as
 ``arm.ArmLearner`` on the identified arm, refitting when a trial's torque is mispredicted.
