@@ -28,13 +28,7 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from ilc_qp_ros.arm_identification import (
-    ArmRecord,
-    IdentifiedArmLearner,
-    base_parameters,
-    identify_arm,
-    relative_error,
-)
+from ilc_qp_ros import arm_identification as aid
 from ilc_qp_ros.design import build_design
 from ilc_qp_ros.settings import IlcSettings
 from ilc_qp_ros_msgs_py.fields import unwrap_params_file
@@ -69,7 +63,7 @@ def run(model_source: str) -> dict:
         row = {"trial": j, "rms_kept": learner.rms_kept(learner.error(y)), "clamped": trial.saturated_samples,
                "peak_torque": np.max(np.abs(trial.applied_torque), axis=0).tolist()}
         t0 = time.perf_counter()
-        if isinstance(learner, IdentifiedArmLearner):
+        if isinstance(learner, aid.IdentifiedArmLearner):
             r_next, result = learner.update(y, applied=trial.applied_torque)
             row["torque_prediction_error"] = learner.prediction_error.tolist() if j else None
         else:
@@ -81,15 +75,15 @@ def run(model_source: str) -> dict:
             break
         r = r_next
     out = {"model_source": model_source, "trials": rows}
-    if isinstance(learner, IdentifiedArmLearner):
+    if isinstance(learner, aid.IdentifiedArmLearner):
         out["probe"] = learner.probe.tolist()
         ident = learner.identification
         assert ident is not None
-        beta = base_parameters(truth)
+        beta = aid.base_parameters(truth)
         out.update(base_names=list(ident.names), base_true=beta.tolist(),
-                   base_file_error=relative_error(base_parameters(nominal), beta).tolist(),
-                   base_equation_error=relative_error(ident.beta_equation, beta).tolist(),
-                   base_error=relative_error(ident.beta, beta).tolist(), simulations=ident.simulations,
+                   base_file_error=aid.relative_error(aid.base_parameters(nominal), beta).tolist(),
+                   base_equation_error=aid.relative_error(ident.beta_equation, beta).tolist(),
+                   base_error=aid.relative_error(ident.beta, beta).tolist(), simulations=ident.simulations,
                    identification_s=rows[0]["update_s"], refits=learner.refits)
     return out
 
@@ -102,9 +96,9 @@ def noisy(probe: np.ndarray) -> list[dict]:
     for sd in NOISE:
         r = probe.reshape(nominal.p, nominal.links)
         trial = simulate_arm(truth, r, noise=rng.normal(0.0, sd, (nominal.p + 1, nominal.links)))
-        ident = identify_arm(nominal, [ArmRecord.checked(nominal, r, trial.measured, trial.applied_torque)])
-        out.append({"noise_std": sd, "base_error": relative_error(ident.beta, base_parameters(truth)).tolist(),
-                    "base_equation_error": relative_error(ident.beta_equation, base_parameters(truth)).tolist(),
+        ident = aid.identify_arm(nominal, [aid.ArmRecord.checked(nominal, r, trial.measured, trial.applied_torque)])
+        out.append({"noise_std": sd, "base_error": aid.relative_error(ident.beta, aid.base_parameters(truth)).tolist(),
+                    "base_equation_error": aid.relative_error(ident.beta_equation, aid.base_parameters(truth)).tolist(),
                     "notes": ident.notes})
     return out
 
