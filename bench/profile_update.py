@@ -12,14 +12,17 @@ order, each repetition from a fresh law, so the warm starts are the benchmark's)
   input checks      -- the error and torque vectors checked (shape, finite)
   error and bounds  -- g = -P_D' e_D (Eq. 16) and the bounds of every row from z_j (Eq. 29)
   QP data           -- the QP layer's checks of g, l, u; the right-hand side and multipliers of
-                       the KKT system of the last trial's active rows (active_set.LastActiveSet);
-                       DAQP's form of the bounds and duals when DAQP is asked
-  solve             -- the exact KKT solve on the last trial's active rows (LAPACK getrs with the
-                       kept LU factors, one step of iterative refinement: active_set.KKTSolver),
+                       the KKT system of the last trial's active rows (active_set.LastActiveSet),
+                       its product A x; DAQP's form of the bounds and duals when DAQP is asked
+  solve             -- the exact KKT solve on the last trial's active rows (active_set.SchurKKT:
+                       H's Cholesky factor and the kept Cholesky factor of the rows' Schur
+                       complement, one step of iterative refinement and the final residual),
                        or DAQP itself (its Model.update and Model.solve) when those rows do not
-                       give the optimum, and the KKT solves of a refinement
-  acceptance check  -- the KKT residuals and the acceptance rule (core/qp/interface.py),
-                       with the rare refinement's active-set iteration (core/qp/active_set.py)
+                       give the optimum, and the KKT solves of a refinement (KKTSolver)
+  acceptance check  -- the acceptance rule (core/qp/interface.py): on the last active set from
+                       the KKT solve's residual and A x (QPProblem.inaccuracy_on_rows, compiled),
+                       else the full KKT residuals, with the rare refinement's active-set
+                       iteration (core/qp/active_set.py)
   safety check      -- the rows A delta of the step, the limit check, active rows, z_j + dz
   copies and the rest -- the Python between them: result objects, copies, calls
 
@@ -120,6 +123,8 @@ def measure(repeats: int = 40, p: int = 100) -> dict:
         (qpi.QPData, "trial", "QP data"),
         (active_set.LastActiveSet, "solve", "QP data"),
         (active_set.KKTSolver, "_solve_dense", "solve"),
+        (active_set.SchurKKT, "solve", "solve"),
+        (qpi.QPProblem, "inaccuracy_on_rows", "acceptance check"),
         (daqp.DAQPSolver, "_bounds", "QP data"),
         (daqp.DAQPSolver, "_duals", "QP data"),
         (qpi.QPProblem, "residuals", "acceptance check"),

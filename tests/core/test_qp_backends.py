@@ -275,3 +275,67 @@ def test_daqp_answers_from_the_last_active_set_only_when_it_is_the_optimum():
         assert res.ok and res.info["last_active_set"] is from_last, res.message
         assert kkt_holds(H, g_next, A, l, u, res.x, res.y, limit=0.5) == ""
         assert np.max(np.abs(res.x - x_ref)) <= 1e-9 * max(1.0, float(np.max(np.abs(x_ref))))
+
+
+def test_the_acceptance_rule_on_the_active_rows_is_the_acceptance_rule():
+    """``QPProblem.inaccuracy_on_rows`` (the last active set's check, from the KKT solve's own
+    residual) decides exactly as ``residuals(x, y).inaccuracy`` on exact, perturbed and
+    non-finite candidates whose y is zero outside the given rows."""
+    from oracle_qp import exact_qp
+
+    from ilc_qp_ros.core.qp import QPData
+
+    rng = np.random.default_rng(5)
+    n, m = 12, 24
+    M = rng.normal(size=(n, n))
+    H = M @ M.T + 0.1 * np.eye(n)
+    A = rng.normal(size=(m, n))
+    l, u = -0.5 * np.ones(m), 0.5 * np.ones(m)
+    g = 20.0 * rng.normal(size=n)
+    data, lv, uv = QPData.checked(H, A, l, u, dense=True)
+    problem = data.trial(g, lv, uv, lv, uv)
+    x0, y0 = exact_qp(H, g, A, l, u)
+    rows = np.flatnonzero(y0)
+    assert rows.size >= 3
+    decided = {"": 0, "refused": 0}
+    for k in range(40):
+        x, y = x0.copy(), y0.copy()
+        if k % 4 == 1:
+            x += 10.0 ** -rng.uniform(10, 16) * rng.normal(size=n)      # near the rule's threshold
+        elif k % 4 == 2:
+            y[rows] *= 1 + 10.0 ** -rng.uniform(10, 16) * rng.normal(size=rows.size)
+        elif k % 4 == 3:
+            y[rows[0]] = -y[rows[0]]                                     # a wrong sign: complementarity
+        if k == 39:
+            x[0] = np.nan
+        stat = H @ x + g + A.T @ y
+        for rtol in (1e-14, 1e-12, 1e-9):
+            want = problem.residuals(x, y).inaccuracy(rtol)
+            got = problem.inaccuracy_on_rows(x, rows, y[rows].copy(), stat, A @ x, rtol)
+            assert (got == "") == (want == ""), (k, rtol, got, want)
+            decided["" if not want else "refused"] += 1
+    assert decided[""] >= 10 and decided["refused"] >= 10          # both outcomes were exercised
+
+
+def test_schur_kkt_solves_the_kkt_system_of_any_rows_or_says_it_cannot():
+    """``SchurKKT`` (H's Cholesky factor, the Schur complement of the rows) against a direct dense
+    solve of [H A_W'; A_W 0], its returned residual against the matrix itself, and dependent rows."""
+    from ilc_qp_ros.core.qp.active_set import SchurKKT
+
+    rng = np.random.default_rng(8)
+    n, m = 15, 30
+    M = rng.normal(size=(n, n))
+    H = M @ M.T + 1e-3 * np.eye(n)
+    A = rng.normal(size=(m, n))
+    A[7] = 2.0 * A[3]                                       # a dependent pair
+    kkt = SchurKKT(H, A)
+    for W in (np.array([0, 3, 5]), np.array([1, 2, 4, 6, 8, 9]), np.array([0, 3, 5]), np.arange(10, 20)):
+        rhs = rng.normal(size=n + W.size)
+        K = np.block([[H, A[W].T], [A[W], np.zeros((W.size, W.size))]])
+        sol, res = kkt.solve(W, rhs)
+        assert kkt.kept(W)
+        ref = np.linalg.solve(K, rhs)
+        assert np.max(np.abs(sol - ref)) <= 1e-9 * np.max(np.abs(ref))
+        assert np.allclose(res, K @ sol - rhs, rtol=0, atol=1e-12 * np.max(np.abs(rhs)))
+        assert np.max(np.abs(res)) <= 1e-12 * (np.max(np.abs(K)) * np.max(np.abs(sol)) + np.max(np.abs(rhs)))
+    assert kkt.solve(np.array([1, 3, 7]), rng.normal(size=n + 3)) is None

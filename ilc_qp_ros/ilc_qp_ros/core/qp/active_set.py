@@ -44,8 +44,9 @@ import numpy as np
 import scipy.linalg as sla
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
+from scipy.linalg import blas, lapack
 
-from .interface import ACCEPT_RTOL, QPData, QPProblem
+from .interface import ACCEPT_RTOL, QPData, QPProblem, warm_inaccuracy_on_rows
 
 __all__ = [
     "PDAS_RTOL",
@@ -142,8 +143,6 @@ class BandedKKT:
         last exact matrix are kept: the next trial's first KKT system usually has the same
         active rows (then it costs no factorisation at all).
         """
-        from scipy.linalg import lapack
-
         n, m = self.n, self.m
         key = W.tobytes()
         cached = self._last if (not delta and self._last is not None and self._last[0] == key) else None
@@ -198,6 +197,82 @@ class BandedKKT:
         return x
 
 
+class SchurKKT:
+    """Exact solves of [H A_W'; A_W 0] for row subsets W of a dense design, through H's Cholesky factor.
+
+    H = L L' is factorised once; the columns V_i = L^-1 A_i' are computed once per row (when
+    the row is first in a W) and kept. For rows W the Schur complement S = A_W H^-1 A_W' =
+    V_W' V_W (|W| x |W|, O(|W|^2 n)) gets a Cholesky factor, kept for the last W: a new
+    active set costs O(|W|^2 n) instead of the O((n + |W|)^3) LU of the whole KKT matrix
+    (measured ... at p = 100 and p = 1,000 in bench/run.py), a solve with kept factors two
+    triangular solves with L and two products with V_W. :meth:`solve` applies two steps of
+    iterative refinement against the exact KKT matrix and returns the final residual, which
+    the caller checks (the acceptance rule): accuracy is verified, not assumed.
+    """
+
+    def __init__(self, H: np.ndarray, A: np.ndarray) -> None:
+        self._H, self._A = H, A
+        self._L = np.asfortranarray(np.linalg.cholesky(H))
+        self._V = np.empty((H.shape[0], A.shape[0]), order="F")
+        self._have = np.zeros(A.shape[0], dtype=bool)
+        self._last: tuple[bytes, np.ndarray, np.ndarray, np.ndarray] | None = None   # (W's bytes, V_W, chol S, A_W)
+
+    def kept(self, W: np.ndarray) -> bool:
+        """Factors are kept for exactly these rows."""
+        return self._last is not None and self._last[0] == W.tobytes()
+
+    def _factors(self, W: np.ndarray) -> tuple[bytes, np.ndarray, np.ndarray, np.ndarray] | None:
+        key = W.tobytes()
+        if self._last is not None and self._last[0] == key:
+            return self._last
+        self._last = None
+        new = W[~self._have[W]]
+        if new.size:
+            self._V[:, new] = blas.dtrsm(1.0, self._L, self._A[new].T, lower=1)
+            self._have[new] = True
+        VW = np.ascontiguousarray(self._V[:, W])
+        c, info = lapack.dpotrf(VW.T @ VW, lower=1, clean=1)
+        if info != 0:
+            return None              # dependent rows: S is singular
+        self._last = (key, VW, c, np.ascontiguousarray(self._A[W]))
+        return self._last
+
+    def solve(self, W: np.ndarray, rhs: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+        """(s, K s - rhs) for the KKT system of rows W (rhs (n + |W|,)), or None (dependent rows, not finite)."""
+        f = self._factors(W)
+        if f is None:
+            return None
+        _, VW, c, AW = f
+        n = self._H.shape[0]
+        L, H = self._L, self._H
+        trsv, potrs = blas.dtrsv, lapack.dpotrs
+        sol = np.empty(rhs.size)
+        res = rhs
+        for step in range(2):
+            r1, r2 = res[:n], res[n:]
+            w = trsv(L, r1, lower=1)
+            t = VW.T @ w
+            t -= r2
+            dy = potrs(c, t, lower=1)[0]
+            w -= VW @ dy
+            dx = trsv(L, w, lower=1, trans=1)
+            if step == 0:
+                sol[:n], sol[n:] = dx, dy
+            else:
+                sol[:n] -= dx
+                sol[n:] -= dy
+            x, y = sol[:n], sol[n:]
+            res = np.empty(rhs.size)
+            r = H @ x
+            r += AW.T @ y
+            r -= rhs[:n]
+            res[:n] = r
+            q = AW @ x
+            q -= rhs[n:]
+            res[n:] = q
+        return (sol, res) if math.isfinite(float(np.add.reduce(sol))) else None
+
+
 def _regularised(solve_reg: Callable[[np.ndarray], np.ndarray], K_apply: Callable[[np.ndarray], np.ndarray],
                  rhs: np.ndarray, steps: int = 10) -> np.ndarray | None:
     """Iterative refinement of a solve with the -delta I regularised matrix against the exact K."""
@@ -237,6 +312,7 @@ class KKTSolver:
         self._delta_scale = max(1.0, float(np.max(data.a_row, initial=0.0))) ** 2
         self._newton: Any = None
         self._dense_last: tuple[Any, ...] | None = None   # (W's bytes, K, LU factors, pivots, max |K|)
+        self._schur: SchurKKT | bool | None = None
 
     def newton(self) -> Any:
         """The design's ``proximal.NewtonMatrix`` (the globalised phase's linear systems), built once.
@@ -268,6 +344,17 @@ class KKTSolver:
                 return sol if sol is not None else self._solve_sparse(W, rhs, direct=False)
         return self._solve_sparse(W, rhs)
 
+    def schur(self) -> "SchurKKT | None":
+        """The design's :class:`SchurKKT` (dense designs with H positive definite), built once; else None."""
+        if self._schur is None:
+            self._schur = False
+            if self.dense:
+                try:
+                    self._schur = SchurKKT(self._H, self._A)
+                except np.linalg.LinAlgError:
+                    pass
+        return self._schur or None
+
     def _solve_dense(self, W: np.ndarray, rhs: np.ndarray, *, checked: bool = True) -> np.ndarray | None:
         """Dense LU with partial pivoting (LAPACK getrf/getrs) and one step of iterative refinement.
 
@@ -277,8 +364,6 @@ class KKTSolver:
         ``checked`` False skips the check of the refined residual against the matrix's size
         (for a caller that applies the stricter acceptance rule to the answer itself).
         """
-        from scipy.linalg import lapack
-
         n, k = self._H.shape[0], W.size
         rnorm = float(np.max(np.abs(rhs), initial=0.0)) + 1e-300
         if k <= n:
@@ -799,12 +884,13 @@ def verify(problem: QPProblem, x: np.ndarray, y: np.ndarray, *, kkt: KKTSolver |
     return Verified(None, None, False, iters, f"{why}; active-set refinement: {out.reason}")
 
 
-#: ``LastActiveSet`` factorises the KKT matrix of new rows at once up to this many unknowns
-#: (n + |W|), up to ``LAST_SET_MAX_UNKNOWNS`` only once the rows have settled (the same in the
-#: last two accepted answers), and never above: the dense LU costs O((n + |W|)^3), measured
-#: 0.2 ms at 133 unknowns (p = 100) and 0.5 s at 1,330 (p = 1,000), more than DAQP's whole
-#: warm-started trial there.
-LAST_SET_EAGER_UNKNOWNS = 300
+#: ``LastActiveSet`` factorises the Schur complement of new rows W at once when |W|^2 n is at
+#: most this (p = 100: 33 rows, 1.1e5), otherwise only once the rows have settled (the same in
+#: the last two accepted answers; p = 1,000: about 330 rows, 1.1e8, tens of milliseconds).
+LAST_SET_EAGER_WORK = 2e7
+
+#: ``KKTSolver`` keeps the dense LU factors of the last KKT matrix up to this many unknowns
+#: (n + |W|): the refinement's next solve usually has the same rows.
 LAST_SET_MAX_UNKNOWNS = 1000
 
 
@@ -825,8 +911,15 @@ class LastActiveSet:
         self.kkt = kkt
         self._rows: np.ndarray | None = None
         self._upper = np.zeros(0, dtype=bool)
+        self._lower = np.zeros(0, dtype=np.intp)
         self._settled = False
         self.answered = 0          # trials answered here
+
+    def prepare(self) -> None:
+        """Do the once-per-design work now (H's Cholesky factor, the compiled acceptance check)
+        rather than in the first trial that needs it."""
+        if self.kkt.schur() is not None:
+            warm_inaccuracy_on_rows()
 
     @property
     def rows(self) -> np.ndarray | None:
@@ -843,38 +936,52 @@ class LastActiveSet:
         self._settled = (self._rows is not None and np.array_equal(rows, self._rows)
                          and np.array_equal(upper, self._upper))
         self._rows, self._upper = rows, upper
+        self._lower = np.flatnonzero(~upper)     # positions (in rows) held at their lower bound
 
     def _usable(self, rows: np.ndarray) -> bool:
         """Factors kept for these rows, or worth computing now (module constants above)."""
-        kkt = self.kkt
-        if not kkt.dense:
+        schur = self.kkt.schur()
+        if schur is None:
             return False
-        last = kkt._dense_last
-        if last is not None and last[0] == rows.tobytes():
+        if schur.kept(rows):
             return True
-        size = kkt.data.n + rows.size
-        return size <= LAST_SET_EAGER_UNKNOWNS or (self._settled and size <= LAST_SET_MAX_UNKNOWNS)
+        work = float(rows.size) ** 2 * self.kkt.data.n
+        return work <= LAST_SET_EAGER_WORK or self._settled
 
     def solve(self, problem: QPProblem, rtol: float = ACCEPT_RTOL) -> tuple[np.ndarray, np.ndarray] | None:
-        """(x, y) from the kept rows if it passes the acceptance rule at ``rtol``, else None."""
+        """(x, y) from the kept rows if it passes the acceptance rule at ``rtol``, else None.
+
+        The rule is applied from the KKT system's own residual (its first block is H x + g + A' y)
+        and one product A x (``QPProblem.inaccuracy_on_rows``): with the factors kept, a trial
+        costs two triangular solve pairs, two KKT products and one A x.
+        """
         rows = self._rows
         if rows is None or problem.data is not self.kkt.data or not self._usable(rows):
             return None
-        b = np.where(self._upper, problem.u[rows], problem.l[rows])
+        d = problem.data
+        n = d.n
+        rhs = np.empty(n + rows.size)
+        np.negative(problem.g, out=rhs[:n])
+        b = rhs[n:]
+        np.take(problem.u, rows, out=b)
+        if self._lower.size:
+            b[self._lower] = problem.l[rows[self._lower]]
         if not math.isfinite(float(np.add.reduce(b))):
             return None        # a kept row lost its bound
-        d = problem.data
-        rhs = np.empty(d.n + rows.size)
-        np.negative(problem.g, out=rhs[:d.n])
-        rhs[d.n:] = b
-        sol = self.kkt.solve(rows, rhs, checked=False)
-        if sol is None or not math.isfinite(float(np.add.reduce(sol))):
+        schur = self.kkt.schur()
+        got = None if schur is None else schur.solve(rows, rhs)
+        if got is None:
             return None
-        x = sol[:d.n]
+        sol, res = got
+        if not math.isfinite(float(np.add.reduce(sol))):
+            return None
+        x = sol[:n]
+        y_rows = sol[n:]
+        Ax = d.A @ x
+        if problem.inaccuracy_on_rows(x, rows, y_rows, res[:n], Ax, rtol):
+            return None
         y = np.zeros(d.m)
-        y[rows] = sol[d.n:]
-        if problem.residuals(x, y).inaccuracy(rtol):
-            return None
+        y[rows] = y_rows
         self.answered += 1
         return x, y
 

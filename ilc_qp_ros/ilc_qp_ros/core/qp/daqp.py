@@ -133,6 +133,8 @@ class DAQPSolver:
         self._data = data
         self._kkt = KKTSolver(data) if self.refine else None
         self._last = LastActiveSet(self._kkt) if self._kkt is not None and self.use_last_active_set else None
+        if self._last is not None:
+            self._last.prepare()       # (H's Cholesky factor and the compiled acceptance check: not in a trial)
 
     def _bounds(self, l: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """DAQP's (bupper, blower, sense): n simple bounds first, then the scaled general rows."""

@@ -223,6 +223,22 @@ class QPProblem:
         """The KKT residuals of (x, y) for this QP (the one place they are computed)."""
         return _residuals(self, np.asarray(x, dtype=float), np.asarray(y, dtype=float))
 
+    def inaccuracy_on_rows(self, x: np.ndarray, rows: np.ndarray, y_rows: np.ndarray, stationarity: np.ndarray,
+                           Ax: np.ndarray, rtol: float = ACCEPT_RTOL) -> str:
+        """``residuals(x, y).inaccuracy(rtol)`` for a y that is zero outside ``rows``, from parts already at hand.
+
+        ``stationarity`` is H x + g + A' y (n,) (an exact KKT solve has it as the first block of
+        its residual), ``Ax`` is A x (m,). The same rule with the same row scales, computed in
+        fewer operations: complementarity only on ``rows`` (every other product |y_i| slack_i is
+        0), no dual-sign measure when every bound is finite (it is 0 then). With an infinite
+        bound it is ``residuals`` itself.
+        """
+        if not self.bounds_finite:
+            y = np.zeros(self.data.m)
+            y[rows] = y_rows
+            return self.residuals(x, y).inaccuracy(rtol)
+        return _inaccuracy_on_rows(self, x, rows, y_rows, stationarity, Ax, rtol)
+
 
 # --------------------------------------------------------------------------- residuals
 @dataclass(frozen=True)
@@ -342,6 +358,63 @@ def _residuals(problem: QPProblem, x: np.ndarray, y: np.ndarray) -> KKTResidual:
         stationarity=stat, primal=prim, complementarity=comp_max, dual_sign=top, scale=scale,
         rel_stationarity=rel_s, rel_primal=rel_p, rel_complementarity=rel_c,
         rel_dual_sign=top / yn if yn > 0 else 0.0)
+
+
+def _rel_on_rows_py(x: np.ndarray, rows: np.ndarray, y_rows: np.ndarray, stat: np.ndarray, Ax: np.ndarray,
+                    g: np.ndarray, l: np.ndarray, u: np.ndarray, h_row: np.ndarray, a_col: np.ndarray,
+                    a_row: np.ndarray) -> tuple[float, float, float]:
+    """(rel_stationarity, rel_primal, rel_complementarity) of ``_residuals`` for a y zero outside ``rows``
+    and finite bounds, in one pass (compiled by numba: ``_rel_on_rows``). A NaN measure stays NaN."""
+    xn = 0.0
+    for i in range(x.size):
+        xn = max(xn, abs(x[i]))
+    yn = 0.0
+    for k in range(y_rows.size):
+        yn = max(yn, abs(y_rows[k]))
+    rel_s = 0.0
+    for i in range(x.size):
+        v = abs(stat[i]) / (h_row[i] * xn + abs(g[i]) + a_col[i] * yn + 1e-300)
+        if v > rel_s or v != v:
+            rel_s = v if rel_s == rel_s else rel_s
+    rel_p = 0.0
+    for i in range(Ax.size):
+        v = max(l[i] - Ax[i], Ax[i] - u[i]) / (a_row[i] * xn + abs(l[i]) + abs(u[i]) + 1e-300)
+        if v > rel_p or v != v:
+            rel_p = v if rel_p == rel_p else rel_p
+    rel_c = 0.0
+    for k in range(rows.size):
+        i = rows[k]
+        gap = u[i] - Ax[i] if y_rows[k] > 0 else Ax[i] - l[i]
+        v = abs(gap) * abs(y_rows[k]) / ((a_row[i] * xn + abs(l[i]) + abs(u[i]) + 1e-300) * yn + 1e-300)
+        if v > rel_c or v != v:
+            rel_c = v if rel_c == rel_c else rel_c
+    return rel_s, rel_p, rel_c
+
+
+@functools.cache
+def _rel_on_rows() -> Any:
+    """``_rel_on_rows_py`` compiled (numba, cached on disk: the first compile takes about a second)."""
+    import numba
+
+    return numba.njit(cache=True, nogil=True)(_rel_on_rows_py)
+
+
+def warm_inaccuracy_on_rows() -> None:
+    """Compile (or load from numba's cache) the kernel of ``QPProblem.inaccuracy_on_rows`` now."""
+    one, row = np.ones(1), np.zeros(1, dtype=np.intp)
+    _rel_on_rows()(one, row, one, one, one, one, one, one, one, one, one)
+
+
+def _inaccuracy_on_rows(problem: QPProblem, x: np.ndarray, rows: np.ndarray, y_rows: np.ndarray,
+                        stationarity: np.ndarray, Ax: np.ndarray, rtol: float) -> str:
+    # (the measures of _residuals, every bound finite, y zero outside rows; see inaccuracy_on_rows)
+    d = problem.data
+    rel_s, rel_p, rel_c = _rel_on_rows()(x, rows, y_rows, stationarity, Ax, problem.g, problem.l, problem.u,
+                                         d.h_row, d.a_col, d.a_row)
+    if rel_s <= rtol and rel_p <= min(rtol, ACCEPT_RTOL) and rel_c <= rtol:
+        return ""
+    return KKTResidual(0.0, 0.0, 0.0, 0.0, 1.0, rel_stationarity=rel_s, rel_primal=rel_p,
+                       rel_complementarity=rel_c).inaccuracy(rtol)
 
 
 def kkt_residual(H: Any, g: np.ndarray, A: Any, l: np.ndarray, u: np.ndarray, x: np.ndarray,
