@@ -34,6 +34,7 @@ active set, otherwise refuse it.
 
 from __future__ import annotations
 
+import functools
 import math
 import time
 import warnings
@@ -45,6 +46,7 @@ import scipy.linalg as sla
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 from scipy.linalg import blas, lapack
+from threadpoolctl import ThreadpoolController
 
 from .interface import ACCEPT_RTOL, QPData, QPProblem, warm_inaccuracy_on_rows
 
@@ -197,6 +199,11 @@ class BandedKKT:
         return x
 
 
+@functools.cache
+def _blas() -> ThreadpoolController:
+    return ThreadpoolController()
+
+
 class SchurKKT:
     """Exact solves of [H A_W'; A_W 0] for row subsets W of a dense design, through H's Cholesky factor.
 
@@ -204,10 +211,12 @@ class SchurKKT:
     the row is first in a W) and kept. For rows W the Schur complement S = A_W H^-1 A_W' =
     V_W' V_W (|W| x |W|, O(|W|^2 n)) gets a Cholesky factor, kept for the last W: a new
     active set costs O(|W|^2 n) instead of the O((n + |W|)^3) LU of the whole KKT matrix
-    (measured ... at p = 100 and p = 1,000 in bench/run.py), a solve with kept factors two
-    triangular solves with L and two products with V_W. :meth:`solve` applies two steps of
-    iterative refinement against the exact KKT matrix and returns the final residual, which
-    the caller checks (the acceptance rule): accuracy is verified, not assumed.
+    (p = 100, 33 rows: 0.25 ms for the whole trial against 0.47 ms with the LU, load 2), a
+    solve with kept factors two triangular solves with L and two products with V_W.
+    :meth:`solve` returns the residual against the exact KKT matrix with the solution (after
+    ``refine`` steps of iterative refinement; :meth:`refine` adds one), which the caller
+    checks (the acceptance rule): accuracy is verified, not assumed. Rows whose Schur complement is not numerically positive definite
+    (dependent rows) are refused (None).
     """
 
     def __init__(self, H: np.ndarray, A: np.ndarray) -> None:
@@ -227,50 +236,70 @@ class SchurKKT:
             return self._last
         self._last = None
         new = W[~self._have[W]]
-        if new.size:
-            self._V[:, new] = blas.dtrsm(1.0, self._L, self._A[new].T, lower=1)
-            self._have[new] = True
-        VW = np.ascontiguousarray(self._V[:, W])
-        c, info = lapack.dpotrf(VW.T @ VW, lower=1, clean=1)
+        # one BLAS thread: these products are small, and a second thread on a busy machine made
+        # a 0.3 ms build take 5-15 ms (the thread hand-over), against ~20 us for the limit itself
+        with _blas().limit(limits=1, user_api="blas"):
+            if new.size:
+                self._V[:, new] = blas.dtrsm(1.0, self._L, self._A[new].T, lower=1)
+                self._have[new] = True
+            VW = np.ascontiguousarray(self._V[:, W])
+            c, info = lapack.dpotrf(VW.T @ VW, lower=1, clean=1)
         if info != 0:
             return None              # dependent rows: S is singular
         self._last = (key, VW, c, np.ascontiguousarray(self._A[W]))
         return self._last
 
-    def solve(self, W: np.ndarray, rhs: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
-        """(s, K s - rhs) for the KKT system of rows W (rhs (n + |W|,)), or None (dependent rows, not finite)."""
+    def solve(self, W: np.ndarray, rhs: np.ndarray, refine: int = 1) -> tuple[np.ndarray, np.ndarray] | None:
+        """(s, K s - rhs) for the KKT system of rows W (rhs (n + |W|,)) after ``refine`` steps of
+        iterative refinement, or None (dependent rows, a non-finite solution)."""
         f = self._factors(W)
         if f is None:
             return None
-        _, VW, c, AW = f
-        n = self._H.shape[0]
-        L, H = self._L, self._H
-        trsv, potrs = blas.dtrsv, lapack.dpotrs
-        sol = np.empty(rhs.size)
-        res = rhs
-        for step in range(2):
-            r1, r2 = res[:n], res[n:]
-            w = trsv(L, r1, lower=1)
-            t = VW.T @ w
-            t -= r2
-            dy = potrs(c, t, lower=1)[0]
-            w -= VW @ dy
-            dx = trsv(L, w, lower=1, trans=1)
-            if step == 0:
-                sol[:n], sol[n:] = dx, dy
-            else:
-                sol[:n] -= dx
-                sol[n:] -= dy
-            x, y = sol[:n], sol[n:]
-            res = np.empty(rhs.size)
-            r = H @ x
-            r += AW.T @ y
-            r -= rhs[:n]
-            res[:n] = r
-            q = AW @ x
-            q -= rhs[n:]
-            res[n:] = q
+        sol = self._apply(f, rhs)
+        res = self._residual(f, sol, rhs)
+        for _ in range(refine):
+            sol, res = self._refined(f, sol, res, rhs)
         return (sol, res) if math.isfinite(float(np.add.reduce(sol))) else None
+
+    def refine(self, W: np.ndarray, rhs: np.ndarray, sol: np.ndarray, res: np.ndarray
+               ) -> tuple[np.ndarray, np.ndarray] | None:
+        """One more step of iterative refinement of a :meth:`solve` answer (sol, res) for the same W, rhs."""
+        f = self._factors(W)
+        if f is None:
+            return None
+        sol, res = self._refined(f, sol, res, rhs)
+        return (sol, res) if math.isfinite(float(np.add.reduce(sol))) else None
+
+    def _refined(self, f: tuple[bytes, np.ndarray, np.ndarray, np.ndarray], sol: np.ndarray, res: np.ndarray,
+                 rhs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        sol = sol - self._apply(f, res)
+        return sol, self._residual(f, sol, rhs)
+
+    def _apply(self, f: tuple[bytes, np.ndarray, np.ndarray, np.ndarray], rhs: np.ndarray) -> np.ndarray:
+        """K^-1 rhs through the factors: y = S^-1 (V_W' L^-1 r1 - r2), x = L^-T (L^-1 r1 - V_W y)."""
+        _, VW, c, _ = f
+        n = self._L.shape[0]
+        w = blas.dtrsv(self._L, rhs[:n], lower=1)
+        t = VW.T @ w
+        t -= rhs[n:]
+        out = np.empty(rhs.size)
+        out[n:] = lapack.dpotrs(c, t, lower=1)[0]
+        w -= VW @ out[n:]
+        out[:n] = blas.dtrsv(self._L, w, lower=1, trans=1)
+        return out
+
+    def _residual(self, f: tuple[bytes, np.ndarray, np.ndarray, np.ndarray], sol: np.ndarray,
+                  rhs: np.ndarray) -> np.ndarray:
+        """K sol - rhs = (H x + A_W' y - r1, A_W x - r2), from H and A_W."""
+        AW = f[3]
+        n = self._L.shape[0]
+        x, y = sol[:n], sol[n:]
+        res = np.empty(rhs.size)
+        r = self._H @ x
+        r += AW.T @ y
+        np.subtract(r, rhs[:n], out=res[:n])
+        np.subtract(AW @ x, rhs[n:], out=res[n:])
+        return res
 
 
 def _regularised(solve_reg: Callable[[np.ndarray], np.ndarray], K_apply: Callable[[np.ndarray], np.ndarray],
@@ -886,11 +915,13 @@ def verify(problem: QPProblem, x: np.ndarray, y: np.ndarray, *, kkt: KKTSolver |
 
 #: ``LastActiveSet`` factorises the Schur complement of new rows W at once when |W|^2 n is at
 #: most this (p = 100: 33 rows, 1.1e5), otherwise only once the rows have settled (the same in
-#: the last two accepted answers; p = 1,000: about 330 rows, 1.1e8, tens of milliseconds).
+#: the last two accepted answers).
 LAST_SET_EAGER_WORK = 2e7
 
-#: ``KKTSolver`` keeps the dense LU factors of the last KKT matrix up to this many unknowns
-#: (n + |W|): the refinement's next solve usually has the same rows.
+#: ``LastActiveSet`` is not used above this many unknowns (n + |W|), and ``KKTSolver`` keeps
+#: the dense LU factors of its last KKT matrix up to it. At p = 1,000 (1,330 unknowns) a solve
+#: with kept Schur factors took 6.9 ms (one BLAS thread; 28 ms with two on a loaded machine)
+#: and a new set's factors 0.1-0.4 s, against DAQP's warm-started 10 ms trial.
 LAST_SET_MAX_UNKNOWNS = 1000
 
 
@@ -945,15 +976,18 @@ class LastActiveSet:
             return False
         if schur.kept(rows):
             return True
-        work = float(rows.size) ** 2 * self.kkt.data.n
-        return work <= LAST_SET_EAGER_WORK or self._settled
+        n = self.kkt.data.n
+        if n + rows.size > LAST_SET_MAX_UNKNOWNS:
+            return False
+        return float(rows.size) ** 2 * n <= LAST_SET_EAGER_WORK or self._settled
 
     def solve(self, problem: QPProblem, rtol: float = ACCEPT_RTOL) -> tuple[np.ndarray, np.ndarray] | None:
         """(x, y) from the kept rows if it passes the acceptance rule at ``rtol``, else None.
 
         The rule is applied from the KKT system's own residual (its first block is H x + g + A' y)
         and one product A x (``QPProblem.inaccuracy_on_rows``): with the factors kept, a trial
-        costs two triangular solve pairs, two KKT products and one A x.
+        costs one solve through them (:class:`SchurKKT`), one residual and one A x; only when
+        that answer fails the rule, one step of iterative refinement and the rule once more.
         """
         rows = self._rows
         if rows is None or problem.data is not self.kkt.data or not self._usable(rows):
@@ -969,17 +1003,20 @@ class LastActiveSet:
         if not math.isfinite(float(np.add.reduce(b))):
             return None        # a kept row lost its bound
         schur = self.kkt.schur()
-        got = None if schur is None else schur.solve(rows, rhs)
-        if got is None:
-            return None
-        sol, res = got
-        if not math.isfinite(float(np.add.reduce(sol))):
-            return None
-        x = sol[:n]
-        y_rows = sol[n:]
-        Ax = d.A @ x
-        if problem.inaccuracy_on_rows(x, rows, y_rows, res[:n], Ax, rtol):
-            return None
+        got = None if schur is None else schur.solve(rows, rhs, refine=0)
+        for attempt in range(2):       # unrefined first (it mostly passes), then one refinement step
+            if got is None:
+                return None
+            sol, res = got
+            x = sol[:n]
+            y_rows = sol[n:]
+            Ax = d.A @ x
+            if not problem.inaccuracy_on_rows(x, rows, y_rows, res[:n], Ax, rtol):
+                break
+            if attempt == 1:
+                return None
+            assert schur is not None
+            got = schur.refine(rows, rhs, sol, res)
         y = np.zeros(d.m)
         y[rows] = y_rows
         self.answered += 1
