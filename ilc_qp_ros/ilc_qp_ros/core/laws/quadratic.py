@@ -140,6 +140,8 @@ class QuadraticCostILC(CondensedLaw):
         self.s = s if s is None or np.ndim(s) else float(s)
         self.Q, self.R = Qm, Rm
         self.G = self.P_D.T @ Qm                      # g = -G e_D
+        self._minus_G = -self.G
+        self._kept = np.flatnonzero(self.deletion.row_mask)    # e_D = e[kept]
         self.H = self.G @ self.P_D + Rm
         self.H = 0.5 * (self.H + self.H.T)
         if warn_sampled_zero:
@@ -171,7 +173,7 @@ class QuadraticCostILC(CondensedLaw):
         e, z = self._inputs(error, z_measured)
         if self.constraints is None:
             return self._finalise(self.unconstrained_step(e), z, t0, iterations=0, message="closed form, Eq. (11)")
-        g = -self.G @ self.deletion.apply(e)
+        g = self._minus_G @ e[self._kept]      # (e is checked: Deletion.apply's checks once more are not needed)
         l, u = self.constraints.bounds(self._z_base(z))
         solver = self._solver
         assert solver is not None

@@ -947,10 +947,11 @@ class LastActiveSet:
         self.answered = 0          # trials answered here
 
     def prepare(self) -> None:
-        """Do the once-per-design work now (H's Cholesky factor, the compiled acceptance check)
-        rather than in the first trial that needs it."""
+        """Do the once-per-design work now (H's Cholesky factor, the compiled acceptance check, the
+        BLAS thread control) rather than in the first trial that needs it."""
         if self.kkt.schur() is not None:
             warm_inaccuracy_on_rows()
+            _blas()            # (finding the BLAS libraries takes milliseconds, once per process)
 
     @property
     def rows(self) -> np.ndarray | None:
