@@ -224,7 +224,7 @@ class SchurKKT:
         self._L = np.asfortranarray(np.linalg.cholesky(H))
         self._V = np.empty((H.shape[0], A.shape[0]), order="F")
         self._have = np.zeros(A.shape[0], dtype=bool)
-        self._last: tuple[bytes, np.ndarray, np.ndarray, np.ndarray] | None = None   # (W's bytes, V_W, chol S, A_W)
+        self._last: tuple[bytes, np.ndarray, np.ndarray, np.ndarray] | None = None   # (W's bytes, V_W, chol S, K)
 
     def kept(self, W: np.ndarray) -> bool:
         """Factors are kept for exactly these rows."""
@@ -246,7 +246,12 @@ class SchurKKT:
             c, info = lapack.dpotrf(VW.T @ VW, lower=1, clean=1)
         if info != 0:
             return None              # dependent rows: S is singular
-        self._last = (key, VW, c, np.ascontiguousarray(self._A[W]))
+        n, k = self._H.shape[0], W.size
+        K = np.zeros((n + k, n + k))          # [H A_W'; A_W 0] itself, for the residual in one product
+        K[:n, :n] = self._H
+        K[n:, :n] = self._A[W]
+        K[:n, n:] = K[n:, :n].T
+        self._last = (key, VW, c, K)
         return self._last
 
     def solve(self, W: np.ndarray, rhs: np.ndarray, refine: int = 1) -> tuple[np.ndarray, np.ndarray] | None:
@@ -290,15 +295,9 @@ class SchurKKT:
 
     def _residual(self, f: tuple[bytes, np.ndarray, np.ndarray, np.ndarray], sol: np.ndarray,
                   rhs: np.ndarray) -> np.ndarray:
-        """K sol - rhs = (H x + A_W' y - r1, A_W x - r2), from H and A_W."""
-        AW = f[3]
-        n = self._L.shape[0]
-        x, y = sol[:n], sol[n:]
-        res = np.empty(rhs.size)
-        r = self._H @ x
-        r += AW.T @ y
-        np.subtract(r, rhs[:n], out=res[:n])
-        np.subtract(AW @ x, rhs[n:], out=res[n:])
+        """K sol - rhs, K = [H A_W'; A_W 0]."""
+        res = f[3] @ sol
+        res -= rhs
         return res
 
 
