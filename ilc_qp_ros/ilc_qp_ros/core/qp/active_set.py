@@ -215,8 +215,8 @@ class SchurKKT:
     solve with kept factors two triangular solves with L and two products with V_W.
     :meth:`solve` returns the residual against the exact KKT matrix with the solution (after
     ``refine`` steps of iterative refinement; :meth:`refine` adds one), which the caller
-    checks (the acceptance rule): accuracy is verified, not assumed. Rows whose Schur complement is not numerically positive definite
-    (dependent rows) are refused (None).
+    checks (the acceptance rule): accuracy is verified, not assumed. Rows whose Schur
+    complement is not numerically positive definite (dependent rows) are refused (None).
     """
 
     def __init__(self, H: np.ndarray, A: np.ndarray) -> None:
@@ -381,7 +381,7 @@ class KKTSolver:
                     self._schur = SchurKKT(self._H, self._A)
                 except np.linalg.LinAlgError:
                     pass
-        return self._schur or None
+        return self._schur if isinstance(self._schur, SchurKKT) else None
 
     def _solve_dense(self, W: np.ndarray, rhs: np.ndarray, *, checked: bool = True) -> np.ndarray | None:
         """Dense LU with partial pivoting (LAPACK getrf/getrs) and one step of iterative refinement.
