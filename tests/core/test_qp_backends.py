@@ -329,7 +329,8 @@ def test_schur_kkt_solves_the_kkt_system_of_any_rows_or_says_it_cannot():
     A = rng.normal(size=(m, n))
     A[7] = 2.0 * A[3]                                       # a dependent pair
     kkt = SchurKKT(H, A)
-    for W in (np.array([0, 3, 5]), np.array([1, 2, 4, 6, 8, 9]), np.array([0, 3, 5]), np.arange(10, 20)):
+    for W in (np.array([0, 3, 5]), np.array([1, 2, 4, 6, 8, 9]), np.array([0, 3, 5]), np.arange(10, 20),
+              np.zeros(0, dtype=np.intp)):
         rhs = rng.normal(size=n + W.size)
         K = np.block([[H, A[W].T], [A[W], np.zeros((W.size, W.size))]])
         sol, res = kkt.solve(W, rhs)

@@ -288,8 +288,9 @@ class SchurKKT:
         t = VW.T @ w
         t -= rhs[n:]
         out = np.empty(rhs.size)
-        out[n:] = lapack.dpotrs(c, t, lower=1)[0]
-        w -= VW @ out[n:]
+        if rhs.size > n:               # (no rows: x = H^-1 r1)
+            out[n:] = lapack.dpotrs(c, t, lower=1)[0]
+            w -= VW @ out[n:]
         out[:n] = blas.dtrsv(self._L, w, lower=1, trans=1)
         return out
 
