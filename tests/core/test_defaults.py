@@ -105,14 +105,21 @@ def test_why_s_1e_6_the_slowest_direction_of_p_d_learns_by_s_over_s_plus_sigma_m
     assert np.all(np.abs(measured / rate - 1) < 0.12), (measured, rate)
 
 
-@pytest.mark.parametrize("s, at_most, at_least", [(1e-4, 0, 0), (1e-6, 1, 1), (1e-8, 15, 10)])
-def test_refinements_of_daqps_answers_per_weight(s, at_most, at_least):
-    """At the default only the first trial's answer (many rows entering the active set at once)
-    is refined, by one exact KKT solve; at s = 1e-8 nearly every one is (measured 14 of 15)."""
+@pytest.mark.parametrize("s, min_share, max_share", [(1e-4, 0.0, 0.0), (1e-6, 0.0, 0.5), (1e-8, 0.75, 1.0)])
+def test_refinements_of_daqps_answers_per_weight(s, min_share, max_share):
+    """Of the trials DAQP answers (the others are answered exactly from the last trial's active
+    rows), the share whose answer needs refining by an exact KKT solve grows as s shrinks: none at
+    s = 1e-4; at the default only the first trial's (many rows entering the active set at once),
+    measured 1 of 3; at s = 1e-8 nearly every one (measured 7 of 8)."""
     log = learn(scenario_settings("feasible", s=s), 15)
-    refined = sum(t["refined"] for t in log)
     assert all(t["ok"] for t in log[:-1]), log
-    assert at_least <= refined <= at_most, [t["refined"] for t in log]
+    daqps = [t for t in log if not t["last_set"]]
+    refined = sum(t["refined"] for t in daqps)
+    assert not any(t["refined"] for t in log if t["last_set"])
+    assert len(daqps) >= 2 and min_share * len(daqps) <= refined <= max_share * len(daqps), \
+        [(t["refined"], t["last_set"]) for t in log]
+    if s == DEFAULT_S:
+        assert log[0]["refined"] and refined == 1
 
 
 def test_the_infeasible_scenario_at_the_default_needs_no_refinement():

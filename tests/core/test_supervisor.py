@@ -135,12 +135,15 @@ def test_exact_model_at_round_off_is_neither_stopped_nor_stalled(tmp_path):
     h = run.history
     y_scale = 2.353   # max|y*| of the reference scenario, rad
     assert run.supervisor.atol == pytest.approx(ROUNDOFF_ULPS * EPS * y_scale, rel=1e-3)
-    # measured: at round-off (0.6-1.2 eps max|y*|) from trial 11 on; it wanders, growing up to 1.5x
+    # measured: at round-off from trial 11 on, where it wanders: 0.54-2.09 eps max|y*| (2.09 at trial
+    # 119; 14 % of the trials above 1.2) with the exactly solved desired trajectory, 0.6-1.5 eps with
+    # the former interior-point one (a different realisation of the round-off)
     floor = np.asarray(h[11:])
-    assert floor.max() < 2 * EPS * y_scale and floor.min() > 0.1 * EPS * y_scale, floor
+    assert floor.max() < 3 * EPS * y_scale and floor.min() > 0.1 * EPS * y_scale, floor
     assert growths(h[11:]).max() > 0.3  # it "grows" by large relative steps ...
     assert old_rule_stop(h) is not None  # ... so the former rule stopped it (3.5e-16 -> 5.0e-16 rad)
-    assert np.diff(floor).max() < 0.01 * run.supervisor.atol  # but by far less than the allowance
+    # but by far less than the allowance: its largest rise is 1.2 % of it (0.6 % with the former trajectory)
+    assert np.diff(floor).max() < 0.02 * run.supervisor.atol
     assert run.stop_trial() is None and not run.stalls() and not any(v.stalled for v in run.verdicts)
 
 
