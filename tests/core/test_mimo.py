@@ -256,6 +256,57 @@ def test_stage_kkt_equals_a_general_sparse_solve_on_random_working_sets():
         assert kkt.fast_solves == before + 1         # every one by the recursion (rows moved where dependent)
 
 
+def test_stage_kkt_solves_dependent_working_sets_with_a_consistent_right_hand_side():
+    """Rows that are linearly dependent (joint 0's torque limit rows at samples k-1 and k and its rate row
+    at k: rate = (limit_k - limit_{k-1}) / dt), several such triples, and a torque limit with its step
+    bound: the KKT matrix is singular, the right-hand side consistent (K times a random solution). The
+    compiled recursion's answer solves the exact system and its v is the unique primal part (the
+    reference: a sparse LU of the same system with the dependent rows left out, same v)."""
+    S, law = _staged_qp()
+    data = QPData(law.H, law.A)
+    kkt = StageKKT(data, S.system.A[:S.K], S.system.B[:S.K], S.p)
+    nd, pj, m = law.n_eq, S.p * S.m, S.m
+    rng = np.random.default_rng(21)
+    lim = np.array([k * m for k in (10, 11, 30, 31, 40)] + [k * m + 1 for k in range(5, 25)])
+    rate = np.array([11 * m, 31 * m])                       # joint 0: rate at 11 = (z_11 - z_10)/dt, ...
+    step = np.array([40 * m, 7 * m + 1])                    # ... and step bounds where limits are active
+    W = np.unique(np.concatenate([np.arange(nd), nd + lim, nd + pj + rate, nd + 2 * pj + step]))
+    AW = law.A.tocsr()[W]
+    K = sp.bmat([[law.H, AW.T], [AW, None]], format="csc")
+    truth = rng.standard_normal(K.shape[0])
+    rhs = K @ truth
+    sol = kkt.solve(W, rhs)
+    assert sol is not None and kkt.fast_solves == 1 and kkt.general_solves == 0
+    assert np.max(np.abs(K @ sol - rhs)) <= 1e-9 * np.max(np.abs(rhs)) * (1 + abs(K).max())
+    nv = law.H.shape[0]
+    assert rel_err(sol[:nv], truth[:nv]) < 1e-8              # v is unique (H positive definite on the rows' null space)
+    keep = np.setdiff1d(W, nd + pj + rate)                  # an independent subset: the same v
+    AK = law.A.tocsr()[keep]
+    Kk = sp.bmat([[law.H, AK.T], [AK, None]], format="csc")
+    ref = sp.linalg.spsolve(Kk, np.concatenate([rhs[:nv], rhs[nv:][np.isin(W, keep)]]))
+    assert rel_err(sol[:nv], ref[:nv]) < 1e-8
+
+
+def test_compiled_riccati_recursion_equals_a_sparse_lu_over_many_decades_of_row_weights():
+    """riccati.lq_factor / lq_solve (via StageKKT.factor, lq_solve) against scipy's sparse LU of
+    [H + A_I' D A_I, E'; E, 0] with row weights from 0 (rows off) to 1e10 (an interior point's last
+    iterations), relative error of the answer."""
+    S, law = _staged_qp(joints=3, p=80, seed=3)
+    kkt = law.solver._kkt
+    H, A, nd = sp.csc_matrix(law.H), sp.csr_matrix(law.A), kkt.n_dyn
+    Ai = A[nd:]
+    rng = np.random.default_rng(5)
+    for lo, hi in ((-3.0, 3.0), (0.0, 10.0)):
+        d = 10.0 ** rng.uniform(lo, hi, Ai.shape[0])
+        d[rng.random(d.size) < 0.3] = 0.0
+        f = rng.standard_normal(kkt.n_var)
+        dv = kkt.lq_solve(kkt.factor(d), f)
+        M = sp.bmat([[H + Ai.T @ sp.diags(d) @ Ai, A[:nd].T], [A[:nd], None]], format="csc")
+        want = sp.linalg.spsolve(M, np.concatenate([-f, np.zeros(nd)]))[:kkt.n_var]
+        assert rel_err(dv, want) < (1e-9 if hi <= 3.0 else 1e-5)
+        assert np.max(np.abs(A[:nd] @ dv)) <= 1e-12 * np.max(np.abs(dv))      # the dynamics hold exactly
+
+
 def test_stage_kkt_refuses_a_qp_without_the_staged_structure():
     S, law = _staged_qp()
     H = law.H + sp.csc_matrix(([1e-3, 1e-3], ([0, S.n_r + 5 * S.n], [S.n_r + 5 * S.n, 0])), shape=law.H.shape)

@@ -54,7 +54,6 @@ from typing import Any
 
 import numpy as np
 import scipy.sparse as sp
-from scipy.linalg import lapack
 
 from .active_set import PDAS_RTOL, _pdas, guess_active, verify
 from .interface import ACCEPT_RTOL, REFUSED, QPData, QPProblem, QPResult, QPSetupError
@@ -114,112 +113,25 @@ class StageIPM:
         Ai = sp.csr_matrix(kkt.data.A)[kkt.n_dyn:]
         self._Ai = Ai
         self._AiT = self._Ai.T.tocsr()
-        self._Ed = sp.csr_matrix(kkt.data.A)[: kkt.n_dyn]
         self.n_ineq = Ai.shape[0]
-        stage = kkt.row_stage
-        # rows padded per stage: idx (K, rmax), -1 = none
-        order = np.argsort(stage, kind="stable")
-        counts = np.bincount(stage, minlength=K)
-        rmax = int(counts.max(initial=0))
-        start = np.concatenate([[0], np.cumsum(counts)[:-1]])
-        slot = np.arange(self.n_ineq) - np.repeat(start, counts)
-        self._idx = np.full((K, max(rmax, 1)), -1, dtype=np.int64)
-        self._idx[stage[order], slot] = order
-        valid = self._idx >= 0
-        safe = np.where(valid, self._idx, 0)
-        an, ac, ar = kkt.row_terms
-        an_p = np.where(valid[:, :, None], an[safe], 0.0)
-        self._G = an_p @ A + np.where(valid[:, :, None], ac[safe], 0.0)          # (K, rmax, n)
-        self._F = an_p @ B + np.where(valid[:, :, None], ar[safe], 0.0)          # (K, rmax, m)
-        self._valid = valid
-        self._safe = safe
-        self._GT = np.ascontiguousarray(self._G.transpose(0, 2, 1))
-        self._FT = np.ascontiguousarray(self._F.transpose(0, 2, 1))
-        self._Q, self._R, self._S = kkt.stage_blocks
         self.K, self.n, self.m, self.p = K, n, m, p
 
-    # ---- the Newton systems: a Riccati recursion ----------------------------------------
-    def _factor(self, d: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """Gains of the LQ problem with the row weights d (n_ineq,): (Ku (p, m, n), Huu^-1 (p, m, m),
-        Acl (K, n, n), Hux (p, m, n))."""
-        K, n, m, p = self.K, self.n, self.m, self.p
-        dp = np.where(self._valid, d[self._safe], 0.0)                          # (K, rmax)
-        GTd = self._GT * dp[:, None, :]
-        FTd = self._FT * dp[:, None, :]
-        Qt = self._Q[:K] + GTd @ self._G
-        St = self._S + FTd @ self._G
-        Rt = self._R + FTd @ self._F
-        A, B = self._A, self._B
-        Ku = np.zeros((K, m, n))
-        Hinv = np.zeros((p, m, m))
-        Hux = np.zeros((p, m, n))
-        V = self._Q[K].copy()
-        eye = np.eye(m)
-        for t in range(K - 1, -1, -1):
-            At = A[t]
-            VA = V @ At
-            if t >= p:
-                V = Qt[t] + At.T @ VA
-                continue
-            Bt = B[t]
-            BV = Bt.T @ V
-            huu = Rt[t] + BV @ Bt
-            hux = St[t] + BV @ At
-            c, info = lapack.dpotrf(huu, lower=1)
-            if info == 0:
-                hi, _ = lapack.dpotrs(c, eye, lower=1)
-            else:   # positive definite in exact arithmetic; rounding (huge barrier weights) can spoil it
-                hi = np.linalg.inv(0.5 * (huu + huu.T))
-            k = -(hi @ hux)
-            Ku[t], Hinv[t], Hux[t] = k, hi, hux
-            V = Qt[t] + At.T @ VA + hux.T @ k
-            V = 0.5 * (V + V.T)
-        Acl = A + B @ Ku
-        return Ku[:p], Hinv, Acl, Hux
+    # ---- the Newton systems: the compiled Riccati recursion of the stage rows (StageKKT) -------
+    def _factor(self, d: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Gains of the LQ problem with the row weights d (n_ineq,) (``StageKKT.factor``)."""
+        return self.kkt.factor(d)
 
-    def _solve(self, fac: tuple[np.ndarray, ...], f: np.ndarray) -> np.ndarray:
+    def _solve(self, fac: tuple[np.ndarray, np.ndarray, np.ndarray], f: np.ndarray) -> np.ndarray:
         """dv minimising 1/2 dv'(H + A_I'DA_I)dv + f'dv with E dv = 0, for the factor ``fac``."""
-        Ku, Hinv, Acl, _ = fac
-        K, n, m, p, n_r = self.K, self.n, self.m, self.p, self.kkt.n_r
-        fr = f[:n_r].reshape(p, m)
-        fx = np.zeros((K + 1, n))
-        fx[1:] = f[n_r:].reshape(K, n)
-        A, B = self._A, self._B
-        # v_t = f_x,t + A_t' v_{t+1} + Ku_t' h_u,t,  h_u,t = f_r,t + B_t' v_{t+1},  k_t = -Huu^-1 h_u,t
-        v = fx[K].copy()
-        kk = np.zeros((p, m))
-        for t in range(K - 1, 0, -1):
-            if t >= p:
-                v = fx[t] + v @ A[t]
-                continue
-            hu = fr[t] + v @ B[t]
-            kk[t] = -(Hinv[t] @ hu)
-            v = fx[t] + v @ A[t] + hu @ Ku[t]
-        kk[0] = -(Hinv[0] @ (fr[0] + v @ B[0]))
-        x = np.zeros((K + 1, n))
-        r = np.zeros((p, m))
-        for t in range(K):
-            if t < p:
-                r[t] = Ku[t] @ x[t] + kk[t]
-                x[t + 1] = Acl[t] @ x[t] + B[t] @ kk[t]
-            else:
-                x[t + 1] = A[t] @ x[t]
-        return np.concatenate([r.reshape(-1), x[1:].reshape(-1)])
+        return self.kkt.lq_solve(fac, f)
 
     def _states_of(self, b: np.ndarray) -> np.ndarray:
         """v with r = 0 and E v = b (the dynamics' right-hand side b, (K*n,)): one triangular solve."""
-        x, info = lapack.dtbtrs(self.kkt.band, b.reshape(-1, 1), uplo="L", trans="N", diag="U")
-        if info != 0:
-            raise np.linalg.LinAlgError(f"StageIPM: dynamics solve failed (dtbtrs info {info})")
-        return np.concatenate([np.zeros(self.kkt.n_r), x.reshape(-1)])
+        return self.kkt.states_of(b)
 
     def dynamics_multipliers(self, grad: np.ndarray) -> np.ndarray:
         """nu with (E' nu)_x = -grad_x (the state stationarity rows): one banded triangular solve."""
-        nu, info = lapack.dtbtrs(self.kkt.band, -grad[self.kkt.n_r:].reshape(-1, 1), uplo="L", trans="T",
-                                 diag="U")
-        if info != 0:
-            raise np.linalg.LinAlgError(f"StageIPM: adjoint solve failed (dtbtrs info {info})")
-        return nu.reshape(-1)
+        return self.kkt.dynamics_multipliers(-grad[self.kkt.n_r:])
 
     # ---- the iteration ---------------------------------------------------------------
     def iterate(self, problem: QPProblem, *, max_iter: int = IPM_MAX_ITER, rtol: float = ACCEPT_RTOL
