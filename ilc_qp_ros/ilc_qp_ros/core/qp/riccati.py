@@ -108,25 +108,66 @@ def lq_solve(A: np.ndarray, B: np.ndarray, Ku: np.ndarray, Hinv: np.ndarray, Acl
              fx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(r (p, m), x (K+1, n), x_0 = 0) minimising the factored problem with linear term f = [fr (p, m); fx_1..K]
     (fx (K+1, n), fx[0] unused): the adjoint w_t = fx_t + A_t'w_{t+1} + Ku_t'h_t, h_t = fr_t + B_t'w_{t+1},
-    backwards; r_t = Ku_t x_t - Huu_t^-1 h_t and the states forwards."""
+    backwards; r_t = Ku_t x_t - Huu_t^-1 h_t and the states forwards (explicit loops: O(K n^2), no
+    temporaries)."""
     K, n = A.shape[0], A.shape[1]
     p, m = Ku.shape[0], B.shape[2]
     kk = np.zeros((p, m))
     w = fx[K].copy()
-    for t in range(K - 1, -1, -1):
-        if t >= p:
-            w = fx[t] + w @ A[t]
-            continue
-        hu = fr[t] + w @ B[t]
-        kk[t] = -(Hinv[t] @ hu)
-        if t >= 1:
-            w = fx[t] + w @ A[t] + hu @ Ku[t]
+    wn = np.empty(n)
+    hu = np.empty(m)
+    for t in range(K - 1, 0, -1):
+        for j in range(n):
+            s = fx[t, j]
+            for i in range(n):
+                s += w[i] * A[t, i, j]
+            wn[j] = s
+        if t < p:
+            for j in range(m):
+                s = fr[t, j]
+                for i in range(n):
+                    s += w[i] * B[t, i, j]
+                hu[j] = s
+            for j in range(m):
+                s = 0.0
+                for i in range(m):
+                    s -= Hinv[t, j, i] * hu[i]
+                kk[t, j] = s
+            for j in range(n):
+                s = wn[j]
+                for i in range(m):
+                    s += hu[i] * Ku[t, i, j]
+                wn[j] = s
+        w, wn = wn, w
+    if p > 0:
+        for j in range(m):
+            s = fr[0, j]
+            for i in range(n):
+                s += w[i] * B[0, i, j]
+            hu[j] = s
+        for j in range(m):
+            s = 0.0
+            for i in range(m):
+                s -= Hinv[0, j, i] * hu[i]
+            kk[0, j] = s
     x = np.zeros((K + 1, n))
     r = np.zeros((p, m))
     for t in range(K):
+        M = Acl[t] if t < p else A[t]
+        for i in range(n):
+            s = 0.0
+            for j in range(n):
+                s += M[i, j] * x[t, j]
+            x[t + 1, i] = s
         if t < p:
-            r[t] = Ku[t] @ x[t] + kk[t]
-            x[t + 1] = Acl[t] @ x[t] + B[t] @ kk[t]
-        else:
-            x[t + 1] = A[t] @ x[t]
+            for i in range(m):
+                s = kk[t, i]
+                for j in range(n):
+                    s += Ku[t, i, j] * x[t, j]
+                r[t, i] = s
+            for i in range(n):
+                s = 0.0
+                for j in range(m):
+                    s += B[t, i, j] * kk[t, j]
+                x[t + 1, i] += s
     return r, x

@@ -325,12 +325,12 @@ class StagedQPSolver:
                     strong = np.abs(ver.y) >= WARM_Y_RTOL * float(np.max(np.abs(ver.y[nd:]), initial=0.0))
                     strong[:nd] = True
                     up, lo = up & strong, lo & strong
+                    how += f"interior point ({k} iterations{'' if conv else ', unconverged'}), "
                     # the exact answer of that active set when a few KKT solves find it (a direct solve:
                     # its residuals are at rounding level, the interior point's at the acceptance rule's)
                     out = _pdas(kkt, problem, up, lo, max_iter=POLISH_MAX_ITER, rtol=PDAS_RTOL,
                                 accept_rtol=self.residual_tol, globalise=False)
                     iters += out.iterations
-                    how += f"interior point ({k} iterations{'' if conv else ', unconverged'}), "
                     if out.converged:
                         return self._result(problem, out.x, out.y, iters, t0,
                                             f"{how}exact active set ({out.iterations} KKT solves)", (out.up, out.lo))
