@@ -7,10 +7,10 @@ has its own torque and rate limits (``Limits`` with length-n arrays), its own we
 and ``q`` per joint) and its own error deletion (``Deletion.per_channel``: every other
 sample of the joints whose loop has a sampled zero outside the unit circle). The QP is the
 sparse formulation's (``SparseQuadraticCostILC`` on a ``sparse_ltv.SparseLTVModel``: the
-states as variables, the block-bidiagonal dynamics as equality rows), solved by the exact
-active-set backend (PDAS) whose KKT systems are solved by a Riccati recursion over the
-samples (``qp.stage_kkt.StageKKT``): O(p n_x^3) per solve instead of a banded LU's
-O(p (2 n_x + m)^3), which makes 6 joints x 5,000 samples an update of about a second.
+states as variables, the block-bidiagonal dynamics as equality rows), solved by the staged
+backend (``qp.stage_ipm``: a warm active set, else an interior point) whose linear systems are
+compiled Riccati recursions over the samples (``qp.riccati``, ``qp.stage_kkt.StageKKT``):
+O(p n_x^3) per factorisation instead of a banded LU's O(p (2 n_x + m)^3).
 
 The step equals the condensed law's (``QuadraticCostILC`` on ``lift_ltv``) on the same
 model, and the safety invariant holds per joint: no predicted torque past its own limit.

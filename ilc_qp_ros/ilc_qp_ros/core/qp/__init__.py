@@ -9,7 +9,8 @@
 * one module per backend: ``daqp`` (dense active set), ``osqp`` (ADMM), ``clarabel``
   (interior point), ``pdas`` (exact sparse active set), ``auto`` (chooses; the default).
 * ``stage_kkt``  -- ``StageKKT``: the KKT systems of a time-staged QP (the multi-joint sparse
-  formulation) by a Riccati recursion, a drop-in for ``active_set.KKTSolver`` in PDAS.
+  formulation) by a Riccati recursion, a drop-in for ``active_set.KKTSolver`` in PDAS;
+  ``riccati`` its compiled (numba) kernels; ``stage_ipm`` the staged backend on both.
 * ``registry``   -- the one name -> backend table (``make_solver``, ``solver_names``).
 """
 

@@ -26,7 +26,8 @@ Newton system is the equality-constrained QP
 a linear-quadratic control problem once every row is written on its stage's (x_t, r_t)
 through the dynamics (a_n x_{t+1} + a_c x_t + a_r r_t = (a_n A_t + a_c) x_t + (a_n B_t + a_r) r_t
 on the feasible set): the row terms add G'DG, F'DG, F'DF to the stage costs, and one
-backward Riccati recursion (O(K (n^3 + n^2 m)), the gains kept) and one forward sweep give
+backward Riccati recursion (``riccati.lq_factor``, compiled: O(K (n^3 + n^2 m)), the gains
+kept) and one forward sweep (``riccati.lq_solve``) give
 dv; the corrector reuses the gains, and each direction gets one step of iterative
 refinement against the exact matrix (the barrier weights reach 1e16 near the end). About
 15-25 iterations from any start, whatever the active set. The iteration runs until its
