@@ -5,33 +5,26 @@ variables v = [r (p*m); x_1 .. x_K (K*n)] and, first among its rows, the dynamic
 x_{t+1} - A_t x_t - B_t r_t = c_t (t = 0..K-1, x_0 = 0, r_t absent for t >= p). A KKT
 system of the active-set method (``active_set``) for a working set W,
 
-    [H  E'  A_W'] [v  ]   [f  ]
-    [E  0   0   ] [nu ] = [c  ]
-    [A_W 0  0   ] [y_W]   [b_W],
+    [H  A_W'] [v]   [f]
+    [A_W  0 ] [y] = [b],
 
-has, when H is separable in the stages (blocks on (r_t, x_t)) and every inequality row involves
-one stage once x_{t+1} is written through the dynamics (limit rows on x_{t+1}, rate rows on
-x_{t+1} and x_t, step rows on r_t), the structure of a linear-quadratic control problem. It is
-solved by iterative refinement (against the exact matrix above) of the regularised system whose
-last block row reads A_W v - y_W / rho = b_W: eliminating y_W = rho (A_W v - b_W) leaves
+is then a linear-quadratic optimal-control problem with equality constraints. When H is
+separable in the stages (blocks on (r_t, x_t)) and every active inequality row involves one
+stage only once x_{t+1} is written through the dynamics (limit rows on x_{t+1}, rate rows on
+x_{t+1} and x_t, step rows on r_t: the rows of a lagged actuator's torque), dynamic
+programming solves it exactly: backwards, the cost-to-go 1/2 x'P_t x - p_t'x and at each
+stage the small KKT system of the inputs r_t and that stage's active rows (F_t r_t = beta -
+G_t x_t, F_t of full row rank); forwards, the states. The dynamics multipliers follow from
+the state stationarity rows by one banded triangular solve. That costs O(K (n + m)^3) with
+dense n x n blocks -- a general banded LU of the same matrix costs O(K (2n + m + a)^3)
+(about 4.5 s and 1.1 GB for 6 joints x 5,000 samples, n = 24; the recursion ~0.3 s and
+~0.1 GB).
 
-    min 1/2 v'(H + rho A_W'A_W) v - (f + rho A_W'b_W)'v   s.t.   E v = c,
-
-one compiled Riccati recursion (``riccati``: the active rows as stage rows of weight rho) and
-one forward sweep; nu follows from the state stationarity rows by one banded triangular solve.
-Each refinement step multiplies the error of y_W along an eigenvector of the rows' Schur
-complement S = A_W (reduced H)^-1 A_W' (eigenvalue sigma) by 1 / (1 + rho sigma): no pivoting
-on the rows, no row elimination, and dependent active rows (a torque at its limit where its
-step bound is active too, sigma = 0) need no special treatment -- the system is consistent
-and the refinement leaves the null component of y_W alone. The working sets of these QPs (s =
-1e-6, torques riding their limits) have Schur complements spanning many decades, so rho is
-large (``RHO_LEVELS``: a multiple of the size of H per unit of each row) and a few refinement steps reach
-rounding level; the factorisation is kept across right-hand sides of one working set.
-
-Systems outside that structure (rows with feedthrough across stages, a non-separable H) go to
-a general sparse LU (SuperLU, minimum-degree order on A'+A) and, if that fails, to
-``active_set.KKTSolver``. Every answer is returned only if it solves the exact system:
-exactness is the caller's (``verify``'s acceptance rule) as for every KKT solve.
+Systems outside that structure (a stage with more active rows than inputs, dependent rows,
+rows with feedthrough across stages, a non-separable H) go to a general sparse LU (SuperLU,
+minimum-degree order on A'+A) and, if that fails, to ``active_set.KKTSolver``. Every answer
+is refined against the exact matrix and returned only if it solves it: exactness is the
+caller's (``verify``'s acceptance rule) as for every KKT solve.
 """
 
 from __future__ import annotations
@@ -48,19 +41,12 @@ from .active_set import KKTSolver
 from .interface import QPData, QPSetupError
 from .riccati import lq_factor, lq_solve
 
-__all__ = ["REFINE_MAX", "RHO_LEVELS", "StageKKT"]
+__all__ = ["RANK_RTOL", "StageKKT"]
 
-#: Weights of the active rows in the regularised system, per unit of H's size and of each row's
-#: squared norm (rho_i = level * max|H| / ||a_i||^2), tried in turn from the last one that solved
-#: a system. A larger weight makes each refinement step contract more (1 / (1 + rho sigma)) but
-#: the recursion less accurate (it cancels terms of size rho): measured on the benchmark's working
-#: sets (2 joints x p = 1,000, s = 1e-6, 749 active rows) 1 and 1e2 reach rounding level in 3-4
-#: steps and 1e4 diverges; on tests/core/test_mimo.py's random sets (s = 1e-3) 1e4 takes 3 steps,
-#: 1e2 eight.
-RHO_LEVELS = (1e4, 1e2, 1.0)
+#: Singular values of a stage's rows (their input part) below this fraction of the largest
+#: count as zero: those combinations of the rows are moved to the stage before.
+RANK_RTOL = 1e-9
 
-#: Refinement steps of a KKT solve against the exact matrix (each one forward-backward sweep).
-REFINE_MAX = 30
 
 class StageKKT:
     """Solves the KKT systems of one time-staged QP (module docstring); a drop-in ``KKTSolver``.
@@ -106,10 +92,6 @@ class StageKKT:
             self._band = np.zeros((2 * n, self.n_x), order="F")
             self._band[coo.row - coo.col, coo.col] = coo.data
             self._stage_rows()
-            a_row2 = np.asarray(data.a_row2)[self.n_dyn:]
-            hmax = float(abs(Hs).max()) if Hs.nnz else 1.0
-            self._rho = hmax / np.maximum(a_row2, 1e-300)
-            self._level = 0
 
     # ---- the staged structure (valid when ``usable``) ----------------------------------
     @property
@@ -274,14 +256,10 @@ class StageKKT:
         """Solution of the KKT system of rows W (n_var + |W| unknowns), or None if it cannot be solved."""
         W = np.asarray(W)
         if self.usable:
-            nl = len(RHO_LEVELS)
-            for level in [(self._level + k) % nl for k in range(nl)]:
-                fac = self._factor(W, RHO_LEVELS[level])
-                if fac is None:
-                    break
-                sol = self._refined(W, rhs, lambda b, fac=fac: self._fast(fac, b), steps=REFINE_MAX)
+            fac = self._factor(W)
+            if fac is not None:
+                sol = self._refined(W, rhs, lambda b: self._fast(fac, b))
                 if sol is not None:
-                    self._level = level
                     self.fast_solves += 1
                     return sol
         if not self.use_general:
@@ -289,85 +267,188 @@ class StageKKT:
         self.general_solves += 1
         return self._general_solve(W, rhs)
 
-    def _apply(self, W: np.ndarray, s: np.ndarray, AW: sp.csr_matrix | None = None) -> np.ndarray:
+    def _apply(self, W: np.ndarray, s: np.ndarray) -> np.ndarray:
         """The KKT matrix of rows W times s."""
         nv = self.n_var
         v, y = s[:nv], s[nv:]
-        if AW is None:
-            AW = self._Acsr[W]
+        AW = self._Acsr[W]
         return np.concatenate([self._H @ v + AW.T @ y, AW @ v])
 
     def _refined(self, W: np.ndarray, rhs: np.ndarray, solve: Any, steps: int = 2) -> np.ndarray | None:
         """Iterative refinement of ``solve`` against the exact KKT matrix: at most ``steps`` corrections,
-        stopping once the residual is at rounding level or stops falling; None unless the result solves
-        the system."""
+        stopping once the residual is at rounding level; None unless the result solves the system."""
         sol = solve(rhs)
         if sol is None or not np.all(np.isfinite(sol)):
             return None
-        AW = self._Acsr[W]
         tol = 1e-8 * (float(np.max(np.abs(rhs), initial=0.0)) + 1e-300) * self._kmax
-        res = rhs - self._apply(W, sol, AW)
+        res = rhs - self._apply(W, sol)
         err = float(np.max(np.abs(res), initial=0.0))
-        for _ in range(steps):      # to rounding level while the residual at least halves
-            if err <= 1e-8 * tol:
+        for _ in range(steps):
+            if err <= 1e-6 * tol:
                 break
             cand = sol + solve(res)
-            res_c = rhs - self._apply(W, cand, AW)
+            res_c = rhs - self._apply(W, cand)
             err_c = float(np.max(np.abs(res_c), initial=0.0))
             if not err_c < err:
                 break
-            slow = not err_c < 0.5 * err
             sol, res, err = cand, res_c, err_c
-            if slow:
-                break
         if not np.all(np.isfinite(sol)) or err > tol:
             return None
         return sol
 
-    def _factor(self, W: np.ndarray, level: float) -> dict[str, Any] | None:
-        """The regularised factorisation of working set W (module docstring), or None outside the structure:
-        the recursion's gains with the active rows at weight rho_i = level max|H| / ||a_i||^2."""
-        key = W.tobytes() + np.float64(level).tobytes()
+    def _factor(self, W: np.ndarray) -> dict[str, Any] | None:
+        """The Riccati factorisation of working set W, or None outside the structure.
+
+        Backwards over the stages. Stage t's rows R_t are its own active rows and the rows moved
+        to it from stage t+1 (below), written in (x_t, r_t) as G x_t + F r_t = beta. With
+        F = U S V' (SVD), the rows U_1' R_t whose F part has full rank r stay; the combinations
+        U_2' R_t have no r_t part: they are rows on x_t alone, moved to stage t-1 (e.g. a torque
+        at its limit reached at its rate limit fixes the torque one sample earlier). The rows
+        kept (at most m, padded to m: a padded row reads mu = 0) and the inputs solve
+        Kt [u; mu] = [-(Qux x + qu); beta - G x], Kt = [[Quu, F'], [F, D]], so u = Ku x + ku,
+        mu = Kmu x + kmu with [Ku; Kmu] = -Kt^-1 [Qux; G]; the cost-to-go is
+        P_t = Qxx - [Qux; G]' Kt^-1 [Qux; G] and, by the envelope theorem,
+        p_t = f_x + Ku' f_r + Kmu' beta + (A + B Ku)' (p_{t+1} - P_{t+1} c_t).
+        The rows' multipliers are mu_R = U [mu_kept; mu_moved] (U orthogonal).
+        """
+        key = W.tobytes()
         if self._last is not None and self._last[0] == key:
             return self._last[1]
-        nd = self.n_dyn
+        K, n, m, p, nd = self.K, self.n, self.m, self.p, self.n_dyn
         if W.size < nd or not np.array_equal(W[:nd], np.arange(nd)):
             return None
         Wi = W[nd:] - nd
-        if np.any(self._row_stage[Wi] < 0):
+        st = self._row_stage[Wi]
+        if np.any(st < 0):
             return None
-        rho = np.zeros(self._row_stage.size)
-        rho[Wi] = level * self._rho[Wi]
-        try:
-            gains = self.factor(rho)
-        except np.linalg.LinAlgError:
-            return dict(Wi=Wi, rho=rho[Wi], gains=None)
-        Ai = self._Acsr[nd + Wi]
-        fac = dict(Wi=Wi, rho=rho[Wi], gains=gains, Ai=Ai, AiT=Ai.T.tocsr())
+        order = np.argsort(st, kind="stable")
+        bounds = np.searchsorted(st[order], np.arange(K + 1))
+        an_all, ac_all, ar_all = self._a_next[Wi], self._a_cur[Wi], self._a_r[Wi]
+        ma = 2 * m
+        Kt = np.zeros((p, ma, ma))
+        Kt[:, m:, m:] = np.eye(m)
+        Rhs = np.zeros((p, ma, n + ma))
+        Rhs[:, :, n:] = np.eye(ma)
+        A, B, Q, R, S = self._A, self._B, self._Q, self._R, self._S
+        Pn = np.zeros((K, n, n))                   # Pn[t] = P_{t+1}
+        Pn[K - 1] = Q[K]
+        X = np.zeros((p, ma, n + ma))              # [Ku; Kmu | Kt^-1] per stage
+        AB = np.concatenate([A, B], axis=2)        # (K, n, n+m)
+        dgesv = lapack.dgesv
+        stages: list[tuple[Any, ...]] = []         # (t, own rows, U, rank, rows moved in, a_next of those)
+        moved: np.ndarray | None = None            # rows on x_{t+1} moved to stage t
+        for t in range(K - 1, -1, -1):
+            own = order[bounds[t]:bounds[t + 1]]
+            an = an_all[own]
+            moved_in = moved
+            if moved_in is not None:
+                an = np.concatenate([an, moved_in])
+            a = an.shape[0]
+            r = 0
+            if a:
+                Gr = an @ A[t]
+                Gr[: own.size] += ac_all[own]
+                Fr = an @ B[t]
+                Fr[: own.size] += ar_all[own]
+                U, sv, _ = np.linalg.svd(Fr)
+                r = int(np.count_nonzero(sv > RANK_RTOL * sv[0])) if sv.size and sv[0] > 0 else 0
+                Ut = U.T
+                if r < a:
+                    if t == 0:                     # a row on x_0 (fixed): dependent or inconsistent rows
+                        return None
+                    moved = Ut[r:] @ Gr            # rows on x_t
+                else:
+                    moved = None
+                stages.append((t, own, U, r, moved_in))
+                if r:
+                    Kt[t, m:m + r, :m] = Ut[:r] @ Fr
+                    Kt[t, :m, m:m + r] = Kt[t, m:m + r, :m].T
+                    Kt[t, m:m + r, m:m + r] = 0.0
+                    Rhs[t, m:m + r, :n] = -(Ut[:r] @ Gr)
+            else:
+                moved = None
+            P = Pn[t]
+            if t >= p:
+                if t >= 1:
+                    Pn[t - 1] = Q[t] + A[t].T @ P @ A[t]
+                continue
+            M = AB[t].T @ (P @ AB[t])
+            Kt[t, :m, :m] = R[t] + M[n:, n:]
+            Rhs[t, :m, :n] = -(S[t] + M[n:, :n])
+            _, _, x, info = dgesv(Kt[t], Rhs[t])
+            if info != 0:
+                return None
+            X[t] = x
+            if t >= 1:
+                Pt = Q[t] + M[:n, :n] - Rhs[t, :, :n].T @ x[:, :n]
+                Pt += Pt.T
+                Pt *= 0.5
+                Pn[t - 1] = Pt
+        Ku = np.zeros((K, m, n))
+        Kmu = np.zeros((K, m, n))
+        Ku[:p], Kmu[:p] = X[:, :m, :n], X[:, m:, :n]
+        Acl = A + np.einsum("tnm,tmk->tnk", B, Ku)
+        fac = dict(Wi=Wi, stages=stages, Pn=Pn, Ku=Ku, Kmu=Kmu, Kinv=X[:, :, n:], Acl=Acl)
         self._last = (key, fac)
         return fac
 
     def _fast(self, fac: dict[str, Any], rhs: np.ndarray) -> np.ndarray:
-        """The regularised system's solution (module docstring) for the right-hand side [f; c; b_W]."""
-        nv, nd, n_r = self.n_var, self.n_dyn, self.n_r
-        f, c, bW = rhs[:nv], rhs[nv:nv + nd], rhs[nv + nd:]
-        if fac["gains"] is None:
+        K, n, m, p, nd, n_r = self.K, self.n, self.m, self.p, self.n_dyn, self.n_r
+        nv = self.n_var
+        f, b = rhs[:nv], rhs[nv:]
+        fr = np.zeros((K, m))
+        fr[:p] = f[:n_r].reshape(p, m)
+        fx = np.zeros((K + 1, n))                               # fx[s] on x_s
+        fx[1:] = f[n_r:].reshape(K, n)
+        c = b[:nd].reshape(K, n)
+        Wi = fac["Wi"]
+        bi = b[nd:]
+        an_all = self._a_next[Wi]
+        beta = np.zeros((K, m))
+        carry = None                                            # right-hand sides of the moved rows
+        for t, own, U, r, moved_in in fac["stages"]:            # t descending
+            bR = bi[own] - an_all[own] @ c[t]
+            if moved_in is not None:
+                bR = np.concatenate([bR, carry - moved_in @ c[t]])
+            y = U.T @ bR
+            beta[t, :r] = y[:r]
+            carry = y[r:] if r < y.size else None
+        Pn, Ku, Kmu, Acl = fac["Pn"], fac["Ku"], fac["Kmu"], fac["Acl"]
+        Pc = np.einsum("tab,tb->ta", Pn, c)                     # P_{t+1} c_t
+        phi = fx[:K] + np.einsum("tmn,tm->tn", Ku, fr) + np.einsum("tmn,tm->tn", Kmu, beta) \
+            - np.einsum("tab,ta->tb", Acl, Pc)
+        pv = np.zeros((K + 1, n))                               # p_s
+        pv[K] = fx[K]
+        for t in range(K - 1, 0, -1):
+            pv[t] = pv[t + 1] @ Acl[t] + phi[t]
+        w = Pc - pv[1:]                                          # P_{t+1} c_t - p_{t+1}
+        qu = -fr + np.einsum("tnm,tn->tm", self._B, w)
+        kk = np.einsum("tab,tb->ta", fac["Kinv"], np.concatenate([-qu[:p], beta[:p]], axis=1))
+        ku = np.zeros((K, m))
+        kmu = np.zeros((K, m))
+        ku[:p], kmu[:p] = kk[:, :m], kk[:, m:]
+        d = np.einsum("tnm,tm->tn", self._B, ku) + c
+        x = np.zeros((K + 1, n))
+        for t in range(K):
+            x[t + 1] = Acl[t] @ x[t] + d[t]
+        u = np.einsum("tmn,tn->tm", Ku, x[:K]) + ku
+        mu = np.einsum("tmn,tn->tm", Kmu, x[:K]) + kmu
+        v = np.concatenate([u[:p].reshape(-1), x[1:].reshape(-1)])
+        # the rows' multipliers: mu_R = U [mu_kept; multipliers of the rows moved to t-1], t ascending
+        y_in = np.zeros(Wi.size)
+        tail = np.zeros(0)
+        for t, own, U, r, _ in reversed(fac["stages"]):
+            nu = np.concatenate([mu[t, :r], tail]) if r < U.shape[0] else mu[t, :r]
+            muR = U @ nu
+            y_in[own] = muR[: own.size]
+            tail = muR[own.size:]
+        # dynamics multipliers from the state stationarity rows: Ex' y = f_x - (H v)_x - (A_W,ineq' mu)_x
+        Ai = self._Acsr[nd + Wi]
+        gx = f[n_r:] - (self._H @ v)[n_r:] - (Ai.T @ y_in)[n_r:]
+        y_dyn, info = lapack.dtbtrs(self._band, gx.reshape(-1, 1), uplo="L", trans="T", diag="U")
+        if info != 0:
             return np.full(rhs.shape, np.nan)
-        Ai, AiT, rho = fac["Ai"], fac["AiT"], fac["rho"]
-        try:
-            v0 = self.states_of(c)
-        except np.linalg.LinAlgError:
-            return np.full(rhs.shape, np.nan)
-        w0 = rho * (Ai @ v0 - bW)
-        g = -(f - self._H @ v0 - AiT @ w0)
-        v = v0 + self.lq_solve(fac["gains"], g)
-        y = rho * (Ai @ v - bW)
-        gx = (f - self._H @ v - AiT @ y)[n_r:]
-        try:
-            nu = self.dynamics_multipliers(gx)
-        except np.linalg.LinAlgError:
-            return np.full(rhs.shape, np.nan)
-        return np.concatenate([v, nu, y])
+        return np.concatenate([v, y_dyn.reshape(-1), y_in])
 
     # ---- outside the structure ------------------------------------------------------
     def _general_solve(self, W: np.ndarray, rhs: np.ndarray) -> np.ndarray | None:
