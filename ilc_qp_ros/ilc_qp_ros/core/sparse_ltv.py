@@ -86,8 +86,8 @@ class SparseLTVModel:
         A, B, C, D = system.A, system.B, system.C, system.D
 
         # dynamics: x(t) - A[t-1] x(t-1) - B[t-1] r(t-1) = 0, t = 1..K (row block t-1)
-        r1 = c1 = np.arange(K * n)                            # the identity: its diagonal only (no explicit zeros)
-        v1 = np.ones(K * n)
+        eye = np.broadcast_to(np.eye(n), (K, n, n))
+        r1, c1, v1 = _block_coo(np.arange(K) * n, np.arange(K) * n, eye)
         r2, c2, v2 = _block_coo(np.arange(1, K) * n, np.arange(K - 1) * n, -A[1:K])
         self.Ex = sp.csr_matrix((np.concatenate([v1, v2]), (np.concatenate([r1, r2]), np.concatenate([c1, c2]))),
                                 shape=(K * n, K * n))
