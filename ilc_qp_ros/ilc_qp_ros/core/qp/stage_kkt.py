@@ -39,6 +39,7 @@ from scipy.linalg import lapack
 
 from .active_set import KKTSolver
 from .interface import QPData, QPSetupError
+from .riccati import lq_factor, lq_solve
 
 __all__ = ["RANK_RTOL", "StageKKT"]
 
@@ -90,6 +91,7 @@ class StageKKT:
             coo = sp.csr_matrix(As[: self.n_dyn, self.n_r:]).tocoo()          # Ex, unit lower triangular
             self._band = np.zeros((2 * n, self.n_x), order="F")
             self._band[coo.row - coo.col, coo.col] = coo.data
+            self._stage_rows()
 
     # ---- the staged structure (valid when ``usable``) ----------------------------------
     @property
@@ -111,6 +113,12 @@ class StageKKT:
     def row_terms(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Each inequality row's coefficients on x_{t+1} (rows, n), x_t (rows, n) and r_t (rows, m)."""
         return self._a_next, self._a_cur, self._a_r
+
+    @property
+    def stage_rows(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(idx (K, a): the inequality rows of each stage, -1 padding; G (K, a, n), F (K, a, m): their
+        coefficients on (x_t, r_t) through the dynamics)."""
+        return self._idx, self._G, self._F
 
     @property
     def band(self) -> np.ndarray:
@@ -188,6 +196,60 @@ class StageKKT:
         self._a_next[r[nxt], (c[nxt] - n_r) % n] = v[nxt]
         self._a_cur[r[cur], (c[cur] - n_r) % n] = v[cur]
         self._a_r[r[rin], c[rin] % m] = v[rin]
+
+    def _stage_rows(self) -> None:
+        """Every inequality row on one stage written on (x_t, r_t) through the dynamics, padded per stage:
+        G (K, a, n) = a_next A_t + a_cur, F (K, a, m) = a_next B_t + a_r; idx (K, a) the row (-1: padding)."""
+        K, A, B = self.K, self._A, self._B
+        stage = self._row_stage
+        on = np.flatnonzero(stage >= 0)
+        st = stage[on]
+        order = np.argsort(st, kind="stable")
+        counts = np.bincount(st, minlength=K)
+        a = max(int(counts.max(initial=0)), 1)
+        start = np.concatenate([[0], np.cumsum(counts)[:-1]])
+        slot = np.arange(on.size) - np.repeat(start, counts)
+        self._idx = np.full((K, a), -1, dtype=np.int64)
+        self._idx[st[order], slot] = on[order]
+        self._valid = self._idx >= 0
+        self._safe = np.where(self._valid, self._idx, 0)
+        vm = self._valid[:, :, None]
+        an_p = np.where(vm, self._a_next[self._safe], 0.0)
+        self._G = np.ascontiguousarray(an_p @ A + np.where(vm, self._a_cur[self._safe], 0.0))
+        self._F = np.ascontiguousarray(an_p @ B + np.where(vm, self._a_r[self._safe], 0.0))
+
+    # ---- the compiled recursion on weighted stage rows --------------------------------
+    def factor(self, d: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Gains of min 1/2 v'(H + A_I' diag(d) A_I) v + f'v s.t. E v = 0 (A_I: the inequality rows, d (rows,)
+        >= 0, zero on rows not on one stage): (Ku (p, m, n), Huu^-1 (p, m, m), A + B Ku (K, n, n)), by
+        ``riccati.lq_factor``; LinAlgError if a stage's Huu is singular or not finite."""
+        dp = np.where(self._valid, d[self._safe], 0.0)                          # (K, rows per stage)
+        Ku, Hinv, Acl, ok = lq_factor(self._A, self._B, self._Q, self._R, self._S, self._G, self._F, dp, self.p)
+        if not ok:
+            raise np.linalg.LinAlgError("StageKKT: a stage's input Hessian is not finite")
+        return Ku, Hinv, Acl
+
+    def lq_solve(self, fac: tuple[np.ndarray, np.ndarray, np.ndarray], f: np.ndarray) -> np.ndarray:
+        """v (n_var,) minimising the factored problem (:meth:`factor`) with linear term f (n_var,)."""
+        K, n, m, p, n_r = self.K, self.n, self.m, self.p, self.n_r
+        fx = np.zeros((K + 1, n))
+        fx[1:] = f[n_r:].reshape(K, n)
+        r, x = lq_solve(self._A, self._B, *fac, np.ascontiguousarray(f[:n_r].reshape(p, m)), fx)
+        return np.concatenate([r.reshape(-1), x[1:].reshape(-1)])
+
+    def states_of(self, c: np.ndarray) -> np.ndarray:
+        """v with r = 0 and E v = c (the dynamics' right-hand side, (K*n,)): one banded triangular solve."""
+        x, info = lapack.dtbtrs(self._band, c.reshape(-1, 1), uplo="L", trans="N", diag="U")
+        if info != 0:
+            raise np.linalg.LinAlgError(f"StageKKT: dynamics solve failed (dtbtrs info {info})")
+        return np.concatenate([np.zeros(self.n_r), x.reshape(-1)])
+
+    def dynamics_multipliers(self, g_x: np.ndarray) -> np.ndarray:
+        """nu (K*n,) with Ex' nu = g_x (the state stationarity rows' remainder): one banded triangular solve."""
+        nu, info = lapack.dtbtrs(self._band, g_x.reshape(-1, 1), uplo="L", trans="T", diag="U")
+        if info != 0:
+            raise np.linalg.LinAlgError(f"StageKKT: adjoint solve failed (dtbtrs info {info})")
+        return nu.reshape(-1)
 
     # ---- solves -------------------------------------------------------------------
     def solve(self, W: np.ndarray, rhs: np.ndarray) -> np.ndarray | None:
