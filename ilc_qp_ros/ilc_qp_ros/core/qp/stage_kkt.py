@@ -39,7 +39,6 @@ from scipy.linalg import lapack
 
 from .active_set import KKTSolver
 from .interface import QPData, QPSetupError
-from .riccati import lq_factor, lq_solve
 
 __all__ = ["RANK_RTOL", "StageKKT"]
 
@@ -224,6 +223,8 @@ class StageKKT:
         >= 0, zero on rows not on one stage): (Ku (p, m, n), Huu^-1 (p, m, m), A + B Ku (K, n, n)), by
         ``riccati.lq_factor``; LinAlgError if a stage's Huu is singular or not finite."""
         dp = np.where(self._valid, d[self._safe], 0.0)                          # (K, rows per stage)
+        from .riccati import lq_factor  # (numba, imported where the staged backend runs: not with every QP)
+
         Ku, Hinv, Acl, ok = lq_factor(self._A, self._B, self._Q, self._R, self._S, self._G, self._F, dp, self.p)
         if not ok:
             raise np.linalg.LinAlgError("StageKKT: a stage's input Hessian is not finite")
@@ -234,6 +235,8 @@ class StageKKT:
         K, n, m, p, n_r = self.K, self.n, self.m, self.p, self.n_r
         fx = np.zeros((K + 1, n))
         fx[1:] = f[n_r:].reshape(K, n)
+        from .riccati import lq_solve
+
         r, x = lq_solve(self._A, self._B, *fac, np.ascontiguousarray(f[:n_r].reshape(p, m)), fx)
         return np.concatenate([r.reshape(-1), x[1:].reshape(-1)])
 
