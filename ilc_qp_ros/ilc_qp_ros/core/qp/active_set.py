@@ -355,13 +355,10 @@ class KKTSolver:
             self._newton = NewtonMatrix(self._H, self._A) if self.dense else NewtonMatrix(self._Hs, self._As)
         return self._newton
 
-    def solve(self, W: np.ndarray, rhs: np.ndarray, *, checked: bool = True) -> np.ndarray | None:
-        """Solution of the KKT system of rows W (n + |W| unknowns), or None if it cannot be solved.
-
-        ``checked`` False: a dense solve skips its own residual check (see ``_solve_dense``).
-        """
+    def solve(self, W: np.ndarray, rhs: np.ndarray) -> np.ndarray | None:
+        """Solution of the KKT system of rows W (n + |W| unknowns), or None if it cannot be solved."""
         if self.dense:
-            return self._solve_dense(W, rhs, checked=checked)
+            return self._solve_dense(W, rhs)
         if self._banded is not None and self._banded.usable:
             # a singular banded LU (dependent active rows) goes straight to the regularised
             # matrix: SuperLU would only fail on it too, printing BLAS errors on the way
@@ -384,14 +381,12 @@ class KKTSolver:
                     pass
         return self._schur if isinstance(self._schur, SchurKKT) else None
 
-    def _solve_dense(self, W: np.ndarray, rhs: np.ndarray, *, checked: bool = True) -> np.ndarray | None:
+    def _solve_dense(self, W: np.ndarray, rhs: np.ndarray) -> np.ndarray | None:
         """Dense LU with partial pivoting (LAPACK getrf/getrs) and one step of iterative refinement.
 
         The factors of the last nonsingular matrix are kept (up to ``LAST_SET_MAX_UNKNOWNS``
         unknowns; larger ones are not held beyond the solve): the next trial's first KKT system
         usually has the same rows W (then it costs two triangular solves and one product).
-        ``checked`` False skips the check of the refined residual against the matrix's size
-        (for a caller that applies the stricter acceptance rule to the answer itself).
         """
         n, k = self._H.shape[0], W.size
         rnorm = float(np.max(np.abs(rhs), initial=0.0)) + 1e-300
@@ -412,8 +407,6 @@ class KKTSolver:
             if lu is not None:
                 sol = lapack.dgetrs(lu, piv, rhs)[0]
                 sol += lapack.dgetrs(lu, piv, rhs - K @ sol)[0]
-                if not checked:
-                    return sol
                 if np.all(np.isfinite(sol)) and np.max(np.abs(K @ sol - rhs)) <= 1e-8 * rnorm * (1 + kmax):
                     return sol
         else:
