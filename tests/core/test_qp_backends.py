@@ -251,19 +251,26 @@ def test_make_solver_knows_every_backend():
     assert isinstance(make_solver("daqp", iter_limit=5), DAQPSolver)
 
 
+def box_qp(seed: int, n: int = 12, m: int = 24):
+    """A strictly convex QP whose m rows are boxed at +/-0.5, with a large g, so several are active:
+    (the generator, drawn on for more, H, A, l, u, g)."""
+    rng = np.random.default_rng(seed)
+    M = rng.normal(size=(n, n))
+    H = M @ M.T + 0.1 * np.eye(n)
+    A = rng.normal(size=(m, n))
+    l, u = -0.5 * np.ones(m), 0.5 * np.ones(m)
+    g = 20.0 * rng.normal(size=n)
+    return rng, H, A, l, u, g
+
+
 def test_daqp_answers_from_the_last_active_set_only_when_it_is_the_optimum():
     """The last trial's active rows (``active_set.LastActiveSet``) answer a trial whose optimum
     has the same active set, exactly (an independent exact solve and the KKT conditions), and
     leave a trial whose active set moved to DAQP, whose answer is exact too."""
     from oracle_qp import exact_qp, kkt_holds
 
-    rng = np.random.default_rng(11)
-    n, m = 12, 24
-    M = rng.normal(size=(n, n))
-    H = M @ M.T + 0.1 * np.eye(n)
-    A = rng.normal(size=(m, n))
-    l, u = -0.5 * np.ones(m), 0.5 * np.ones(m)
-    g = 20.0 * rng.normal(size=n)
+    rng, H, A, l, u, g = box_qp(11)
+    n = H.shape[0]
     solver = DAQPSolver()
     solver.setup(H, A, l, u)
     first = solver.solve(g, l, u)
@@ -285,13 +292,8 @@ def test_the_acceptance_rule_on_the_active_rows_is_the_acceptance_rule():
 
     from ilc_qp_ros.core.qp import QPData
 
-    rng = np.random.default_rng(5)
-    n, m = 12, 24
-    M = rng.normal(size=(n, n))
-    H = M @ M.T + 0.1 * np.eye(n)
-    A = rng.normal(size=(m, n))
-    l, u = -0.5 * np.ones(m), 0.5 * np.ones(m)
-    g = 20.0 * rng.normal(size=n)
+    rng, H, A, l, u, g = box_qp(5)
+    n = H.shape[0]
     data, lv, uv = QPData.checked(H, A, l, u, dense=True)
     problem = data.trial(g, lv, uv, lv, uv)
     x0, y0 = exact_qp(H, g, A, l, u)
