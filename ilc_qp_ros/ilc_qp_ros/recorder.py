@@ -34,6 +34,10 @@ writes; see :mod:`ilc_qp_ros.bag`).
   (:class:`~.bag.BagReader`, and ``ilc_report``);
   :func:`~.bag.recover` turns it into a finished file. Joint-state samples
   taken after a trial's record (the executor interleaves topics) go into the next chunk.
+- A callback takes up to 100 more queued messages of its topic besides the one the
+  executor hands it, so a flooded recorder is not held back by the executor's pass per
+  message (alone under 8,000 malformed messages per second: all recorded, about half
+  without).
 - Ctrl-C (SIGINT) and SIGTERM end the recording cleanly: the recorder first takes what is
   still queued (until the topics have been quiet for 0.3 s, at most 2 s), then writes the
   summary section and ``metadata.yaml``, and exits with status 0.
@@ -48,6 +52,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
+from rclpy.exceptions import InvalidHandle
 from rclpy.node import Node
 from rclpy.serialization import deserialize_message
 from std_msgs.msg import Float64MultiArray
@@ -69,6 +74,8 @@ DRAIN_MAX_S = 2.0
 #: Queue depth of the per-trial topics' subscriptions (reference, desired, trial record,
 #: diagnostics): room for a flood of other messages on the same topic.
 _PER_TRIAL_DEPTH = contract.SUBSCRIBER_DEPTH
+#: Messages a subscription's callback takes from its queue beyond the one the executor handed it.
+_TAKE_BATCH = 100
 #: (parameter, default topic, message type, QoS factory)
 _TOPICS = (
     ("reference_topic", contract.REFERENCE_TOPIC, "std_msgs.msg:Float64MultiArray", "reference"),
@@ -186,6 +193,24 @@ class TrialRecorder(Node):
 
     def _make_callback(self, topic: str, type_name: str, own_qos: Any, is_trial: bool):
         def on_message(data: bytes, info: dict[str, Any]) -> None:
+            record(data, info)
+            # Take what else this subscription holds in the same callback: the executor rebuilds
+            # its wait set for every message it hands out, which is most of a flooded recorder's
+            # time; at most _TAKE_BATCH, so that the other topics and the timer take their turn.
+            sub = self._subscriptions_by_topic.get(topic)
+            for _ in range(_TAKE_BATCH):
+                if sub is None or self.bag is None:
+                    return
+                try:
+                    with sub.handle:
+                        taken = sub.handle.take_message(sub.msg_type, sub.raw)
+                except InvalidHandle:  # destroyed meanwhile (the node is stopping)
+                    return
+                if taken is None:
+                    return
+                record(*taken)
+
+        def record(data: bytes, info: dict[str, Any]) -> None:
             bag = self.bag
             if bag is None:
                 return

@@ -41,9 +41,11 @@ Behaviour (topic contract: :mod:`ilc_qp_ros_msgs_py`):
   ``k T / r`` wall-clock seconds after the trial start (the record after the last one);
 * while anyone subscribes to ``/joint_states``, the samples go out at most
   ``joint_states_rate`` per second (a fast trial is paced to it) and, after each trial,
-  the plant waits until every subscriber has acknowledged them (at most ACK_TIMEOUT_S):
-  the writer keeps one trial, so no sample is overwritten before a reader has it, and a
-  subscriber that takes that many messages per second gets every one. Without
+  the plant waits until every subscriber has acknowledged them (:mod:`sim_plant.acks`:
+  at most 4 s, so a reader stalled for less loses nothing; after 2 such waits in a row
+  that ran out, not at all for 10 s): the writer keeps one trial, so no sample is
+  overwritten before a reader has it, and a subscriber that takes that many messages
+  per second gets every one. Without
   subscribers trials run at full speed. ``wait_for_observers`` holds the first trial
   until that many subscribers are matched;
 * the reference subscription keeps ``SUBSCRIBER_DEPTH`` messages, so a flood of bad
@@ -97,6 +99,7 @@ from ilc_qp_ros_msgs_py import (
 )
 from ilc_qp_ros_msgs_py.scaffold import LOG_PERIOD_S, RefusalReporter, declare_all, run_node
 
+from .acks import AckGate
 from .arm import LINKS_SPEC, ArmParams, ArmPlant, ArmTrialResult, arm_param_specs
 from .params import ParameterError, PlantParams, param_specs
 from .physics import Plant, TrialResult
@@ -115,11 +118,6 @@ TICK_S = 0.005
 #: Joint-state messages published in one callback at the most, so that the executor stays
 #: responsive during long trials.
 PUBLISH_BURST = 1000
-#: Longest wait for the subscribers' acknowledgement of a trial's joint states, s; after
-#: ACK_GIVE_UP unanswered waits in a row the plant does not wait for ACK_SUSPEND_S.
-ACK_TIMEOUT_S = 1.0
-ACK_GIVE_UP = 3
-ACK_SUSPEND_S = 10.0
 
 
 @dataclass
@@ -167,12 +165,11 @@ class SimPlantNode(Node):
         self._tokens = float(p + 1)
         self._tokens_at = time.monotonic()
         self._waiting_logged = False
-        #: trials whose joint states some subscriber had not acknowledged within ACK_TIMEOUT_S
-        self.unacked_trials = 0
-        self._ack_misses = 0                  # unanswered acknowledgement waits in a row
-        self._ack_suspended_until = 0.0       # monotonic time before which the plant does not wait
+        #: the acknowledgement waits after each trial (sim_plant.acks)
+        self._acks = AckGate()
 
-        self._pub_js = self.create_publisher(JointState, JOINT_STATES_TOPIC, joint_states_qos(p + 1))
+        self._pub_js = self.create_publisher(JointState, JOINT_STATES_TOPIC,
+                                             joint_states_qos(p + 1))
         self._pub_diag = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, diagnostics_qos())
         self.streaming: StreamingLoop | None = None
         P = self._plant.params
@@ -397,31 +394,28 @@ class SimPlantNode(Node):
             self._tokens -= max(0, last_k + 1 - a.next_k)
         a.next_k = max(a.next_k, last_k + 1)
         if a.next_k > res.p:
-            if subscribers and P.joint_states_rate > 0.0 and time.monotonic() >= self._ack_suspended_until:
-                # The writer keeps one trial: wait until every reader has this one before the next.
-                # A reader that does not answer ACK_GIVE_UP times in a row (a process killed without
-                # a goodbye stays matched until its lease runs out) is not waited for during
-                # ACK_SUSPEND_S; then the plant waits again.
-                if self._pub_js.wait_for_all_acked(Duration(seconds=ACK_TIMEOUT_S)):
-                    self._ack_misses = 0
-                else:
-                    self.unacked_trials += 1
-                    self._ack_misses += 1
-                    give_up = self._ack_misses >= ACK_GIVE_UP
-                    if give_up:
-                        self._ack_suspended_until = time.monotonic() + ACK_SUSPEND_S
-                        self._ack_misses = 0
-                    if give_up or self.unacked_trials == 1:
-                        self.get_logger().warning(
-                            f"a {self._pub_js.topic_name} subscriber did not acknowledge trial {a.seq} within "
-                            f"{ACK_TIMEOUT_S:g} s ({self.unacked_trials} time(s) in all)"
-                            + (f"; not waiting for acknowledgements for {ACK_SUSPEND_S:g} s" if give_up else "")
-                            + "; a subscriber that cannot keep up may miss samples")
+            if subscribers and P.joint_states_rate > 0.0:
+                self._wait_for_acks(a.seq)
             self._pub_rec.publish(encode_trial_record(TrialRecord(
                 reference_index=a.reference_index, trial_seq=a.seq, position=res.measured,
                 velocity=res.velocity, applied_torque=res.applied_torque,
                 demanded_torque=res.demanded_torque, saturated=res.saturated.astype(np.float64))))
             self._active = None
+
+    def _wait_for_acks(self, seq: int) -> None:
+        """Wait until every ``/joint_states`` reader has this trial's samples (:mod:`sim_plant.acks`)."""
+        gate = self._acks
+        timeout = gate.timeout(time.monotonic())
+        if timeout is None:
+            return
+        outcome = gate.outcome(self._pub_js.wait_for_all_acked(Duration(seconds=timeout)), time.monotonic())
+        if outcome == "ok" or (outcome == "late" and gate.missed > 1):
+            return
+        self.get_logger().warning(
+            f"a {self._pub_js.topic_name} subscriber did not acknowledge trial {seq} within {timeout:g} s "
+            f"({gate.missed} time(s) in all): it may miss samples"
+            + (f"; taken for gone, not waiting for acknowledgements for {gate.suspend_s:g} s"
+               if outcome == "gave_up" else ""))
 
     def shutdown(self) -> None:
         if self.streaming is not None:

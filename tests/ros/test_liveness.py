@@ -10,6 +10,8 @@
 - At full speed with a subscriber using the contract's joint-state QoS that takes the
   messages as fast as the plant paces them, every sample of every trial arrives (the plant
   paces the stream and waits for acknowledgements).
+- A recorder process frozen (SIGSTOP) for 2 s while a flood of malformed messages fills its
+  sockets loses no joint state: the plant waits for its acknowledgements (sim_plant.acks).
 """
 
 from __future__ import annotations
@@ -133,8 +135,7 @@ def test_a_lost_record_is_recovered_by_the_automatic_record_timeout(ros_context)
 #: waiting). At 500/s it lost 30 in 1 run of 3 with one trial of history, none in 4 with two, and
 #: 183 in 1 run of 3 with two at load 6.5: so 500/s and five trials of history (none lost in 4 runs at
 #: load 4.5-4.7). At load 8-10 it still lost 6-28 % in 2 runs of 2, and the plant logged a 1 s wait for
-#: acknowledgements that ran out: a subscriber process starved that long is not waited for, and the
-#: next trial overwrites what it has not received (sim_plant.node ACK_TIMEOUT_S). What the test still
+#: acknowledgements that ran out (the wait was 1 s then; 5 s now, sim_plant.acks). What the test still
 #: catches: a lost, repeated or reordered sample anywhere in the plant's stream of 40 trials.
 JS_RATE = 500.0
 JS_HISTORY_TRIALS = 5
@@ -166,3 +167,64 @@ def test_every_joint_state_reaches_a_subscriber_with_the_contract_qos_at_full_sp
     stamps = np.array(got[: trials * samples])
     assert len(set(stamps.tolist())) == trials * samples  # each sample once, none lost, none repeated
     assert np.all(np.diff(stamps) > 0)                     # in order
+
+
+#: Seconds the recorder process is stopped (SIGSTOP) in the middle of a run in the test below: shorter
+#: than the plant's acknowledgement wait (sim_plant.acks, 4 s); a flood fills the stopped recorder's socket
+#: buffers meanwhile. With the former wait (1 s) the bag missed 1,018 of 4,040 joint states.
+STALL_S = 2.0
+
+
+def test_a_recorder_stalled_for_seconds_under_a_flood_loses_no_joint_state(processes, tmp_path):
+    """The CI failure of a flooded demo (44 joint states of 1,515 missing from the bag), made
+    deterministic: the recorder is frozen for STALL_S while the loop runs at full speed and a
+    flood of malformed messages overflows what its sockets hold; every joint state of every
+    trial must still be in the bag, in order, equal to the trial records' positions."""
+    import os
+    import signal
+
+    from ament_index_python.packages import get_package_prefix
+    from rclpy.serialization import deserialize_message
+
+    from ilc_qp_ros.bag.reader import BagReader
+    from ilc_qp_ros_msgs_py import decode_joint_state, decode_trial_record, qualified
+
+    trials = 40
+    exe = lambda pkg, name: [sys.executable, str(Path(get_package_prefix(pkg)) / "lib" / pkg / name)]  # noqa: E731
+    out = tmp_path / "bag"
+    recorder = processes.start("recorder", exe("ilc_qp_ros", "trial_recorder") + ["--ros-args", "-p", f"output:={out}"])
+    processes.start("flood", [sys.executable, str(ros_helpers.REPO / "tools" / "flood.py"), "--rate", "1500"])
+    processes.start("plant", exe("sim_plant", "sim_plant_node") + ["--ros-args", "-p", "wait_for_observers:=1"])
+    processes.start("ilc", exe("ilc_qp_ros", "ilc_node") + ["--ros-args", "-p", f"max_trials:={trials}",
+                                                           "-p", "start_delay:=0.0"])
+    written = lambda: processes.log("recorder").count(" written (reference ")  # noqa: E731
+    assert ros_helpers.wait_for(lambda: written() >= 5, 120.0), processes.log("recorder")
+    os.kill(recorder.pid, signal.SIGSTOP)
+    time.sleep(STALL_S)
+    os.kill(recorder.pid, signal.SIGCONT)
+    assert ros_helpers.wait_for(lambda: written() >= trials, 120.0), processes.log("recorder")
+    assert ros_helpers.stop_process(recorder) == 0
+    positions, stamps, records = [], [], []
+    for item in BagReader(out / "bag.mcap"):
+        if item.channel.topic == qualified(JOINT_STATES_TOPIC):
+            try:
+                sample = decode_joint_state(deserialize_message(item.message.data, JointState))
+            except Exception:  # noqa: BLE001 - the flood's garbage, recorded too
+                continue
+            positions.append(sample.position)
+            stamps.append(sample.stamp_ns)
+        elif item.channel.topic == qualified(TRIAL_RECORD_TOPIC):
+            try:
+                records.append(decode_trial_record(deserialize_message(item.message.data, Float64MultiArray)))
+            except Exception:  # noqa: BLE001
+                continue
+    assert len(records) == trials, len(records)
+    expected = np.concatenate([r.position.ravel() for r in records])
+    got = np.concatenate([np.ravel(p) for p in positions]) if positions else np.zeros(0)
+    assert got.size == expected.size, f"{got.size} joint states in the bag, {expected.size} published"
+    np.testing.assert_array_equal(got, expected)
+    # the plant held its next trial back while the recorder was stopped, instead of overwriting
+    gap = np.max(np.diff(stamps)) / 1e9
+    print(f"longest pause of the plant {gap:.2f} s;", [line for line in processes.log("plant").splitlines()
+                                                        if "acknowledge" in line])
+    assert gap > 0.5 * STALL_S, gap

@@ -1,0 +1,68 @@
+"""When the plant waits for its joint-state subscribers, and for how long (ROS-free).
+
+The plant's ``/joint_states`` writer keeps one trial of samples (p + 1). After each trial
+it waits until every subscriber has acknowledged them; the next trial then overwrites
+them. A reader that is alive but behind (a recorder on a loaded machine, a flood filling
+its sockets) must lose nothing; a reader that died without a goodbye (SIGKILL: it stays
+matched until its DDS lease ends, about 20 s) must not stall the loop for long.
+
+The writer keeps exactly one trial on purpose: Fast DDS adds a heartbeat to every sample
+once a writer's history is full, so each reader acknowledges a trial as soon as it has
+it. With a deeper history (5 trials, measured) nothing asks the readers until the
+periodic heartbeat (3 s), and every trial waited out its full timeout.
+
+The rule (:class:`AckGate`): a wait lasts at most ``wait_s`` (5 s: a stall plus Fast
+DDS's 3 s heartbeat period, after which a lost acknowledgement is asked for again);
+after ``give_up`` (1) wait that ran out the reader is taken for gone and the plant does
+not wait for ``suspend_s`` (10 s); after that, until a wait succeeds again, it waits at
+most ``probe_s`` (1 s) and is suspended again if that runs out. A reader stalled for
+2 s under a flood lost nothing in the tests (the plant paused 2.4-2.9 s; with a 1 s wait
+it lost 80-1,000 of 4,040 samples); a reader killed outright (it stays matched until its
+lease ends, about 20 s) costs one wait of ``wait_s`` and then a probe of ``probe_s`` per
+``suspend_s``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+__all__ = ["AckGate"]
+
+
+@dataclass
+class AckGate:
+    """The plant's acknowledgement waits: whether to wait, for how long, and what a wait's outcome means."""
+
+    wait_s: float = 5.0
+    give_up: int = 1
+    suspend_s: float = 10.0
+    probe_s: float = 1.0
+    #: a wait ran out since the last one that succeeded (the next waits are probes)
+    doubtful: bool = False
+    #: waits that ran out, in a row
+    in_a_row: int = 0
+    #: waits that ran out, in all
+    missed: int = 0
+    #: monotonic time before which the plant does not wait
+    suspended_until: float = 0.0
+
+    def timeout(self, now: float) -> float | None:
+        """Longest wait after the trial just published (None: suspended, do not wait)."""
+        if now < self.suspended_until:
+            return None
+        return self.probe_s if self.doubtful else self.wait_s
+
+    def outcome(self, acknowledged: bool, now: float) -> str:
+        """Record a wait's outcome: ``"ok"``, ``"late"`` or ``"gave_up"`` (suspended from now)."""
+        if acknowledged:
+            self.in_a_row = 0
+            self.doubtful = False
+            return "ok"
+        self.missed += 1
+        self.in_a_row += 1
+        if self.in_a_row < self.give_up and not self.doubtful:
+            return "late"
+        self.in_a_row = 0
+        self.doubtful = True
+        self.suspended_until = now + self.suspend_s
+        return "gave_up"
