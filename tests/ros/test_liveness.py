@@ -10,8 +10,8 @@
 - At full speed with a subscriber using the contract's joint-state QoS that takes the
   messages as fast as the plant paces them, every sample of every trial arrives (the plant
   paces the stream and waits for acknowledgements).
-- A recorder process frozen (SIGSTOP) for 2 s while a flood of malformed messages fills its
-  sockets loses no joint state: the plant waits for its acknowledgements (sim_plant.acks).
+- A recorder process starved (frozen by SIGSTOP for 0.8 s of every 0.83 s, 3.3 s long) while a
+  flood of malformed messages fills its sockets loses no joint state: the plant waits for its acknowledgements (sim_plant.acks).
 """
 
 from __future__ import annotations
@@ -169,17 +169,21 @@ def test_every_joint_state_reaches_a_subscriber_with_the_contract_qos_at_full_sp
     assert np.all(np.diff(stamps) > 0)                     # in order
 
 
-#: Seconds the recorder process is stopped (SIGSTOP) in the middle of a run in the test below: shorter
-#: than the plant's acknowledgement wait (sim_plant.acks, 4 s); a flood fills the stopped recorder's socket
-#: buffers meanwhile. With the former wait (1 s) the bag missed 1,018 of 4,040 joint states.
-STALL_S = 2.0
+#: The recorder is starved in the test below: STALL_CYCLES times frozen (SIGSTOP) for FROZEN_S, then let
+#: run for RUNNING_S, while a flood fills its sockets. Each freeze stays under Fast DDS's 1 s
+#: shared-memory health check: a process frozen longer may find its port re-created by the writers
+#: and receive nothing more (measured: 1 of 4 recorders frozen for 3 s at once went deaf; 4 of 4
+#: recovered over UDP alone). With the plant's former 1 s acknowledgement wait the bag missed 101 and
+#: 106 of 4,040 joint states in 2 runs of 3 (and 81-1,018 with one freeze of 2-2.5 s).
+STALL_CYCLES, FROZEN_S, RUNNING_S = 4, 0.8, 0.03
+STALL_S = STALL_CYCLES * (FROZEN_S + RUNNING_S)
 
 
 def test_a_recorder_stalled_for_seconds_under_a_flood_loses_no_joint_state(processes, tmp_path):
     """The CI failure of a flooded demo (44 joint states of 1,515 missing from the bag), made
-    deterministic: the recorder is frozen for STALL_S while the loop runs at full speed and a
-    flood of malformed messages overflows what its sockets hold; every joint state of every
-    trial must still be in the bag, in order, equal to the trial records' positions."""
+    deterministic: the recorder is starved (frozen most of STALL_S) while the loop runs at full
+    speed and a flood of malformed messages overflows what its sockets hold; every joint state of
+    every trial must still be in the bag, in order, equal to the trial records' positions."""
     import os
     import signal
 
@@ -199,9 +203,11 @@ def test_a_recorder_stalled_for_seconds_under_a_flood_loses_no_joint_state(proce
                                                            "-p", "start_delay:=0.0"])
     written = lambda: processes.log("recorder").count(" written (reference ")  # noqa: E731
     assert ros_helpers.wait_for(lambda: written() >= 5, 120.0), processes.log("recorder")
-    os.kill(recorder.pid, signal.SIGSTOP)
-    time.sleep(STALL_S)
-    os.kill(recorder.pid, signal.SIGCONT)
+    for _ in range(STALL_CYCLES):
+        os.kill(recorder.pid, signal.SIGSTOP)
+        time.sleep(FROZEN_S)
+        os.kill(recorder.pid, signal.SIGCONT)
+        time.sleep(RUNNING_S)
     assert ros_helpers.wait_for(lambda: written() >= trials, 120.0), processes.log("recorder")
     assert ros_helpers.stop_process(recorder) == 0
     positions, stamps, records = [], [], []
@@ -227,4 +233,4 @@ def test_a_recorder_stalled_for_seconds_under_a_flood_loses_no_joint_state(proce
     gap = np.max(np.diff(stamps)) / 1e9
     print(f"longest pause of the plant {gap:.2f} s;", [line for line in processes.log("plant").splitlines()
                                                         if "acknowledge" in line])
-    assert gap > 0.5 * STALL_S, gap
+    assert gap > 0.3 * STALL_S, gap
