@@ -11,7 +11,8 @@
   messages as fast as the plant paces them, every sample of every trial arrives (the plant
   paces the stream and waits for acknowledgements).
 - A recorder process starved (frozen by SIGSTOP for 0.8 s of every 0.83 s, 3.3 s long) while a
-  flood of malformed messages fills its sockets loses no joint state: the plant waits for its acknowledgements (sim_plant.acks).
+  flood of malformed messages fills its sockets loses no joint state: the plant waits for its
+  acknowledgements (sim_plant.acks).
 """
 
 from __future__ import annotations
