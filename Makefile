@@ -2,7 +2,7 @@
 #   make demo [SCENARIO=feasible|feasible-unconstrained|infeasible|contraction|isometry|streaming|identified]
 #             [DEMO_OUT=dir]
 #             [PLANT_PARAMS=plant.yaml] [ILC_PARAMS=ilc.yaml]   (params files; default: the scenario's)
-#   make test    (ruff check . and mypy (mypy.ini: the three packages) first, then pytest)
+#   make test    (ruff check . and mypy (mypy.ini: the three packages) first, then pytest on 2 workers)
 #   make paper   (Figs. 2-4 of the paper through the ROS nodes)
 #   make bench   (solver benchmarks -> bench/results.json, and their tables into README.md)
 #   make soak    (10,000 trials at full speed with a recorder: stalls, memory, time per trial)
@@ -40,7 +40,7 @@ venv: $(VENV)/.pkgs
 test: $(VENV)/.pkgs
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/mypy --config-file mypy.ini
-	$(RUN) $(VENV)/bin/python -m pytest tests
+	$(RUN) $(VENV)/bin/python -m pytest -n 2 --dist loadfile tests
 
 demo: $(VENV)/.pkgs
 	$(RUN) $(VENV)/bin/python tools/demo.py --scenario $(SCENARIO) $(if $(DEMO_OUT),--out $(DEMO_OUT)) \

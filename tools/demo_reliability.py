@@ -53,8 +53,9 @@ def main(argv: list[str] | None = None) -> int:
         for i in range(a.runs):
             if a.busy == "suite" and not any(n == "suite" for n, p in children.items if p.poll() is None):
                 # the test suite beside the runs, in its own domain, restarted whenever it ends
-                env = dict(os.environ, ILC_TEST_DOMAIN_ID="97")  # domains 97-100
-                children.start("suite", [sys.executable, "-m", "pytest", "-q", "-x", str(REPO / "tests"),
+                env = dict(os.environ, ILC_TEST_DOMAIN_ID="94")  # domains 94-101 (two workers)
+                children.start("suite", [sys.executable, "-m", "pytest", "-q", "-x", "-n", "2", "--dist", "loadfile",
+                                         str(REPO / "tests"),
                                          "-k", "not demo and not soak"], work / f"suite{i}.log", env=env, cwd=REPO)
             scenario = SCENARIOS[i % len(SCENARIOS)]
             env = dict(os.environ, ROS_DOMAIN_ID=str(a.first_domain + i % 50))

@@ -15,9 +15,9 @@ The rule (:class:`AckGate`): a wait lasts at most ``wait_s`` (5 s: a stall plus 
 DDS's 3 s heartbeat period, after which a lost acknowledgement is asked for again);
 after ``give_up`` (1) wait that ran out the reader is taken for gone and the plant does
 not wait for ``suspend_s`` (10 s); after that, until a wait succeeds again, it waits at
-most ``probe_s`` (1 s) and is suspended again if that runs out. A recorder starved for
-3.3 s under a flood lost nothing in the tests (the plant paused 3.1-3.7 s; with a 1 s
-wait it lost about 100 of 4,040 samples in 2 runs of 3); a reader killed outright (it stays matched until its
+most ``probe_s`` (1 s) and is suspended again if that runs out. A recorder frozen for
+2.5 s under a flood lost nothing in the tests (the plant paused 2.7-3.1 s; with a 1 s
+wait it lost 140-202 of 4,040 samples); a reader killed outright (it stays matched until its
 lease ends, about 20 s) costs one wait of ``wait_s`` and then a probe of ``probe_s`` per
 ``suspend_s``.
 """

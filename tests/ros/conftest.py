@@ -2,7 +2,8 @@
 
 Importing ``ros_helpers`` first sets the project's networking environment (discovery on
 localhost, the ROS domains of the test run) before rclpy reads it; each module runs in its own
-domain of the run (``ros_helpers.DOMAIN_OFFSETS``: ILC_TEST_DOMAIN_ID + 0 .. 3).
+domain of the run (``ros_helpers.DOMAIN_OFFSETS``: ILC_TEST_DOMAIN_ID + 0 .. 3, plus 4 per pytest
+worker before this one).
 """
 
 from __future__ import annotations

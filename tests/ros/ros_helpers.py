@@ -24,10 +24,11 @@ sys.path.insert(0, str(REPO / "tools"))
 
 from procs import stop_group  # noqa: E402  (tools/procs.py: one way to stop a process group)
 
-#: The ROS domains of one test run: BASE_DOMAIN_ID + 0 .. DOMAIN_SPAN - 1, BASE_DOMAIN_ID being
-#: ILC_TEST_DOMAIN_ID (one drawn from the process id when it is unset). Two runs whose bases are
-#: DOMAIN_SPAN or more apart never share a domain. Domains up to MAX_DOMAIN_ID map to UDP ports
-#: below Linux's ephemeral range.
+#: The ROS domains of one test run: BASE_DOMAIN_ID + 0 .. DOMAIN_SPAN - 1 in each pytest worker,
+#: BASE_DOMAIN_ID being ILC_TEST_DOMAIN_ID (one drawn from the process id when it is unset) plus
+#: DOMAIN_SPAN per worker before it (``make test`` runs two). Two runs whose bases are
+#: DOMAIN_SPAN x workers or more apart never share a domain. Domains up to MAX_DOMAIN_ID map to
+#: UDP ports below Linux's ephemeral range.
 DOMAIN_SPAN = 4
 MAX_DOMAIN_ID = 101
 
@@ -43,13 +44,19 @@ DOMAIN_OFFSETS = {
 }
 
 
-def _base_domain() -> int:
+def _base_domain() -> tuple[int, int]:
+    """The run's base, ILC_TEST_DOMAIN_ID (or one drawn from the process id), and this process's:
+    the run's plus DOMAIN_SPAN per pytest-xdist worker before this one (a child process started
+    with ILC_TEST_DOMAIN_ID=RUN_BASE_DOMAIN_ID inherits the worker's variables and gets the same)."""
+    workers = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1") or 1)
+    worker = int(os.environ.get("PYTEST_XDIST_WORKER", "gw0").removeprefix("gw") or 0)
+    top = MAX_DOMAIN_ID - DOMAIN_SPAN * workers + 1
     raw = os.environ.get("ILC_TEST_DOMAIN_ID", "")
-    base = int(raw) if raw else random.Random(os.getpid()).randint(1, MAX_DOMAIN_ID - DOMAIN_SPAN + 1)
-    if not 0 <= base <= MAX_DOMAIN_ID - DOMAIN_SPAN + 1:
-        raise ValueError(f"ILC_TEST_DOMAIN_ID={raw}: a test run uses it and the {DOMAIN_SPAN - 1} domains "
-                         f"after it, so it must be 0 .. {MAX_DOMAIN_ID - DOMAIN_SPAN + 1}")
-    return base
+    base = int(raw) if raw else random.Random(os.getppid() if workers > 1 else os.getpid()).randint(1, top)
+    if not 0 <= base <= top:
+        raise ValueError(f"ILC_TEST_DOMAIN_ID={raw}: a test run of {workers} worker(s) uses it and the "
+                         f"{DOMAIN_SPAN * workers - 1} domains after it, so it must be 0 .. {top}")
+    return base, base + DOMAIN_SPAN * worker
 
 
 def run_domain(offset: int) -> int:
@@ -82,7 +89,7 @@ def _set_ros_env() -> int:
     return BASE_DOMAIN_ID
 
 
-BASE_DOMAIN_ID = _base_domain()
+RUN_BASE_DOMAIN_ID, BASE_DOMAIN_ID = _base_domain()
 _set_ros_env()
 
 

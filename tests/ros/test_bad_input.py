@@ -179,7 +179,7 @@ def test_a_flood_of_bad_records_from_another_process_floods_neither_logs_nor_dia
     loop.learn(2)
     script = ros_helpers.REPO / "tests" / "ros" / "test_bad_input.py"
     proc = processes.start("flood", [sys.executable, str(script), "flood-records", "2000"],
-                           ILC_TEST_DOMAIN_ID=str(ros_helpers.BASE_DOMAIN_ID))
+                           ILC_TEST_DOMAIN_ID=str(ros_helpers.RUN_BASE_DOMAIN_ID))
     loop.spin(lambda: "flooding" in processes.log("flood"), "flood started", timeout=30.0)
     t0 = time.monotonic()
     learned0 = loop.learned()

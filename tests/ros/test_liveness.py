@@ -10,8 +10,8 @@
 - At full speed with a subscriber using the contract's joint-state QoS that takes the
   messages as fast as the plant paces them, every sample of every trial arrives (the plant
   paces the stream and waits for acknowledgements).
-- A recorder process starved (frozen by SIGSTOP for 0.8 s of every 0.83 s, 3.3 s long) while a
-  flood of malformed messages fills its sockets loses no joint state: the plant waits for its
+- A recorder process frozen (SIGSTOP) for 2.5 s while a flood of malformed messages fills its
+  sockets loses no joint state: the plant waits for its
   acknowledgements (sim_plant.acks).
 """
 
@@ -170,21 +170,19 @@ def test_every_joint_state_reaches_a_subscriber_with_the_contract_qos_at_full_sp
     assert np.all(np.diff(stamps) > 0)                     # in order
 
 
-#: The recorder is starved in the test below: STALL_CYCLES times frozen (SIGSTOP) for FROZEN_S, then let
-#: run for RUNNING_S, while a flood fills its sockets. Each freeze stays under Fast DDS's 1 s
-#: shared-memory health check: a process frozen longer may find its port re-created by the writers
-#: and receive nothing more (measured: 1 of 4 recorders frozen for 3 s at once went deaf; 4 of 4
-#: recovered over UDP alone). With the plant's former 1 s acknowledgement wait the bag missed 101 and
-#: 106 of 4,040 joint states in 2 runs of 3 (and 81-1,018 with one freeze of 2-2.5 s).
-STALL_CYCLES, FROZEN_S, RUNNING_S = 4, 0.8, 0.03
-STALL_S = STALL_CYCLES * (FROZEN_S + RUNNING_S)
+#: Seconds the recorder process is frozen (SIGSTOP) in the test below, while a flood fills its sockets.
+#: The recorder talks UDP only there: a process frozen for longer than Fast DDS's 1 s shared-memory
+#: health check may find its port re-created by the writers and receive nothing more (measured: 1 of
+#: 4 recorders frozen for 3 s went deaf on the default transports; 4 of 4 recovered over UDP alone).
+#: With the plant's former 1 s acknowledgement wait the bag missed 81-1,018 of 4,040 joint states.
+STALL_S = 2.5
 
 
 def test_a_recorder_stalled_for_seconds_under_a_flood_loses_no_joint_state(processes, tmp_path):
     """The CI failure of a flooded demo (44 joint states of 1,515 missing from the bag), made
-    deterministic: the recorder is starved (frozen most of STALL_S) while the loop runs at full
-    speed and a flood of malformed messages overflows what its sockets hold; every joint state of
-    every trial must still be in the bag, in order, equal to the trial records' positions."""
+    deterministic: the recorder is frozen for STALL_S while the loop runs at full speed and a flood
+    of malformed messages overflows what its sockets hold; every joint state of every trial must
+    still be in the bag, in order, equal to the trial records' positions."""
     import os
     import signal
 
@@ -197,18 +195,17 @@ def test_a_recorder_stalled_for_seconds_under_a_flood_loses_no_joint_state(proce
     trials = 40
     exe = lambda pkg, name: [sys.executable, str(Path(get_package_prefix(pkg)) / "lib" / pkg / name)]  # noqa: E731
     out = tmp_path / "bag"
-    recorder = processes.start("recorder", exe("ilc_qp_ros", "trial_recorder") + ["--ros-args", "-p", f"output:={out}"])
+    recorder = processes.start("recorder", exe("ilc_qp_ros", "trial_recorder") + ["--ros-args", "-p", f"output:={out}"],
+                               FASTDDS_BUILTIN_TRANSPORTS="UDPv4")
     processes.start("flood", [sys.executable, str(ros_helpers.REPO / "tools" / "flood.py"), "--rate", "1500"])
     processes.start("plant", exe("sim_plant", "sim_plant_node") + ["--ros-args", "-p", "wait_for_observers:=1"])
     processes.start("ilc", exe("ilc_qp_ros", "ilc_node") + ["--ros-args", "-p", f"max_trials:={trials}",
                                                            "-p", "start_delay:=0.0"])
     written = lambda: processes.log("recorder").count(" written (reference ")  # noqa: E731
     assert ros_helpers.wait_for(lambda: written() >= 5, 120.0), processes.log("recorder")
-    for _ in range(STALL_CYCLES):
-        os.kill(recorder.pid, signal.SIGSTOP)
-        time.sleep(FROZEN_S)
-        os.kill(recorder.pid, signal.SIGCONT)
-        time.sleep(RUNNING_S)
+    os.kill(recorder.pid, signal.SIGSTOP)
+    time.sleep(STALL_S)
+    os.kill(recorder.pid, signal.SIGCONT)
     assert ros_helpers.wait_for(lambda: written() >= trials, 120.0), processes.log("recorder")
     assert ros_helpers.stop_process(recorder) == 0
     positions, stamps, records = [], [], []
@@ -234,4 +231,4 @@ def test_a_recorder_stalled_for_seconds_under_a_flood_loses_no_joint_state(proce
     gap = np.max(np.diff(stamps)) / 1e9
     print(f"longest pause of the plant {gap:.2f} s;", [line for line in processes.log("plant").splitlines()
                                                         if "acknowledge" in line])
-    assert gap > 0.3 * STALL_S, gap
+    assert gap > 0.5 * STALL_S, gap  # the plant waited for the frozen recorder
