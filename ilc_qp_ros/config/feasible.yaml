@@ -15,7 +15,7 @@
                               # feasible, 0.93 rad infeasible), so never active; the QP is the paper's size
     solver: auto
     max_trials: 15            # then learning stops (the plant keeps the last reference); 0 = learn until stopped
-    record_timeout: -1.0      # s; -1 = automatic (3 p T + 2 s): a lost record never stalls the loop
+    record_timeout: -1.0      # s; -1 = automatic (3 p T + 7 s): a lost record never stalls the loop
     trajectory:
       kind: optimal_rotation  # Sec. VII: rotate as far as possible in 1 s, torque within +/-115 N m;
                               # smoothing penalises torque changes: the torque ramps 0 -> limit over 12 samples

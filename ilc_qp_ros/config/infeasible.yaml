@@ -16,7 +16,7 @@
     solver: auto
     initial_command: paper    # Fig. 3 as the paper makes it: clip the torque, solve Eq. (31) for the command
     max_trials: 15            # then learning stops (the plant keeps the last reference); 0 = learn until stopped
-    record_timeout: -1.0      # s; -1 = automatic (3 p T + 2 s): a lost record never stalls the loop
+    record_timeout: -1.0      # s; -1 = automatic (3 p T + 7 s): a lost record never stalls the loop
     trajectory:
       kind: optimal_rotation  # Sec. VII: rotate as far as possible in 1 s, torque within +/-115 N m;
                               # smoothing penalises torque changes: the torque ramps 0 -> limit over 12 samples

@@ -13,7 +13,7 @@
     deletion: every_other     # keep y(2), y(4), ..., y(p) (Sec. II.D; this scenario's sampled zero: -3.31)
     solver: auto
     max_trials: 15            # then learning stops (the plant keeps the last reference); 0 = learn until stopped
-    record_timeout: -1.0      # s; -1 = automatic (3 p T + 2 s): a lost record never stalls the loop
+    record_timeout: -1.0      # s; -1 = automatic (3 p T + 7 s): a lost record never stalls the loop
     trajectory:
       kind: optimal_rotation  # Sec. VII: rotate as far as possible in 1 s, torque within +/-115 N m;
                               # smoothing penalises torque changes: the torque ramps 0 -> limit over 12 samples

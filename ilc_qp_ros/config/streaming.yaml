@@ -16,7 +16,7 @@
     solver: auto
     torque_base: model        # the limits bind the model's predicted torque: no demanded torque needed
     max_trials: 15            # then learning stops (the runner holds the robot at home); 0 = learn until stopped
-    record_timeout: -1.0      # s; -1 = automatic (3 p T + 2 s, wall clock): a refused or lost record never stalls the loop
+    record_timeout: -1.0      # s; -1 = automatic (3 p T + 7 s, wall clock): a refused or lost record never stalls the loop
     trajectory:
       kind: optimal_rotation  # Sec. VII: rotate as far as possible in 1 s, torque within +/-115 N m;
                               # smoothing penalises torque changes: the torque ramps 0 -> limit over 12 samples

@@ -56,6 +56,7 @@ from ilc_qp_ros_msgs_py import (
     DESIRED_TOPIC,
     DIAGNOSTICS_TOPIC,
     ILC_NODE_NAME,
+    JOINT_STATES_ACK_WAIT_S,
     REFERENCE_TOPIC,
     TRIAL_RECORD_TOPIC,
     ContractError,
@@ -86,7 +87,8 @@ INPUT_STATUS_NAME = "ilc_qp_ros: input"
 STALL_STATUS_NAME = "ilc_qp_ros: stall"
 #: Depth of the record subscription's queue (the plant's writer keeps 10): room for a flood.
 INPUT_DEPTH = 1000
-#: Automatic record timeout: this many trial durations plus RECORD_TIMEOUT_MARGIN_S.
+#: Automatic record timeout: this many trial durations, plus the plant's longest wait for its
+#: joint-state subscribers before it publishes the record (JOINT_STATES_ACK_WAIT_S), plus RECORD_TIMEOUT_MARGIN_S.
 RECORD_TIMEOUT_TRIALS = 3.0
 RECORD_TIMEOUT_MARGIN_S = 2.0
 #: Period of the housekeeping timer (start gating, record timeout), s.
@@ -108,8 +110,8 @@ def share_config_dirs() -> tuple[Path, ...]:
 
 
 def auto_record_timeout(p: int, T: float) -> float:
-    """The automatic ``record_timeout``: 3 trial durations (3 p T) plus 2 s."""
-    return RECORD_TIMEOUT_TRIALS * p * T + RECORD_TIMEOUT_MARGIN_S
+    """The automatic ``record_timeout``: 3 trial durations (3 p T), the plant's acknowledgement wait (5 s), 2 s."""
+    return RECORD_TIMEOUT_TRIALS * p * T + JOINT_STATES_ACK_WAIT_S + RECORD_TIMEOUT_MARGIN_S
 
 
 class IlcNode(Node):

@@ -120,6 +120,12 @@ def desired_qos(depth: int = 1) -> QoSProfile:
     return _reliable(depth, DurabilityPolicy.TRANSIENT_LOCAL)
 
 
+#: Longest the plant waits after a trial, before it publishes the trial's record, for every
+#: ``/joint_states`` subscriber to acknowledge the trial's samples (sim_plant.acks), s. A reader of
+#: the record must allow for it: the ILC's automatic ``record_timeout`` adds it.
+JOINT_STATES_ACK_WAIT_S = 5.0
+
+
 def joint_states_qos(samples_per_trial: int, *, keep_all: bool = False) -> QoSProfile:
     """QoS of ``/joint_states``: reliable, volatile, depth >= one trial's samples.
 

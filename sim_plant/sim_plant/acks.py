@@ -11,8 +11,9 @@ once a writer's history is full, so each reader acknowledges a trial as soon as 
 it. With a deeper history (5 trials, measured) nothing asks the readers until the
 periodic heartbeat (3 s), and every trial waited out its full timeout.
 
-The rule (:class:`AckGate`): a wait lasts at most ``wait_s`` (5 s: a stall plus Fast
-DDS's 3 s heartbeat period, after which a lost acknowledgement is asked for again);
+The rule (:class:`AckGate`): a wait lasts at most ``wait_s`` (the topic contract's
+``JOINT_STATES_ACK_WAIT_S``, 5 s: a stall plus Fast DDS's 3 s heartbeat period, after which
+a lost acknowledgement is asked for again; the ILC's automatic record timeout allows for it);
 after ``give_up`` (1) wait that ran out the reader is taken for gone and the plant does
 not wait for ``suspend_s`` (10 s); after that, until a wait succeeds again, it waits at
 most ``probe_s`` (1 s) and is suspended again if that runs out. A recorder frozen for
@@ -33,7 +34,8 @@ __all__ = ["AckGate"]
 class AckGate:
     """The plant's acknowledgement waits: whether to wait, for how long, and what a wait's outcome means."""
 
-    wait_s: float = 5.0
+    #: the contract's JOINT_STATES_ACK_WAIT_S (the plant passes it)
+    wait_s: float
     give_up: int = 1
     suspend_s: float = 10.0
     probe_s: float = 1.0

@@ -82,6 +82,7 @@ from std_msgs.msg import Float64MultiArray
 
 from ilc_qp_ros_msgs_py import (
     DIAGNOSTICS_TOPIC,
+    JOINT_STATES_ACK_WAIT_S,
     JOINT_STATES_TOPIC,
     PLANT_NODE_NAME,
     REFERENCE_TOPIC,
@@ -166,7 +167,7 @@ class SimPlantNode(Node):
         self._tokens_at = time.monotonic()
         self._waiting_logged = False
         #: the acknowledgement waits after each trial (sim_plant.acks)
-        self._acks = AckGate()
+        self._acks = AckGate(wait_s=JOINT_STATES_ACK_WAIT_S)
 
         self._pub_js = self.create_publisher(JointState, JOINT_STATES_TOPIC,
                                              joint_states_qos(p + 1))

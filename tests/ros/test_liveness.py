@@ -5,7 +5,7 @@
   sleeps on the solver thread right after the next reference went out. Every such window
   must see the plant's record arrive and be accepted, and the loop must go on.
 - A record that never comes (the plant runs the trial, the record is lost) is recovered by
-  the automatic record timeout (3 p T + 2 s), which republishes the reference under the
+  the automatic record timeout (3 p T + 7 s), which republishes the reference under the
   next index; the plant runs it and learning continues.
 - At full speed with a subscriber using the contract's joint-state QoS that takes the
   messages as fast as the plant paces them, every sample of every trial arrives (the plant
@@ -108,10 +108,10 @@ class LossyPlant:
 
 
 def test_a_lost_record_is_recovered_by_the_automatic_record_timeout(ros_context):
-    assert auto_record_timeout(100, 0.01) == pytest.approx(5.0)
+    assert auto_record_timeout(100, 0.01) == pytest.approx(10.0)
     ilc = ros_helpers.track(ros_context, IlcNode(context=ros_context, parameter_overrides=[
         Parameter("max_trials", value=6), Parameter("start_delay", value=0.0)]))
-    assert ilc.record_timeout == pytest.approx(5.0)  # the default: automatic
+    assert ilc.record_timeout == pytest.approx(10.0)  # the default: automatic
     plant = LossyPlant(ros_context, drop={2})
     ros_helpers.track(ros_context, plant.node)
     ex = ros_helpers.make_executor(ros_context, [ilc, plant.node])

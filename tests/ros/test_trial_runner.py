@@ -221,7 +221,7 @@ def test_the_streaming_robot_learns_as_the_per_trial_plant(ros_context):
     spy = Spy(ros_context)
     ros_helpers.track(ros_context, spy.node)
     # A streamed trial is the runner's homing and settling (3.7 s simulated) and the trial (1 s): more
-    # than the automatic record timeout (3 p T + 2 s = 5 s of wall-clock time) allows where simulated
+    # than the automatic record timeout (3 p T + 7 s = 10 s of wall-clock time) allows where simulated
     # time runs slower than real time (a loaded machine), and a timed-out trial is not learned from, so
     # the sequences would differ. The timeout is a wall-clock budget here: 60 s.
     plant, runner, ilc = _loop(ros_context, ilc=ilc_params + SIM + [Parameter("record_timeout", value=60.0)])
