@@ -356,6 +356,11 @@ def test_the_recorder_records_bad_input_verbatim_and_survives_a_flood(ros_contex
     }
     assert ros_helpers.spin_until(ex, lambda: all(p.get_subscription_count() for p in pubs.values()), 30.0,
                                   "recorder subscribed"), processes.log("recorder")
+    # and matched from the recorder's side too (discovery is not symmetric: on a loaded machine the
+    # recorder can see these writers seconds after they saw it, and drops what they send meanwhile)
+    matched = "every recorded topic has a publisher matched"
+    assert ros_helpers.spin_until(ex, lambda: matched in processes.log("recorder"), 30.0, "recorder matched"), \
+        processes.log("recorder")
     bad_js = JointState(name=["joint1"], position=[math.nan], velocity=[], effort=[1e9])
     bad_diag = DiagnosticArray(status=[DiagnosticStatus(name="junk", message="x" * 1000)])
     payloads = {
