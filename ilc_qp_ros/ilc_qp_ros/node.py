@@ -16,8 +16,9 @@ Liveness (nothing a single message or restart does can stop the loop):
 - The reference in force, the index awaited and "not learning" change together, under one
   lock, in the same step that publishes the next reference: a plant fast enough to answer
   before the solver thread returns finds the node already waiting for that record.
-- ``record_timeout`` (automatic by default: 3 trial durations p T plus 2 s) runs while a
-  plant is matched to the reference: a record that never comes (lost, refused by the plant,
+- ``record_timeout`` (automatic by default: 3 trial durations p T, plus the plant's longest
+  wait for its joint-state subscribers, 5 s, plus 2 s; wall clock) runs while a plant is
+  matched to the reference: a record that never comes (lost, refused by the plant,
   a plant that restarted mid-trial) makes the node republish the reference under the next
   index, so the plant runs it again.
 - The record subscription keeps ``INPUT_DEPTH`` messages, so a flood of bad messages cannot
