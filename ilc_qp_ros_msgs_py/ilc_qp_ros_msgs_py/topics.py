@@ -8,9 +8,7 @@
 | ``sim_plant/trial`` | std_msgs/Float64MultiArray     | reliable, volatile, depth 100         |
 | ``/diagnostics``    | diagnostic_msgs/DiagnosticArray| reliable, volatile, depth 100         |
 
-(The plant's ``joint_states`` writer offers transient local, :func:`joint_states_writer_qos`;
-readers ask for volatile.) Depths are the writers'; readers of the per-trial topics keep
-``SUBSCRIBER_DEPTH``. The
+Depths are the writers'; readers of the per-trial topics keep ``SUBSCRIBER_DEPTH``. The
 writers of the per-trial record and the diagnostics keep ``PER_TRIAL_WRITER_DEPTH`` messages
 (depth is not part of QoS matching, so readers with the ROS default depth 10 still match): a
 reliable writer can resend only what it still holds, and on a busy machine a message lost in
@@ -120,24 +118,6 @@ def reference_qos(depth: int = 1) -> QoSProfile:
 def desired_qos(depth: int = 1) -> QoSProfile:
     """QoS of ``/ilc/desired``: reliable, transient local, depth 1 (latched); subscribers pass a deeper ``depth``."""
     return _reliable(depth, DurabilityPolicy.TRANSIENT_LOCAL)
-
-
-def joint_states_writer_qos(samples_per_trial: int) -> QoSProfile:
-    """QoS of the plant's ``/joint_states`` writer: :func:`joint_states_qos`, one trial deep, offered
-    transient local (volatile readers match it and get no history; a transient-local reader that
-    joins gets the last trial).
-
-    Why transient local: the plant waits after each trial until its readers have acknowledged the
-    samples, and a reader acknowledges when the writer's heartbeat asks. Fast DDS adds a heartbeat
-    to each sample while the writer's history is full; a volatile writer drops the samples every
-    reader has acknowledged, so when its periodic heartbeat (3 s) was answered in the middle of a
-    trial, the history was no longer full at the trial's end and the plant waited for the next
-    periodic heartbeat. Measured over 1,200 trials with a recorder: 5 waits of about 3 s volatile,
-    none transient local; over 10,000 trials 65 such waits made the soak 715 s instead of about 515.
-    """
-    qos = joint_states_qos(samples_per_trial)
-    qos.durability = DurabilityPolicy.TRANSIENT_LOCAL
-    return qos
 
 
 #: Longest the plant waits after a trial, before it publishes the trial's record, for every

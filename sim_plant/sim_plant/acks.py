@@ -6,12 +6,10 @@ them. A reader that is alive but behind (a recorder on a loaded machine, a flood
 its sockets) must lose nothing; a reader that died without a goodbye (SIGKILL: it stays
 matched until its DDS lease ends, about 20 s) must not stall the loop for long.
 
-The writer keeps exactly one trial, transient local, on purpose (the topic contract's
-``joint_states_writer_qos``): Fast DDS adds a heartbeat to every sample while a writer's
-history is full, so each reader acknowledges a trial as soon as it has it. With a deeper
-history (5 trials, measured) nothing asked the readers until the periodic heartbeat (3 s)
-in the first trials, and with a volatile writer (which drops acknowledged samples) every
-trial after a mid-trial periodic heartbeat waited about 3 s.
+The writer keeps exactly one trial on purpose: Fast DDS adds a heartbeat to every sample
+once a writer's history is full, so each reader acknowledges a trial as soon as it has
+it. With a deeper history (5 trials, measured) nothing asks the readers until the
+periodic heartbeat (3 s), and every trial waited out its full timeout.
 
 The rule (:class:`AckGate`): a wait lasts at most ``wait_s`` (the topic contract's
 ``JOINT_STATES_ACK_WAIT_S``, 5 s: a stall plus Fast DDS's 3 s heartbeat period, after which

@@ -94,7 +94,7 @@ from ilc_qp_ros_msgs_py import (
     diagnostics_qos,
     encode_joint_state,
     encode_trial_record,
-    joint_states_writer_qos,
+    joint_states_qos,
     reference_qos,
     trial_record_qos,
 )
@@ -170,7 +170,7 @@ class SimPlantNode(Node):
         self._acks = AckGate(wait_s=JOINT_STATES_ACK_WAIT_S)
 
         self._pub_js = self.create_publisher(JointState, JOINT_STATES_TOPIC,
-                                             joint_states_writer_qos(p + 1))
+                                             joint_states_qos(p + 1))
         self._pub_diag = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, diagnostics_qos())
         self.streaming: StreamingLoop | None = None
         P = self._plant.params

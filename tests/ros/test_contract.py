@@ -14,8 +14,6 @@ from std_msgs.msg import Float64MultiArray
 
 import ilc_qp_ros_msgs_py as contract
 
-import ros_helpers
-
 finite = st.floats(allow_nan=False, allow_infinity=False, width=64)
 index = st.integers(min_value=0, max_value=2**53 - 1)
 
@@ -178,28 +176,3 @@ def test_qos_profiles_have_the_contract_properties():
     assert q.depth == 1 and q.durability == DurabilityPolicy.TRANSIENT_LOCAL
     assert q.reliability == ReliabilityPolicy.RELIABLE
     assert contract.joint_states_qos(101).depth >= 101
-    # the plant's writer: one trial deep, transient local (so that its history stays full and each
-    # sample carries Fast DDS's heartbeat: topics.joint_states_writer_qos); readers ask for volatile
-    w = contract.joint_states_writer_qos(101)
-    assert w.depth == 101 and w.durability == DurabilityPolicy.TRANSIENT_LOCAL
-    assert w.reliability == ReliabilityPolicy.RELIABLE
-    assert contract.joint_states_qos(101).durability == DurabilityPolicy.VOLATILE
-
-
-def test_the_plant_offers_its_joint_states_transient_local_one_trial_deep(ros_context):
-    import rclpy
-
-    from sim_plant.node import SimPlantNode
-
-    plant = ros_helpers.track(ros_context, SimPlantNode(context=ros_context))
-    probe = ros_helpers.track(ros_context, rclpy.create_node("qos_probe", context=ros_context))
-    topic = plant.resolve_topic_name(contract.JOINT_STATES_TOPIC)
-    ex = ros_helpers.make_executor(ros_context, [plant, probe])
-    try:
-        assert ros_helpers.spin_until(ex, lambda: bool(probe.get_publishers_info_by_topic(topic)), 10.0, "plant seen")
-        (info,) = probe.get_publishers_info_by_topic(topic)
-        assert info.qos_profile.durability == DurabilityPolicy.TRANSIENT_LOCAL
-        assert info.qos_profile.reliability == ReliabilityPolicy.RELIABLE
-        assert info.qos_profile.depth in (0, plant._plant.params.p + 1)  # (discovery does not carry depth)
-    finally:
-        ex.shutdown()
