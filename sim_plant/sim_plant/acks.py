@@ -9,13 +9,16 @@ matched until its DDS lease ends, about 20 s) must not stall the loop for long.
 The writer keeps exactly one trial on purpose: Fast DDS adds a heartbeat to every sample
 once a writer's history is full, so each reader acknowledges a trial as soon as it has
 it. With a deeper history (5 trials, measured) nothing asks the readers until the
-periodic heartbeat (3 s), and every trial waited out its full timeout.
+periodic heartbeat (3 s), and every trial waited out its full timeout. Left: a volatile
+writer drops the samples every reader has acknowledged, so a trial during which the periodic
+heartbeat was answered ends with the history not full and waits about 3 s for the next one
+(65 times in a 10,000-trial soak).
 
 The rule (:class:`AckGate`): a wait lasts at most ``wait_s`` (the topic contract's
 ``JOINT_STATES_ACK_WAIT_S``, 5 s: a stall plus Fast DDS's 3 s heartbeat period, after which
 a lost acknowledgement is asked for again; the ILC's automatic record timeout allows for it);
-after ``give_up`` (1) wait that ran out the reader is taken for gone and the plant does
-not wait for ``suspend_s`` (10 s); after that, until a wait succeeds again, it waits at
+after a wait that ran out the reader is taken for gone and the plant does not wait for
+``suspend_s`` (10 s); after that, until a wait succeeds again, it waits at
 most ``probe_s`` (1 s) and is suspended again if that runs out. A recorder frozen for
 2.5 s under a flood lost nothing in the tests (the plant paused 2.7-3.1 s; with a 1 s
 wait it lost 140-202 of 4,040 samples); a reader killed outright (it stays matched until its
@@ -36,13 +39,10 @@ class AckGate:
 
     #: the contract's JOINT_STATES_ACK_WAIT_S (the plant passes it)
     wait_s: float
-    give_up: int = 1
     suspend_s: float = 10.0
     probe_s: float = 1.0
     #: a wait ran out since the last one that succeeded (the next waits are probes)
     doubtful: bool = False
-    #: waits that ran out, in a row
-    in_a_row: int = 0
     #: waits that ran out, in all
     missed: int = 0
     #: monotonic time before which the plant does not wait
@@ -54,17 +54,12 @@ class AckGate:
             return None
         return self.probe_s if self.doubtful else self.wait_s
 
-    def outcome(self, acknowledged: bool, now: float) -> str:
-        """Record a wait's outcome: ``"ok"``, ``"late"`` or ``"gave_up"`` (suspended from now)."""
+    def outcome(self, acknowledged: bool, now: float) -> None:
+        """Record a wait's outcome: answered, the next wait is a full one; ran out, the reader is
+        taken for gone: suspended from ``now`` for ``suspend_s``, then probes until one is answered."""
         if acknowledged:
-            self.in_a_row = 0
             self.doubtful = False
-            return "ok"
+            return
         self.missed += 1
-        self.in_a_row += 1
-        if self.in_a_row < self.give_up and not self.doubtful:
-            return "late"
-        self.in_a_row = 0
         self.doubtful = True
         self.suspended_until = now + self.suspend_s
-        return "gave_up"

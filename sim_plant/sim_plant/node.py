@@ -42,11 +42,11 @@ Behaviour (topic contract: :mod:`ilc_qp_ros_msgs_py`):
 * while anyone subscribes to ``/joint_states``, the samples go out at most
   ``joint_states_rate`` per second (a fast trial is paced to it) and, after each trial,
   the plant waits until every subscriber has acknowledged them (:mod:`sim_plant.acks`:
-  at most 4 s, so a reader stalled for less loses nothing; after 2 such waits in a row
-  that ran out, not at all for 10 s): the writer keeps one trial, so no sample is
-  overwritten before a reader has it, and a subscriber that takes that many messages
-  per second gets every one. Without
-  subscribers trials run at full speed. ``wait_for_observers`` holds the first trial
+  at most 5 s, so a reader stalled for less loses nothing; after a wait that ran out,
+  not at all for 10 s, then 1 s probes until one is answered): the writer keeps one
+  trial, so no sample is overwritten before a reader has it, and a subscriber that
+  takes that many messages per second gets every one. Without subscribers trials run
+  at full speed. ``wait_for_observers`` holds the first trial
   until that many subscribers are matched;
 * the reference subscription keeps ``SUBSCRIBER_DEPTH`` messages, so a flood of bad
   references cannot push the good one out before the plant takes it;
@@ -169,8 +169,7 @@ class SimPlantNode(Node):
         #: the acknowledgement waits after each trial (sim_plant.acks)
         self._acks = AckGate(wait_s=JOINT_STATES_ACK_WAIT_S)
 
-        self._pub_js = self.create_publisher(JointState, JOINT_STATES_TOPIC,
-                                             joint_states_qos(p + 1))
+        self._pub_js = self.create_publisher(JointState, JOINT_STATES_TOPIC, joint_states_qos(p + 1))
         self._pub_diag = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, diagnostics_qos())
         self.streaming: StreamingLoop | None = None
         P = self._plant.params
@@ -409,14 +408,13 @@ class SimPlantNode(Node):
         timeout = gate.timeout(time.monotonic())
         if timeout is None:
             return
-        outcome = gate.outcome(self._pub_js.wait_for_all_acked(Duration(seconds=timeout)), time.monotonic())
-        if outcome == "ok" or (outcome == "late" and gate.missed > 1):
-            return
-        self.get_logger().warning(
-            f"a {self._pub_js.topic_name} subscriber did not acknowledge trial {seq} within {timeout:g} s "
-            f"({gate.missed} time(s) in all): it may miss samples"
-            + (f"; taken for gone, not waiting for acknowledgements for {gate.suspend_s:g} s"
-               if outcome == "gave_up" else ""))
+        acknowledged = self._pub_js.wait_for_all_acked(Duration(seconds=timeout))
+        gate.outcome(acknowledged, time.monotonic())
+        if not acknowledged:
+            self.get_logger().warning(
+                f"a {self._pub_js.topic_name} subscriber did not acknowledge trial {seq} within {timeout:g} s "
+                f"({gate.missed} time(s) in all): it may miss samples; taken for gone, not waiting for "
+                f"acknowledgements for {gate.suspend_s:g} s")
 
     def shutdown(self) -> None:
         if self.streaming is not None:

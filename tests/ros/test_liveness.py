@@ -11,8 +11,7 @@
   messages as fast as the plant paces them, every sample of every trial arrives (the plant
   paces the stream and waits for acknowledgements).
 - A recorder process frozen (SIGSTOP) for 2.5 s while a flood of malformed messages fills its
-  sockets loses no joint state: the plant waits for its
-  acknowledgements (sim_plant.acks).
+  sockets loses no joint state: the plant waits for its acknowledgements (sim_plant.acks).
 """
 
 from __future__ import annotations
@@ -174,7 +173,8 @@ def test_every_joint_state_reaches_a_subscriber_with_the_contract_qos_at_full_sp
 #: The recorder talks UDP only there: a process frozen for longer than Fast DDS's 1 s shared-memory
 #: health check may find its port re-created by the writers and receive nothing more (measured: 1 of
 #: 4 recorders frozen for 3 s went deaf on the default transports; 4 of 4 recovered over UDP alone).
-#: With the plant's former 1 s acknowledgement wait the bag missed 81-1,018 of 4,040 joint states.
+#: With the plant's former 1 s acknowledgement wait the bag missed 140 and 202 of 4,040 joint states here
+#: (81-1,018 in earlier versions of the test, over shared memory).
 STALL_S = 2.5
 
 
