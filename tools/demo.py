@@ -193,14 +193,14 @@ class Monitor:
         import rclpy
         from diagnostic_msgs.msg import DiagnosticArray
 
-        from ilc_qp_ros_msgs_py import DIAGNOSTICS_TOPIC, SUBSCRIBER_DEPTH, diagnostics_qos
+        from ilc_qp_ros_msgs_py import DIAGNOSTICS_TOPIC, diagnostics_qos, lossless
 
         self.node = rclpy.create_node("demo_monitor", context=context)
         self.rows: dict[int, object] = {}
         self.stopped_message = ""
         self.statuses: dict[str, list[dict[str, str]]] = {}  # the other statuses' values, by name
         self.node.create_subscription(DiagnosticArray, DIAGNOSTICS_TOPIC, self._on_diag,
-                                      diagnostics_qos(SUBSCRIBER_DEPTH))
+                                      lossless(diagnostics_qos()))
 
     def _on_diag(self, msg) -> None:
         from ilc_qp_ros_msgs_py import DIAGNOSTIC_NAME, ContractError, decode_diagnostics

@@ -99,12 +99,12 @@ def run_soak(trials: int = 10_000, every: int = 500, noise_std: float = 1e-5, st
         DIAGNOSTIC_NAME,
         DIAGNOSTICS_TOPIC,
         REFERENCE_TOPIC,
-        SUBSCRIBER_DEPTH,
         TRIAL_RECORD_TOPIC,
         decode_diagnostics,
         decode_reference,
         decode_trial_record,
         diagnostics_qos,
+        lossless,
         reference_qos,
         trial_record_qos,
     )
@@ -161,9 +161,9 @@ def run_soak(trials: int = 10_000, every: int = 500, noise_std: float = 1e-5, st
             z = model.Pz @ r + model.z_free
             result.max_predicted_torque = max(result.max_predicted_torque, float(np.max(np.abs(z))))
 
-        obs.create_subscription(Float64MultiArray, TRIAL_RECORD_TOPIC, on_record, trial_record_qos(SUBSCRIBER_DEPTH))
-        obs.create_subscription(DiagnosticArray, DIAGNOSTICS_TOPIC, on_diag, diagnostics_qos(SUBSCRIBER_DEPTH))
-        obs.create_subscription(Float64MultiArray, REFERENCE_TOPIC, on_ref, reference_qos(SUBSCRIBER_DEPTH))
+        obs.create_subscription(Float64MultiArray, TRIAL_RECORD_TOPIC, on_record, lossless(trial_record_qos()))
+        obs.create_subscription(DiagnosticArray, DIAGNOSTICS_TOPIC, on_diag, lossless(diagnostics_qos()))
+        obs.create_subscription(Float64MultiArray, REFERENCE_TOPIC, on_ref, lossless(reference_qos()))
         ex = rclpy.executors.SingleThreadedExecutor(context=ctx)
         ex.add_node(obs)
         bag_dir = work / "soak"

@@ -21,8 +21,9 @@ Liveness (nothing a single message or restart does can stop the loop):
   matched to the reference: a record that never comes (lost, refused by the plant,
   a plant that restarted mid-trial) makes the node republish the reference under the next
   index, so the plant runs it again.
-- The record subscription keeps ``INPUT_DEPTH`` messages, so a flood of bad messages cannot
-  push the one good record out of the queue before the node takes it.
+- The record subscription keeps every message until taken (``lossless``, KEEP_ALL), so a
+  flood of bad messages cannot push the one good record out of the queue before the node
+  takes it.
 - Records that are malformed (empty, wrong layout or length, NaN/Inf, a bad header or
   flags), implausible (``plausible_position``, ``plausible_torque``), stale, duplicate or for
   a reference not yet published are refused, never used for learning, with one log line and
@@ -68,6 +69,7 @@ from ilc_qp_ros_msgs_py import (
     encode_desired,
     encode_diagnostics,
     encode_reference,
+    lossless,
     reference_qos,
     trial_record_qos,
 )
@@ -79,15 +81,13 @@ from .core.learner import IterativeLearner
 from .design import Design, build_design, build_supervisor, load_state, plausibility, save_state
 from .settings import IlcSettings, SettingsError
 
-__all__ = ["IlcNode", "main", "INPUT_DEPTH", "INPUT_STATUS_NAME", "STALL_STATUS_NAME", "LOG_PERIOD_S",
+__all__ = ["IlcNode", "main", "INPUT_STATUS_NAME", "STALL_STATUS_NAME", "LOG_PERIOD_S",
            "auto_record_timeout"]
 
 #: Name of the DiagnosticStatus that reports refused input (the per-trial status is DIAGNOSTIC_NAME).
 INPUT_STATUS_NAME = "ilc_qp_ros: input"
 #: Name of the DiagnosticStatus that reports a stall of the error (WARN) and its end (OK).
 STALL_STATUS_NAME = "ilc_qp_ros: stall"
-#: Depth of the record subscription's queue (the plant's writer keeps 10): room for a flood.
-INPUT_DEPTH = 1000
 #: Automatic record timeout: this many trial durations, plus the plant's longest wait for its
 #: joint-state subscribers before it publishes the record (JOINT_STATES_ACK_WAIT_S), plus RECORD_TIMEOUT_MARGIN_S.
 RECORD_TIMEOUT_TRIALS = 3.0
@@ -162,7 +162,7 @@ class IlcNode(Node):
         self._worker_thread = threading.Thread(target=self._work, name="ilc_solver", daemon=True)
         self._worker_thread.start()
         self.sub_record = self.create_subscription(Float64MultiArray, TRIAL_RECORD_TOPIC, self._on_record,
-                                                   trial_record_qos(INPUT_DEPTH))
+                                                   lossless(trial_record_qos()))
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self._created_at = time.monotonic()
         self._published_at = time.monotonic()

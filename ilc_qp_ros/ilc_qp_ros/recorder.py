@@ -38,9 +38,15 @@ writes; see :mod:`ilc_qp_ros.bag`).
   executor hands it, so a flooded recorder is not held back by the executor's pass per
   message (alone under 8,000 malformed messages per second: all recorded, about half
   without).
-- Ctrl-C (SIGINT) and SIGTERM end the recording cleanly: the recorder first takes what is
-  still queued (until the topics have been quiet for 0.3 s, at most 2 s), then writes the
-  summary section and ``metadata.yaml``, and exits with status 0.
+- Every subscription keeps all it has received (KEEP_ALL history, at most 5000 unread
+  messages per topic in Fast DDS): a recorder that falls behind, under a flood or on a
+  loaded machine, drops nothing its publishers delivered; with a full queue it withholds
+  its acknowledgement, and a reliable publisher sends again what it still holds.
+- Ctrl-C (SIGINT) and SIGTERM end the recording cleanly: the recorder first takes every
+  message received before the signal, however far behind it is (at most 10 s of
+  taking), then what was still in flight (until the topics have been quiet for 0.3 s, at
+  most 2 s more), then writes the summary section and ``metadata.yaml``, and exits with
+  status 0.
 """
 
 from __future__ import annotations
@@ -68,12 +74,15 @@ __all__ = ["RecorderSettings", "TrialRecorder", "main", "resolve_output"]
 
 #: A chunk left open this long without new messages is closed (seconds).
 _IDLE_FLUSH_S = 0.2
-#: Asked to stop, the recorder takes queued messages until none came for DRAIN_IDLE_S, at most DRAIN_MAX_S.
+#: Asked to stop, the recorder first takes every queued message received before the signal
+#: (for at most DRAIN_BACKLOG_MAX_S), then spins until no message came for DRAIN_IDLE_S (at
+#: most DRAIN_MAX_S more): messages still in flight when the signal came.
+DRAIN_BACKLOG_MAX_S = 10.0
 DRAIN_IDLE_S = 0.3
 DRAIN_MAX_S = 2.0
-#: Queue depth of the per-trial topics' subscriptions (reference, desired, trial record,
-#: diagnostics): room for a flood of other messages on the same topic.
-_PER_TRIAL_DEPTH = contract.SUBSCRIBER_DEPTH
+#: Test hook: seconds the recorder sleeps per message it writes (a slow recorder, made
+#: deterministic); unset or 0 in use.
+SLOW_RECORD_ENV = "ILC_QP_ROS_TEST_RECORD_DELAY_S"
 #: Messages a subscription's callback takes from its queue beyond the one the executor handed it.
 _TAKE_BATCH = 100
 #: (parameter, default topic, message type, QoS factory)
@@ -155,15 +164,18 @@ class TrialRecorder(Node):
         #: messages on the trial-record topic that are not valid trial records (recorded all the same)
         self.malformed_records = 0
         self._malformed_logged = -LOG_PERIOD_S
+        self._record_delay_s = float(os.environ.get(SLOW_RECORD_ENV) or 0.0)
         qos_of: dict[str, Callable[[], Any]] = {
-            "reference": lambda: contract.reference_qos(_PER_TRIAL_DEPTH),
-            "desired": lambda: contract.desired_qos(_PER_TRIAL_DEPTH),
-            "joint_states": lambda: contract.joint_states_qos(_PER_TRIAL_DEPTH, keep_all=True),  # no depth bound
-            "trial_record": lambda: contract.trial_record_qos(_PER_TRIAL_DEPTH),
-            "diagnostics": lambda: contract.diagnostics_qos(_PER_TRIAL_DEPTH),
+            "reference": lambda: contract.reference_qos(),
+            "desired": lambda: contract.desired_qos(),
+            "joint_states": lambda: contract.joint_states_qos(1000),
+            "trial_record": lambda: contract.trial_record_qos(),
+            "diagnostics": lambda: contract.diagnostics_qos(),
         }
         namespaces = [contract.normalize_namespace(ns) for ns in settings.namespaces]
         self._subscriptions_by_topic = {}
+        #: per topic: take one queued message and record it; its receipt time (ns), None if none was queued
+        self._takers: dict[str, Callable[[], int | None]] = {}
         for param_name, _, type_spec, qos_key in _TOPICS:
             name = str(getattr(settings, param_name))
             # own namespace: resolve as ROS does (remappings apply); named namespaces: each loop there
@@ -171,9 +183,10 @@ class TrialRecorder(Node):
                 [contract.qualified(name, ns) for ns in namespaces]
             msg_type = _import_type(type_spec)
             for topic in dict.fromkeys(full):
-                qos = qos_of[qos_key]()
-                callback = self._make_callback(topic, type_name_of(msg_type), qos, qos_key == "trial_record")
+                qos = contract.lossless(qos_of[qos_key]())  # a recorder behind drops nothing
+                callback, take = self._make_callback(topic, type_name_of(msg_type), qos, qos_key == "trial_record")
                 self._subscriptions_by_topic[topic] = self.create_subscription(msg_type, topic, callback, qos, raw=True)
+                self._takers[topic] = take
         self.topics = list(self._subscriptions_by_topic)
         #: every topic has a matched publisher (from then on each trial is recorded whole)
         self.all_matched = False
@@ -192,29 +205,36 @@ class TrialRecorder(Node):
             bag.flush()
 
     def _make_callback(self, topic: str, type_name: str, own_qos: Any, is_trial: bool):
+        """The subscription's callback, and a function that takes and records one queued message."""
         def on_message(data: bytes, info: dict[str, Any]) -> None:
             record(data, info)
             # Take what else this subscription holds in the same callback: the executor rebuilds
             # its wait set for every message it hands out, which is most of a flooded recorder's
             # time; at most _TAKE_BATCH, so that the other topics and the timer take their turn.
-            sub = self._subscriptions_by_topic.get(topic)
             for _ in range(_TAKE_BATCH):
-                if sub is None or self.bag is None:
+                if take() is None:
                     return
-                try:
-                    with sub.handle:
-                        taken = sub.handle.take_message(sub.msg_type, sub.raw)
-                except InvalidHandle:  # destroyed meanwhile (the node is stopping)
-                    return
-                if taken is None:
-                    return
-                record(*taken)
 
-        def record(data: bytes, info: dict[str, Any]) -> None:
+        def take() -> int | None:
+            sub = self._subscriptions_by_topic.get(topic)
+            if sub is None or self.bag is None:
+                return None
+            try:
+                with sub.handle:
+                    taken = sub.handle.take_message(sub.msg_type, sub.raw)
+            except InvalidHandle:  # destroyed meanwhile (the node is stopping)
+                return None
+            if taken is None:
+                return None
+            return record(*taken)
+
+        def record(data: bytes, info: dict[str, Any]) -> int:
+            received = int(info.get("received_timestamp") or 0) or time.time_ns()
             bag = self.bag
             if bag is None:
-                return
-            received = int(info.get("received_timestamp") or 0) or time.time_ns()
+                return received
+            if self._record_delay_s:
+                time.sleep(self._record_delay_s)
             source = int(info.get("source_timestamp") or 0) or received
             if not bag.has_topic(topic):
                 qos, type_hash = self._offered_qos(topic, type_name, own_qos)
@@ -235,15 +255,16 @@ class TrialRecorder(Node):
                         self._malformed_logged = time.monotonic()
                         self.get_logger().warning(f"recorded a message on {topic} that is not a trial record "
                                                   f"({self.malformed_records} so far): {exc}")
-                    return
+                    return received
                 bag.flush()  # the trial is on disk before it is reported written
                 self.trials_recorded += 1
                 self.get_logger().info(
                     f"trial record {self.trials_recorded} written (reference {rec.reference_index}, "
                     f"{bag.message_count} messages in the bag)"
                 )
+            return received
 
-        return on_message
+        return on_message, take
 
     def _offered_qos(self, topic: str, type_name: str, own_qos: Any) -> tuple[list[QosPolicy], str | None]:
         """QoS profiles the topic's publishers offer and their type hash (as rosbag2 records).
@@ -267,13 +288,32 @@ class TrialRecorder(Node):
         self.get_logger().info(f"closed {self.path} ({counts}; {self.trials_recorded} trials)")
 
     def drain(self, spin_once: Callable[[float], None]) -> None:
-        """Before closing, take the messages still queued: until none came for DRAIN_IDLE_S
-        (at most DRAIN_MAX_S), so that a recording stopped right after the last trial holds it all."""
+        """Before closing, take what is still queued, so that a recording stopped right after the
+        last trial holds it all, however far behind the recorder was.
+
+        First every message received before the call, straight from each subscription's queue
+        (a topic is done at its first message received later, or when its queue is empty; at
+        most DRAIN_BACKLOG_MAX_S in all); then, spinning, what was still in flight: until no
+        message came for DRAIN_IDLE_S, at most DRAIN_MAX_S more.
+        """
         bag = self.bag
         if bag is None:
             return
-        start, before = time.monotonic(), bag.message_count
-        idle_since = time.monotonic()
+        stop_ns, start, before = time.time_ns(), time.monotonic(), bag.message_count
+        pending = dict(self._takers)
+        while pending and time.monotonic() - start < DRAIN_BACKLOG_MAX_S:
+            for topic, take in list(pending.items()):  # round robin, a batch per topic
+                for _ in range(_TAKE_BATCH):
+                    received = take()
+                    if received is None or received >= stop_ns:
+                        del pending[topic]
+                        break
+        backlog = bag.message_count - before
+        if pending:
+            self.get_logger().warning(
+                f"stopping: {backlog} queued messages taken in {DRAIN_BACKLOG_MAX_S:.0f} s and still more "
+                f"received before the signal on {', '.join(pending)}; those are not recorded")
+        start = idle_since = time.monotonic()
         while time.monotonic() - start < DRAIN_MAX_S and time.monotonic() - idle_since < DRAIN_IDLE_S:
             count = bag.message_count
             spin_once(0.02)

@@ -70,6 +70,7 @@ from ilc_qp_ros_msgs_py import (
     diagnostics_qos,
     encode_trial_record,
     joint_states_qos,
+    lossless,
     ns_to_stamp,
     reference_qos,
     trial_record_qos,
@@ -158,7 +159,7 @@ class TrialRunner(Node):
                                      topic=self.resolve_topic_name(REFERENCE_TOPIC),
                                      context=lambda: {"last_accepted_index": str(self._last_index)})
         self.create_subscription(Float64MultiArray, REFERENCE_TOPIC, self._on_reference,
-                                 reference_qos(SUBSCRIBER_DEPTH))
+                                 lossless(reference_qos()))
         self.create_subscription(JointState, JOINT_STATES_TOPIC, self._on_joint_state,
                                  joint_states_qos(SUBSCRIBER_DEPTH))
         self._last_index: int | None = None

@@ -8,7 +8,9 @@
 | ``sim_plant/trial`` | std_msgs/Float64MultiArray     | reliable, volatile, depth 100         |
 | ``/diagnostics``    | diagnostic_msgs/DiagnosticArray| reliable, volatile, depth 100         |
 
-Depths are the writers'; readers of the per-trial topics keep ``SUBSCRIBER_DEPTH``. The
+Depths are the writers'. Readers of the per-trial topics keep every message until they take
+it (:func:`lossless`: KEEP_ALL), so a flood of other messages on the same topic, or a reader
+that falls behind, never pushes the one good message out of the queue. The
 writers of the per-trial record and the diagnostics keep ``PER_TRIAL_WRITER_DEPTH`` messages
 (depth is not part of QoS matching, so readers with the ROS default depth 10 still match): a
 reliable writer can resend only what it still holds, and on a busy machine a message lost in
@@ -103,20 +105,32 @@ def _reliable(depth: int, durability: DurabilityPolicy) -> QoSProfile:
     )
 
 
-#: Queue depth a subscriber keeps for the per-trial topics (reference, desired, trial record,
-#: diagnostics). Depth is not part of QoS matching: a deeper reader queue than the writer's
-#: only means that a flood of other messages cannot push the one good message out before
-#: the node takes it.
+#: Queue depth of the readers of streams (the robot's commands and joint states in streaming
+#: mode), whose messages come at the control rate: room for a burst.
 SUBSCRIBER_DEPTH = 1000
 
 
+def lossless(qos: QoSProfile) -> QoSProfile:
+    """A reader's QoS for a per-trial topic: ``qos`` with KEEP_ALL history.
+
+    History is not part of QoS matching. A KEEP_LAST reader that falls ``depth`` messages
+    behind (a flood of malformed messages on the topic, a starved process) drops the oldest
+    unread ones, the one good message among them, and still acknowledges them. A KEEP_ALL
+    reader drops nothing: with its history full (Fast DDS keeps at most 5000 unread samples
+    per reader) it withholds acknowledgement, and a reliable writer sends again what it still
+    holds (the per-trial writers keep 1 or ``PER_TRIAL_WRITER_DEPTH``).
+    """
+    return QoSProfile(history=HistoryPolicy.KEEP_ALL, depth=qos.depth, reliability=qos.reliability,
+                      durability=qos.durability)
+
+
 def reference_qos(depth: int = 1) -> QoSProfile:
-    """QoS of ``/ilc/reference``: reliable, transient local, depth 1 (latched); subscribers pass a deeper ``depth``."""
+    """QoS of ``/ilc/reference``: reliable, transient local, depth 1 (latched); readers: :func:`lossless`."""
     return _reliable(depth, DurabilityPolicy.TRANSIENT_LOCAL)
 
 
 def desired_qos(depth: int = 1) -> QoSProfile:
-    """QoS of ``/ilc/desired``: reliable, transient local, depth 1 (latched); subscribers pass a deeper ``depth``."""
+    """QoS of ``/ilc/desired``: reliable, transient local, depth 1 (latched); readers: :func:`lossless`."""
     return _reliable(depth, DurabilityPolicy.TRANSIENT_LOCAL)
 
 
@@ -126,26 +140,22 @@ def desired_qos(depth: int = 1) -> QoSProfile:
 JOINT_STATES_ACK_WAIT_S = 5.0
 
 
-def joint_states_qos(samples_per_trial: int, *, keep_all: bool = False) -> QoSProfile:
+def joint_states_qos(samples_per_trial: int) -> QoSProfile:
     """QoS of ``/joint_states``: reliable, volatile, depth >= one trial's samples.
 
     The plant's writer keeps one trial (p + 1 samples) and, when anyone subscribes, paces
     the stream (``joint_states_rate``) and waits after each trial until every subscriber
     has acknowledged it. A reliable reader acknowledges a sample once it is in its history,
     not once it is taken: a KEEP_LAST reader that falls ``depth`` samples behind drops the
-    oldest unread ones and still acknowledges. A KEEP_ALL reader (``keep_all=True``, the
-    recorder's) drops nothing: with its history full (Fast DDS keeps at most 5000 unread
+    oldest unread ones and still acknowledges. A KEEP_ALL reader (the recorder's,
+    :func:`lossless`) drops nothing: with its history full (Fast DDS keeps at most 5000 unread
     samples per reader) it withholds acknowledgement, and the plant's wait turns into
     back-pressure instead of loss.
 
     Args:
         samples_per_trial: messages published per trial (p + 1 with the initial sample).
-        keep_all: KEEP_ALL history (a reader that must not lose a sample).
     """
-    qos = _reliable(max(int(samples_per_trial), 10), DurabilityPolicy.VOLATILE)
-    if keep_all:
-        qos.history = HistoryPolicy.KEEP_ALL
-    return qos
+    return _reliable(max(int(samples_per_trial), 10), DurabilityPolicy.VOLATILE)
 
 
 #: History kept by the writers of the per-trial record and the diagnostics (module docstring).
@@ -153,10 +163,10 @@ PER_TRIAL_WRITER_DEPTH = 100
 
 
 def trial_record_qos(depth: int = PER_TRIAL_WRITER_DEPTH) -> QoSProfile:
-    """QoS of ``sim_plant/trial``: reliable, volatile, depth 100; subscribers pass a deeper ``depth``."""
+    """QoS of ``sim_plant/trial``: reliable, volatile, depth 100; readers: :func:`lossless`."""
     return _reliable(depth, DurabilityPolicy.VOLATILE)
 
 
 def diagnostics_qos(depth: int = PER_TRIAL_WRITER_DEPTH) -> QoSProfile:
-    """QoS of ``/diagnostics``: reliable, volatile (as ROS's default), depth 100; readers pass a deeper ``depth``."""
+    """QoS of ``/diagnostics``: reliable, volatile (as ROS's default), depth 100; readers: :func:`lossless`."""
     return _reliable(depth, DurabilityPolicy.VOLATILE)

@@ -48,8 +48,8 @@ Behaviour (topic contract: :mod:`ilc_qp_ros_msgs_py`):
   takes that many messages per second gets every one. Without subscribers trials run
   at full speed. ``wait_for_observers`` holds the first trial
   until that many subscribers are matched;
-* the reference subscription keeps ``SUBSCRIBER_DEPTH`` messages, so a flood of bad
-  references cannot push the good one out before the plant takes it;
+* the reference subscription keeps every message until taken (``lossless``, KEEP_ALL), so
+  a flood of bad references cannot push the good one out before the plant takes it;
 * ``repeat_period`` > 0 reruns the last valid reference (same reference index, next
   sequence number) that many seconds after the previous trial started, while no new
   reference arrives — as the paper allows while the next reference is computed.
@@ -86,7 +86,6 @@ from ilc_qp_ros_msgs_py import (
     JOINT_STATES_TOPIC,
     PLANT_NODE_NAME,
     REFERENCE_TOPIC,
-    SUBSCRIBER_DEPTH,
     TRIAL_RECORD_TOPIC,
     ContractError,
     TrialRecord,
@@ -95,6 +94,7 @@ from ilc_qp_ros_msgs_py import (
     encode_joint_state,
     encode_trial_record,
     joint_states_qos,
+    lossless,
     reference_qos,
     trial_record_qos,
 )
@@ -195,7 +195,7 @@ class SimPlantNode(Node):
         # Its own callback group: under a multi-threaded executor the service timer (always ready
         # while a trial or repeats run) cannot starve the reference subscription; the lock orders them.
         self._sub = self.create_subscription(Float64MultiArray, REFERENCE_TOPIC, self._on_reference,
-                                             reference_qos(SUBSCRIBER_DEPTH),
+                                             lossless(reference_qos()),
                                              callback_group=MutuallyExclusiveCallbackGroup())
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self._update_timer()

@@ -42,6 +42,7 @@ from ilc_qp_ros_msgs_py import (
     encode_reference,
     encode_trial_record,
     joint_states_qos,
+    lossless,
     qualified,
     reference_qos,
     trial_record_qos,
@@ -109,6 +110,23 @@ def bad_records(good: TrialRecord, last_learned: TrialRecord) -> list[tuple[str,
         ("stale", encode_trial_record(stale), "stale"),
         ("duplicate", encode_trial_record(last_learned), "duplicate"),
     ]
+
+
+def test_every_reader_of_a_per_trial_topic_keeps_all_it_has_not_taken(loop_factory):
+    """A KEEP_LAST reader that falls behind a flood drops the one good message among the
+    garbage (a flooded demo lost a trial record in its recorder, and a diagnostic in its
+    monitor): the nodes' readers of the per-trial topics keep all (``lossless``)."""
+    from rclpy.qos import HistoryPolicy
+
+    loop = loop_factory(ilc={})
+    per_trial = {qualified(t) for t in (REFERENCE_TOPIC, DESIRED_TOPIC, TRIAL_RECORD_TOPIC)} | {DIAGNOSTICS_TOPIC}
+    readers = {(node.get_name(), sub.topic_name): sub.qos_profile.history
+               for node in (loop.ilc, loop.plant) for sub in node.subscriptions if sub.topic_name in per_trial}
+    assert readers == {("ilc", qualified(TRIAL_RECORD_TOPIC)): HistoryPolicy.KEEP_ALL,
+                       ("sim_plant", qualified(REFERENCE_TOPIC)): HistoryPolicy.KEEP_ALL}, readers
+    q = lossless(trial_record_qos())
+    assert (q.history, q.reliability, q.durability) == (HistoryPolicy.KEEP_ALL, trial_record_qos().reliability,
+                                                        trial_record_qos().durability)
 
 
 def test_every_kind_of_bad_trial_record_is_refused_logged_reported_and_never_learned(loop_factory):

@@ -566,6 +566,8 @@ def test_recorder_in_process_records_every_message_as_published(ros_context, exe
     rec = TrialRecorder(context=ros_context, parameter_overrides=[
         Parameter("output", value=str(out))])
     executor.add_node(rec)
+    # a recorder behind (a flood, a loaded machine) must not drop what it has not taken yet
+    assert {s.qos_profile.history for s in rec.subscriptions} == {__import__("rclpy").qos.HistoryPolicy.KEEP_ALL}
     assert ros_helpers.spin_until(executor, matched, 10.0, "recorder subscribed to all topics")
     assert ros_helpers.spin_until(executor, lambda: rec.bag.message_count == 2, 10.0, "latched messages")
     pub.joint_states(0)
@@ -686,3 +688,55 @@ def test_recorder_process_killed_leaves_every_trial_for_a_tolerant_reader(ros_co
     rb = read_rosbags(fixed)
     assert [v for _, v in rb[c.qualified(c.TRIAL_RECORD_TOPIC)]] == pub.sent[c.qualified(c.TRIAL_RECORD_TOPIC)]
     assert [v for _, v in rb[c.DIAGNOSTICS_TOPIC]] == pub.sent[c.DIAGNOSTICS_TOPIC][: len(rb[c.DIAGNOSTICS_TOPIC])]
+
+
+def test_a_recorder_far_behind_a_flood_when_stopped_records_every_message_received_before(
+        ros_context, executor, processes, tmp_path):
+    """A recorder slowed to 2 ms per message (its test hook) holds 1,000 malformed messages on
+    the trial-record topic (acknowledged: in its queue), then a whole trial arrives and SIGINT
+    right after it, while the flood goes on: the record is 2 s of work behind. The bag must
+    hold the trial whole, the record after the 1,000. Before: a KEEP_LAST queue of 1,000
+    dropped the record behind the flood, and the drain's 2 s cap stopped short of it (the
+    CI failure of a flooded demo: 14 trial records of 15)."""
+    from std_msgs.msg import Float64MultiArray
+
+    import ilc_qp_ros_msgs_py as c
+    from ilc_qp_ros.recorder import SLOW_RECORD_ENV
+
+    out = tmp_path / "behind"
+    proc = processes.start("recorder", [sys.executable, "-m", "ilc_qp_ros.recorder", "--ros-args",
+                                        "-p", f"output:={out}"], **{SLOW_RECORD_ENV: "0.002"})
+    talker = __import__("rclpy").create_node("test_talker_behind", context=ros_context)
+    executor.add_node(talker)
+    pub, matched = ros_source(talker, c)
+    record_topic = c.qualified(c.TRIAL_RECORD_TOPIC)
+    garbage = talker.create_publisher(Float64MultiArray, record_topic, c.trial_record_qos(5000))
+    assert _wait_for_log(processes, "recorder", "recording /ilc/reference", executor), processes.log("recorder")
+    assert ros_helpers.spin_until(executor, matched, 20.0, "recorder process subscribed")
+    assert ros_helpers.spin_until(executor, lambda: "every recorded topic has a publisher matched"
+                                  in processes.log("recorder"), 20.0, "recorder matched every publisher")
+
+    def burst(n: int) -> None:
+        for _ in range(n):
+            garbage.publish(Float64MultiArray())  # empty: not a trial record
+
+    pub.desired()
+    burst(1000)
+    assert garbage.wait_for_all_acked(__import__("rclpy").duration.Duration(seconds=10))  # all 1,000 queued
+    pub.trial(0)
+    os.killpg(proc.pid, signal.SIGINT)
+    assert "trial record 1 written" not in processes.log("recorder")  # the window is open: the record is queued
+    stopped_by = time.monotonic() + 25.0
+    while proc.poll() is None and time.monotonic() < stopped_by:  # the flood goes on while it drains
+        burst(20)
+        ros_helpers.spin_until(executor, lambda: False, 0.02, "flood")
+    assert proc.wait(timeout=5) == 0, processes.log("recorder")
+    log = processes.log("recorder")
+    assert "trial record 1 written" in log and "not recorded" not in log, log[-3000:]
+    got, _ = read_mcap_ros2(out / "behind.mcap")
+    for topic in (c.qualified(c.DESIRED_TOPIC), c.qualified(c.REFERENCE_TOPIC), c.qualified(c.JOINT_STATES_TOPIC),
+                  c.DIAGNOSTICS_TOPIC):
+        assert [v for _, v in got[topic]] == pub.sent[topic], topic
+    records = [v for _, v in got[record_topic]]
+    empty = records[0]
+    assert records[:1000] == [empty] * 1000 and records[1000] == pub.sent[record_topic][0]
