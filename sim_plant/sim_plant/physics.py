@@ -69,7 +69,6 @@ from typing import Any, Callable
 
 import numpy as np
 import scipy.linalg
-import scipy.signal
 from numpy.typing import ArrayLike
 from threadpoolctl import ThreadpoolController
 
@@ -189,12 +188,18 @@ def _one_blas_thread() -> AbstractContextManager[Any]:
 
 
 def _zoh(A: np.ndarray, B: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray]:
-    """Phi = e^{A t}, Gamma = int_0^t e^{A s} ds B (exact zero-order-hold transition)."""
+    """Phi = e^{A t}, Gamma = int_0^t e^{A s} ds B (exact zero-order-hold transition).
+
+    One matrix exponential, ``expm([[A, B], [0, 0]] t) = [[Phi, Gamma], [0, 1]]`` (what
+    scipy.signal.cont2discrete's "zoh" computes, without importing scipy.signal: about 45 MB
+    and 0.6 s per process).
+    """
     n = A.shape[0]
+    M = np.zeros((n + 1, n + 1))
+    M[:n, :n], M[:n, n] = np.asarray(A, dtype=float) * t, np.asarray(B, dtype=float).reshape(n) * t
     with _one_blas_thread():
-        Phi, Gam, *_ = scipy.signal.cont2discrete((A, B.reshape(n, 1), np.zeros((1, n)), np.zeros((1, 1))),
-                                                  t, method="zoh")
-    return Phi, Gam[:, 0]
+        E = scipy.linalg.expm(M)
+    return E[:n, :n], E[:n, n]
 
 
 def check_reference(reference: ArrayLike, p: int) -> np.ndarray:

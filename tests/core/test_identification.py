@@ -289,3 +289,15 @@ def test_identified_model_file_round_trip_and_use_as_model_file(tmp_path, refere
 
     with pytest.raises(SettingsError, match="non-finite"):
         build_design(IlcSettings(model_file=str(bad)))
+
+
+@pytest.mark.parametrize("dof", [1, 2, 7, 40, 240, 5000])
+@pytest.mark.parametrize("q", [0.5, 0.95, 0.999])
+def test_the_change_detectors_quantile_is_scipy_stats_chi2(q, dof):
+    """chi2_quantile takes scipy.special's inverse (no scipy.stats import): scipy.stats.chi2.ppf's value."""
+    import scipy.stats
+
+    from ilc_qp_ros.core.identification import chi2_quantile
+
+    ref = scipy.stats.chi2.ppf(q, dof)
+    assert abs(chi2_quantile(q, dof) - ref) <= 1e-12 * ref

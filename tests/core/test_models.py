@@ -126,6 +126,50 @@ def test_c2d_matches_expm_and_quadrature(seed, n, m, q, T):
     assert np.array_equal(d.C, C) and np.array_equal(d.D, D)
 
 
+@settings(max_examples=30, deadline=None)
+@given(seed=st.integers(0, 2**31), n=st.integers(1, 6), m=st.integers(1, 3), T=st.floats(1e-3, 0.5))
+def test_c2d_equals_scipy_signal_cont2discrete(seed, n, m, T):
+    """c2d_zoh computes the ZOH by one scipy.linalg.expm (no scipy.signal import); it is what
+    scipy.signal.cont2discrete(..., "zoh") gives, to rounding."""
+    rng = np.random.default_rng(seed)
+    A, B = rng.standard_normal((n, n)), rng.standard_normal((n, m))
+    C, D = rng.standard_normal((2, n)), rng.standard_normal((2, m))
+    d = M.c2d_zoh(M.StateSpace(A, B, C, D), T)
+    Ad, Bd, *_ = scipy.signal.cont2discrete((A, B, C, D), T, method="zoh")
+    for got, ref in ((d.A, Ad), (d.B, Bd)):
+        assert np.max(np.abs(got - ref)) <= 1e-13 * np.max(np.abs(ref))
+
+
+@settings(max_examples=30, deadline=None)
+@given(seed=st.integers(0, 2**31), order=st.integers(0, 4), N=st.integers(0, 300), channels=st.integers(1, 3))
+def test_all_pole_filter_equals_lfilter(seed, order, N, channels):
+    """all_pole_filter(a, x): a(q) y = x along axis 0 by a banded solve, as scipy.signal.lfilter([1], a, x)."""
+    rng = np.random.default_rng(seed)
+    poles = rng.uniform(-0.95, 0.95, order)
+    a = np.poly(poles) * rng.uniform(0.5, 2.0)  # a[0] != 1 too
+    x = rng.standard_normal((N, channels))
+    got = M.all_pole_filter(a, x)
+    if not N:  # lfilter refuses an empty signal
+        assert got.shape == x.shape
+        return
+    ref = scipy.signal.lfilter([1.0], a, x, axis=0)
+    assert got.shape == ref.shape
+    assert np.max(np.abs(got - ref)) <= 1e-12 * max(np.max(np.abs(ref)), 1e-300)
+
+
+def test_the_core_imports_neither_scipy_signal_nor_scipy_stats():
+    """scipy.signal costs about 45 MB and 0.6 s per process, scipy.stats about 22 MB: the ILC
+    node and the plant node import neither (pole placement imports scipy.signal when used)."""
+    import subprocess
+    import sys
+
+    code = ("import sys, ilc_qp_ros.node, sim_plant.node, ilc_qp_ros.core.laws, ilc_qp_ros.core.identification; "
+            "print(sorted(m for m in ('scipy.signal', 'scipy.stats') if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.strip().splitlines()[-1] == "[]"
+
+
 def test_c2d_rejects_discrete_and_bad_T():
     s = M.StateSpace([[0.0]], [[1.0]], [[1.0]])
     with pytest.raises(M.ModelError, match="already discrete"):

@@ -451,3 +451,19 @@ def test_from_dict_formats():
         PlantParams.from_dict({"a": {"b": 1}, "c": 2})
     with pytest.raises(ParameterError):
         PlantParams(I=1)  # direct construction is strict about types
+
+
+@settings(max_examples=30, deadline=None)
+@given(seed=st.integers(0, 2**31), n=st.integers(1, 5), t=st.floats(1e-4, 0.1))
+def test_the_plants_zoh_transition_equals_scipy_signal_cont2discrete(seed, n, t):
+    """The plant's exact ZOH step (one scipy.linalg.expm, no scipy.signal import) is cont2discrete's."""
+    import scipy.signal
+
+    from sim_plant.physics import _zoh
+
+    rng = np.random.default_rng(seed)
+    A, B = rng.standard_normal((n, n)) * 20.0, rng.standard_normal(n)
+    Phi, Gam = _zoh(A, B, t)
+    Ad, Bd, *_ = scipy.signal.cont2discrete((A, B.reshape(n, 1), np.zeros((1, n)), np.zeros((1, 1))), t, method="zoh")
+    assert np.max(np.abs(Phi - Ad)) <= 1e-13 * np.max(np.abs(Ad))
+    assert np.max(np.abs(Gam - Bd[:, 0])) <= 1e-13 * np.max(np.abs(Bd))

@@ -107,6 +107,16 @@ def kkt_certificate(traj: DesiredTrajectory, p: int, s: float, bound: float, mod
     raise AssertionError("active-set certificate did not converge")
 
 
+def kkt_condition(p: int, s: float, bound: float, active: np.ndarray, model=(I, B_DAMP, TAU, T)) -> float:
+    """2-norm condition number of the KKT matrix of the certificate's final working set: two
+    exact solvers of the same QP agree to about eps times it (measured: 0.2-0.6 of it)."""
+    _, _, Gu, H, _, A_eq = qp_data(p, s, bound, model)
+    rows = np.vstack([Gu[:-1], -Gu[:-1]])
+    A = np.vstack([A_eq, rows[np.asarray(active, dtype=int)]])
+    K = np.block([[H, A.T], [A, np.zeros((A.shape[0], A.shape[0]))]])
+    return float(np.linalg.cond(K))
+
+
 @pytest.fixture(scope="module")
 def ref() -> DesiredTrajectory:
     return optimal_rotation(I, B_DAMP, TAU, T, P, U_MAX)
@@ -328,12 +338,14 @@ def test_property_constraints_and_kkt(u_max, smoothing_rel, p):
     assert np.max(np.abs(tr.u)) <= u_max * (1 + 1e-9)
     assert abs(tr.u[-1]) <= 1e-9 * u_max
     assert abs(tr.qd[-1]) <= 1e-9 * max(1.0, np.max(np.abs(tr.qd)))
-    w_kkt, lam, Gu, _ = kkt_certificate(tr, p, s, u_max)
+    w_kkt, lam, Gu, active = kkt_certificate(tr, p, s, u_max)
     assert np.max(np.abs(Gu @ w_kkt)) <= u_max * (1 + 1e-9)
     # Clarabel at 1e-12 alone was 1e-9 relative in w, 1.35e-8 the worst hypothesis found (u_max = 20,
     # smoothing_rel = 2.02, p = 96); its exact active-set polish agrees with this independent solve to the
-    # conditioning of the two KKT systems (2e-12 the worst hypothesis found: u_max = 20, p = 74).
-    np.testing.assert_allclose(tr.w, w_kkt, rtol=0, atol=1e-10 * np.max(np.abs(w_kkt)))
+    # conditioning of the KKT system: measured 0.25-0.62 eps cond(K) (u_max 20, p 96: 1.3e-12 of 4.5e-12;
+    # u_max 243, smoothing_rel 0.18, p 97: 1.08e-10 of 1.72e-10, cond(K) 7.8e5, which a fixed 1e-10 refused).
+    tol = max(1e-12, 4.0 * np.finfo(float).eps * kkt_condition(p, s, u_max, active))
+    np.testing.assert_allclose(tr.w, w_kkt, rtol=0, atol=tol * np.max(np.abs(w_kkt)))
     Gq = lifted(I, B_DAMP, TAU, T, p)[0]
     j_kkt = objective(w_kkt, Gq, Gu, s)
     assert objective(tr.w, Gq, Gu, s) == pytest.approx(j_kkt, rel=1e-9)

@@ -78,11 +78,11 @@ from typing import Any, Callable, Sequence, TypeVar
 import numpy as np
 import scipy.linalg as sla
 import scipy.optimize
-import scipy.stats
+import scipy.special
 from threadpoolctl import ThreadpoolController
 
 from .lifting import LiftedModel, sampled_zeros, toeplitz
-from .models import StateSpace
+from .models import StateSpace, all_pole_filter
 
 __all__ = [
     "ChannelPosterior",
@@ -126,6 +126,13 @@ _F = TypeVar("_F", bound=Callable[..., Any])
 @functools.cache
 def _blas() -> ThreadpoolController:
     return ThreadpoolController()
+
+
+def chi2_quantile(q: float, dof: int) -> float:
+    """The ``q`` quantile of chi-square with ``dof`` degrees of freedom: scipy.stats.chi2.ppf(q, dof)
+    as scipy.special.chdtri(dof, 1 - q) (the tests compare the two), without importing scipy.stats
+    (about 22 MB per process)."""
+    return float(scipy.special.chdtri(dof, 1.0 - q))
 
 
 def one_blas_thread(fn: _F) -> _F:
@@ -403,7 +410,7 @@ class ChannelPosterior:
         except np.linalg.LinAlgError:
             return False
         stat = float(innov @ sla.cho_solve(c, innov, check_finite=False))
-        return bool(np.isfinite(stat) and stat <= scipy.stats.chi2.ppf(CHANGE_QUANTILE, Phi.shape[0]))
+        return bool(np.isfinite(stat) and stat <= chi2_quantile(CHANGE_QUANTILE, Phi.shape[0]))
 
     def predictive_sd(self, Phi: np.ndarray) -> np.ndarray:
         """Standard deviation of Phi theta under the posterior, per row (parameter uncertainty only)."""
@@ -843,15 +850,13 @@ def probe_shapes(base: np.ndarray, p: int, m: int, count: int, *, excitation: fl
     the first command of learning, so a plant that is not linear is probed along the motion
     it will learn.
     """
-    import scipy.signal
-
     b = np.asarray(base, dtype=float).reshape(p, m)
     amp = excitation * max(float(np.max(np.abs(b))), 1e-12)
     rng = np.random.default_rng(seed)
     out = []
     for _ in range(count):
         g = rng.standard_normal((p, m))
-        g = scipy.signal.lfilter([1.0 - pole], [1.0, -pole], g, axis=0)
+        g = (1.0 - pole) * all_pole_filter([1.0, -pole], g)
         g /= np.maximum(np.max(np.abs(g), axis=0), 1e-300)
         out.append((b + amp * g).reshape(-1))
     return out

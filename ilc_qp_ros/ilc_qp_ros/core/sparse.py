@@ -53,7 +53,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from . import lifting
-from .models import ClosedLoop
+from .models import ClosedLoop, all_pole_filter
 
 __all__ = ["FILTERED_RTOL", "QPRows", "SparseFormulationError", "SparseLiftedModel", "SparseTrialModel"]
 
@@ -270,9 +270,7 @@ class SparseTrialModel:
                       R[: p * m, : p * m].tocsr())
         # the check: a test input through both maps (w from dr by the recursion a(q) w = dr)
         dr = np.cos(0.37 * np.arange(p * m)) + np.sin(1.3 * np.arange(p * m) ** 1.1)
-        from scipy.signal import lfilter
-
-        w = lfilter([1.0], a, dr.reshape(p, m), axis=0).reshape(-1)
+        w = all_pole_filter(a, dr.reshape(p, m)).reshape(-1)
         dy, dz = self.response(dr)
         err = float(np.max(np.abs(rows.S_r @ w - dr))) / float(np.max(np.abs(dr)))
         for got, ref in ((rows.S_y @ w, dy), (rows.S_z @ w, dz)):

@@ -5,8 +5,8 @@ or MIMO, with ``x[k+1] = A x[k] + B u[k]``, ``y[k] = C x[k] + D u[k]``.  One mod
 concept:
 
 =================  ==========================================================================
-``statespace``     :class:`StateSpace`, :func:`c2d_zoh` (scipy's ZOH), :func:`series`,
-                   :class:`ModelError`
+``statespace``     :class:`StateSpace`, :func:`c2d_zoh` (ZOH by scipy's expm), :func:`series`,
+                   :func:`all_pole_filter`, :class:`ModelError`
 ``plant``          :class:`Plant` (inputs u, d; outputs y, z), :func:`first_order_lag`,
                    :func:`actuated_plant` (actuator and plant discretised together)
 ``controllers``    controllers of Eqs. (19)-(21) and Section V.E, feedback filters of
@@ -52,7 +52,7 @@ from .loops import (
 from .ltv import LTVSystem, lift_ltv
 from .plant import Plant, actuated_plant, first_order_lag
 from .scenario import REFERENCE_PARAMS, link_plant, reference_loop
-from .statespace import ModelError, StateSpace, c2d_zoh, series
+from .statespace import ModelError, StateSpace, all_pole_filter, c2d_zoh, series, zoh_transition
 
 __all__: list[str] = []
 __all__ += statespace.__all__

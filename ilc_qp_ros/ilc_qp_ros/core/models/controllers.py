@@ -21,7 +21,6 @@ from typing import Any
 
 import numpy as np
 import scipy.linalg
-import scipy.signal
 
 from .plant import Plant, as_plant
 from .statespace import ModelError, StateSpace, as_gain, as_matrix, block_matrix, sample_time
@@ -216,12 +215,16 @@ def kalman_predictor_gain(A: np.ndarray, C: np.ndarray, Qw: np.ndarray, Rv: np.n
 
 def place_observer(A: np.ndarray, C: np.ndarray, poles: Sequence[complex]) -> np.ndarray:
     """Luenberger gain K3 (n, ny) with eig(A - K3 C) = poles (scipy.signal.place_poles)."""
+    import scipy.signal  # here only: the package is large (about 45 MB) and pole placement rare
+
     A, C = as_matrix(A, "A"), as_matrix(C, "C")
     return scipy.signal.place_poles(A.T, C.T, np.asarray(poles)).gain_matrix.T
 
 
 def place_state_feedback(A: np.ndarray, B: np.ndarray, poles: Sequence[complex]) -> np.ndarray:
     """K1 (nu, n) of Eq. (32), u = K1 x_hat + ..., with eig(A + B K1) = poles (note the + sign)."""
+    import scipy.signal  # here only: the package is large (about 45 MB) and pole placement rare
+
     A, B = as_matrix(A, "A"), as_matrix(B, "B")
     return -scipy.signal.place_poles(A, B, np.asarray(poles)).gain_matrix
 

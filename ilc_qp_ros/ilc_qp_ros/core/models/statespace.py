@@ -1,4 +1,5 @@
-"""Linear state-space models: :class:`StateSpace`, ZOH discretisation, series connection.
+"""Linear state-space models: :class:`StateSpace`, ZOH discretisation, series connection, and
+:func:`all_pole_filter` (a difference equation a(q) y = x run along time).
 
 The sample convention shared by every model of the package (discrete, dt = T)::
 
@@ -17,9 +18,9 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import scipy.signal
+import scipy.linalg
 
-__all__ = ["ModelError", "StateSpace", "c2d_zoh", "series"]
+__all__ = ["ModelError", "StateSpace", "all_pole_filter", "c2d_zoh", "series", "zoh_transition"]
 
 
 class ModelError(ValueError):
@@ -217,18 +218,47 @@ class StateSpace:
 def c2d_zoh(sys: StateSpace, T: float) -> StateSpace:
     """Exact zero-order-hold discretisation at sample period ``T`` (s).
 
-    ``scipy.signal.cont2discrete(..., method="zoh")``: ``expm([[A, B], [0, 0]] T) =
-    [[Ad, Bd], [0, I]]``, so ``Ad = e^{AT}`` and ``Bd = int_0^T e^{As} ds B``; C and D are
-    unchanged (Section II.D: a differential equation fed by a zero-order hold has an
-    equivalent difference equation, exact at the sample times).
+    ``expm([[A, B], [0, 0]] T) = [[Ad, Bd], [0, I]]`` (scipy.linalg.expm), so ``Ad = e^{AT}``
+    and ``Bd = int_0^T e^{As} ds B``; C and D are unchanged (Section II.D: a differential
+    equation fed by a zero-order hold has an equivalent difference equation, exact at the
+    sample times). What ``scipy.signal.cont2discrete(..., method="zoh")`` computes (the tests
+    compare the two), without importing scipy.signal (about 45 MB and 0.6 s per process).
     """
     if not isinstance(sys, StateSpace):
         raise ModelError(f"c2d_zoh: expected a StateSpace, got {type(sys).__name__}")
     if sys.is_discrete:
         raise ModelError("c2d_zoh: the model is already discrete (dt is set)")
     T = sample_time(T)
-    Ad, Bd, Cd, Dd, _ = scipy.signal.cont2discrete((sys.A, sys.B, sys.C, sys.D), T, method="zoh")
-    return StateSpace(Ad, Bd, Cd, Dd, T)
+    Ad, Bd = zoh_transition(sys.A, sys.B, T)
+    return StateSpace(Ad, Bd, sys.C, sys.D, T)
+
+
+def zoh_transition(A: np.ndarray, B: np.ndarray, T: float) -> tuple[np.ndarray, np.ndarray]:
+    """``(e^{AT}, int_0^T e^{As} ds B)`` from one matrix exponential of ``[[A, B], [0, 0]] T``."""
+    A, B = np.asarray(A, dtype=float), np.asarray(B, dtype=float)
+    n, m = A.shape[0], B.shape[1]
+    M = np.zeros((n + m, n + m))
+    M[:n, :n], M[:n, n:] = A * T, B * T
+    E = scipy.linalg.expm(M)
+    return E[:n, :n], E[:n, n:]
+
+
+def all_pole_filter(a: Sequence[float] | np.ndarray, x: np.ndarray) -> np.ndarray:
+    """``y`` with ``a[0] y[k] + a[1] y[k-1] + ... + a[n] y[k-n] = x[k]`` along axis 0, y = 0 before k = 0.
+
+    What ``scipy.signal.lfilter([1], a, x, axis=0)`` computes (the tests compare the two), as
+    one banded lower-triangular solve (scipy.linalg.solve_banded), without importing
+    scipy.signal.
+    """
+    a = np.asarray(a, dtype=float).reshape(-1)
+    x = np.asarray(x, dtype=float)
+    N, n = x.shape[0], a.size - 1
+    if N == 0:
+        return x.copy()
+    ab = np.zeros((n + 1, N))
+    for j in range(n + 1):
+        ab[j, : N - j] = a[j]
+    return scipy.linalg.solve_banded((n, 0), ab, x)
 
 
 def series(first: StateSpace, second: StateSpace) -> StateSpace:
