@@ -9,7 +9,16 @@ from __future__ import annotations
 import os
 
 import pytest
+from hypothesis import settings
 from threadpoolctl import threadpool_limits
+
+# Property tests draw the same examples on every run (derandomize: a seed from each test's
+# own code), so that the suite, which CI runs as a gate, passes or fails alike on every
+# machine; `HYPOTHESIS_PROFILE=explore make test` draws new ones (how a property test once
+# found a trajectory that its tolerance, a fixed 1e-10, refused).
+settings.register_profile("repeatable", derandomize=True)
+settings.register_profile("explore", derandomize=False)
+settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "repeatable"))
 
 # BLAS/LAPACK on one thread, here and in every process a test starts: with OpenBLAS's two
 # threads on two cores that other work keeps busy, a dense LU of 150-300 unknowns took
