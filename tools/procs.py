@@ -10,7 +10,11 @@
 - SIGTERM to the driver raises :class:`Stopped` in its main thread (SIGINT raises
   ``KeyboardInterrupt`` as usual), so its ``finally`` blocks and this context manager run:
   on leaving, every child still running gets SIGINT, then SIGTERM, then SIGKILL, each after
-  a grace period, and is waited for.
+  a grace period, and is waited for. An exception raised by a signal handler can surface as
+  another one where the signal interrupts a C extension (pybind11, in rclpy's
+  ``take_message``, turns it into ``RuntimeError: Unable to convert call argument``), so the
+  handlers also record the signal, and :func:`guarded` treats whatever ends ``main`` after a
+  signal as that signal's stop.
 """
 
 from __future__ import annotations
@@ -33,26 +37,38 @@ class Stopped(KeyboardInterrupt):
     """The driver got SIGTERM (a subclass of KeyboardInterrupt, so both stop it the same way)."""
 
 
+#: The stop signals received, first first (see the module docstring).
+_received: list[int] = []
+
+
 def _raise_stopped(signum: int, _frame: FrameType | None) -> None:
+    _received.append(signum)
+    if signum == signal.SIGINT:
+        raise KeyboardInterrupt
     raise Stopped(signal.Signals(signum).name)
 
 
 def stop_on_signals() -> None:
     """SIGTERM raises :class:`Stopped`; SIGINT raises KeyboardInterrupt, also in a background job."""
     signal.signal(signal.SIGTERM, _raise_stopped)
-    signal.signal(signal.SIGINT, signal.default_int_handler)
+    signal.signal(signal.SIGINT, _raise_stopped)
 
 
 def guarded(main, argv=None, name: str = "") -> int:
     """Run a driver's ``main(argv)``: SIGINT and SIGTERM stop it (its children stopped by then),
-    with one line on stderr and exit status 130 (SIGINT) or 143 (SIGTERM)."""
+    with one line on stderr and exit status 130 (SIGINT) or 143 (SIGTERM); also when the
+    handler's exception surfaced as another one (the module docstring)."""
     stop_on_signals()
     try:
         return main(argv)
-    except KeyboardInterrupt as exc:
-        sig = signal.SIGTERM if isinstance(exc, Stopped) else signal.SIGINT
-        print(f"{name or Path(sys.argv[0]).name} stopped by {sig.name}; every process it started has been stopped",
-              file=sys.stderr)
+    except BaseException as exc:
+        if not _received and not isinstance(exc, KeyboardInterrupt):
+            raise
+        sig = signal.Signals(_received[0]) if _received else (
+            signal.SIGTERM if isinstance(exc, Stopped) else signal.SIGINT)
+        how = "" if isinstance(exc, KeyboardInterrupt) else f" (it surfaced as {type(exc).__name__}: {exc})"
+        print(f"{name or Path(sys.argv[0]).name} stopped by {sig.name}{how}; every process it started has been "
+              f"stopped", file=sys.stderr)
         return 128 + int(sig)
 
 

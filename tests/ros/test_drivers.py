@@ -127,3 +127,37 @@ def test_the_latency_benchmark_stopped_mid_run_leaves_nothing_running(tmp_path):
     assert ros_helpers.wait_for(lambda: len([p for p in _marked(marker) if p != proc.pid]) >= 2, 180.0), \
         log.read_text(errors="replace")
     _stop_bench(proc, signal.SIGINT, marker, log)
+
+
+_CONVERTING_DRIVER = """
+import os, signal, sys, time
+sys.path.insert(0, {tools!r})
+import procs
+
+def main(argv):
+    try:  # as pybind11 does to an exception raised by a signal handler inside rclpy's take_message
+        if {send}:
+            os.kill(os.getpid(), signal.{sig})
+        time.sleep(0.5)
+        raise ValueError("no signal")
+    except BaseException as exc:
+        raise RuntimeError("Unable to convert call argument '0' to Python object") from exc
+
+sys.exit(procs.guarded(main, name="driver"))
+"""
+
+
+@pytest.mark.parametrize("sig", ["SIGINT", "SIGTERM"])
+def test_a_signal_whose_exception_a_c_extension_converted_still_stops_the_driver_by_that_signal(sig):
+    """The demo driver, SIGTERM arriving inside rclpy's take_message, exited 1 with pybind11's
+    'Unable to convert call argument' instead of 143: guarded() now takes whatever ends main
+    after a stop signal as that signal's stop; without a signal the error stays an error."""
+    tools = str(ros_helpers.REPO / "tools")
+    for send, want in ((True, 128 + int(getattr(signal, sig))), (False, 1)):
+        out = subprocess.run([sys.executable, "-c", _CONVERTING_DRIVER.format(tools=tools, send=send, sig=sig)],
+                             capture_output=True, text=True, timeout=60)
+        assert out.returncode == want, out.stderr[-2000:]
+        if send:
+            assert f"driver stopped by {sig} (it surfaced as RuntimeError" in out.stderr, out.stderr
+        else:
+            assert "RuntimeError: Unable to convert" in out.stderr and "stopped by" not in out.stderr
