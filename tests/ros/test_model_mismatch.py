@@ -45,6 +45,9 @@ def test_moderate_mismatch_learns_without_diverging_and_the_model_limits_hold(lo
     loop = loop_factory(ilc={"max_trials": trials}, plant=plant)
     loop.spin(lambda: loop.ilc.supervisor.stopped != "", f"{trials} trials", 60.0)
     assert loop.ilc.supervisor.stopped.startswith("trial limit"), loop.ilc.supervisor.stopped  # no divergence
+    # the ILC may have learned from the last record before the observer's callback took it (a
+    # full-suite run read 13 of 14): wait for the observer too
+    loop.spin(lambda: len(loop.obs.rms_kept()) >= trials, "the observer has every trial's record", 10.0)
     recs = loop.obs.genuine_records()
     rms = loop.obs.rms_kept()
     demanded = [float(np.max(np.abs(r.demanded_torque))) for r in recs]
