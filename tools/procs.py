@@ -64,8 +64,7 @@ def guarded(main, argv=None, name: str = "") -> int:
     except BaseException as exc:
         if not _received and not isinstance(exc, KeyboardInterrupt):
             raise
-        sig = signal.Signals(_received[0]) if _received else (
-            signal.SIGTERM if isinstance(exc, Stopped) else signal.SIGINT)
+        sig = signal.Signals(_received[0]) if _received else signal.SIGINT  # Stopped comes only with a signal
         how = "" if isinstance(exc, KeyboardInterrupt) else f" (it surfaced as {type(exc).__name__}: {exc})"
         print(f"{name or Path(sys.argv[0]).name} stopped by {sig.name}{how}; every process it started has been "
               f"stopped", file=sys.stderr)

@@ -165,12 +165,12 @@ class TrialRecorder(Node):
         self.malformed_records = 0
         self._malformed_logged = -LOG_PERIOD_S
         self._record_delay_s = float(os.environ.get(SLOW_RECORD_ENV) or 0.0)
-        qos_of: dict[str, Callable[[], Any]] = {
-            "reference": lambda: contract.reference_qos(),
-            "desired": lambda: contract.desired_qos(),
-            "joint_states": lambda: contract.joint_states_qos(1000),
-            "trial_record": lambda: contract.trial_record_qos(),
-            "diagnostics": lambda: contract.diagnostics_qos(),
+        qos_of = {  # the writers' QoS; each subscription reads it lossless (KEEP_ALL: no depth bound)
+            "reference": contract.reference_qos(),
+            "desired": contract.desired_qos(),
+            "joint_states": contract.joint_states_qos(contract.SUBSCRIBER_DEPTH),
+            "trial_record": contract.trial_record_qos(),
+            "diagnostics": contract.diagnostics_qos(),
         }
         namespaces = [contract.normalize_namespace(ns) for ns in settings.namespaces]
         self._subscriptions_by_topic = {}
@@ -183,7 +183,7 @@ class TrialRecorder(Node):
                 [contract.qualified(name, ns) for ns in namespaces]
             msg_type = _import_type(type_spec)
             for topic in dict.fromkeys(full):
-                qos = contract.lossless(qos_of[qos_key]())  # a recorder behind drops nothing
+                qos = contract.lossless(qos_of[qos_key])  # a recorder behind drops nothing
                 callback, take = self._make_callback(topic, type_name_of(msg_type), qos, qos_key == "trial_record")
                 self._subscriptions_by_topic[topic] = self.create_subscription(msg_type, topic, callback, qos, raw=True)
                 self._takers[topic] = take

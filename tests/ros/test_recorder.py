@@ -606,16 +606,15 @@ def _wait_for_log(processes, name, text, executor, timeout_s=20.0):
     return ros_helpers.spin_until(executor, lambda: text in processes.log(name), timeout_s, f"log line {text!r}")
 
 
-def _start_recorder(processes, out: Path):
-    # Default joint-state depth (1000): headroom, so a recorder slowed by a loaded machine
-    # does not lose samples of a trial published in one burst.
+def _start_recorder(processes, out: Path, **env: str):
     return processes.start("recorder", [sys.executable, "-m", "ilc_qp_ros.recorder", "--ros-args",
-                                        "-p", f"output:={out}"])
+                                        "-p", f"output:={out}"], **env)
 
 
-def _recording_process(ros_context, executor, processes, out: Path, c):
-    """A recorder process writing to ``out``, and a :class:`TrialSource` it has subscribed to."""
-    proc = _start_recorder(processes, out)
+def _recording_process(ros_context, executor, processes, out: Path, c, **env: str):
+    """A recorder process writing to ``out`` (``env``: more environment), and a :class:`TrialSource`
+    it has subscribed to."""
+    proc = _start_recorder(processes, out, **env)
     talker = __import__("rclpy").create_node(f"test_talker_{out.name}", context=ros_context)
     executor.add_node(talker)
     pub, matched = ros_source(talker, c)
@@ -704,15 +703,12 @@ def test_a_recorder_far_behind_a_flood_when_stopped_records_every_message_receiv
     from ilc_qp_ros.recorder import SLOW_RECORD_ENV
 
     out = tmp_path / "behind"
-    proc = processes.start("recorder", [sys.executable, "-m", "ilc_qp_ros.recorder", "--ros-args",
-                                        "-p", f"output:={out}"], **{SLOW_RECORD_ENV: "0.002"})
-    talker = __import__("rclpy").create_node("test_talker_behind", context=ros_context)
-    executor.add_node(talker)
-    pub, matched = ros_source(talker, c)
+    proc, pub = _recording_process(ros_context, executor, processes, out, c, **{SLOW_RECORD_ENV: "0.002"})
     record_topic = c.qualified(c.TRIAL_RECORD_TOPIC)
+    talker = __import__("rclpy").create_node("test_garbage_behind", context=ros_context)
+    executor.add_node(talker)
     garbage = talker.create_publisher(Float64MultiArray, record_topic, c.trial_record_qos(5000))
-    assert _wait_for_log(processes, "recorder", "recording /ilc/reference", executor), processes.log("recorder")
-    assert ros_helpers.spin_until(executor, matched, 20.0, "recorder process subscribed")
+    assert ros_helpers.spin_until(executor, lambda: garbage.get_subscription_count() > 0, 20.0, "garbage matched")
     assert ros_helpers.spin_until(executor, lambda: "every recorded topic has a publisher matched"
                                   in processes.log("recorder"), 20.0, "recorder matched every publisher")
 
